@@ -1,0 +1,1 @@
+"""vccs-hil: controller daemon, codec and control laws for a valve-controlled asymmetric cylinder."""

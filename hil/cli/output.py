@@ -1,0 +1,47 @@
+"""What the commands print: the results table, one JSON object, a progress line."""
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any, TextIO
+
+
+def print_json(obj: Any, stream: TextIO | None = None) -> None:
+    """Exactly one JSON object on one line, so `| jq` and `json.loads` both work."""
+    stream = stream or sys.stdout
+    stream.write(json.dumps(obj, allow_nan=True) + "\n")
+    stream.flush()
+
+
+def results_table(summary: dict[str, Any]) -> str:
+    """The table of `hil sim` and `hil demo`: error bands in mm, peak command, final estimates."""
+    lines = [
+        f"controller {summary['controller']}  case {summary['case']}  gains {summary['gains']}  "
+        f"duration {summary['duration_s']:g} s",
+        f"{'window':<20}{'e_min [mm]':>12}{'e_max [mm]':>12}{'e_rms [mm]':>12}",
+    ]
+    for key, label in (("steady", "steady (t >= 5 s)"), ("total", "total")):
+        band = summary[key]
+        lines.append(f"{label:<20}{band['e_min_mm']:>12.4f}{band['e_max_mm']:>12.4f}{band['e_rms_mm']:>12.4f}")
+    lines.append(f"peak |u|: {summary['u_max_V']:.3f} V (steady window: {summary['u_max_steady_V']:.3f} V)")
+    if summary.get("theta_hat_final"):
+        lines.append("theta_hat final: " + ", ".join(f"{v:.6g}" for v in summary["theta_hat_final"]))
+    return "\n".join(lines)
+
+
+class Progress:
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+
+    def __init__(self, label: str, stream: TextIO | None = None) -> None:
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = self.stream.isatty()
+
+    def __call__(self, fraction: float) -> None:
+        if not self.enabled:
+            return
+        filled = int(fraction * 30)
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f}%")
+        if fraction >= 1.0:
+            self.stream.write("\n")
+        self.stream.flush()

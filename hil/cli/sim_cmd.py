@@ -1,0 +1,62 @@
+"""`hil sim`: the offline closed loop of the paper (no bus, full-state feedback)."""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+from hil.cli.output import Progress, print_json, results_table
+from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+from hil.controllers import LAWS
+from hil.sim import RunRecord, run_offline
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim", help="offline closed loop of one controller and the plant (no bus)",
+        description="Couple one control law and the VCCS plant in one process, as the paper's "
+                    "Simulink runs (sec. 4): ode3, 1 ms, full-state feedback. Error e = x - x_d.",
+        epilog="examples:\n  hil sim --controller ardsc --case 2 --duration 15 --json\n"
+               "  hil sim --controller rc --case 1 --plot rc_case1.png --csv rc_case1.csv\n"
+               "  hil sim --gains tuned",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", choices=LAWS, default=None, help="control law (default: controller.law of the config)")
+    p.add_argument("--case", type=int, choices=(1, 2), default=2, help="paper case: 1 no disturbance, 2 f(t) of eq (35)")
+    p.add_argument("--gains", default=None, help="gain set name in controller.gain_sets (default: controller.gains)")
+    p.add_argument("--duration", type=float, default=15.0, metavar="S", help="simulated seconds (default 15)")
+    p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon config with controller and trajectory")
+    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator config with plant and disturbance")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw the paper's Fig. 3/4 layout")
+    p.add_argument("--csv", type=Path, metavar="FILE", help="write the time series")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration <= 0:
+        raise SystemExit("hil sim: --duration must be positive")
+    sim, plant = load_sim_config(args.config, args.plant_config)
+    rec = run_offline(sim, plant, law=args.controller, case=args.case, gains=args.gains,
+                      duration_s=args.duration, progress=Progress("hil sim"))
+    summary = rec.summary()
+    summary["wall_s"] = rec.wall_s
+    if args.csv:
+        write_csv(rec, args.csv)
+    if args.plot:
+        from hil.plots import plot_run  # matplotlib only when asked for
+        plot_run(rec, args.plot)
+    if args.json:
+        print_json(summary)
+    else:
+        print(results_table(summary))
+    return 0
+
+
+def write_csv(rec: RunRecord, path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "xd_m", "x_m", "e_m", "u_V", "p1_Pa", "p2_Pa"] + [f"theta{i + 1}_hat" for i in range(6)])
+        for i, t in enumerate(rec.t_s):
+            th = rec.theta_hat[i] or (float("nan"),) * 6
+            w.writerow([f"{t:.6f}", rec.xd_m[i], rec.x_m[i], rec.x_m[i] - rec.xd_m[i], rec.u_V[i],
+                        rec.p1_Pa[i], rec.p2_Pa[i], *th])

@@ -1,0 +1,209 @@
+"""The configuration sections of both processes, as typed and validated dataclasses.
+
+SI units inside (m, m/s, Pa, N, V, s); each field name carries its unit.  The
+daemon and the emulator each read one YAML file (``config/daemon.yaml``,
+``config/emulator.yaml``); both use these classes, so one schema and one error
+style serve both.  Numbers from the paper are cited in the shipped YAML files.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+DEFAULT_DAEMON_CONFIG = CONFIG_DIR / "daemon.yaml"
+DEFAULT_EMULATOR_CONFIG = CONFIG_DIR / "emulator.yaml"
+
+Problems = Iterator[tuple[str, str, Any]]
+
+
+@dataclass(frozen=True)
+class CylinderGeometry:
+    """What is known of the cylinder from its data sheet (Table 1) and the stroke convention.
+
+    Position x is measured from mid stroke (eq (35) swings +-0.3 m about it); the
+    chamber volumes are V1 = V01 + A1*(x + volume_offset_m), V2 = V02 - A2*(x + volume_offset_m),
+    i.e. measured from full retraction, so that both stay positive over the stroke.
+    """
+
+    supply_pressure_Pa: float = check(POSITIVE)
+    area_cap_m2: float = check(POSITIVE)
+    area_rod_m2: float = check(POSITIVE)
+    volume_cap_0_m3: float = check(POSITIVE)
+    volume_rod_0_m3: float = check(POSITIVE)
+    volume_offset_m: float = check(NON_NEGATIVE)
+    stroke_min_m: float = check()
+    stroke_max_m: float = check()
+
+    def validate(self) -> Problems:
+        if not self.stroke_min_m < self.stroke_max_m:
+            yield "stroke_max_m", f"a number above stroke_min_m ({self.stroke_min_m:g})", self.stroke_max_m
+        v1_min = self.volume_cap_0_m3 + self.area_cap_m2 * (self.stroke_min_m + self.volume_offset_m)
+        if v1_min <= 0:
+            yield "volume_offset_m", "an offset that keeps V1 = V01 + A1*(x + offset) > 0 at stroke_min_m", self.volume_offset_m
+        v2_min = self.volume_rod_0_m3 - self.area_rod_m2 * (self.stroke_max_m + self.volume_offset_m)
+        if v2_min <= 0:
+            yield "volume_offset_m", "an offset that keeps V2 = V02 - A2*(x + offset) > 0 at stroke_max_m", self.volume_offset_m
+
+    def chamber_volumes_m3(self, x_m: float) -> tuple[float, float]:
+        """(V1, V2) at position x: eq (1) with the volume offset."""
+        xs = x_m + self.volume_offset_m
+        return self.volume_cap_0_m3 + self.area_cap_m2 * xs, self.volume_rod_0_m3 - self.area_rod_m2 * xs
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The true plant of the emulator (or of `hil sim`): Table 1 and the initial state."""
+
+    geometry: CylinderGeometry
+    mass_kg: float = check(POSITIVE)
+    friction_N_s_per_m: float = check(NON_NEGATIVE)
+    bulk_modulus_Pa: float = check(POSITIVE)
+    internal_leakage_m3_per_s_Pa: float = check(NON_NEGATIVE)
+    flow_gain_m3_per_s_V_sqrtPa: float = check(POSITIVE)
+    initial_position_m: float = check()
+    initial_p1_Pa: float = check(NON_NEGATIVE)
+    initial_p2_Pa: float = check(NON_NEGATIVE)
+    step_s: float = check(between(1e-6, 0.01))
+    substeps: int = check(between(1, 1000))
+
+    def validate(self) -> Problems:
+        g = self.geometry
+        if not g.stroke_min_m <= self.initial_position_m <= g.stroke_max_m:
+            yield "initial_position_m", f"a position inside the stroke [{g.stroke_min_m:g}, {g.stroke_max_m:g}] m", self.initial_position_m
+        for name in ("initial_p1_Pa", "initial_p2_Pa"):
+            if getattr(self, name) > g.supply_pressure_Pa:
+                yield name, f"a pressure <= supply_pressure_Pa ({g.supply_pressure_Pa:g})", getattr(self, name)
+
+    @property
+    def theta(self) -> tuple[float, float, float, float, float, float]:
+        """The true parameter vector of eq (6): 1/m, b/m, beta*A1, beta*Ci, beta*kq, beta*A2."""
+        beta, g = self.bulk_modulus_Pa, self.geometry
+        return (1.0 / self.mass_kg, self.friction_N_s_per_m / self.mass_kg, beta * g.area_cap_m2,
+                beta * self.internal_leakage_m3_per_s_Pa, beta * self.flow_gain_m3_per_s_V_sqrtPa,
+                beta * g.area_rod_m2)
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """f(t) = amplitude*sin(2*pi*frequency*t + phase) + offset, in N, eq (35) (case 2: 60 N at 0.4 Hz)."""
+
+    amplitude_N: float = check(NON_NEGATIVE)
+    frequency_Hz: float = check(NON_NEGATIVE)
+    phase_rad: float = check(default=0.0)
+    offset_N: float = check(default=0.0)
+
+    def force_N(self, t_s: float) -> float:
+        return self.amplitude_N * math.sin(2.0 * math.pi * self.frequency_Hz * t_s + self.phase_rad) + self.offset_N
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """x_d(t) = offset + amplitude*sin(2*pi*frequency*t), eq (35): 0.3 m at 0.2 Hz (0.4*pi rad/s)."""
+
+    amplitude_m: float = check(NON_NEGATIVE)
+    frequency_Hz: float = check(NON_NEGATIVE)
+    offset_m: float = check(default=0.0)
+    ramp_s: float = check(NON_NEGATIVE, default=2.0)
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """u = kp*e + ki*int(e) + kd*de/dt with e = x_d - x, clamped to +-u_max with anti-windup."""
+
+    kp_V_per_m: float = check(NON_NEGATIVE)
+    ki_V_per_m_s: float = check(NON_NEGATIVE)
+    kd_V_s_per_m: float = check(NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class DscGains:
+    """Gains of the dynamic surface law, eqs (10)-(20), and of its smooth robust terms (docs/control.md)."""
+
+    k1_per_s: float = check(POSITIVE)
+    k2_per_s: float = check(POSITIVE)
+    k3_m_per_s_sqrtPa: float = check(POSITIVE)
+    tau2_s: float = check(POSITIVE)
+    tau3_s: float = check(POSITIVE)
+    eps2_m2_per_s3: float = check(POSITIVE)
+    eps3_N2_per_s: float = check(POSITIVE)
+    disturbance_bound_m_s2: float = check(NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class GainSet:
+    pid: PidGains
+    rc: DscGains
+    ardsc: DscGains
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """Parameter estimates of eq (6): initial values, bounds of eq (7) and the rates Gamma of eq (23)."""
+
+    theta_initial: tuple[float, ...] = check(length=6)
+    theta_min: tuple[float, ...] = check(POSITIVE, length=6)
+    theta_max: tuple[float, ...] = check(POSITIVE, length=6)
+    gamma: tuple[float, ...] = check(NON_NEGATIVE, length=6)
+
+    def validate(self) -> Problems:
+        for i, (lo, x0, hi) in enumerate(zip(self.theta_min, self.theta_initial, self.theta_max)):
+            if not lo <= hi:
+                yield f"theta_max[{i}]", f"a bound >= theta_min[{i}] ({lo:g})", hi
+            elif not lo <= x0 <= hi:
+                yield f"theta_initial[{i}]", f"a value inside [theta_min, theta_max] = [{lo:g}, {hi:g}]", x0
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    law: Literal["pid", "rc", "ardsc"]
+    gains: str
+    period_s: float = check(between(1e-5, 0.1))
+    u_max_V: float = check(POSITIVE)
+    geometry: CylinderGeometry
+    adaptation: Adaptation
+    gain_sets: dict[str, GainSet]
+
+    def validate(self) -> Problems:
+        if self.gains not in self.gain_sets:
+            yield "gains", "the name of a set in gain_sets (" + ", ".join(self.gain_sets) + ")", self.gains
+
+    def gain_set(self, name: str | None = None) -> GainSet:
+        name = name or self.gains
+        try:
+            return self.gain_sets[name]
+        except KeyError:
+            raise ConfigError("controller", "gains", "one of " + ", ".join(self.gain_sets), name) from None
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """What `hil sim` takes from the daemon file: the law, its gains and the reference."""
+
+    controller: ControllerConfig
+    trajectory: Trajectory
+
+
+@dataclass(frozen=True)
+class PlantSection:
+    """What `hil sim` takes from the emulator file: the true plant and the disturbance."""
+
+    plant: PlantParams
+    disturbance: Disturbance
+
+
+def load_section(cls: type, path: str | Path, keys: tuple[str, ...]) -> Any:
+    """Build ``cls`` from the top-level ``keys`` of the YAML file ``path`` (other keys belong to other readers)."""
+    data = load_yaml(path)
+    return build(cls, {k: data[k] for k in keys if k in data}, path, "")
+
+
+def load_sim_config(daemon_path: str | Path = DEFAULT_DAEMON_CONFIG,
+                    emulator_path: str | Path = DEFAULT_EMULATOR_CONFIG) -> tuple[SimSection, PlantSection]:
+    """The controller side and the plant side of an offline run."""
+    return (load_section(SimSection, daemon_path, ("controller", "trajectory")),
+            load_section(PlantSection, emulator_path, ("plant", "disturbance")))

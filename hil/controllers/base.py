@@ -1,0 +1,41 @@
+"""The one interface every control law implements: reset, then one step per period.
+
+The per-step path takes and returns plain floats: numpy is about 4x slower on
+vectors of six, and the step runs 1000 times a second in the daemon.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+
+class Controller(ABC):
+    """A control law: measurement and reference in, valve command (V) out."""
+
+    name: str = ""
+
+    def __init__(self, *, period_s: float, u_max_V: float) -> None:
+        if period_s <= 0 or u_max_V <= 0:
+            raise ValueError(f"period_s and u_max_V must be positive, got {period_s}, {u_max_V}")
+        self.period_s = period_s
+        self.u_max_V = u_max_V
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Forget all internal state; the next step starts the law afresh (filters take their initial conditions)."""
+
+    @abstractmethod
+    def step(self, x_m: float, v_m_s: float, p1_Pa: float, p2_Pa: float,
+             xd_m: float, dxd_m_s: float) -> float:
+        """One control period: position, velocity, chamber pressures and the reference -> command in V.
+
+        The result is already saturated to +-u_max_V.
+        """
+
+    @property
+    def theta_hat(self) -> tuple[float, ...]:
+        """Current parameter estimates of eq (6); empty for laws that have none."""
+        return ()
+
+    def saturate(self, u_V: float) -> float:
+        u_max = self.u_max_V
+        return u_max if u_V > u_max else -u_max if u_V < -u_max else u_V

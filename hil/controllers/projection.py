@@ -1,0 +1,22 @@
+"""The discontinuous projection of eq (25) and its discrete-time use in eq (23)."""
+from __future__ import annotations
+
+
+def project(theta_hat: float, rate: float, theta_min: float, theta_max: float) -> float:
+    """Proj of eq (25): stop adapting outward once an estimate sits on its bound."""
+    if theta_hat >= theta_max and rate > 0.0:
+        return 0.0
+    if theta_hat <= theta_min and rate < 0.0:
+        return 0.0
+    return rate
+
+
+def adapt(theta_hat: float, rate: float, dt_s: float, theta_min: float, theta_max: float) -> float:
+    """One forward-Euler step of eq (23) with eq (25), kept inside [theta_min, theta_max].
+
+    An Euler step from inside the set can overshoot a bound; the continuous
+    projection would have stopped on it, so the step stops on it too.  This
+    keeps property (26a), theta_min <= theta_hat <= theta_max, exactly.
+    """
+    value = theta_hat + dt_s * project(theta_hat, rate, theta_min, theta_max)
+    return theta_max if value > theta_max else theta_min if value < theta_min else value

@@ -1,0 +1,52 @@
+"""Pictures of a run in the paper's Fig. 3/4 layout: tracking, error, command, pressures, estimates."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display on a rig computer or in CI
+import matplotlib.pyplot as plt  # noqa: E402
+
+from hil.sim import RunRecord  # noqa: E402
+
+THETA_LABELS = ("1/m", "b/m", "βA1", "βCi", "βkq", "βA2")
+
+
+def plot_run(rec: RunRecord, path: str | Path) -> Path:
+    """Write a PNG: x and x_d [m], e [mm], u [V], p1 and p2 [bar], and theta_hat/theta_true for ARDSC."""
+    with_estimates = rec.controller == "ardsc" and rec.theta_hat and rec.theta_true
+    rows = 5 if with_estimates else 4
+    fig, axes = plt.subplots(rows, 1, figsize=(9, 2.1 * rows), sharex=True, constrained_layout=True)
+    t = rec.t_s
+    axes[0].plot(t, rec.xd_m, "k--", lw=1.0, label="reference $x_d$")
+    axes[0].plot(t, rec.x_m, "C0", lw=1.0, label="position $x$")
+    axes[0].set_ylabel("position [m]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[1].plot(t, [e * 1e3 for e in rec.errors_m], "C3", lw=0.8)
+    axes[1].axhline(0.0, color="0.6", lw=0.5)
+    axes[1].set_ylabel("error $x - x_d$ [mm]")
+    steady = [e * 1e3 for tt, e in zip(t, rec.errors_m) if tt >= 5.0]
+    if steady:  # zoom on the steady band; the start-up transient would flatten it
+        lo, hi = min(steady), max(steady)
+        pad = 0.25 * (hi - lo) + 1e-3
+        axes[1].set_ylim(lo - pad, hi + pad)
+        axes[1].axvspan(0.0, 5.0, color="0.92", lw=0)
+        axes[1].text(0.01, 0.95, "start-up (outside the steady band)", transform=axes[1].transAxes, fontsize=7, va="top")
+    axes[2].plot(t, rec.u_V, "C2", lw=0.8)
+    axes[2].set_ylabel("command u [V]")
+    axes[3].plot(t, [p / 1e5 for p in rec.p1_Pa], "C1", lw=0.8, label="$p_1$ (cap)")
+    axes[3].plot(t, [p / 1e5 for p in rec.p2_Pa], "C4", lw=0.8, label="$p_2$ (rod)")
+    axes[3].set_ylabel("pressure [bar]")
+    axes[3].legend(loc="upper right", fontsize=8)
+    if with_estimates:
+        for i, label in enumerate(THETA_LABELS):
+            axes[4].plot(t, [th[i] / rec.theta_true[i] for th in rec.theta_hat], lw=0.8, label=label)
+        axes[4].set_ylabel(r"$\hat\theta_i / \theta_i$ [-]")
+        axes[4].legend(loc="upper right", fontsize=7, ncol=6)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"{rec.controller.upper()}, case {rec.case}, gains '{rec.gains}'")
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

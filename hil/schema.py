@@ -1,0 +1,172 @@
+"""Build frozen dataclasses from YAML mappings, refusing anything unexpected.
+
+Why hand-written and not pydantic: the schema is a handful of dataclasses, and
+the error text must read exactly ``file: dotted.key: expected X, got Y`` so a
+rig engineer sees the one line to fix.  Every field's type hint is the schema;
+``check(...)`` in a field's metadata adds a range rule.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import re
+
+import yaml
+
+
+class _SafeLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that also reads ``9.0e6`` as a float (YAML 1.1 wants ``9.0e+6``)."""
+
+
+_SafeLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?(?:[eE][-+]?[0-9]+)$"),
+    list("-+0123456789"),
+)
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; names the file and the dotted key."""
+
+    def __init__(self, file: str | Path, key: str, expected: str, got: Any) -> None:
+        self.file, self.key, self.expected, self.got = str(file), key, expected, got
+        super().__init__(f"{file}: {key}: expected {expected}, got {_show(got)}")
+
+
+class Raw(str):
+    """Text shown as is after "got" (not quoted as a user's string would be)."""
+
+
+NOTHING = Raw("nothing")
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, Raw):
+        return str(value)
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, Mapping):
+        return "a mapping"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    return str(value)
+
+
+Rule = tuple[str, Callable[[Any], bool]]
+
+POSITIVE: Rule = ("a positive number", lambda v: v > 0)
+NON_NEGATIVE: Rule = ("a number >= 0", lambda v: v >= 0)
+
+
+def between(lo: float, hi: float) -> Rule:
+    return (f"a number in [{lo:g}, {hi:g}]", lambda v: lo <= v <= hi)
+
+
+def check(*rules: Rule, length: int | None = None, **kw: Any) -> Any:
+    """A dataclass field with range rules (applied to each element of a tuple)."""
+    return dataclasses.field(metadata={"rules": rules, "length": length}, **kw)
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML file with a safe loader; a missing, unreadable or non-mapping file is a ConfigError."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(path, "(file)", "a readable YAML file", exc.strerror or str(exc)) from None
+    try:
+        data = yaml.load(text, Loader=_SafeLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(parse)"
+        raise ConfigError(path, where, "valid YAML", str(getattr(exc, "problem", exc))) from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, "(top level)", "a mapping of sections", data)
+    return data
+
+
+def build(cls: type, data: Any, file: str | Path, key: str) -> Any:
+    """Build dataclass ``cls`` from ``data``; every unknown, missing or bad key raises ConfigError."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(file, key, f"a mapping ({cls.__name__})", data)
+    hints = typing.get_type_hints(cls)
+    flds = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    for name in data:
+        if name not in flds:
+            known = ", ".join(sorted(flds))
+            raise ConfigError(file, _join(key, str(name)), f"one of the known keys ({known})", Raw("an unknown key"))
+    values = {}
+    for name, fld in flds.items():
+        sub = _join(key, name)
+        if name not in data:
+            if fld.default is not dataclasses.MISSING or fld.default_factory is not dataclasses.MISSING:
+                continue
+            raise ConfigError(file, sub, "this key to be set", NOTHING)
+        values[name] = _convert(hints[name], data[name], file, sub, fld.metadata)
+    obj = cls(**values)
+    validate = getattr(obj, "validate", None)
+    if validate is not None:
+        for sub, expected, got in validate():
+            raise ConfigError(file, _join(key, sub), expected, got)
+    return obj
+
+
+def _join(key: str, name: str) -> str:
+    return f"{key}.{name}" if key else name
+
+
+def _convert(tp: Any, value: Any, file: str | Path, key: str, meta: Mapping[str, Any]) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(inner, value, file, key, meta)
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, file, key)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(file, key, "one of " + ", ".join(map(str, args)), value)
+        return value
+    if origin is tuple:
+        length = meta.get("length")
+        if not isinstance(value, list) or (length is not None and len(value) != length):
+            raise ConfigError(file, key, f"a list of {length} numbers" if length else "a list", value)
+        return tuple(_convert(args[0], v, file, f"{key}[{i}]", meta) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(file, key, "a mapping", value)
+        return {str(k): _convert(args[1], v, file, _join(key, str(k)), meta) for k, v in value.items()}
+    if tp is Any:
+        return value
+    given = value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(file, key, _expected_number(meta), value)
+        value = float(value)
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(file, key, "an integer", value)
+    elif tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(file, key, "true or false", value)
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(file, key, "a string", value)
+    else:  # pragma: no cover - a schema bug, not a user error
+        raise TypeError(f"schema type {tp!r} at {key} is not supported")
+    for expected, ok in meta.get("rules", ()):
+        if not ok(value):
+            raise ConfigError(file, key, expected, given)
+    return value
+
+
+def _expected_number(meta: Mapping[str, Any]) -> str:
+    rules = meta.get("rules", ())
+    return rules[0][0] if rules else "a number"

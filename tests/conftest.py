@@ -1,0 +1,17 @@
+"""Shared fixtures and markers of the test suite."""
+from __future__ import annotations
+
+import pytest
+
+from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "vcan: needs real SocketCAN (runs through scripts/with-vcan, in a VM here)")
+    config.addinivalue_line("markers", "netns: runs processes over udp_multicast inside a private network namespace")
+
+
+@pytest.fixture(scope="session")
+def sim_config():
+    """(SimSection, PlantSection) of the shipped config files."""
+    return load_sim_config(DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG)

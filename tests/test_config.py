@@ -1,0 +1,116 @@
+"""Configuration: the shipped files load; every kind of mistake names file and key."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hil.cli.main import main
+from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+from hil.schema import ConfigError
+
+
+def _write_mutated(tmp_path: Path, source: Path, mutate) -> Path:
+    data = _load(source)
+    mutate(data)
+    path = tmp_path / source.name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _load(path: Path) -> dict:
+    from hil.schema import load_yaml
+    return load_yaml(path)
+
+
+def test_shipped_files_load_with_table1_values(sim_config):
+    sim, plant = sim_config
+    assert plant.plant.mass_kg == 600.0 and plant.plant.geometry.supply_pressure_Pa == 9e6
+    theta = plant.plant.theta
+    assert theta[0] == pytest.approx(1 / 600) and theta[1] == pytest.approx(5.25)
+    lo, hi = sim.controller.adaptation.theta_min, sim.controller.adaptation.theta_max
+    assert all(a <= t <= b for a, t, b in zip(lo, theta, hi)), "bounds must hold the true parameters"
+
+
+def test_scientific_notation_without_sign_is_a_float(tmp_path):
+    path = _write_mutated(tmp_path, DEFAULT_EMULATOR_CONFIG, lambda d: None)
+    path.write_text(path.read_text().replace("9000000.0", "9.0e6"))
+    assert "9.0e6" in path.read_text()
+    _, plant = load_sim_config(DEFAULT_DAEMON_CONFIG, path)
+    assert plant.plant.geometry.supply_pressure_Pa == 9e6
+
+
+CASES = [
+    ("negative gain", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["gain_sets"]["paper"]["pid"].__setitem__("kp_V_per_m", -3),
+     "controller.gain_sets.paper.pid.kp_V_per_m: expected a number >= 0, got -3"),
+    ("zero DSC gain", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["gain_sets"].__setitem__("x", {**d["controller"]["gain_sets"]["paper"],
+                                                                "ardsc": {**d["controller"]["gain_sets"]["paper"]["ardsc"], "k1_per_s": 0}}),
+     "controller.gain_sets.x.ardsc.k1_per_s: expected a positive number, got 0"),
+    ("unknown key", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"].__setitem__("k9", 1),
+     "controller.k9: expected one of the known keys"),
+    ("missing key", DEFAULT_EMULATOR_CONFIG,
+     lambda d: d["plant"].pop("mass_kg"),
+     "plant.mass_kg: expected this key to be set, got nothing"),
+    ("wrong type", DEFAULT_EMULATOR_CONFIG,
+     lambda d: d["plant"].__setitem__("mass_kg", "heavy"),
+     "plant.mass_kg: expected a positive number, got 'heavy'"),
+    ("bool is not a number", DEFAULT_EMULATOR_CONFIG,
+     lambda d: d["plant"].__setitem__("substeps", True),
+     "plant.substeps: expected an integer, got True"),
+    ("out of range", DEFAULT_EMULATOR_CONFIG,
+     lambda d: d["plant"].__setitem__("initial_position_m", 0.5),
+     "plant.initial_position_m: expected a position inside the stroke"),
+    ("wrong list length", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["adaptation"].__setitem__("gamma", [1, 2, 3]),
+     "controller.adaptation.gamma: expected a list of 6 numbers, got a list of 3"),
+    ("estimate outside its bounds", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["adaptation"]["theta_initial"].__setitem__(0, 0.01),
+     "controller.adaptation.theta_initial[0]: expected a value inside [theta_min, theta_max]"),
+    ("paper typo bounds", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["adaptation"]["theta_max"].__setitem__(0, 0.0015),
+     "controller.adaptation.theta_initial[0]: expected a value inside"),
+    ("volume offset that empties a chamber", DEFAULT_EMULATOR_CONFIG,
+     lambda d: d["plant"]["geometry"].__setitem__("volume_offset_m", 0.0),
+     "plant.geometry.volume_offset_m: expected an offset that keeps V1"),
+    ("unknown law", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"].__setitem__("law", "lqr"),
+     "controller.law: expected one of pid, rc, ardsc, got 'lqr'"),
+    ("unknown gain set", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"].__setitem__("gains", "fast"),
+     "controller.gains: expected the name of a set in gain_sets"),
+]
+
+
+@pytest.mark.parametrize("what, source, mutate, message", CASES, ids=[c[0] for c in CASES])
+def test_bad_config_names_file_and_key(tmp_path, what, source, mutate, message):
+    path = _write_mutated(tmp_path, source, mutate)
+    args = (path, DEFAULT_EMULATOR_CONFIG) if source == DEFAULT_DAEMON_CONFIG else (DEFAULT_DAEMON_CONFIG, path)
+    with pytest.raises(ConfigError) as info:
+        load_sim_config(*args)
+    assert str(info.value).startswith(f"{path}: "), str(info.value)
+    assert message in str(info.value)
+
+
+def test_yaml_syntax_error_names_line(tmp_path):
+    path = tmp_path / "broken.yaml"
+    path.write_text("plant:\n  mass_kg: [600\n")
+    with pytest.raises(ConfigError, match=re.escape(str(path)) + r": line \d+"):
+        load_sim_config(DEFAULT_DAEMON_CONFIG, path)
+
+
+def test_missing_file_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="nope.yaml: \\(file\\): expected a readable YAML file"):
+        load_sim_config(tmp_path / "nope.yaml", DEFAULT_EMULATOR_CONFIG)
+
+
+def test_cli_refuses_to_start_on_bad_config(tmp_path, capsys):
+    path = _write_mutated(tmp_path, DEFAULT_DAEMON_CONFIG,
+                          lambda d: d["controller"].__setitem__("u_max_V", -3))
+    assert main(["sim", "--config", str(path), "--duration", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: controller.u_max_V: expected a positive number, got -3" in err
