@@ -1,0 +1,424 @@
+"""CAN codec for the VCCS bus: DBC signals <-> ``can.Message`` with E2E protection.
+
+One :class:`Codec` serves both sides of the bus (controller and plant
+emulator).  It loads the DBC with cantools once, checks it, and compiles every
+message into a flat table of integer shifts, masks and raw limits.  The hot
+path (:meth:`Codec.encode`, :meth:`Codec.decode`) then works on one Python
+integer per frame: a dict look-up by name or by ID, a loop over precompiled
+tuples, no cantools call and no allocation beyond the result itself (the
+``can.Message`` / the returned dict) and a few small temporaries.  The
+tests cross-check this path against plain cantools.
+
+Supported DBC subset (anything else is refused at construction with a
+``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
+not containers) whose signals are little endian (Intel) integers with linear
+scaling.  That is what ``dbc/vccs.dbc`` uses.
+
+E2E (see :mod:`hil.e2e`)
+    For a message with E2E on, the sender fills the ``Counter`` signal from a
+    per-message :class:`~hil.e2e.AliveCounter` and the ``Crc`` signal (byte 0)
+    from :func:`~hil.e2e.frame_crc`; values for those two signals passed to
+    :meth:`Codec.encode` are ignored.  The receiver checks the CRC and then
+    the counter with a per-message :class:`~hil.e2e.CounterMonitor`.
+
+Decode checks, in this order (first failure wins; the reason is counted in
+``Codec.rejected[(message name, reason)]``):
+
+==============  ==============================================================
+reason          condition
+==============  ==============================================================
+error_frame     ``msg.is_error_frame`` (always counted under "unknown": the ID
+                of an error frame carries error class bits, not a message ID)
+remote_frame    ``msg.is_remote_frame``
+fd_frame        ``msg.is_fd``
+unknown_id      no message with this ID in the DBC (counted under "unknown")
+id_type         the ID exists but with the other ``is_extended_id`` flag
+dlc             ``msg.dlc`` or ``len(msg.data)`` differs from the DBC length
+crc             E2E CRC mismatch
+range           a decoded physical value is outside the signal's DBC min/max
+counter_repeat  alive counter did not advance
+counter_skip    alive counter advanced by more than ``max_counter_delta``
+internal        any unexpected exception (decode never raises)
+==============  ==============================================================
+
+Frame type rejections (remote/fd) are counted under the message name when
+the ID is known (with either ID type), else under "unknown".  A frame that is
+rejected before the counter check (CRC, range, ...) leaves the counter state
+untouched; a counter_repeat/counter_skip frame resynchronises it, so the next
+good frame is accepted.
+
+Threading: the send side (``encode``) and the receive side (``decode``) use
+separate state, so one thread may encode while another decodes.  Do not call
+``decode`` (or ``reset_counters``) from several threads at once, nor
+``encode`` for the same message.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+
+import can
+import cantools
+
+from hil.e2e import CRC8_XOR_OUT, AliveCounter, CounterMonitor, CounterStatus, crc8, data_id_bytes
+
+__all__ = ["Codec", "REJECT_REASONS"]
+
+#: Every reason under which :meth:`Codec.decode` may reject a frame.
+REJECT_REASONS: tuple[str, ...] = (
+    "unknown_id",
+    "error_frame",
+    "remote_frame",
+    "fd_frame",
+    "id_type",
+    "dlc",
+    "crc",
+    "counter_repeat",
+    "counter_skip",
+    "range",
+    "internal",
+)
+
+_UNKNOWN = "unknown"
+_OK = CounterStatus.OK
+_REPEATED = CounterStatus.REPEATED
+
+# Relative tolerance (in raw steps) when turning DBC physical limits into raw
+# limits, so that e.g. 0.5 / 1e-6 = 500000.00000000006 still gives 500000.
+_RAW_EPS = 1e-6
+
+
+class _Msg:
+    """Everything the hot path needs for one message, precompiled."""
+
+    __slots__ = (
+        "name",
+        "frame_id",
+        "extended",
+        "dlc",
+        "e2e",
+        "crc_state",
+        "counter_shift",
+        "counter_mask",
+        "tx_signals",
+        "rx_signals",
+        "tx_counter",
+        "monitor",
+        "cantools_message",
+        "cycle_time_s",
+    )
+
+
+def _linear(scale: float, offset: float) -> tuple[float, float]:
+    """Scale/offset as cantools uses them (ints for integer conversions)."""
+    if float(scale).is_integer() and float(offset).is_integer():
+        return int(scale), int(offset)
+    return scale, offset
+
+
+class Codec:
+    """Encode and decode the messages of one DBC, with E2E protection.
+
+    :param dbc_path: DBC file; loaded with ``cantools.database.load_file(...,
+        strict=True)``.
+    :param e2e: message name -> whether E2E (CRC + alive counter) is applied
+        and checked.  Messages not named get the default: on when the message
+        has both ``crc_signal`` and ``counter_signal``, off otherwise.
+    :param max_counter_delta: largest counter step still accepted (1: any
+        lost frame is reported as ``counter_skip``).
+    :param crc_signal: name of the CRC signal (must be byte 0: start bit 0,
+        8 bit unsigned).
+    :param counter_signal: name of the alive counter signal (unsigned, not in
+        byte 0); its width gives the counter modulus.
+    """
+
+    def __init__(
+        self,
+        dbc_path: str | os.PathLike[str],
+        *,
+        e2e: Mapping[str, bool] | None = None,
+        max_counter_delta: int = 1,
+        crc_signal: str = "Crc",
+        counter_signal: str = "Counter",
+    ) -> None:
+        if type(max_counter_delta) is not int or max_counter_delta < 1:
+            raise ValueError(f"max_counter_delta must be an int >= 1, got {max_counter_delta!r}")
+        self.dbc_path = os.fspath(dbc_path)
+        db = cantools.database.load_file(self.dbc_path, database_format="dbc", strict=True)
+        self._db = db
+        self._crc_signal = crc_signal
+        self._counter_signal = counter_signal
+        self._max_counter_delta = max_counter_delta
+
+        by_name_db = {m.name: m for m in db.messages}
+        e2e = dict(e2e) if e2e is not None else {}
+        for name in e2e:
+            if name not in by_name_db:
+                raise ValueError(f"e2e: unknown message {name!r} (not in {self.dbc_path})")
+
+        self._by_name: dict[str, _Msg] = {}
+        self._std: dict[int, _Msg] = {}
+        self._ext: dict[int, _Msg] = {}
+        for cm in db.messages:
+            m = self._compile(cm, e2e.get(cm.name))
+            self._by_name[m.name] = m
+            (self._ext if m.extended else self._std)[m.frame_id] = m
+
+        self.names: tuple[str, ...] = tuple(self._by_name)
+        #: accepted frames per message name
+        self.accepted: dict[str, int] = dict.fromkeys(self.names, 0)
+        #: rejected frames per (message name or "unknown", reason)
+        self.rejected: dict[tuple[str, str], int] = {}
+
+    # ------------------------------------------------------------------ setup
+
+    def _fail(self, cm: cantools.database.Message, what: str) -> ValueError:
+        return ValueError(f"{self.dbc_path}: message {cm.name!r} ({cm.frame_id:#x}): {what}")
+
+    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | None) -> _Msg:
+        if cm.is_fd or cm.length > 8:
+            raise self._fail(cm, "only classical CAN messages (DLC <= 8) are supported")
+        if cm.is_multiplexed() or cm.is_container:
+            raise self._fail(cm, "multiplexed/container messages are not supported")
+        for s in cm.signals:
+            if s.byte_order != "little_endian":
+                raise self._fail(cm, f"signal {s.name!r}: only little endian (Intel) signals are supported")
+            if s.is_float:
+                raise self._fail(cm, f"signal {s.name!r}: float signals are not supported")
+
+        sig = {s.name: s for s in cm.signals}
+        has_e2e_signals = self._crc_signal in sig and self._counter_signal in sig
+        e2e_on = has_e2e_signals if e2e_wanted is None else bool(e2e_wanted)
+
+        m = _Msg()
+        m.name = cm.name
+        m.frame_id = cm.frame_id
+        m.extended = bool(cm.is_extended_frame)
+        m.dlc = cm.length
+        m.e2e = e2e_on
+        m.cantools_message = cm
+        m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
+        m.crc_state = 0
+        m.counter_shift = 0
+        m.counter_mask = 0
+        m.tx_counter = None
+        m.monitor = None
+
+        skip_tx: set[str] = set()
+        if e2e_on:
+            if not has_e2e_signals:
+                raise self._fail(
+                    cm, f"E2E requested but signals {self._crc_signal!r}/{self._counter_signal!r} missing"
+                )
+            crc = sig[self._crc_signal]
+            cnt = sig[self._counter_signal]
+            if (crc.start, crc.length, crc.is_signed, crc.scale, crc.offset) != (0, 8, False, 1, 0):
+                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal at bit 0")
+            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or cnt.start < 8 or cnt.length < 2:
+                raise self._fail(
+                    cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits outside byte 0"
+                )
+            modulus = 1 << cnt.length
+            m.crc_state = crc8(data_id_bytes(cm.frame_id, extended=m.extended)) ^ CRC8_XOR_OUT
+            m.counter_shift = cnt.start
+            m.counter_mask = modulus - 1
+            m.tx_counter = AliveCounter(modulus=modulus)
+            m.monitor = CounterMonitor(max_delta=self._max_counter_delta, modulus=modulus)
+            skip_tx = {crc.name, cnt.name}
+
+        tx: dict[str, tuple | None] = {}
+        rx = []
+        for s in cm.signals:
+            bits = s.length
+            if s.is_signed:
+                bit_lo, bit_hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+            else:
+                bit_lo, bit_hi = 0, (1 << bits) - 1
+            if s.scale == 0:
+                raise self._fail(cm, f"signal {s.name!r}: scale 0")
+            scale, offset = _linear(s.scale, s.offset)
+            # Physical limits: the DBC min/max where given, else what the bits hold.
+            phys_a, phys_b = bit_lo * scale + offset, bit_hi * scale + offset
+            phys_lo = s.minimum if s.minimum is not None else min(phys_a, phys_b)
+            phys_hi = s.maximum if s.maximum is not None else max(phys_a, phys_b)
+            if phys_lo > phys_hi:
+                raise self._fail(cm, f"signal {s.name!r}: minimum {phys_lo} > maximum {phys_hi}")
+            ra, rb = sorted(((phys_lo - offset) / scale, (phys_hi - offset) / scale))
+            raw_lo = max(bit_lo, math.ceil(ra - _RAW_EPS))
+            raw_hi = min(bit_hi, math.floor(rb + _RAW_EPS))
+            if raw_lo > raw_hi:
+                raise self._fail(cm, f"signal {s.name!r}: no raw value lies in [{phys_lo}, {phys_hi}]")
+            mask = (1 << bits) - 1
+            signbit = 1 << (bits - 1) if s.is_signed else 0
+            rx.append((s.name, s.start, mask, signbit, 1 << bits, scale, offset, raw_lo, raw_hi))
+            tx[s.name] = (
+                None if s.name in skip_tx else (s.start, mask, phys_lo, phys_hi, scale, offset, raw_lo, raw_hi)
+            )
+        m.rx_signals = tuple(rx)
+        m.tx_signals = tx
+        return m
+
+    # ------------------------------------------------------------- look-ups
+
+    def _msg(self, name: str) -> _Msg:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"unknown message {name!r} (not in {self.dbc_path})") from None
+
+    def frame_id(self, name: str) -> int:
+        """Arbitration ID of message ``name``."""
+        return self._msg(name).frame_id
+
+    def message(self, name: str) -> cantools.database.Message:
+        """The cantools message object for ``name``."""
+        return self._msg(name).cantools_message
+
+    def cycle_time_s(self, name: str) -> float | None:
+        """``GenMsgCycleTime`` in seconds; None when not set or 0 (not cyclic)."""
+        return self._msg(name).cycle_time_s
+
+    def name_of(self, arbitration_id: int, extended: bool = False) -> str:
+        """The message name of an arbitration ID, or "unknown"."""
+        m = (self._ext if extended else self._std).get(arbitration_id)
+        return m.name if m is not None else "unknown"
+
+    def e2e_enabled(self, name: str) -> bool:
+        """Whether E2E (CRC + counter) is applied/checked for ``name``."""
+        return self._msg(name).e2e
+
+    # ------------------------------------------------------------ statistics
+
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def reset_counters(self) -> None:
+        """Clear the receive-side alive counter state of every message.
+
+        The next frame of each message is accepted whatever its counter (use
+        after a reconnect).  Statistics and sender counters are untouched.
+        """
+        for m in self._by_name.values():
+            if m.monitor is not None:
+                m.monitor.reset()
+
+    # --------------------------------------------------------------- encode
+
+    def encode(self, name: str, signals: Mapping[str, float]) -> can.Message:
+        """Build the frame for message ``name`` from physical ``signals``.
+
+        Signals not given are sent as raw 0.  With E2E on, ``Counter`` and
+        ``Crc`` are filled in here.  Raises ``KeyError`` for an unknown message,
+        ``ValueError`` for an unknown signal or a value outside the DBC
+        min/max (NaN included) - saturate before calling.
+        """
+        m = self._by_name.get(name)
+        if m is None:
+            m = self._msg(name)  # raises KeyError naming the DBC file
+        value = 0
+        tx = m.tx_signals
+        for sname, v in signals.items():
+            try:
+                spec = tx[sname]
+            except KeyError:
+                raise ValueError(f"{m.name}: unknown signal {sname!r} (not in {self.dbc_path})") from None
+            if spec is None or v is None:  # Crc/Counter under E2E; None = not given
+                continue
+            start, mask, lo, hi, scale, offset, raw_lo, raw_hi = spec
+            if not lo <= v <= hi:
+                raise ValueError(f"{m.name}.{sname} = {v!r} is outside [{lo}, {hi}]")
+            raw = round((v - offset) / scale)
+            # Only reachable when a DBC limit is not on the scale grid.
+            if raw < raw_lo:
+                raw = raw_lo
+            elif raw > raw_hi:
+                raw = raw_hi
+            value |= (raw & mask) << start
+        if m.e2e:
+            value |= m.tx_counter.next() << m.counter_shift
+            data = bytearray(value.to_bytes(m.dlc, "little"))
+            data[0] = crc8(data[1:], m.crc_state)
+        else:
+            data = bytearray(value.to_bytes(m.dlc, "little"))
+        return can.Message(
+            arbitration_id=m.frame_id,
+            is_extended_id=m.extended,
+            dlc=m.dlc,
+            data=data,
+            is_fd=False,
+            is_rx=False,
+        )
+
+    # --------------------------------------------------------------- decode
+
+    def decode(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
+        """Check and decode a received frame.
+
+        Returns ``(message name, {signal: physical value})`` - numbers, also
+        for signals with a value table - or ``None`` when the frame is
+        rejected (the reason is counted in :attr:`rejected`).  Never raises.
+        """
+        try:
+            arb = msg.arbitration_id
+            m = (self._ext if msg.is_extended_id else self._std).get(arb)
+            if m is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+                return self._reject_frame(msg)
+            name = m.name
+            data = msg.data
+            dlc = m.dlc
+            if msg.dlc != dlc or len(data) != dlc:
+                return self._reject(name, "dlc")
+            if m.e2e and data[0] != crc8(data[1:], m.crc_state):
+                return self._reject(name, "crc")
+            value = int.from_bytes(data, "little")
+            out = {}
+            for sname, start, mask, signbit, full, scale, offset, raw_lo, raw_hi in m.rx_signals:
+                raw = (value >> start) & mask
+                if raw & signbit:
+                    raw -= full
+                if raw < raw_lo or raw > raw_hi:
+                    return self._reject(name, "range")
+                out[sname] = raw * scale + offset
+            if m.e2e:
+                status = m.monitor.check((value >> m.counter_shift) & m.counter_mask)
+                if status is not _OK:
+                    return self._reject(name, "counter_repeat" if status is _REPEATED else "counter_skip")
+            accepted = self.accepted
+            accepted[name] = accepted.get(name, 0) + 1
+            return name, out
+        except Exception:  # noqa: BLE001 - decode must never raise
+            return self._reject(self._name_or_unknown(msg), "internal")
+
+    def _reject(self, name: str, reason: str) -> None:
+        key = (name, reason)
+        rejected = self.rejected
+        rejected[key] = rejected.get(key, 0) + 1
+        return None
+
+    def _reject_frame(self, msg: can.Message) -> None:
+        """Slow path: error/remote/FD frame, or no message for this ID/type."""
+        if msg.is_error_frame:
+            return self._reject(_UNKNOWN, "error_frame")
+        arb = msg.arbitration_id
+        m = (self._ext if msg.is_extended_id else self._std).get(arb)
+        other = (self._std if msg.is_extended_id else self._ext).get(arb)
+        known = m if m is not None else other
+        name = known.name if known is not None else _UNKNOWN
+        if msg.is_remote_frame:
+            return self._reject(name, "remote_frame")
+        if msg.is_fd:
+            return self._reject(name, "fd_frame")
+        if m is None and other is not None:
+            return self._reject(name, "id_type")
+        if m is None:
+            return self._reject(_UNKNOWN, "unknown_id")
+        return self._reject(name, "internal")  # not reachable
+
+    def _name_or_unknown(self, msg: object) -> str:
+        try:
+            m = self._std.get(msg.arbitration_id) or self._ext.get(msg.arbitration_id)  # type: ignore[attr-defined]
+            return m.name if m is not None else _UNKNOWN
+        except Exception:  # noqa: BLE001
+            return _UNKNOWN

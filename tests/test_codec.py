@@ -1,0 +1,570 @@
+"""hil.codec.Codec: encode/decode, cross-check with plain cantools, rejections, fuzz."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import can
+import cantools
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil.codec import REJECT_REASONS, Codec
+from hil.e2e import frame_crc
+
+DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
+DB = cantools.database.load_file(DBC, strict=True)
+NAMES = [m.name for m in DB.messages]
+IDS = [m.frame_id for m in DB.messages]
+E2E_SIGNALS = ("Crc", "Counter")
+
+
+@pytest.fixture
+def codec() -> Codec:
+    return Codec(DBC)
+
+
+def values_strategy(name: str) -> st.SearchStrategy[dict]:
+    """In-range physical values for every non-E2E signal of ``name``."""
+    fields = {}
+    for s in DB.get_message_by_name(name).signals:
+        if s.name in E2E_SIGNALS:
+            continue
+        if s.scale == 1 and s.offset == 0:
+            fields[s.name] = st.integers(int(s.minimum), int(s.maximum))
+        else:
+            fields[s.name] = st.floats(s.minimum, s.maximum, allow_nan=False, allow_infinity=False)
+    return st.fixed_dictionaries(fields)
+
+
+message_and_values = st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), values_strategy(n)))
+
+
+def frame(arb_id: int, data, **kw) -> can.Message:
+    data = bytearray(data)
+    return can.Message(arbitration_id=arb_id, is_extended_id=kw.pop("is_extended_id", False), data=data, **kw)
+
+
+def cantools_frame(name: str, values: dict, counter: int = 0, *, fix_crc: bool = True) -> can.Message:
+    """A frame built with plain cantools, CRC computed with hil.e2e."""
+    m = DB.get_message_by_name(name)
+    data = bytearray(m.encode(dict(values, Crc=0, Counter=counter), strict=True))
+    if fix_crc:
+        data[0] = frame_crc(m.frame_id, data)
+    return frame(m.frame_id, data)
+
+
+def total_frames(c: Codec) -> int:
+    return sum(c.accepted.values()) + c.rejected_total()
+
+
+# ------------------------------------------------------------ construction
+
+
+def test_unknown_keyword_is_type_error():
+    with pytest.raises(TypeError):
+        Codec(DBC, e2e_enabled=True)  # type: ignore[call-arg]
+    with pytest.raises(TypeError):
+        Codec(DBC, {"ValveCommand": False})  # type: ignore[misc]  # keyword-only
+
+
+def test_unknown_e2e_message_name():
+    with pytest.raises(ValueError) as info:
+        Codec(DBC, e2e={"ValveComand": True})
+    assert "ValveComand" in str(info.value)
+    assert str(DBC) in str(info.value)
+
+
+def test_lookups(codec):
+    assert codec.names == tuple(NAMES)
+    assert codec.frame_id("EncoderPosition") == 0x110
+    assert codec.message("CylinderPressures") is not None
+    assert codec.message("CylinderPressures").frame_id == 0x111
+    assert codec.cycle_time_s("ValveCommand") == pytest.approx(0.001)
+    assert codec.cycle_time_s("ControllerStatus") == pytest.approx(0.010)
+    assert all(codec.e2e_enabled(n) for n in NAMES)
+    assert codec.accepted == dict.fromkeys(NAMES, 0)
+    assert codec.rejected == {} and codec.rejected_total() == 0
+    with pytest.raises(KeyError, match="NoSuchMessage"):
+        codec.frame_id("NoSuchMessage")
+    assert not hasattr(codec, "decode_unchecked")
+
+
+# ------------------------------------------------------------------ encode
+
+
+def test_encode_frame_properties(codec):
+    msg = codec.encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1})
+    assert isinstance(msg, can.Message)
+    assert msg.arbitration_id == 0x100
+    assert msg.is_extended_id is False
+    assert msg.is_fd is False
+    assert msg.is_remote_frame is False and msg.is_error_frame is False
+    assert msg.dlc == 8 and len(msg.data) == 8
+    decoded = DB.decode_message(0x100, msg.data, decode_choices=False)
+    assert decoded["SpoolCommand"] == pytest.approx(1.5)
+    assert decoded["Enable"] == 1
+    assert decoded["EncoderCounterEcho"] == 0  # not given -> 0
+    assert decoded["Counter"] == 0
+    assert decoded["Crc"] == frame_crc(0x100, msg.data)
+
+
+def test_encode_counter_per_message_and_wrap(codec):
+    counters = [DB.decode_message(0x110, codec.encode("EncoderPosition", {}).data)["Counter"] for _ in range(18)]
+    assert counters == [i % 16 for i in range(18)]
+    # Another message has its own counter.
+    assert DB.decode_message(0x111, codec.encode("CylinderPressures", {}).data)["Counter"] == 0
+
+
+def test_encode_ignores_given_crc_and_counter_under_e2e(codec):
+    msg = codec.encode("EncoderPosition", {"Position": 0.1, "Crc": 7, "Counter": 9})
+    decoded = DB.decode_message(0x110, msg.data)
+    assert decoded["Counter"] == 0
+    assert decoded["Crc"] == frame_crc(0x110, msg.data)
+
+
+@pytest.mark.parametrize(
+    ("name", "signal", "value"),
+    [
+        ("ValveCommand", "SpoolCommand", 10.0001),
+        ("ValveCommand", "SpoolCommand", -10.5),
+        ("ValveCommand", "SpoolCommand", math.nan),
+        ("ValveCommand", "SpoolCommand", math.inf),
+        ("ValveCommand", "Enable", 2),
+        ("EncoderPosition", "Position", 0.6),
+        ("CylinderPressures", "P1", -0.01),
+        ("CylinderPressures", "P2", 250.01),
+        ("ControllerStatus", "LifecycleState", 5),
+        ("ControllerStatus", "TrackingError", -8.1),
+    ],
+)
+def test_encode_out_of_range_raises(codec, name, signal, value):
+    with pytest.raises(ValueError) as info:
+        codec.encode(name, {signal: value})
+    assert name in str(info.value) and signal in str(info.value)
+
+
+def test_encode_limits_are_accepted(codec):
+    for name, sig, lo, hi in [
+        ("ValveCommand", "SpoolCommand", -10, 10),
+        ("EncoderPosition", "Position", -0.5, 0.5),
+        ("CylinderPressures", "P1", 0, 250),
+        ("ControllerStatus", "TrackingError", -8, 8),
+    ]:
+        rx = Codec(DBC)
+        for v in (lo, hi):
+            result = rx.decode(codec.encode(name, {sig: v}))
+            assert result is not None, (name, sig, v, rx.rejected)
+            assert result[1][sig] == pytest.approx(v)
+
+
+def test_encode_unknown_signal_and_message(codec):
+    with pytest.raises(ValueError, match="SpoolComand"):
+        codec.encode("ValveCommand", {"SpoolComand": 1.0})
+    with pytest.raises(KeyError, match="NoSuchMessage"):
+        codec.encode("NoSuchMessage", {})
+
+
+# ------------------------------------------------ cross-check with cantools
+
+# Hypothesis runs many examples per test; build these once (a sender and a
+# receiver whose counter state is reset per example).
+_SHARED_TX = Codec(DBC)
+_SHARED_RX = Codec(DBC)
+
+
+@settings(max_examples=300, deadline=None)
+@given(message_and_values)
+def test_codec_encode_matches_cantools_decode(nv):
+    name, values = nv
+    msg = _SHARED_TX.encode(name, values)
+    m = DB.get_message_by_name(name)
+    decoded = m.decode(msg.data, decode_choices=False)
+    for sig_name, v in values.items():
+        step = m.get_signal_by_name(sig_name).scale
+        assert abs(decoded[sig_name] - v) <= step / 2 + 1e-9, (sig_name, v, decoded[sig_name])
+    assert decoded["Crc"] == frame_crc(m.frame_id, msg.data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(message_and_values, st.integers(0, 15))
+def test_cantools_encode_accepted_by_codec(nv, counter):
+    name, values = nv
+    rx = _SHARED_RX
+    rx.reset_counters()
+    msg = cantools_frame(name, values, counter)
+    result = rx.decode(msg)
+    assert result is not None, rx.rejected
+    got_name, got = result
+    assert got_name == name
+    assert got == DB.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+    assert got["Counter"] == counter
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(NAMES), st.binary(min_size=8, max_size=8))
+def test_decode_matches_cantools_on_random_payloads(name, payload):
+    """Bit extraction and sign extension equal cantools for any bit pattern (CRC fixed)."""
+    rx = _SHARED_RX
+    rx.reset_counters()
+    m = DB.get_message_by_name(name)
+    data = bytearray(payload)
+    data[0] = frame_crc(m.frame_id, data)
+    before = dict(rx.rejected)
+    result = rx.decode(frame(m.frame_id, data))
+    reference = m.decode(data, decode_choices=False)
+    out_of_range = [
+        s.name for s in m.signals if not s.minimum - 1e-9 <= reference[s.name] <= s.maximum + 1e-9
+    ]
+    if out_of_range:
+        assert result is None
+        assert rx.rejected[(name, "range")] == before.get((name, "range"), 0) + 1
+    else:
+        assert result == (name, reference)
+
+
+def test_values_are_numbers_not_choice_strings(codec):
+    rx = Codec(DBC)
+    result = rx.decode(codec.encode("ControllerStatus", {"LifecycleState": 3, "FaultCode": 255}))
+    assert result is not None
+    assert result[1]["LifecycleState"] == 3 and type(result[1]["LifecycleState"]) is int
+    assert result[1]["FaultCode"] == 255 and type(result[1]["FaultCode"]) is int
+
+
+# --------------------------------------------------------------- rejections
+
+
+def _crafted(reason: str, rx: Codec, tx: Codec) -> tuple[list[can.Message], str]:
+    """Frames whose last one must be rejected for ``reason``; returns (frames, message name)."""
+    good = tx.encode("EncoderPosition", {"Position": 0.01, "PositionValid": 1})
+    data = bytes(good.data)
+    if reason == "unknown_id":
+        return [frame(0x7FF, data)], "unknown"
+    if reason == "error_frame":
+        return [can.Message(arbitration_id=0x110, is_extended_id=False, is_error_frame=True, data=data)], "unknown"
+    if reason == "remote_frame":
+        return [can.Message(arbitration_id=0x110, is_extended_id=False, is_remote_frame=True, dlc=8)], (
+            "EncoderPosition"
+        )
+    if reason == "fd_frame":
+        return [frame(0x110, data, is_fd=True)], "EncoderPosition"
+    if reason == "id_type":
+        return [frame(0x110, data, is_extended_id=True)], "EncoderPosition"
+    if reason == "dlc":
+        return [frame(0x110, data[:7])], "EncoderPosition"
+    if reason == "crc":
+        bad = bytearray(data)
+        bad[3] ^= 0x10
+        return [frame(0x110, bad)], "EncoderPosition"
+    if reason == "counter_repeat":
+        return [frame(0x110, data), frame(0x110, data)], "EncoderPosition"
+    if reason == "counter_skip":
+        tx.encode("EncoderPosition", {})  # lost
+        third = tx.encode("EncoderPosition", {})
+        return [frame(0x110, data), third], "EncoderPosition"
+    if reason == "range":
+        return [cantools_frame("ControllerStatus", _STATUS_ZERO, 0), _raw_status_lifecycle(7)], (
+            "ControllerStatus"
+        )
+    if reason == "internal":
+        broken = SimpleNamespace(
+            arbitration_id=0x110,
+            is_extended_id=False,
+            is_error_frame=False,
+            is_remote_frame=False,
+            is_fd=False,
+            dlc=8,
+            data=None,
+        )
+        return [broken], "EncoderPosition"
+    raise AssertionError(reason)
+
+
+_STATUS_ZERO = {"LifecycleState": 0, "FaultCode": 0, "TrackingError": 0.0, "OverrunCount": 0}
+
+
+def _raw_status_lifecycle(state: int, counter: int = 1) -> can.Message:
+    data = bytearray(8)
+    data[1] = counter | (state << 4)
+    data[0] = frame_crc(0x210, data)
+    return frame(0x210, data)
+
+
+@pytest.mark.parametrize("reason", REJECT_REASONS)
+def test_each_rejection_reason(reason):
+    rx, tx = Codec(DBC), Codec(DBC)
+    frames, name = _crafted(reason, rx, tx)
+    results = [rx.decode(f) for f in frames]
+    assert results[-1] is None
+    assert all(r is not None for r in results[:-1])
+    assert rx.rejected == {(name, reason): 1}
+    assert sum(rx.accepted.values()) == len(frames) - 1
+    assert total_frames(rx) == len(frames)
+
+
+def test_dlc_field_and_data_length_both_checked(codec):
+    good = Codec(DBC).encode("EncoderPosition", {"Position": 0.01})
+    claims_8_has_7 = can.Message(arbitration_id=0x110, is_extended_id=False, dlc=8, data=good.data[:7])
+    claims_7_has_8 = can.Message(arbitration_id=0x110, is_extended_id=False, dlc=7, data=good.data)
+    assert codec.decode(claims_8_has_7) is None
+    assert codec.decode(claims_7_has_8) is None
+    assert codec.rejected == {("EncoderPosition", "dlc"): 2}
+    assert codec.decode(good) is not None
+
+
+def test_decode_of_garbage_object_is_internal(codec):
+    assert codec.decode(None) is None  # type: ignore[arg-type]
+    assert codec.decode(object()) is None  # type: ignore[arg-type]
+    assert codec.rejected == {("unknown", "internal"): 2}
+
+
+def test_range_position_out_of_dbc_limits(codec):
+    data = bytearray(8)
+    data[2:5] = (600_000).to_bytes(3, "little")  # 0.6 m > 0.5 m
+    data[0] = frame_crc(0x110, data)
+    assert codec.decode(frame(0x110, data)) is None
+    assert codec.rejected == {("EncoderPosition", "range"): 1}
+
+
+def test_masquerade_rejected_as_crc(codec):
+    tx = Codec(DBC)
+    pos = tx.encode("EncoderPosition", {"Position": 0.2})
+    assert codec.decode(frame(0x111, pos.data)) is None  # EncoderPosition payload on the pressure ID
+    assert codec.rejected == {("CylinderPressures", "crc"): 1}
+
+
+def test_rejected_frames_do_not_disturb_counter_state(codec):
+    tx = Codec(DBC)
+    f0, f1 = tx.encode("EncoderPosition", {}), tx.encode("EncoderPosition", {"Position": 0.1})
+    assert codec.decode(f0) is not None  # counter 0
+    # Counter 1 but corrupted / out of range: rejected before the counter check.
+    bad_crc = frame(0x110, f1.data)
+    bad_crc.data[5] ^= 0x01
+    out_of_range = bytearray(f1.data)
+    out_of_range[2:5] = (-600_000 & 0xFFFFFF).to_bytes(3, "little")
+    out_of_range[0] = frame_crc(0x110, out_of_range)
+    short = frame(0x110, f1.data[:6])
+    for bad in (bad_crc, frame(0x110, out_of_range), short):
+        assert codec.decode(bad) is None
+    # If any of those had updated the state to 1, this would be a repeat.
+    assert codec.decode(f1) is not None
+    assert codec.rejected == {
+        ("EncoderPosition", "crc"): 1,
+        ("EncoderPosition", "range"): 1,
+        ("EncoderPosition", "dlc"): 1,
+    }
+
+
+def test_counter_resync_after_skip_and_repeat(codec):
+    tx = Codec(DBC)
+    frames = [tx.encode("ValveCommand", {}) for _ in range(6)]
+    feed = [frames[0], frames[2], frames[3], frames[3], frames[4], frames[5]]
+    results = [codec.decode(f) is not None for f in feed]
+    assert results == [True, False, True, False, True, True]
+    assert codec.rejected == {("ValveCommand", "counter_skip"): 1, ("ValveCommand", "counter_repeat"): 1}
+
+
+def test_counter_wrap_accepted(codec):
+    tx = Codec(DBC)
+    for _ in range(40):
+        assert codec.decode(tx.encode("CylinderPressures", {"P1": 1.0})) is not None
+    assert codec.accepted["CylinderPressures"] == 40 and codec.rejected == {}
+
+
+def test_max_counter_delta():
+    tx = Codec(DBC)
+    rx = Codec(DBC, max_counter_delta=2)
+    frames = [tx.encode("EncoderPosition", {}) for _ in range(8)]
+    assert rx.decode(frames[0]) is not None
+    assert rx.decode(frames[2]) is not None  # one frame lost: tolerated
+    assert rx.decode(frames[5]) is None  # two lost: skip
+    assert rx.rejected == {("EncoderPosition", "counter_skip"): 1}
+    with pytest.raises(ValueError):
+        Codec(DBC, max_counter_delta=0)
+    with pytest.raises(ValueError):
+        Codec(DBC, max_counter_delta=16)
+
+
+def test_reset_counters(codec):
+    tx = Codec(DBC)
+    f = tx.encode("EncoderPosition", {})
+    assert codec.decode(f) is not None
+    assert codec.decode(f) is None  # repeat
+    codec.reset_counters()
+    assert codec.decode(f) is not None  # accepted again after the reset
+    assert codec.rejected == {("EncoderPosition", "counter_repeat"): 1}
+    assert codec.accepted["EncoderPosition"] == 2  # statistics are not reset
+
+
+def test_counter_state_is_per_instance_and_per_message():
+    tx = Codec(DBC)
+    rx_a, rx_b = Codec(DBC), Codec(DBC)
+    f_pos = tx.encode("EncoderPosition", {})
+    f_p = tx.encode("CylinderPressures", {})
+    assert rx_a.decode(f_pos) is not None
+    assert rx_b.decode(f_pos) is not None  # rx_b has its own state
+    assert rx_a.decode(f_p) is not None  # own state per message ID
+    assert rx_a.rejected == {} and rx_b.rejected == {}
+
+
+def test_e2e_off_for_a_message():
+    rx = Codec(DBC, e2e={"ValveStatus": False})
+    assert not rx.e2e_enabled("ValveStatus") and rx.e2e_enabled("ValveCommand")
+    # Sender without E2E: Crc/Counter are ordinary signals.
+    tx = Codec(DBC, e2e={"ValveStatus": False})
+    msg = tx.encode("ValveStatus", {"Crc": 0x55, "Counter": 3, "Saturated": 1})
+    assert msg.data[0] == 0x55 and msg.data[1] & 0x0F == 3
+    for _ in range(3):  # bad CRC and repeated counter: not checked
+        result = rx.decode(msg)
+        assert result is not None
+        assert result[1]["Crc"] == 0x55 and result[1]["Saturated"] == 1
+    # ...while E2E stays on for the others.
+    assert rx.decode(frame(0x100, bytes(8))) is None
+    assert rx.rejected == {("ValveCommand", "crc"): 1}
+
+
+def test_mixed_sequence_counts_add_up():
+    tx, rx = Codec(DBC), Codec(DBC)
+    fed = 0
+    for i in range(200):
+        name = NAMES[i % len(NAMES)]
+        msg = tx.encode(name, {})
+        if i % 7 == 0:
+            msg.data[4] ^= 0x20  # crc
+        if i % 11 == 0:
+            msg = frame(0x123, msg.data)  # unknown id
+        rx.decode(msg)
+        fed += 1
+        if i % 13 == 0:
+            rx.decode(msg)  # repeat (or another rejection)
+            fed += 1
+    assert sum(rx.accepted.values()) > 0 and rx.rejected_total() > 0
+    assert sum(rx.accepted.values()) + rx.rejected_total() == fed
+    assert set(reason for _, reason in rx.rejected) <= set(REJECT_REASONS)
+
+
+# ------------------------------------------------------------- unsupported
+
+
+_TEMPLATE = """VERSION ""
+NS_ :
+BS_:
+BU_: A B
+BO_ 256 M1: 8 A
+ SG_ Crc : 0|8@1+ (1,0) [0|255] "-" B
+ SG_ Counter : 8|4@1+ (1,0) [0|15] "-" B
+{extra}
+BO_ 257 Plain: 2 A
+ SG_ X : 0|16@1+ (1,0) [0|65535] "-" B
+"""
+
+
+def _tmp_dbc(tmp_path, extra: str) -> Path:
+    path = tmp_path / "t.dbc"
+    path.write_text(_TEMPLATE.format(extra=extra))
+    return path
+
+
+def test_default_e2e_off_without_e2e_signals(tmp_path):
+    path = _tmp_dbc(tmp_path, ' SG_ Y : 16|16@1+ (1,0) [0|65535] "-" B')
+    c = Codec(path)
+    assert c.e2e_enabled("M1") and not c.e2e_enabled("Plain")
+    assert c.cycle_time_s("Plain") is None
+    result = c.decode(c.encode("Plain", {"X": 513}))
+    assert result == ("Plain", {"X": 513})
+    with pytest.raises(ValueError, match="Plain"):
+        Codec(path, e2e={"Plain": True})
+
+
+def test_limit_off_the_scale_grid(tmp_path):
+    """max 3.9 with step 0.5: 3.9 is in range but the nearest raw (8 -> 4.0) is not."""
+    path = _tmp_dbc(tmp_path, ' SG_ Y : 16|8@1- (0.5,0) [-3.9|3.9] "-" B')
+    tx, rx = Codec(path), Codec(path)
+    for v, expected in ((3.9, 3.5), (-3.9, -3.5), (3.7, 3.5), (1.2, 1.0)):
+        result = rx.decode(tx.encode("M1", {"Y": v}))
+        assert result is not None, (v, rx.rejected)
+        assert result[1]["Y"] == expected
+    raw_8 = bytearray(8)
+    raw_8[2] = 8  # 4.0 > 3.9
+    raw_8[1] = 4  # next counter
+    raw_8[0] = frame_crc(0x100, raw_8)
+    assert rx.decode(frame(0x100, raw_8)) is None
+    assert rx.rejected == {("M1", "range"): 1}
+
+
+def test_limit_with_float_rounding(tmp_path):
+    """0.3 / 0.1 == 2.9999999999999996: raw 3 must still count as in range."""
+    path = _tmp_dbc(tmp_path, ' SG_ Y : 16|8@1+ (0.1,0) [0|0.3] "-" B')
+    tx, rx = Codec(path), Codec(path)
+    result = rx.decode(tx.encode("M1", {"Y": 0.3}))
+    assert result is not None, rx.rejected
+    assert result[1]["Y"] == pytest.approx(0.3)
+
+
+def test_unsupported_dbc_features_refused(tmp_path):
+    big_endian = _tmp_dbc(tmp_path, ' SG_ Y : 23|16@0+ (1,0) [0|65535] "-" B')
+    with pytest.raises(ValueError, match="little endian"):
+        Codec(big_endian)
+    float_signal = _tmp_dbc(tmp_path, ' SG_ Y : 16|32@1- (1,0) [0|0] "-" B\nSIG_VALTYPE_ 256 Y : 1;')
+    with pytest.raises(ValueError, match="float"):
+        Codec(float_signal)
+    crc_not_in_byte_0 = tmp_path / "crc.dbc"
+    crc_not_in_byte_0.write_text(
+        _TEMPLATE.format(extra="").replace("Crc : 0|8@1+", "Crc : 16|8@1+")
+    )
+    with pytest.raises(ValueError, match="Crc"):
+        Codec(crc_not_in_byte_0)
+    Codec(crc_not_in_byte_0, e2e={"M1": False})  # fine without E2E
+
+
+# ------------------------------------------------------------------- fuzz
+
+
+_FUZZ = Codec(DBC)
+
+
+@st.composite
+def random_frames(draw):
+    ext = draw(st.booleans())
+    arb = draw(st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF), st.integers(0, 0x1FFFFFFF)))
+    dlc = draw(st.one_of(st.just(8), st.integers(0, 8)))  # mostly 8, to reach the deeper checks
+    data = bytearray(draw(st.binary(min_size=dlc, max_size=dlc)))
+    if draw(st.booleans()) and dlc >= 1 and arb <= 0x7FF:
+        data[0] = frame_crc(arb, data)  # get past the CRC to reach range/counter checks
+    if draw(st.integers(0, 9)) == 0:
+        wrong = draw(st.integers(0, 15))  # dlc inconsistent with the data
+    else:
+        wrong = None
+    flags = draw(st.sampled_from(["none"] * 7 + ["error", "remote", "fd"]))
+    return can.Message(
+        arbitration_id=arb,
+        is_extended_id=ext,
+        dlc=wrong if wrong is not None else dlc,
+        data=data,
+        is_error_frame=flags == "error",
+        is_remote_frame=flags == "remote",
+        is_fd=flags == "fd",
+        check=False,
+    )
+
+
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(random_frames(), min_size=1, max_size=4), st.booleans())
+def test_fuzz_decode_never_raises_and_counts_add_up(frames, reset):
+    if reset:
+        _FUZZ.reset_counters()  # so that some frames with a correct CRC get accepted
+    before = total_frames(_FUZZ)
+    for msg in frames:
+        result = _FUZZ.decode(msg)
+        if result is not None:
+            name, values = result
+            m = DB.get_message_by_name(name)
+            assert m.frame_id == msg.arbitration_id and not msg.is_extended_id
+            for s in m.signals:
+                assert s.minimum - 1e-9 <= values[s.name] <= s.maximum + 1e-9
+    assert total_frames(_FUZZ) - before == len(frames)
+    assert set(reason for _, reason in _FUZZ.rejected) <= set(REJECT_REASONS)
+    assert ("unknown", "internal") not in _FUZZ.rejected
