@@ -1,5 +1,36 @@
 # hil run configuration: the controller daemon. SI units inside.
 
+dbc: ../dbc/vccs.dbc                 # relative to this file
+bus: udp_multicast                   # a profile in config/bus/ (vcan, can0, udp_multicast, virtual, env) or a mapping
+lockstep: false                      # true: the emulator advances one period per command (deterministic runs)
+
+daemon:
+  trigger: sensor                    # sensor: step on each encoder frame (latest pressures); timer: absolute deadlines
+  stale_timeout_s: 0.005             # encoder or pressure data older than this -> fault
+  lockstep_stale_timeout_s: 10.0     # the same in lock-step (wall time; the emulator may be slow, e.g. in a VM)
+  startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
+  status_period_s: 0.01              # ControllerStatus at 100 Hz
+  auto_start: true                   # go active once the sensors are fresh (hil ctl start otherwise)
+  activate_after_frames: 20          # fresh encoder frames seen in inactive before going active
+  e2e_fault_count: 5                 # this many rejected sensor frames ...
+  e2e_fault_window_s: 1.0            # ... within this window -> fault
+  realtime:
+    sched_fifo_priority: 80          # 0: do not ask for SCHED_FIFO
+    lock_memory: true                # mlockall(MCL_CURRENT | MCL_FUTURE)
+    cpu_affinity: []                 # e.g. [1]; empty: leave as is
+    gc_freeze: true                  # gc.freeze() + gc.disable() after start-up
+
+# Velocity from the encoder: steady-state Kalman filter on (x, v) driven by the measured
+# pressure force (docs/control.md, "Velocity estimate").
+estimator:
+  accel_noise_m_s2: 2.0
+  position_noise_m: 5.0e-7           # 1 um quantisation: 1e-6/sqrt(12) = 2.9e-7 m, with margin
+
+limits:
+  position_min_m: -0.31              # soft stroke limits inside the +-0.32 m end stops
+  position_max_m: 0.31
+  pressure_max_Pa: 2.0e7             # 200 bar: above the 90 bar supply means a sensor fault
+
 controller:
   law: ardsc                         # pid | rc | ardsc
   gains: paper                       # a name in gain_sets below; `--gains NAME` overrides

@@ -1,6 +1,11 @@
 # plant-emulator configuration: the "true" VCCS that the emulator plays on the bus.
 # SI units inside (m, m/s, Pa, N, V, s). Numbers from the paper cite their source.
 
+dbc: ../dbc/vccs.dbc                 # relative to this file
+bus: udp_multicast                   # a profile in config/bus/ (udp_multicast, vcan, can0, virtual, env), a YAML path, or a mapping
+lockstep: false                      # true (or --lockstep): advance one period per matching ValveCommand, deterministic
+seed: 1                              # the one seed of the emulator (sensor noise); --seed N overrides
+
 plant:
   geometry:
     supply_pressure_Pa: 9.0e6        # p_s, Table 1 (tank pressure p_r = 0, sec. 2)
@@ -34,3 +39,24 @@ plant:
 disturbance:
   amplitude_N: 60.0
   frequency_Hz: 0.4
+
+# What the rig's sensors would report (plant_emulator/sensors.py). The noise is seeded by `seed` above.
+sensors:
+  encoder_resolution_m: 1.0e-6       # 1 um, the Position scale of dbc/vccs.dbc
+  pressure_resolution_Pa: 500.0      # 0.005 bar, the P1/P2 scale of dbc/vccs.dbc
+  pressure_noise_std_Pa: 0.0         # Gaussian, before quantisation; e.g. 2000.0 for a noisy transducer
+  pressure_full_scale_Pa: 250.0e5    # 250 bar transducer range (and DBC maximum)
+
+# The valve amplifier (plant_emulator/valve.py).
+valve:
+  spool_time_constant_s: 0.0         # 0: spool proportional to u, assumption (4) of sec. 2
+  u_max_V: 10.0                      # output saturation (SpoolCommand range of the DBC)
+  command_timeout_s: 0.02            # no valid ValveCommand this long -> spool to 0, CommandTimeout = 1
+
+# Bus timing of the emulator.
+emulator:
+  encoder_period_s: 0.001            # one plant instant per period: CylinderPressures, then EncoderPosition
+  pressure_period_s: 0.001           # a whole multiple of encoder_period_s
+  status_period_s: 0.01              # ValveStatus at 100 Hz (simulated time in lock-step)
+  lockstep_resend_s: 1.0             # lock-step: no matching command this long (wall time) -> publish the instant again
+  startup_wait_s: 30.0               # lock-step: wait this long (wall time) for a ControllerStatus, else exit 4

@@ -8,7 +8,7 @@ style serve both.  Numbers from the paper are cited in the shipped YAML files.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
@@ -207,3 +207,79 @@ def load_sim_config(daemon_path: str | Path = DEFAULT_DAEMON_CONFIG,
     """The controller side and the plant side of an offline run."""
     return (load_section(SimSection, daemon_path, ("controller", "trajectory")),
             load_section(PlantSection, emulator_path, ("plant", "disturbance")))
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Velocity estimator of the daemon (hil/daemon/estimator.py): a steady-state Kalman filter."""
+
+    accel_noise_m_s2: float = check(POSITIVE, default=2.0)
+    position_noise_m: float = check(POSITIVE, default=5e-7)
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time settings, each tried at start-up with a logged fallback where the OS refuses."""
+
+    sched_fifo_priority: int = check(between(0, 99), default=80)
+    lock_memory: bool = True
+    cpu_affinity: tuple[int, ...] = ()
+    gc_freeze: bool = True
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Checked on every cycle; a trip latches a fault with zero command."""
+
+    position_min_m: float = check()
+    position_max_m: float = check()
+    pressure_max_Pa: float = check(POSITIVE)
+
+    def validate(self) -> Problems:
+        if not self.position_min_m < self.position_max_m:
+            yield "position_max_m", f"a number above position_min_m ({self.position_min_m:g})", self.position_max_m
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    trigger: Literal["sensor", "timer"] = "sensor"
+    stale_timeout_s: float = check(POSITIVE, default=0.005)
+    lockstep_stale_timeout_s: float = check(POSITIVE, default=10.0)
+    startup_timeout_s: float = check(POSITIVE, default=10.0)
+    status_period_s: float = check(POSITIVE, default=0.01)
+    auto_start: bool = True
+    activate_after_frames: int = check(between(1, 100000), default=20)
+    e2e_fault_count: int = check(between(1, 100000), default=5)
+    e2e_fault_window_s: float = check(POSITIVE, default=1.0)
+    realtime: RealtimeConfig = RealtimeConfig()
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """Everything `hil run` reads from its one YAML file."""
+
+    dbc: str
+    bus: Any
+    lockstep: bool
+    daemon: DaemonSettings
+    estimator: EstimatorConfig
+    limits: LimitsConfig
+    controller: ControllerConfig
+    trajectory: Trajectory
+    source: str = ""
+
+    @property
+    def dbc_path(self) -> Path:
+        """The DBC file, relative to the directory of the config file."""
+        return (Path(self.source).parent / self.dbc).resolve()
+
+
+def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
+    """Load and check the daemon's YAML file, with its bus profile resolved and its DBC present."""
+    from hil.bus import resolve_profile  # hil.bus imports this module
+
+    cfg = build(DaemonConfig, load_yaml(path), path, "")
+    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path))
+    if not cfg.dbc_path.is_file():
+        raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
+    return cfg

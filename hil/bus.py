@@ -1,0 +1,79 @@
+"""Opening the CAN bus from a profile: ``can.Bus(**profile)``, nothing else knows the interface.
+
+A profile is a mapping of python-can ``Bus`` keyword arguments, shipped as
+``config/bus/NAME.yaml``.  Where a profile leaves ``interface`` or ``channel``
+unset, python-can's own conventions (CAN_INTERFACE / CAN_CHANNEL, ~/.canrc)
+apply.  Each side installs receive filters for exactly the IDs it reads; on
+udp_multicast, which loops every datagram back to its sender, those filters
+also drop the side's own frames.
+"""
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.config import CONFIG_DIR
+from hil.schema import ConfigError, load_yaml
+
+PROFILE_DIR = CONFIG_DIR / "bus"
+STANDARD_MASK = 0x7FF
+EXTENDED_MASK = 0x1FFFFFFF
+
+
+class BusError(RuntimeError):
+    """The bus cannot be opened or used as configured."""
+
+
+def profile_names() -> list[str]:
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+
+
+def resolve_profile(value: Any, file: str | Path, key: str = "bus") -> dict[str, Any]:
+    """A bus profile from a config value: a shipped profile name, a YAML path, or an inline mapping."""
+    if isinstance(value, str):
+        path = PROFILE_DIR / f"{value}.yaml"
+        if not path.exists():
+            path = (Path(file).parent / value) if not Path(value).is_absolute() else Path(value)
+        if not path.exists() or path.suffix not in (".yaml", ".yml"):
+            raise ConfigError(file, key, "a bus profile name (" + ", ".join(profile_names()) + ") or a YAML file", value)
+        profile = load_yaml(path) if path.read_text().strip() not in ("{}", "") else {}
+        source: str | Path = path
+    elif isinstance(value, Mapping):
+        profile, source = dict(value), file
+    else:
+        raise ConfigError(file, key, "a bus profile name or a mapping of can.Bus arguments", value)
+    interface = profile.get("interface")
+    if interface is not None and interface not in can.interfaces.VALID_INTERFACES:
+        raise ConfigError(source, f"{key}.interface", "a python-can interface (" +
+                          ", ".join(sorted(can.interfaces.VALID_INTERFACES)) + ")", interface)
+    if interface == "udp_multicast" and profile.get("hop_limit") != 0:
+        raise ConfigError(source, f"{key}.hop_limit", "0 (udp_multicast datagrams must not leave this host)",
+                          profile.get("hop_limit"))
+    return profile
+
+
+def only_loopback() -> bool:
+    """True when this process sees no network interface but loopback (a private network namespace)."""
+    try:  # asks the kernel for this process's namespace (/sys/class/net shows the mounter's)
+        return {name for _, name in socket.if_nameindex()} <= {"lo"}
+    except OSError:
+        return False
+
+
+def open_bus(profile: Mapping[str, Any], receive: Iterable[tuple[int, bool]]) -> can.BusABC:
+    """Open ``can.Bus(**profile)`` with receive filters for the (arbitration ID, extended) pairs in ``receive``."""
+    filters = [{"can_id": can_id, "can_mask": EXTENDED_MASK if ext else STANDARD_MASK, "extended": ext}
+               for can_id, ext in receive]
+    kwargs = dict(profile)
+    if kwargs.get("interface") == "udp_multicast" and not only_loopback():
+        raise BusError("udp_multicast sends IP multicast: run it only inside a private network namespace with "
+                       "loopback alone (hil demo makes one; by hand: unshare -n, then ip link set lo up; "
+                       "ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo)")
+    try:
+        return can.Bus(can_filters=filters, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        raise BusError(f"cannot open the CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc

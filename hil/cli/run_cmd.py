@@ -1,0 +1,87 @@
+"""`hil run`: the controller daemon on a CAN bus (emulator or rig: only the config differs)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from hil.bus import BusError, open_bus, profile_names, resolve_profile
+from hil.cli.output import print_json, results_table
+from hil.codec import Codec
+from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
+from hil.controllers import LAWS, make_controller
+from hil.daemon.core import DaemonCore
+from hil.daemon.runner import BusRunner
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run the controller daemon on the CAN bus",
+        description="Run the controller daemon: read encoder and pressure frames, write valve commands. "
+                    "Lifecycle unconfigured -> inactive (sensors checked, zero command) -> active -> fault "
+                    "(latched, zero command). SIGINT/SIGTERM: zero and disable the valve, close the bus.",
+        epilog="examples:\n  hil run --config config/daemon.yaml --duration 15 --json\n"
+               "  hil run --bus vcan --lockstep --controller rc\n"
+               "  hil run --bus can0            # a rig (see README, Deploy to a rig)",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_daemon_options(p)
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
+    p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
+    p.set_defaults(run=run)
+
+
+def add_daemon_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by `hil run` and `hil demo`."""
+    p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
+    p.add_argument("--controller", choices=LAWS, help="control law (default: controller.law)")
+    p.add_argument("--gains", help="gain set in controller.gain_sets (default: controller.gains)")
+    p.add_argument("--lockstep", action="store_true", help="lock-step with the emulator (deterministic)")
+    p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
+    p.add_argument("--duration", type=float, metavar="S", help="seconds of closed loop, then stop (default: until signalled)")
+
+
+def daemon_config(args: argparse.Namespace) -> DaemonConfig:
+    """The daemon config with the command-line overrides applied."""
+    cfg = load_daemon_config(args.config)
+    ctl = cfg.controller
+    if args.controller:
+        ctl = replace(ctl, law=args.controller)
+    if args.gains:
+        ctl.gain_set(args.gains)  # unknown name -> ConfigError naming the choices
+        ctl = replace(ctl, gains=args.gains)
+    cfg = replace(cfg, controller=ctl, lockstep=cfg.lockstep or args.lockstep)
+    if args.bus:
+        cfg = replace(cfg, bus=resolve_profile(args.bus, "--bus", "bus"))
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING - 10 * args.verbose, stream=sys.stderr,
+                        format="hil run: %(levelname)s %(name)s: %(message)s")
+    cfg = daemon_config(args)
+    codec = Codec(cfg.dbc_path)
+    core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=args.duration)
+    try:
+        bus = open_bus(cfg.bus, core.receive_ids)
+    except BusError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 3
+    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger)
+    status = runner.run()
+    summary = runner.summary()
+    summary["gains"] = cfg.controller.gains
+    summary["lockstep"] = cfg.lockstep
+    summary["exit_status"] = status
+    if args.summary:
+        args.summary.write_text(json.dumps(summary) + "\n")
+    if args.json:
+        print_json(summary)
+    elif not args.summary:
+        print(results_table({**summary, "case": "-"}))
+    for fault in summary["faults"]:
+        print(f"hil run: fault {fault['code']} at t={fault['t_s']:.3f} s: {fault['reason']}", file=sys.stderr)
+    return status

@@ -1,0 +1,1 @@
+"""The controller daemon: lifecycle, velocity estimate, the control core and its bus loop."""

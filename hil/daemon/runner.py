@@ -1,0 +1,171 @@
+"""The daemon's read-update-write loop on a CAN bus, with timing counted, not hidden.
+
+Sensor trigger (default): block in ``bus.recv`` until a frame arrives; an
+encoder frame runs the control step at once and its command goes out before
+the next receive.  Timer trigger: the step runs on absolute deadlines
+(t0 + k*period) with the newest sample.  Either way the receive timeout is the
+next thing due (status frame, watchdog, deadline), so nothing sleeps blindly.
+
+Transmit policy: a frame the bus refuses (socketcan ENOBUFS "Transmit buffer
+full", a closed interface) is counted and dropped - the next period's command
+supersedes it and the amplifier's command timeout is the backstop; refusals
+lasting longer than the stale timeout latch a bus fault.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from collections import Counter
+
+import can
+
+from hil.bench import percentile
+from hil.daemon.core import DaemonCore
+from hil.daemon.lifecycle import FaultCode, State
+from hil.daemon.rt import apply_realtime, freeze_gc, restore_scheduler
+
+log = logging.getLogger("hil.runner")
+
+
+class BusRunner:
+    """Runs a DaemonCore against an open bus until it finishes or a signal stops it."""
+
+    def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor") -> None:
+        if trigger not in ("sensor", "timer"):
+            raise ValueError(f"trigger must be 'sensor' or 'timer', got {trigger!r}")
+        self.core, self.bus, self.trigger = core, bus, trigger
+        core.step_on_encoder = trigger == "sensor"
+        self.sent: Counter[str] = Counter()
+        self.tx_errors = 0
+        self.rx_errors = 0
+        self.latency_us: list[float] = []
+        self.deadline_misses = 0
+        self.realtime: dict[str, object] = {}
+        self._stop_signal: int | None = None
+        self._tx_failing_since: float | None = None
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._stop_signal = signum
+
+    def run(self) -> int:
+        """The loop; returns 0 on a clean finish or stop, 1 when it ended in a latched fault."""
+        core = self.core
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.realtime = apply_realtime(core.cfg.daemon.realtime)
+        clock = time.perf_counter
+        period = core.period_s
+        status_period = core.cfg.daemon.status_period_s
+        core.start_s = start = clock()
+        core.configure()
+        self.realtime["gc_frozen"] = freeze_gc(core.cfg.daemon.realtime)
+        next_status = start
+        next_deadline = start + period
+        cpu0 = time.process_time()
+        try:
+            while self._stop_signal is None and not core.finished:
+                now = clock()
+                due = min(next_status, core.next_tick_s(now))
+                if self.trigger == "timer":
+                    due = min(due, next_deadline)
+                try:
+                    msg = self.bus.recv(timeout=max(0.0, due - now))
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._bus_failure(clock(), f"receive failed: {exc}")
+                    time.sleep(period)
+                    msg = None
+                if msg is not None:
+                    t_rx = clock()
+                    cmd = core.on_frame(msg, t_rx)
+                    if cmd is not None:
+                        self._send(cmd, t_rx)
+                now = clock()
+                if self.trigger == "timer" and now >= next_deadline:
+                    late_periods = int((now - next_deadline) / period)
+                    if late_periods:
+                        self.deadline_misses += late_periods
+                        core.overruns += late_periods
+                    next_deadline += (late_periods + 1) * period
+                    cmd = core.control(now)
+                    if cmd is not None:
+                        self._send(cmd, now)
+                cmd = core.on_tick(now)
+                if cmd is not None:
+                    self._send(cmd, now)
+                if now >= next_status:
+                    self._send(core.status_message(), None)
+                    next_status += status_period * (1 + int((now - next_status) / status_period))
+        finally:
+            self.wall_s = clock() - start
+            self.cpu_s = time.process_time() - cpu0
+            restore_scheduler()
+            self._shutdown()
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        if self._stop_signal is not None:
+            log.info("stopped by %s", signal.Signals(self._stop_signal).name)
+        return 1 if core.lifecycle.faults else 0
+
+    def _send(self, msg: can.Message, t_rx: float | None) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.tx_errors += 1
+            now = time.perf_counter()
+            if self._tx_failing_since is None:
+                self._tx_failing_since = now
+                log.warning("transmit refused (%s); frame dropped, counted", exc)
+            elif now - self._tx_failing_since > self.core.stale_s:
+                self._bus_failure(now, f"transmit refused for {(now - self._tx_failing_since) * 1e3:.1f} ms: {exc}")
+            return
+        self._tx_failing_since = None
+        name = self.core.codec.name_of(msg.arbitration_id, msg.is_extended_id)
+        self.sent[name] += 1
+        if t_rx is not None and name == "ValveCommand":
+            dt = time.perf_counter() - t_rx
+            self.latency_us.append(dt * 1e6)
+            if dt > self.core.period_s:
+                self.core.overruns += 1
+
+    def _bus_failure(self, now: float, reason: str) -> None:
+        self.rx_errors += 1
+        if self.core.state in (State.INACTIVE, State.ACTIVE):
+            self.core.fault(now, FaultCode.BUS_ERROR, reason)
+
+    def _shutdown(self) -> None:
+        """Zero and disable the valve, say so in the status frame, then close the bus."""
+        core = self.core
+        if core.state is State.ACTIVE:
+            core.lifecycle.deactivate()
+        for msg in (core.command(0.0, time.perf_counter()), core.status_message()):
+            self._send(msg, None)
+        core.lifecycle.finalize()
+        try:
+            self._send(core.status_message(), None)
+            self.bus.shutdown()
+        except (can.CanError, OSError) as exc:
+            log.warning("closing the bus: %s", exc)
+
+    def summary(self) -> dict:
+        """The run's figures: tracking, latency, timing and frame counts."""
+        core = self.core
+        lat = self.latency_us
+        out = core.summary()
+        out.update({
+            "latency_us": {"p50": percentile(lat, 50), "p99": percentile(lat, 99), "p99.9": percentile(lat, 99.9),
+                           "max": max(lat, default=float("nan")), "n": len(lat)},
+            "overruns": core.overruns,
+            "deadline_misses": self.deadline_misses,
+            "frames": {
+                "sent": dict(self.sent),
+                "received": dict(core.codec.accepted),
+                "rejected": {f"{m}/{r}": n for (m, r), n in sorted(core.codec.rejected.items())},
+            },
+            "tx_errors": self.tx_errors,
+            "rx_errors": self.rx_errors,
+            "wall_s": self.wall_s,
+            "cpu_pct": 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else float("nan"),
+            "realtime": self.realtime,
+            "trigger": self.trigger,
+        })
+        return out

@@ -1,0 +1,35 @@
+"""A private network namespace with loopback alone, for everything that uses udp_multicast.
+
+udp_multicast sends IP multicast.  The network rule of this project is that no
+datagram leaves the machine, so every run that uses it re-executes itself in a
+fresh namespace (``unshare -n`` as root, ``unshare -rn`` otherwise) where only
+``lo`` exists, with multicast on and a route for 224.0.0.0/4.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from collections.abc import Sequence
+
+from hil.bus import only_loopback
+
+SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
+
+
+def private_netns_command(argv: Sequence[str]) -> list[str]:
+    """The command line that runs ``argv`` inside a new private network namespace."""
+    unshare = shutil.which("unshare")
+    if unshare is None or shutil.which("ip") is None:
+        raise RuntimeError("a private network namespace needs unshare (util-linux) and ip (iproute2)")
+    flags = "-n" if os.geteuid() == 0 else "-rn"
+    return [unshare, flags, "sh", "-c", SETUP + ' && exec "$@"', "hil-netns", *argv]
+
+
+def reexec_in_private_netns() -> None:
+    """Replace this process with itself inside a private network namespace, unless it already is in one."""
+    if only_loopback():
+        return
+    argv = [sys.executable, *sys.orig_argv[1:]] if hasattr(sys, "orig_argv") else [sys.executable, *sys.argv]
+    cmd = private_netns_command(argv)
+    os.execv(cmd[0], cmd)

@@ -1,0 +1,117 @@
+"""The daemon core in process: the real codec, estimator, law and watchdogs, frames in and out, no bus."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import can
+import pytest
+
+from hil.codec import Codec
+from hil.config import load_daemon_config
+from hil.daemon.lifecycle import FaultCode, State
+from tests.inproc import run_inproc
+
+
+@pytest.fixture(scope="module")
+def daemon_cfg():
+    return load_daemon_config()
+
+
+def _with(cfg, law="ardsc", gains="paper"):
+    return replace(cfg, controller=replace(cfg.controller, law=law, gains=gains))
+
+
+@pytest.mark.parametrize("gains, band", [("paper", 0.5), ("tuned", 0.1)])
+def test_closed_loop_over_frames_with_quantised_sensors_and_estimated_velocity(daemon_cfg, sim_config, gains, band):
+    core, _ = run_inproc(_with(daemon_cfg, gains=gains), sim_config[1], duration_s=15.0)
+    s = core.summary()
+    assert s["final_state"] == "active" and s["faults"] == []
+    assert -band <= s["steady"]["e_min_mm"] and s["steady"]["e_max_mm"] <= band, s["steady"]
+    assert s["missed_samples"] == 0 and core.codec.rejected_total() == 0
+
+
+def test_same_inputs_give_bit_identical_commands(daemon_cfg, sim_config):
+    _, first = run_inproc(daemon_cfg, sim_config[1], duration_s=2.0, noise_Pa=2000.0, seed=7)
+    _, again = run_inproc(daemon_cfg, sim_config[1], duration_s=2.0, noise_Pa=2000.0, seed=7)
+    _, other = run_inproc(daemon_cfg, sim_config[1], duration_s=2.0, noise_Pa=2000.0, seed=8)
+    assert first == again and first != other
+
+
+def test_inactive_commands_zero_then_activates_with_a_smooth_start(daemon_cfg, sim_config):
+    core, commands = run_inproc(daemon_cfg, sim_config[1], duration_s=0.5)
+    n = daemon_cfg.daemon.activate_after_frames
+    first = [_command(daemon_cfg, p) for p in commands[:n - 1]]
+    assert all(sig["SpoolCommand"] == 0 and sig["Enable"] == 0 for sig in first)
+    assert _command(daemon_cfg, commands[n])["Enable"] == 1
+    assert core.xd_m[0] == core.x_m[0]  # the reference starts where the cylinder stands
+
+
+def _command(cfg, payload: bytes) -> dict:
+    """Signals of a ValveCommand payload (E2E not checked: only the values matter here)."""
+    codec = Codec(cfg.dbc_path, e2e={"ValveCommand": False})
+    return codec.decode(can.Message(arbitration_id=0x100, data=payload, is_extended_id=False))[1]
+
+
+def test_corrupted_crc_frames_are_counted_then_fault_with_zero_command(daemon_cfg, sim_config):
+    limit = daemon_cfg.daemon.e2e_fault_count
+
+    def corrupt(k, frame):
+        if 100 <= k < 100 + limit and frame.arbitration_id == 0x110:
+            data = bytearray(frame.data)
+            data[3] ^= 0x01
+            frame.data = data
+        return frame
+
+    core, commands = run_inproc(daemon_cfg, sim_config[1], max_steps=300, mangle=corrupt)
+    assert core.codec.rejected[("EncoderPosition", "crc")] == limit
+    assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.E2E_ERRORS
+    assert "EncoderPosition/crc: 5" in core.lifecycle.faults[0].reason
+    last = _command(daemon_cfg, commands[-1])
+    assert last["SpoolCommand"] == 0 and last["Enable"] == 0
+
+
+def test_one_lost_encoder_frame_rides_through(daemon_cfg, sim_config):
+    core, _ = run_inproc(daemon_cfg, sim_config[1], max_steps=400,
+                         mangle=lambda k, f: None if k == 200 and f.arbitration_id == 0x110 else f)
+    assert core.state is State.ACTIVE
+    assert core.codec.rejected.get(("EncoderPosition", "counter_skip"), 0) == 1  # the frame after the gap
+    assert core.missed_samples == 2  # the lost frame and the rejected one after it; time still advances
+
+
+def test_stale_encoder_faults_on_tick_and_commands_zero(daemon_cfg, sim_config):
+    cfg = replace(daemon_cfg, lockstep=False)
+    from hil.codec import Codec
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
+    core.configure()
+    emu = Codec(cfg.dbc_path)
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
+    assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is not None
+    assert core.on_tick(0.004) is None and core.state is State.INACTIVE
+    cmd = core.on_tick(0.0061)
+    assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.STALE_ENCODER
+    assert cmd is not None
+    sig = _command(cfg, bytes(cmd.data))
+    assert sig["SpoolCommand"] == 0 and sig["Enable"] == 0
+    assert "limit 5 ms" in core.lifecycle.faults[0].reason
+
+
+@pytest.mark.parametrize("signals, code", [
+    ({"Position": 0.315, "PositionValid": 1}, FaultCode.POSITION_LIMIT),
+    ({"Position": 0.0, "PositionValid": 0}, FaultCode.SENSOR_STATUS),
+])
+def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
+    from hil.codec import Codec
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller))
+    core.configure()
+    emu = Codec(daemon_cfg.dbc_path)
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
+    core.on_frame(emu.encode("EncoderPosition", signals), 0.0)
+    assert core.state is State.FAULT and core.lifecycle.fault_code is code
+    # the source recovers; the fault stays latched
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.001)
+    core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.001)
+    assert core.state is State.FAULT
