@@ -75,6 +75,9 @@ class Plant:
         self.p2_Pa = float(p.initial_p2_Pa)
         self.t_s = 0.0
         self._n_steps = 0
+        self._k_sub = 0                  # sub-steps done in the current step (substep())
+        self._sub_u: float | None = None  # the input of the cached derivative of substep()
+        self._sub_f: Callable[[float, State], State] | None = None
 
     @property
     def state(self) -> State:
@@ -144,6 +147,8 @@ class Plant:
         After each sub-step the pressures are clamped into [0, p_s] and the end
         stops are enforced (see the module docstring).
         """
+        if self._k_sub:
+            raise RuntimeError(f"step() in the middle of a step ({self._k_sub} of {self._n_sub} sub-steps done)")
         f = self._rhs(float(u_V))
         h, ps, x_min, x_max = self._h, self._ps, self._x_min, self._x_max
         t0 = self._n_steps * self.params.step_s
@@ -170,3 +175,52 @@ class Plant:
         self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = y
         self._n_steps += 1
         self.t_s = self._n_steps * self.params.step_s
+
+    @property
+    def substep_s(self) -> float:
+        """The length of one sub-step: ``params.step_s / params.substeps``."""
+        return self._h
+
+    def substep(self, u_V: float) -> None:
+        """Advance by one sub-step (``substep_s``) with ``u_V`` held.
+
+        ``substeps`` calls of ``substep(u)`` with the same u give bit for bit the
+        state of one ``step(u)`` (same stage times, same arithmetic, same clamps);
+        the input may change from one sub-step to the next, which is how the
+        emulator applies a command from the first sub-step after it arrived.
+        ``t_s`` is the time at the end of the sub-step.
+        """
+        u_V = float(u_V)
+        f = self._sub_f
+        if f is None or u_V != self._sub_u:
+            f = self._sub_f = self._rhs(u_V)
+            self._sub_u = u_V
+        h, ps = self._h, self._ps
+        k = self._k_sub
+        t = self._n_steps * self.params.step_s + k * h
+        x, v, p1, p2 = ode3_step(f, t, (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa), h)
+        if x >= self._x_max:
+            x = self._x_max
+            if v > 0.0:
+                v = 0.0
+        elif x <= self._x_min:
+            x = self._x_min
+            if v < 0.0:
+                v = 0.0
+        if p1 < 0.0:
+            p1 = 0.0
+        elif p1 > ps:
+            p1 = ps
+        if p2 < 0.0:
+            p2 = 0.0
+        elif p2 > ps:
+            p2 = ps
+        self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = x, v, p1, p2
+        k += 1
+        if k == self._n_sub:
+            self._n_steps += 1
+            self._k_sub = 0
+            self.t_s = self._n_steps * self.params.step_s
+        else:
+            self._k_sub = k
+            self.t_s = self._n_steps * self.params.step_s + k * h

@@ -1,0 +1,156 @@
+"""`plant-emulator`: the VCCS rig (plant, valve amplifier, sensors) as a separate process on the CAN bus.
+
+Exit status: 0 stopped normally (SIGINT, SIGTERM or --duration), 2 bad
+configuration, 3 bus error, 4 lock-step start-up timeout (no controller).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hil.bus import BusError, profile_names, resolve_profile
+from hil.cases import CASES, disturbance_for_case
+from hil.cli.output import print_json
+from hil.codec import Codec
+from hil.schema import ConfigError, Raw
+from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
+from plant_emulator.emulator import Emulator, StartupTimeout
+
+PROG = "plant-emulator"
+EXIT_OK, EXIT_CONFIG, EXIT_BUS, EXIT_STARTUP = 0, 2, 3, 4
+
+EPILOG = f"""\
+examples:
+  {PROG} --config config/emulator.yaml --case 2 -v
+      real time, 1 kHz, on the configured bus (udp_multicast: inside a private network namespace)
+  {PROG} --lockstep --duration 15 --json --summary emulator.json
+      lock-step with `hil run`: one period per command, 15 s of simulated time
+
+  udp_multicast only inside a network namespace with loopback alone, e.g.
+  unshare -n sh -c 'ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo; exec {PROG} ...'
+
+exit status: 0 stopped (SIGINT/SIGTERM/--duration), 2 bad configuration, 3 bus error,
+4 lock-step: no controller within emulator.startup_wait_s
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Emulate the valve-controlled cylinder rig on the CAN bus: publish CylinderPressures, "
+                    "EncoderPosition and ValveStatus, follow ValveCommand.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--config", type=Path, default=DEFAULT_EMULATOR_CONFIG, metavar="FILE",
+                   help="emulator YAML file (default: the shipped config/emulator.yaml)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="lock-step: advance one period per matching ValveCommand (overrides `lockstep:`)")
+    p.add_argument("--case", type=int, choices=sorted(CASES),
+                   help="1: no disturbance; 2: the configured disturbance (default: as configured)")
+    p.add_argument("--bus", metavar="PROFILE",
+                   help="bus profile: a name (" + ", ".join(profile_names()) + ") or a YAML file")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the sensor noise (overrides `seed:`)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S seconds (simulated time in lock-step, wall time in real time)")
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
+    p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    return p
+
+
+def configure(args: argparse.Namespace) -> EmulatorConfig:
+    """The config file with the command-line overrides applied; ConfigError on anything unusable."""
+    cfg = load_emulator_config(args.config)
+    changes: dict[str, Any] = {}
+    if args.lockstep:
+        changes["lockstep"] = True
+    if args.seed is not None:
+        if args.seed < 0:
+            raise ConfigError("command line", "--seed", "an integer >= 0", args.seed)
+        changes["seed"] = args.seed
+    if args.bus is not None:
+        changes["bus"] = resolve_profile(args.bus, "command line", "--bus")
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError("command line", "--duration", "a positive number of seconds", args.duration)
+    if args.case is not None:
+        changes["disturbance"] = disturbance_for_case(args.case, cfg.disturbance)
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+class _StopOnSignal:
+    """SIGINT/SIGTERM set the stop event (the loop ends at its next wake-up); old handlers restored on exit."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.received: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, _frame: Any) -> None:
+        self.received = signum          # no logging here: the handler may interrupt a log call
+        self.stop.set()
+
+    def __enter__(self) -> _StopOnSignal:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _write_summary(summary: dict[str, Any], args: argparse.Namespace) -> None:
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print_json(summary)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format=f"{PROG}: %(levelname)s: %(message)s")
+    stop = threading.Event()
+    try:
+        cfg = configure(args)
+        try:
+            codec = Codec(cfg.dbc_path)
+        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
+            raise ConfigError(cfg.source, "dbc", "a DBC file the codec accepts", Raw(str(exc))) from None
+    except ConfigError as exc:
+        print(f"{PROG}: refusing to start: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    with _StopOnSignal(stop) as signals:
+        try:
+            emulator = Emulator(cfg, codec=codec, stop=stop)
+        except BusError as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            return EXIT_BUS
+        status = EXIT_OK
+        try:
+            emulator.run(duration_s=args.duration)
+        except StartupTimeout as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            status = EXIT_STARTUP
+        except BusError as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            status = EXIT_BUS
+    if signals.received is not None:
+        logging.getLogger("plant_emulator").info("stopped by %s", signal.Signals(signals.received).name)
+    if emulator.summary is not None:
+        _write_summary(emulator.summary, args)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

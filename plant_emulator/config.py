@@ -1,0 +1,125 @@
+"""The emulator's one YAML file (``config/emulator.yaml``) as a checked, frozen :class:`EmulatorConfig`.
+
+Same schema machinery and error style as the daemon (:mod:`hil.schema`,
+``file: dotted.key: expected X, got Y``).  The plant and the disturbance are
+the classes that `hil sim` reads from the same file (:mod:`hil.config`); the
+sensors and the valve amplifier are the emulator's own models.
+
+One seed source: the top-level ``seed`` seeds the sensor noise
+(``sensors`` has no seed of its own; :meth:`EmulatorConfig.sensor_model_config`
+puts it in).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Iterator
+
+from hil.config import DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+from plant_emulator.sensors import SensorModelConfig
+from plant_emulator.valve import ValveAmpConfig
+
+__all__ = ["EmulatorConfig", "EmulatorTiming", "SensorSection", "load_emulator_config", "DEFAULT_EMULATOR_CONFIG"]
+
+Problems = Iterator[tuple[str, str, Any]]
+
+_MULTIPLE_TOL = 1e-9
+
+
+def periods_in(value_s: float, period_s: float) -> int | None:
+    """``value_s / period_s`` when it is a whole number >= 1 (to a 1e-9 relative tolerance), else None."""
+    ratio = value_s / period_s
+    n = round(ratio)
+    return n if n >= 1 and abs(ratio - n) <= _MULTIPLE_TOL * max(1.0, ratio) else None
+
+
+@dataclass(frozen=True)
+class EmulatorTiming:
+    """Section ``emulator``: publication periods and the lock-step protocol's wall-clock limits."""
+
+    encoder_period_s: float = check(between(1e-4, 0.1), default=0.001)
+    pressure_period_s: float = check(between(1e-4, 1.0), default=0.001)
+    status_period_s: float = check(between(1e-4, 10.0), default=0.01)
+    lockstep_resend_s: float = check(POSITIVE, default=1.0)
+    startup_wait_s: float = check(POSITIVE, default=30.0)
+
+    def validate(self) -> Problems:
+        for name in ("pressure_period_s", "status_period_s"):
+            if periods_in(getattr(self, name), self.encoder_period_s) is None:
+                yield name, f"a whole multiple of encoder_period_s ({self.encoder_period_s:g})", getattr(self, name)
+
+    @property
+    def pressure_every(self) -> int:
+        """Pressures are published at every n-th encoder instant."""
+        return periods_in(self.pressure_period_s, self.encoder_period_s) or 1
+
+    @property
+    def status_every(self) -> int:
+        """ValveStatus is published at every n-th encoder instant."""
+        return periods_in(self.status_period_s, self.encoder_period_s) or 1
+
+
+@dataclass(frozen=True)
+class SensorSection:
+    """Section ``sensors``: :class:`~plant_emulator.sensors.SensorModelConfig` without its seed (top-level ``seed``)."""
+
+    encoder_resolution_m: float = check(POSITIVE, default=SensorModelConfig.encoder_resolution_m)
+    pressure_resolution_Pa: float = check(POSITIVE, default=SensorModelConfig.pressure_resolution_Pa)
+    pressure_noise_std_Pa: float = check(NON_NEGATIVE, default=SensorModelConfig.pressure_noise_std_Pa)
+    pressure_full_scale_Pa: float = check(POSITIVE, default=SensorModelConfig.pressure_full_scale_Pa)
+
+    def model_config(self, seed: int) -> SensorModelConfig:
+        return SensorModelConfig(self.encoder_resolution_m, self.pressure_resolution_Pa,
+                                 self.pressure_noise_std_Pa, self.pressure_full_scale_Pa, seed)
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Everything `plant-emulator` reads from its one YAML file.
+
+    After :func:`load_emulator_config`, ``bus`` is the resolved profile (a mapping
+    of ``can.Bus`` arguments) and ``source`` the file it came from.
+    """
+
+    dbc: str
+    bus: Any
+    plant: PlantParams
+    disturbance: Disturbance
+    lockstep: bool = False
+    seed: int = check(NON_NEGATIVE, default=1)
+    sensors: SensorSection = SensorSection()
+    valve: ValveAmpConfig = ValveAmpConfig()
+    emulator: EmulatorTiming = EmulatorTiming()
+    source: str = ""
+
+    def validate(self) -> Problems:
+        if periods_in(self.emulator.encoder_period_s, self.plant.step_s) is None:
+            yield ("emulator.encoder_period_s",
+                   f"a whole multiple of plant.step_s ({self.plant.step_s:g})", self.emulator.encoder_period_s)
+        if self.valve.u_max_V > 10.0:
+            yield "valve.u_max_V", "a number <= 10 (the SpoolCommand range of the DBC)", self.valve.u_max_V
+
+    @property
+    def dbc_path(self) -> Path:
+        """The DBC file, relative to the directory of the config file."""
+        return (Path(self.source).parent / self.dbc).resolve()
+
+    @property
+    def steps_per_period(self) -> int:
+        """Plant steps (``plant.step_s``) per encoder period."""
+        return periods_in(self.emulator.encoder_period_s, self.plant.step_s) or 1
+
+    def sensor_model_config(self) -> SensorModelConfig:
+        return self.sensors.model_config(self.seed)
+
+
+def load_emulator_config(path: str | Path = DEFAULT_EMULATOR_CONFIG) -> EmulatorConfig:
+    """Load and check the emulator's YAML file, with its bus profile resolved and its DBC present."""
+    from hil.bus import resolve_profile  # hil.bus imports hil.config; keep the import order of the daemon's loader
+
+    cfg = build(EmulatorConfig, load_yaml(path), path, "")
+    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path))
+    if not cfg.dbc_path.is_file():
+        raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
+    return cfg

@@ -1,0 +1,585 @@
+"""The plant emulator on the bus: the VCCS, its valve amplifier and its sensors, as CAN nodes.
+
+One concept per class:
+
+* :class:`PlantCore` - the physics on emulator time (seconds since instant 0):
+  plant (ode3 sub-steps), valve amplifier and sensor model.  No bus, no clock;
+  commands come in with their arrival time and apply from the first sub-step
+  that starts at or after it (lazy integration: a period is integrated when
+  its end is reached, with the valve state valid in each sub-step).
+* :class:`LatencyTracker` - sample-to-command latency: when each
+  EncoderPosition frame was sent, keyed by its alive counter, and a histogram
+  of the time until a valid ValveCommand echoed that counter.
+* :class:`BusLink` - the frames: encodes and sends CylinderPressures,
+  EncoderPosition and ValveStatus, receives and decodes ValveCommand and
+  ControllerStatus, counts what went over the bus.
+* :class:`RealtimeLoop` - absolute 1 ms deadlines on ``time.perf_counter_ns``;
+  waiting for commands in ``bus.recv(timeout=remaining)`` is the sleep.
+* :class:`LockstepLoop` - one period per matching ValveCommand; all emulated
+  time is simulated time (steps * period), so runs are reproducible.
+* :class:`Emulator` - builds the above from an :class:`EmulatorConfig`, runs
+  one mode, writes the summary.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from hil.bus import BusError, open_bus
+from hil.codec import Codec
+from hil.config import Disturbance
+from plant_emulator.config import EmulatorConfig
+from plant_emulator.plant import Plant
+from plant_emulator.sensors import SensorModel
+from plant_emulator.valve import ValveAmp
+
+__all__ = ["PlantCore", "LatencyTracker", "BusLink", "Received", "RealtimeLoop", "LockstepLoop",
+           "RunStats", "Emulator", "StartupTimeout", "PA_PER_BAR", "TX_FRAMES", "RX_FRAMES"]
+
+log = logging.getLogger("plant_emulator")
+
+PA_PER_BAR = 1e5
+#: Frames the emulator sends / receives (it installs receive filters for exactly RX_FRAMES).
+TX_FRAMES = ("CylinderPressures", "EncoderPosition", "ValveStatus")
+RX_FRAMES = ("ValveCommand", "ControllerStatus")
+
+Clock = Callable[[], int]
+
+
+class StartupTimeout(RuntimeError):
+    """Lock-step: no ControllerStatus frame arrived within ``startup_wait_s``."""
+
+
+# ---------------------------------------------------------------------- physics
+
+class PlantCore:
+    """Plant, valve amplifier and sensors, advanced one encoder period at a time.
+
+    Time ``t_s`` is emulator time in seconds since instant 0: instant k is at
+    ``k * period_s``.  :meth:`command` queues a command with its arrival time;
+    :meth:`advance` integrates the next period sub-step by sub-step and applies
+    each queued command from the first sub-step whose start time is >= its
+    arrival time (a command arriving after the last sub-step of the period has
+    started waits for the next period).  The valve amplifier sees the same
+    times, so its command watchdog runs on emulator time.
+    """
+
+    def __init__(self, cfg: EmulatorConfig, disturbance: Disturbance | None = None) -> None:
+        self.cfg = cfg
+        self.disturbance = cfg.disturbance if disturbance is None else disturbance
+        d = self.disturbance
+        # f(t) = 0 (case 1) is no disturbance at all: the same numbers, 12 sin() calls per period less
+        self.plant = Plant(cfg.plant, disturbance=d.force_N if (d.amplitude_N or d.offset_N) else None)
+        self.valve = ValveAmp(cfg.valve)
+        self.sensors = SensorModel(cfg.sensor_model_config())
+        self.period_s = cfg.emulator.encoder_period_s
+        self.substep_s = self.plant.substep_s
+        self.substeps_per_period = cfg.steps_per_period * cfg.plant.substeps
+        self.steps = 0
+        self.valve_timeouts = 0
+        self._pending: deque[tuple[float, bool, float]] = deque()
+
+    @property
+    def t_s(self) -> float:
+        """Emulator time of the current instant: ``steps * period_s``."""
+        return self.steps * self.period_s
+
+    def command(self, t_s: float, enable: bool, u_V: float) -> None:
+        """A valid ValveCommand that arrived at emulator time ``t_s`` (applied by :meth:`advance`)."""
+        self._pending.append((t_s, enable, u_V))
+
+    def advance(self) -> None:
+        """Integrate one period: each sub-step with the valve output valid at its start."""
+        pending, valve, substep, update = self._pending, self.valve, self.plant.substep, self.valve.update
+        h = self.substep_s
+        t0 = self.t_s
+        timed_out = valve.timed_out
+        for j in range(self.substeps_per_period):
+            s = t0 + j * h
+            while pending and pending[0][0] <= s:
+                t_cmd, enable, u = pending.popleft()
+                if enable:
+                    valve.command(u, t_cmd)
+                else:
+                    valve.disable(t_cmd)
+                timed_out = valve.timed_out
+            substep(update(s, h))
+            if valve.timed_out != timed_out:
+                timed_out = not timed_out
+                if timed_out:
+                    self.valve_timeouts += 1
+                    log.debug("valve command timeout at t = %.4f s", s)
+        self.steps += 1
+
+    def sample(self) -> tuple[float, float, float]:
+        """What the sensors read now: (x in m, p1 in Pa, p2 in Pa)."""
+        return self.sensors.sample(self.plant.state)
+
+    def zero_valve(self) -> None:
+        """Shutdown: disable the amplifier (spool target 0) and drop queued commands."""
+        self._pending.clear()
+        self.valve.disable(self.t_s)
+
+    def final_state(self) -> dict[str, float]:
+        p = self.plant
+        return {"x_m": p.x_m, "v_m_s": p.v_m_s, "p1_Pa": p.p1_Pa, "p2_Pa": p.p2_Pa, "spool_V": self.valve.spool_V}
+
+
+# ---------------------------------------------------------------------- latency
+
+class LatencyTracker:
+    """Sample-to-command latency over the bus, from the EncoderCounterEcho of each ValveCommand.
+
+    :meth:`sent` stores the send time of the EncoderPosition frame with alive
+    counter c (one slot per counter value); :meth:`answered` records
+    ``now - sent[c]`` for the first valid command echoing c.  Latencies go into
+    a 1 us histogram up to ``histogram_us`` (beyond: kept exactly), so a long
+    run costs constant memory; percentiles are nearest-rank at 1 us resolution.
+    """
+
+    def __init__(self, slots: int = 16, histogram_us: int = 100_000) -> None:
+        self._sent_ns: list[int | None] = [None] * slots
+        self._answered = [True] * slots
+        self._hist = [0] * histogram_us
+        self._overflow: list[int] = []
+        self.n = 0
+        self.max_ns = 0
+
+    def sent(self, counter: int, t_ns: int) -> None:
+        self._sent_ns[counter] = t_ns
+        self._answered[counter] = False
+
+    def answered(self, echo: int, t_ns: int) -> bool:
+        """A valid command echoing ``echo`` arrived at ``t_ns``; True when it was recorded."""
+        if not 0 <= echo < len(self._sent_ns) or self._answered[echo]:
+            return False
+        sent = self._sent_ns[echo]
+        if sent is None:
+            return False
+        self._answered[echo] = True
+        dt = t_ns - sent
+        self.n += 1
+        if dt > self.max_ns:
+            self.max_ns = dt
+        us = dt // 1000
+        if us < len(self._hist):
+            self._hist[max(us, 0)] += 1
+        else:
+            self._overflow.append(us)
+        return True
+
+    def percentile_us(self, q: float) -> int | None:
+        """Nearest-rank percentile ``q`` (0..100) in whole microseconds; None without samples."""
+        if self.n == 0:
+            return None
+        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
+        seen = 0
+        for us, count in enumerate(self._hist):
+            seen += count
+            if seen >= rank:
+                return us
+        return sorted(self._overflow)[rank - seen - 1]
+
+    def summary(self) -> dict[str, Any]:
+        return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "p99.9": self.percentile_us(99.9),
+                "max": round(self.max_ns / 1000.0, 1) if self.n else None, "n": self.n}
+
+
+# -------------------------------------------------------------------------- bus
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """An accepted frame: message name, physical signals, perf_counter_ns when recv returned it."""
+
+    name: str
+    signals: Mapping[str, float]
+    t_ns: int
+
+
+class BusLink:
+    """The emulator's frames on one bus: what it sends, what it receives, and the counts of both.
+
+    Physical values are clamped to the DBC range before encoding (the codec
+    refuses out-of-range values); pressures go out in bar.  A ValveCommand the
+    codec rejects (CRC, alive counter, ...) is what the amplifier reports as
+    CommandInvalid (until the next ValveStatus) and counts in CommandsRejected.
+    """
+
+    def __init__(self, codec: Codec, bus: can.BusABC, *, clock: Clock = time.perf_counter_ns,
+                 stop: threading.Event | None = None) -> None:
+        self.codec = codec
+        self.bus = bus
+        self.clock = clock
+        self.stop = stop
+        self.latency = LatencyTracker(slots=self._counter_modulus("EncoderPosition"))
+        self.sent: dict[str, int] = dict.fromkeys(TX_FRAMES, 0)
+        self.commands_rejected = 0
+        self.command_invalid = False
+        #: alive counter of the last EncoderPosition frame sent (None before the first)
+        self.encoder_counter: int | None = None
+        self._cmd_id = codec.frame_id("ValveCommand")
+        self._cmd_ext = codec.message("ValveCommand").is_extended_frame
+        self._limits = {name: self._signal_limits(name) for name in TX_FRAMES}
+        sig = codec.message("EncoderPosition").get_signal_by_name("Counter")
+        self._enc_counter_shift, self._enc_counter_mask = sig.start, (1 << sig.length) - 1
+
+    @staticmethod
+    def receive_filters(codec: Codec) -> list[tuple[int, bool]]:
+        """(arbitration ID, extended) of exactly the frames the emulator reads."""
+        return [(codec.frame_id(n), bool(codec.message(n).is_extended_frame)) for n in RX_FRAMES]
+
+    def _counter_modulus(self, name: str) -> int:
+        return 1 << self.codec.message(name).get_signal_by_name("Counter").length
+
+    def _signal_limits(self, name: str) -> dict[str, tuple[float, float]]:
+        out = {}
+        for s in self.codec.message(name).signals:
+            if s.minimum is not None and s.maximum is not None:
+                out[s.name] = (s.minimum, s.maximum)
+        return out
+
+    def _clamped(self, name: str, signals: dict[str, float]) -> dict[str, float]:
+        limits = self._limits[name]
+        for key, value in signals.items():
+            lo, hi = limits[key]
+            if not value >= lo:          # also NaN
+                signals[key] = lo
+            elif value > hi:
+                signals[key] = hi
+        return signals
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"cannot send on the CAN bus: {exc}") from exc
+
+    # ------------------------------------------------------------------ send
+
+    def send_pressures(self, p1_Pa: float, p2_Pa: float) -> None:
+        msg = self.codec.encode("CylinderPressures", self._clamped("CylinderPressures", {
+            "P1": p1_Pa / PA_PER_BAR, "P2": p2_Pa / PA_PER_BAR, "P1Valid": 1, "P2Valid": 1}))
+        self._send(msg)
+        self.sent["CylinderPressures"] += 1
+
+    def send_encoder(self, x_m: float) -> int:
+        """Send EncoderPosition; returns its alive counter (the echo a command answering it carries)."""
+        msg = self.codec.encode("EncoderPosition", self._clamped("EncoderPosition", {
+            "Position": x_m, "PositionValid": 1, "Referenced": 1, "SensorError": 0}))
+        counter = (int.from_bytes(msg.data, "little") >> self._enc_counter_shift) & self._enc_counter_mask
+        self.latency.sent(counter, self.clock())
+        self._send(msg)
+        self.sent["EncoderPosition"] += 1
+        self.encoder_counter = counter
+        return counter
+
+    def send_status(self, valve: ValveAmp) -> None:
+        msg = self.codec.encode("ValveStatus", self._clamped("ValveStatus", {
+            "SpoolFeedback": valve.spool_V,
+            "CommandTimeout": int(valve.timed_out),
+            "CommandInvalid": int(self.command_invalid),
+            "Saturated": int(valve.saturated),
+            "Disabled": int(not valve.enabled),
+            "CommandsRejected": self.commands_rejected % 65536,
+        }))
+        self._send(msg)
+        self.sent["ValveStatus"] += 1
+        self.command_invalid = False
+
+    # --------------------------------------------------------------- receive
+
+    def receive(self, timeout_s: float) -> Received | None:
+        """Wait up to ``timeout_s`` for one frame; the accepted frame, or None (timeout, rejected, signal)."""
+        try:
+            msg = self.bus.recv(timeout=timeout_s if timeout_s > 0.0 else 0.0)
+        except InterruptedError:
+            return None
+        except (can.CanError, OSError) as exc:
+            if self.stop is not None and self.stop.is_set():
+                return None  # a signal ended the wait
+            raise BusError(f"cannot receive from the CAN bus: {exc}") from exc
+        if msg is None:
+            return None
+        t_ns = self.clock()
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            if msg.arbitration_id == self._cmd_id and bool(msg.is_extended_id) == self._cmd_ext:
+                self.commands_rejected += 1
+                self.command_invalid = True
+            return None
+        name, signals = decoded
+        if name == "ValveCommand":
+            self.latency.answered(int(signals["EncoderCounterEcho"]), t_ns)
+        return Received(name, signals, t_ns)
+
+    # --------------------------------------------------------------- summary
+
+    def frame_counts(self) -> dict[str, Any]:
+        received = {n: self.codec.accepted.get(n, 0) for n in RX_FRAMES}
+        received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
+        return {"sent": dict(self.sent), "received": received,
+                "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}}
+
+
+# ------------------------------------------------------------------------ loops
+
+@dataclass
+class RunStats:
+    """What a loop counts besides frames."""
+
+    stale_commands: int = 0
+    resends: int = 0
+    late_periods: int = 0
+    max_lateness_ns: int = 0
+
+
+def _command(rx: Received) -> tuple[bool, float]:
+    return rx.signals["Enable"] >= 0.5, float(rx.signals["SpoolCommand"])
+
+
+class RealtimeLoop:
+    """Absolute deadlines every ``encoder_period_s`` on the monotonic clock.
+
+    At each deadline the period that just ended is integrated with the
+    commands that arrived in it, then the new instant is published
+    (CylinderPressures, EncoderPosition, ValveStatus when due).  Between
+    deadlines ``bus.recv(timeout=remaining)`` waits for commands; that is the
+    only sleep.  If the loop wakes more than a period late, every missed period
+    is integrated (plant time keeps up with wall time), only the newest
+    instant is published, and the unpublished instants count as late_periods.
+    """
+
+    def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
+                 duration_s: float | None = None, clock: Clock = time.perf_counter_ns) -> None:
+        self.core, self.link, self.stop, self.clock = core, link, stop, clock
+        self.duration_s = duration_s
+        self.stats = RunStats()
+        timing = core.cfg.emulator
+        self._pressure_every = timing.pressure_every
+        self._status_every = timing.status_every
+        self.t0_ns: int | None = None
+
+    def _publish(self) -> None:
+        core, link = self.core, self.link
+        k = core.steps
+        x, p1, p2 = core.sample()
+        if k % self._pressure_every == 0:
+            link.send_pressures(p1, p2)
+        link.send_encoder(x)
+        if k % self._status_every == 0:
+            link.send_status(core.valve)
+
+    def run(self) -> RunStats:
+        core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
+        period_ns = round(core.period_s * 1e9)
+        duration_ns = None if self.duration_s is None else round(self.duration_s * 1e9)
+        t0 = self.t0_ns = clock()
+        self._publish()
+        deadline = t0 + period_ns
+        while not stop.is_set():
+            now = clock()
+            if now < deadline:
+                rx = link.receive((deadline - now) * 1e-9)
+                if rx is not None and rx.name == "ValveCommand":
+                    enable, u = _command(rx)
+                    core.command((rx.t_ns - t0) * 1e-9, enable, u)
+                continue
+            late = now - deadline
+            behind = late // period_ns           # further deadlines that passed meanwhile
+            for _ in range(behind + 1):
+                core.advance()
+            if behind:
+                stats.late_periods += behind
+                log.debug("%d period(s) late at t = %.3f s", behind, core.t_s)
+            if late > stats.max_lateness_ns:
+                stats.max_lateness_ns = late
+            self._publish()
+            deadline = t0 + (core.steps + 1) * period_ns
+            if duration_ns is not None and now - t0 >= duration_ns:
+                break
+        return stats
+
+
+class LockstepLoop:
+    """One period per matching ValveCommand; emulated time is simulated time.
+
+    1. Wait (wall time, up to ``startup_wait_s``) for a ControllerStatus frame,
+       then publish instant 0.
+    2. A ValveCommand whose EncoderCounterEcho is the counter of the last
+       EncoderPosition sent is applied at the current instant (Enable 1:
+       command, 0: disable), the plant advances exactly one period, and the new
+       instant is published: ValveStatus when due (every status_period of
+       simulated time), CylinderPressures (when due), EncoderPosition.  Any
+       other echo is a stale command: ignored and counted.
+    3. No matching command within ``lockstep_resend_s`` of wall time: the
+       current instant is published again (same values, new counters) and
+       counted as a resend.
+    """
+
+    #: longest single wait in recv, so that a stop request is seen promptly
+    WAIT_SLICE_S = 0.05
+
+    def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
+                 duration_s: float | None = None, clock: Clock = time.perf_counter_ns) -> None:
+        self.core, self.link, self.stop, self.clock = core, link, stop, clock
+        timing = core.cfg.emulator
+        self.target_steps = None if duration_s is None else max(0, math.ceil(duration_s / core.period_s - 1e-9))
+        self.stats = RunStats()
+        self._pressure_every = timing.pressure_every
+        self._status_every = timing.status_every
+        self._resend_ns = round(timing.lockstep_resend_s * 1e9)
+        self._startup_ns = round(timing.startup_wait_s * 1e9)
+        self._sample: tuple[float, float, float] | None = None
+        self.controller_seen = False
+
+    def _wait_for_controller(self) -> bool:
+        """True once a ControllerStatus arrived; False when stopped; StartupTimeout after startup_wait_s."""
+        clock, link = self.clock, self.link
+        give_up = clock() + self._startup_ns
+        log.info("lock-step: waiting up to %g s for a ControllerStatus frame",
+                 self.core.cfg.emulator.startup_wait_s)
+        while not self.stop.is_set():
+            left = give_up - clock()
+            if left <= 0:
+                raise StartupTimeout(
+                    f"lock-step: no ControllerStatus frame from a controller within "
+                    f"{self.core.cfg.emulator.startup_wait_s:g} s (emulator.startup_wait_s); is `hil run` "
+                    f"running on the same bus?")
+            rx = link.receive(min(left * 1e-9, self.WAIT_SLICE_S))
+            if rx is not None and rx.name == "ControllerStatus":
+                self.controller_seen = True
+                log.info("lock-step: controller seen, publishing instant 0")
+                return True
+        return False
+
+    def _publish(self) -> None:
+        core, link = self.core, self.link
+        k = core.steps
+        self._sample = x, p1, p2 = core.sample()
+        if k % self._status_every == 0:
+            link.send_status(core.valve)
+        if k % self._pressure_every == 0:
+            link.send_pressures(p1, p2)
+        link.send_encoder(x)
+
+    def _republish(self) -> None:
+        x, p1, p2 = self._sample
+        self.link.send_pressures(p1, p2)
+        self.link.send_encoder(x)
+
+    def run(self) -> RunStats:
+        core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
+        if self.target_steps == 0 or not self._wait_for_controller():
+            return stats
+        self._publish()
+        last_pub = clock()
+        while not stop.is_set() and (self.target_steps is None or core.steps < self.target_steps):
+            now = clock()
+            resend_at = last_pub + self._resend_ns
+            if now >= resend_at:
+                stats.resends += 1
+                log.warning("lock-step: no matching ValveCommand for %g s, publishing instant %d again",
+                            self._resend_ns * 1e-9, core.steps)
+                self._republish()
+                last_pub = clock()
+                continue
+            rx = link.receive(min((resend_at - now) * 1e-9, self.WAIT_SLICE_S))
+            if rx is None or rx.name != "ValveCommand":
+                continue
+            if int(rx.signals["EncoderCounterEcho"]) != link.encoder_counter:
+                stats.stale_commands += 1
+                continue
+            enable, u = _command(rx)
+            core.command(core.t_s, enable, u)
+            core.advance()
+            self._publish()
+            last_pub = clock()
+        return stats
+
+
+# --------------------------------------------------------------------- emulator
+
+class Emulator:
+    """The emulator process's work: physics, bus and one loop, and the summary of the run.
+
+    ``bus``: an open ``can.BusABC`` to use (then the caller shuts it down); by
+    default the bus is opened from ``cfg.bus`` with receive filters for
+    exactly ValveCommand and ControllerStatus, and shut down at the end.
+    """
+
+    def __init__(self, cfg: EmulatorConfig, *, disturbance: Disturbance | None = None,
+                 bus: can.BusABC | None = None, codec: Codec | None = None,
+                 stop: threading.Event | None = None) -> None:
+        self.cfg = cfg
+        self.mode = "lockstep" if cfg.lockstep else "realtime"
+        self.stop = stop or threading.Event()
+        self.codec = codec or Codec(cfg.dbc_path)
+        self.core = PlantCore(cfg, disturbance)
+        self._own_bus = bus is None
+        self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec)) if bus is None else bus
+        self.link = BusLink(self.codec, self.bus, stop=self.stop)
+        self.loop: RealtimeLoop | LockstepLoop | None = None
+        self.summary: dict[str, Any] | None = None
+
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        """Run until stopped (``stop.set()``) or ``duration_s`` (simulated in lock-step, wall in real time).
+
+        Returns the summary; raises StartupTimeout (lock-step, no controller) or
+        BusError.  The valve is zeroed and the bus shut down in every case.
+        """
+        loop_cls = LockstepLoop if self.cfg.lockstep else RealtimeLoop
+        self.loop = loop = loop_cls(self.core, self.link, self.stop, duration_s=duration_s)
+        log.info("%s emulator on %s, period %g s%s", self.mode, self.cfg.bus, self.core.period_s,
+                 f", for {duration_s:g} s" if duration_s is not None else "")
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        try:
+            loop.run()
+        finally:
+            wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
+            final = self.core.final_state()
+            self._shutdown()
+            self.summary = self._summary(wall_s, cpu_s, final)
+        log.info("stopped after %d steps (%.3f s simulated, %.3f s wall, %.1f %% CPU)",
+                 self.core.steps, self.core.t_s, wall_s, self.summary["cpu_pct"])
+        return self.summary
+
+    def _shutdown(self) -> None:
+        self.core.zero_valve()
+        try:
+            if self.link.sent["EncoderPosition"]:
+                self.link.send_status(self.core.valve)   # tell the controller the amplifier is off
+        except BusError as exc:
+            log.debug("final ValveStatus not sent: %s", exc)
+        if self._own_bus:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # noqa: BLE001 - shutting down, nothing left to do about it
+                log.debug("bus shutdown: %s", exc)
+
+    def _summary(self, wall_s: float, cpu_s: float, final_state: dict[str, float]) -> dict[str, Any]:
+        stats = self.loop.stats if self.loop is not None else RunStats()
+        return {
+            "role": "emulator",
+            "mode": self.mode,
+            "steps": self.core.steps,
+            "sim_time_s": round(self.core.t_s, 9),
+            "wall_s": round(wall_s, 6),
+            "cpu_s": round(cpu_s, 6),
+            "cpu_pct": round(100.0 * cpu_s / wall_s, 2) if wall_s > 0 else 0.0,
+            "frames": self.link.frame_counts(),
+            "stale_commands": stats.stale_commands,
+            "resends": stats.resends,
+            "late_periods": stats.late_periods,
+            "max_lateness_us": round(stats.max_lateness_ns / 1000.0, 1),
+            "valve_timeouts": self.core.valve_timeouts,
+            "e2e_latency_us": self.link.latency.summary(),
+            "final_state": final_state,
+        }
