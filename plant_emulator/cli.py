@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (simulated time in lock-step, wall time in real time)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
+    p.add_argument("--ready-file", type=Path, metavar="FILE",
+                   help="create FILE once the bus is open (lets a launcher start the daemon after it)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     return p
 
@@ -137,6 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG}: {exc}", file=sys.stderr)
             return EXIT_BUS
         status = EXIT_OK
+        if args.ready_file is not None:
+            args.ready_file.touch()
         try:
             emulator.run(duration_s=args.duration)
         except StartupTimeout as exc:

@@ -494,10 +494,12 @@ class LockstepLoop:
             rx = link.receive(min((resend_at - now) * 1e-9, self.WAIT_SLICE_S))
             if rx is None or rx.name != "ValveCommand":
                 continue
+            enable, u = _command(rx)
             if int(rx.signals["EncoderCounterEcho"]) != link.encoder_counter:
                 stats.stale_commands += 1
+                if not enable:  # a disable is honoured whatever instant it answers (safe state first)
+                    core.command(core.t_s, False, 0.0)
                 continue
-            enable, u = _command(rx)
             core.command(core.t_s, enable, u)
             core.advance()
             self._publish()

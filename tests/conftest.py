@@ -7,7 +7,8 @@ from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "vcan: needs real SocketCAN (runs through scripts/with-vcan, in a VM here)")
+    config.addinivalue_line("markers", "vcan: needs vcan0 (scripts/test runs these inside scripts/with-vcan)")
+    config.addinivalue_line("markers", "vm: tests of scripts/with-vcan itself (boots its VM from the host)")
     config.addinivalue_line("markers", "netns: runs processes over udp_multicast inside a private network namespace")
 
 

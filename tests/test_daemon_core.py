@@ -25,7 +25,7 @@ def _with(cfg, law="ardsc", gains="paper"):
 def test_closed_loop_over_frames_with_quantised_sensors_and_estimated_velocity(daemon_cfg, sim_config, gains, band):
     core, _ = run_inproc(_with(daemon_cfg, gains=gains), sim_config[1], duration_s=15.0)
     s = core.summary()
-    assert s["final_state"] == "active" and s["faults"] == []
+    assert s["final_state"] == "inactive" and s["faults"] == []  # done: the last command zeroed the valve
     assert -band <= s["steady"]["e_min_mm"] and s["steady"]["e_max_mm"] <= band, s["steady"]
     assert s["missed_samples"] == 0 and core.codec.rejected_total() == 0
 

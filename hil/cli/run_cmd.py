@@ -15,6 +15,7 @@ from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
 from hil.controllers import LAWS, make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
+from hil.trace.recorder import TraceRecorder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +43,7 @@ def add_daemon_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep", action="store_true", help="lock-step with the emulator (deterministic)")
     p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
     p.add_argument("--duration", type=float, metavar="S", help="seconds of closed loop, then stop (default: until signalled)")
+    p.add_argument("--record", type=Path, metavar="FILE", help="record every frame seen or sent (.log .asc .blf .csv ...)")
 
 
 def daemon_config(args: argparse.Namespace) -> DaemonConfig:
@@ -70,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     except BusError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 3
-    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger)
+    recorder = TraceRecorder(args.record) if args.record else None
+    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder)
     status = runner.run()
     summary = runner.summary()
     summary["gains"] = cfg.controller.gains

@@ -77,6 +77,7 @@ class DaemonCore:
         self.reference: Reference | None = None
         self.last_error_m = 0.0
         self.last_command_time_s: float | None = None
+        self.last_command_enabled = False
         self._encoder: dict[str, float] | None = None
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
@@ -174,6 +175,7 @@ class DaemonCore:
             self.u_V.append(u)
             if self.duration_s is not None and t >= self.duration_s - 1e-9:
                 self.finished = True
+                self.lifecycle.deactivate()  # the last command of the run is already zero and disabled
         return self.command(u, now_s)
 
     def _check_sensors(self, sig: dict[str, float], x: float, now_s: float) -> None:
@@ -225,6 +227,7 @@ class DaemonCore:
         """The ValveCommand frame: u while active, else zero with the amplifier disabled."""
         active = self.lifecycle.commanding
         self.last_command_time_s = now_s
+        self.last_command_enabled = active
         return self.codec.encode(COMMAND, {"SpoolCommand": u_V if active else 0.0, "Enable": 1 if active else 0,
                                            "EncoderCounterEcho": self.last_counter or 0})
 

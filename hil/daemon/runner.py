@@ -13,6 +13,7 @@ lasting longer than the stale timeout latch a bus fault.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import signal
 import time
@@ -24,6 +25,7 @@ from hil.bench import percentile
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.daemon.rt import apply_realtime, freeze_gc, restore_scheduler
+from hil.trace.recorder import TraceRecorder
 
 log = logging.getLogger("hil.runner")
 
@@ -31,15 +33,17 @@ log = logging.getLogger("hil.runner")
 class BusRunner:
     """Runs a DaemonCore against an open bus until it finishes or a signal stops it."""
 
-    def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor") -> None:
+    def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor",
+                 recorder: TraceRecorder | None = None) -> None:
         if trigger not in ("sensor", "timer"):
             raise ValueError(f"trigger must be 'sensor' or 'timer', got {trigger!r}")
-        self.core, self.bus, self.trigger = core, bus, trigger
+        self.core, self.bus, self.trigger, self.recorder = core, bus, trigger, recorder
         core.step_on_encoder = trigger == "sensor"
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
         self.latency_us: list[float] = []
+        self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
         self.realtime: dict[str, object] = {}
         self._stop_signal: int | None = None
@@ -79,6 +83,8 @@ class BusRunner:
                     cmd = core.on_frame(msg, t_rx)
                     if cmd is not None:
                         self._send(cmd, t_rx)
+                    if self.recorder is not None:
+                        self.recorder.rx(msg)
                 now = clock()
                 if self.trigger == "timer" and now >= next_deadline:
                     late_periods = int((now - next_deadline) / period)
@@ -119,13 +125,17 @@ class BusRunner:
                 self._bus_failure(now, f"transmit refused for {(now - self._tx_failing_since) * 1e3:.1f} ms: {exc}")
             return
         self._tx_failing_since = None
+        if self.recorder is not None:
+            self.recorder.tx(msg)
         name = self.core.codec.name_of(msg.arbitration_id, msg.is_extended_id)
         self.sent[name] += 1
-        if t_rx is not None and name == "ValveCommand":
-            dt = time.perf_counter() - t_rx
-            self.latency_us.append(dt * 1e6)
-            if dt > self.core.period_s:
-                self.core.overruns += 1
+        if name == "ValveCommand":
+            self.commands.update(msg.data)
+            if t_rx is not None:
+                dt = time.perf_counter() - t_rx
+                self.latency_us.append(dt * 1e6)
+                if dt > self.core.period_s:
+                    self.core.overruns += 1
 
     def _bus_failure(self, now: float, reason: str) -> None:
         self.rx_errors += 1
@@ -137,14 +147,17 @@ class BusRunner:
         core = self.core
         if core.state is State.ACTIVE:
             core.lifecycle.deactivate()
-        for msg in (core.command(0.0, time.perf_counter()), core.status_message()):
-            self._send(msg, None)
+        if core.last_command_enabled or core.last_command_time_s is None:
+            self._send(core.command(0.0, time.perf_counter()), None)
+        self._send(core.status_message(), None)
         core.lifecycle.finalize()
         try:
             self._send(core.status_message(), None)
             self.bus.shutdown()
         except (can.CanError, OSError) as exc:
             log.warning("closing the bus: %s", exc)
+        if self.recorder is not None:
+            self.recorder.close()
 
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
@@ -167,5 +180,6 @@ class BusRunner:
             "cpu_pct": 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else float("nan"),
             "realtime": self.realtime,
             "trigger": self.trigger,
+            "commands_sha256": self.commands.hexdigest(),
         })
         return out

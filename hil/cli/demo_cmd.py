@@ -1,0 +1,142 @@
+"""`hil demo`: the main job. The emulator as a separate process, the daemon against it, one table.
+
+On the embedded default bus (udp_multicast) the command first re-executes itself
+inside a private network namespace with loopback alone (network rule), so no
+datagram can leave the machine; `--bus vcan` runs on SocketCAN vcan0.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from hil.bus import only_loopback, resolve_profile
+from hil.cli.output import Progress, print_json, results_table
+from hil.cli.run_cmd import add_daemon_options
+from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
+from hil.netns import reexec_in_private_netns
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo", help="run the daemon against the plant emulator (separate processes) and report",
+        description="Start plant-emulator as a separate process and the daemon (hil run) against it on the "
+                    "bus, run one experiment of the paper, print the table of hil sim plus latency, overruns "
+                    "and frame counts, and stop both cleanly. udp_multicast runs inside a private network "
+                    "namespace that the command makes for itself.",
+        epilog="examples:\n  hil demo\n  hil demo --controller ardsc --case 2 --gains tuned --lockstep --json\n"
+               "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_daemon_options(p)
+    p.set_defaults(duration=15.0, controller="ardsc")
+    p.add_argument("--case", type=int, choices=(1, 2), default=2, help="paper case (default 2)")
+    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--keep", type=Path, metavar="DIR", help="keep both processes' summaries and logs in DIR")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_daemon_config(args.config)  # refuse a bad config before starting anything
+    profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
+    if profile.get("interface") == "udp_multicast" and not only_loopback():
+        reexec_in_private_netns()  # does not return
+    workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    emu_json, dae_json = workdir / "emulator.json", workdir / "daemon.json"
+    common = (["--lockstep"] if args.lockstep else []) + (["--bus", args.bus] if args.bus else [])
+    ready = workdir / "emulator.ready"
+    ready.unlink(missing_ok=True)
+    emu_cmd = [sys.executable, "-m", "plant_emulator.cli", "--config", str(args.plant_config),
+               "--case", str(args.case), "--summary", str(emu_json), "--ready-file", str(ready), *common]
+    dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(args.config),
+               "--duration", str(args.duration), "--summary", str(dae_json), "--controller", args.controller,
+               *(["--gains", args.gains] if args.gains else []),
+               *(["--record", str(args.record.resolve())] if args.record else []), *common]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(workdir / "emulator.log", "w") as emu_log, open(workdir / "daemon.log", "w") as dae_log:
+        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=emu_log, env=env)
+        _wait_ready(ready, emu)  # the emulator listens before the daemon's first frame
+        dae = subprocess.Popen(dae_cmd, stdout=subprocess.DEVNULL, stderr=dae_log, env=env)
+        limit_s = (60.0 + 40.0 * args.duration) if args.lockstep else (30.0 + 2.0 * args.duration)
+        dae_status = _wait(dae, emu, limit_s, args.duration, Progress(f"hil demo ({args.controller}, case {args.case})"))
+        emu.send_signal(signal.SIGTERM)
+        try:
+            emu_status = emu.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            emu.kill()
+            emu_status = emu.wait()
+    logs = {name: (workdir / f"{name}.log").read_text() for name in ("emulator", "daemon")}
+    if not dae_json.exists() or not emu_json.exists():
+        for name, text in logs.items():
+            sys.stderr.write(f"--- {name} log ---\n{text}")
+        print(f"hil demo: a process ended without its summary (daemon exit {dae_status}, emulator exit {emu_status}); "
+              f"logs above", file=sys.stderr)
+        return 1
+    daemon, emulator = json.loads(dae_json.read_text()), json.loads(emu_json.read_text())
+    summary = merge(daemon, emulator, case=args.case, dae_status=dae_status, emu_status=emu_status)
+    if args.json:
+        print_json(summary)
+    else:
+        print(results_table(summary))
+        print(demo_table(summary))
+    for name, text in logs.items():
+        if "ERROR" in text or "Traceback" in text:
+            sys.stderr.write(f"--- {name} log ---\n{text}")
+    return 0 if dae_status == 0 and emu_status == 0 else 1
+
+
+def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not ready.exists() and emu.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
+
+
+def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float, progress: Progress) -> int:
+    start = time.monotonic()
+    while True:
+        try:
+            status = dae.wait(timeout=0.25)
+            progress(1.0)
+            return status
+        except subprocess.TimeoutExpired:
+            pass
+        elapsed = time.monotonic() - start
+        progress(min(0.99, elapsed / max(duration_s, 1e-3)))
+        if emu.poll() is not None and elapsed > 1.0:
+            dae.send_signal(signal.SIGTERM)  # the daemon latches a stale fault and would wait for nothing
+        if elapsed > limit_s:
+            dae.send_signal(signal.SIGTERM)
+            try:
+                return dae.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                dae.kill()
+                return dae.wait()
+
+
+def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_status: int) -> dict:
+    """The demo's JSON: the daemon's run summary, the case, the emulator's view and frame losses."""
+    sent, received = daemon["frames"]["sent"], emulator["frames"]["received"]
+    lost = {name: sent.get(name, 0) - received.get(name, 0) for name in ("ValveCommand", "ControllerStatus")}
+    lost["EncoderPosition"] = daemon["missed_samples"]
+    return {**daemon, "case": case, "e2e_latency_us": emulator.get("e2e_latency_us"),
+            "frames_lost": lost, "emulator": emulator,
+            "exit_status": {"daemon": dae_status, "emulator": emu_status}}
+
+
+def demo_table(s: dict) -> str:
+    lat, e2e = s["latency_us"], s.get("e2e_latency_us") or {}
+    rejected = sum(s["frames"]["rejected"].values()) + sum(s["emulator"]["frames"]["rejected"].values())
+    return "\n".join([
+        f"bus round trip: {'lock-step' if s.get('lockstep') else 'real time'}, final state {s['final_state']}",
+        f"latency in daemon [us]  p50 {lat['p50']:.0f}  p99 {lat['p99']:.0f}  max {lat['max']:.0f}",
+        f"sample -> command [us]  p50 {e2e.get('p50', float('nan')):.0f}  p99 {e2e.get('p99', float('nan')):.0f}",
+        f"overruns {s['overruns']}  frames lost {sum(s['frames_lost'].values())}  rejected {rejected}  "
+        f"cpu daemon {s['cpu_pct']:.1f} %  emulator {s['emulator'].get('cpu_pct', float('nan')):.1f} %",
+    ])

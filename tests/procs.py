@@ -1,0 +1,39 @@
+"""Helpers to run the real processes (hil, plant-emulator) from tests."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil.bus import only_loopback
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def require_private_netns() -> None:
+    """udp_multicast tests must run inside a private network namespace (network rule): fail loudly otherwise."""
+    if not only_loopback():
+        pytest.fail("this test sends udp_multicast and must run inside a private network namespace with "
+                    "loopback alone: run it through scripts/test (or unshare -n, see README)", pytrace=False)
+
+
+def hil(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hil.cli.main", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def demo_json(*args: str, timeout: float = 300.0) -> dict:
+    """Run `hil demo --json ARGS`; the JSON object it printed (the test fails with its stderr otherwise)."""
+    proc = hil("demo", "--json", *args, timeout=timeout)
+    assert proc.returncode == 0, f"hil demo {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+    lines = [line for line in proc.stdout.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stdout
+    return json.loads(lines[0])
+
+
+def start(module: str, *args: str, stderr=subprocess.PIPE) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE, stderr=stderr,
+                            text=True, cwd=ROOT)

@@ -1,0 +1,173 @@
+"""The real emulator and the real daemon as two processes over udp_multicast in a private network namespace."""
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import can
+import pytest
+
+from hil.bus import open_bus, resolve_profile
+from hil.codec import Codec
+from hil.config import DEFAULT_DAEMON_CONFIG
+from hil.sim import run_offline
+from tests.procs import demo_json, hil, require_private_netns, start
+
+pytestmark = pytest.mark.netns
+
+
+@pytest.fixture(autouse=True)
+def _netns():
+    require_private_netns()
+
+
+def _inside(band, lo, hi):
+    return lo <= band["e_min_mm"] and band["e_max_mm"] <= hi
+
+
+def _clean(run):
+    assert run["exit_status"] == {"daemon": 0, "emulator": 0}
+    assert run["final_state"] == "finalized" and run["faults"] == []
+    assert sum(run["frames_lost"].values()) == 0, run["frames_lost"]
+    assert run["frames"]["rejected"] == {} and run["emulator"]["frames"]["rejected"] == {}
+    assert run["emulator"]["stale_commands"] == 0 and run["emulator"]["resends"] == 0
+
+
+def test_lockstep_paper_gains_match_offline_sim(sim_config):
+    run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15")
+    _clean(run)
+    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
+    sim = run_offline(*sim_config, law="ardsc", case=2, duration_s=15.0).summary()["steady"]
+    # same model and law; quantised sensors, estimated velocity, a smooth start: close, not equal
+    for key in ("e_min_mm", "e_max_mm"):
+        assert abs(run["steady"][key] - sim[key]) < 0.05, (run["steady"], sim)
+    assert abs(run["steady"]["e_rms_mm"] - sim["e_rms_mm"]) < 0.1 * sim["e_rms_mm"]
+
+
+def test_lockstep_tuned_gains_within_a_tenth_of_a_millimetre():
+    run = demo_json("--lockstep", "--gains", "tuned", "--duration", "15")
+    _clean(run)
+    assert _inside(run["steady"], -0.1, 0.1), run["steady"]
+
+
+def test_lockstep_is_bit_identical_run_to_run():
+    first = demo_json("--lockstep", "--duration", "6")
+    again = demo_json("--lockstep", "--duration", "6")
+    assert first["commands_sha256"] == again["commands_sha256"]
+    assert first["steady"] == again["steady"] and first["theta_hat_final"] == again["theta_hat_final"]
+    other = demo_json("--lockstep", "--duration", "6", "--controller", "rc")
+    assert other["commands_sha256"] != first["commands_sha256"]
+
+
+def test_real_time_paper_gains():
+    run = demo_json("--duration", "15")
+    _clean(run)
+    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
+    assert run["latency_us"]["n"] >= 15_000
+
+
+class Listener:
+    """A passive node on the bus: every frame with its arrival time (monotonic s), decoded."""
+
+    def __init__(self) -> None:
+        self.codec = Codec(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc")
+        self.bus = open_bus(resolve_profile("udp_multicast", "test"),
+                            [(self.codec.frame_id(n), False) for n in self.codec.names])
+        self.frames: list[tuple[float, str, dict]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None:
+                decoded = self.codec.decode(msg)
+                if decoded is not None:
+                    self.frames.append((time.perf_counter(), *decoded))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.bus.shutdown()
+
+    def of(self, name: str) -> list[tuple[float, dict]]:
+        return [(t, sig) for t, n, sig in list(self.frames) if n == name]
+
+
+def _wait_active(listener: Listener, timeout_s: float = 20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(sig["LifecycleState"] == 2 for _, sig in listener.of("ControllerStatus")):
+            return
+        time.sleep(0.05)
+    pytest.fail("the daemon did not go active")
+
+
+def test_emulator_killed_daemon_faults_within_stale_timeout_and_commands_zero(tmp_path):
+    listener = Listener()
+    emu = start("plant_emulator.cli", "--config", "config/emulator.yaml")
+    dae = start("hil.cli.main", "run", "--summary", str(tmp_path / "daemon.json"))
+    try:
+        _wait_active(listener)
+        time.sleep(0.5)
+        emu.send_signal(signal.SIGKILL)
+        emu.wait(5)
+        time.sleep(0.3)
+        dae.send_signal(signal.SIGTERM)
+        assert dae.wait(10) == 1  # ended in a latched fault
+    finally:
+        for p in (emu, dae):
+            if p.poll() is None:
+                p.kill()
+        listener.close()
+    summary = json.loads((tmp_path / "daemon.json").read_text())
+    assert [f["code"] for f in summary["faults"]] == ["stale_encoder"], summary["faults"]
+    assert "limit 5 ms" in summary["faults"][0]["reason"]
+    last_sample = listener.of("EncoderPosition")[-1][0]
+    after = [(t, sig) for t, sig in listener.of("ValveCommand") if t > last_sample]
+    assert after, "no command after the emulator died"
+    first_zero = next(t for t, sig in after if sig["SpoolCommand"] == 0 and sig["Enable"] == 0)
+    assert first_zero - last_sample < 0.005 + 0.010  # stale timeout + scheduling slack (loose: shared machine)
+    assert all(sig["SpoolCommand"] == 0 and sig["Enable"] == 0 for t, sig in after if t >= first_zero)
+    assert "Traceback" not in dae.stderr.read()
+
+
+def test_daemon_killed_emulator_spool_to_zero_within_command_timeout(tmp_path):
+    listener = Listener()
+    emu = start("plant_emulator.cli", "--config", "config/emulator.yaml", "--summary", str(tmp_path / "emu.json"))
+    dae = start("hil.cli.main", "run")
+    try:
+        _wait_active(listener)
+        time.sleep(1.0)
+        dae.send_signal(signal.SIGKILL)
+        dae.wait(5)
+        time.sleep(0.3)
+        emu.send_signal(signal.SIGTERM)
+        assert emu.wait(10) == 0
+    finally:
+        for p in (emu, dae):
+            if p.poll() is None:
+                p.kill()
+        listener.close()
+    last_command = listener.of("ValveCommand")[-1][0]
+    status_after = [(t, sig) for t, sig in listener.of("ValveStatus") if t > last_command]
+    timed_out = next(t for t, sig in status_after if sig["CommandTimeout"] and sig["SpoolFeedback"] == 0)
+    # 20 ms amplifier timeout + one 10 ms status period + slack
+    assert timed_out - last_command < 0.020 + 0.010 + 0.010
+    assert json.loads((tmp_path / "emu.json").read_text())["valve_timeouts"] >= 1
+
+
+@pytest.mark.parametrize("module, args", [
+    ("hil.cli.main", ["run", "--config"]),
+    ("plant_emulator.cli", ["--config"]),
+])
+def test_bad_config_refuses_to_start(tmp_path, module, args):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("lockstep: maybe\n")
+    proc = start(module, *args, str(bad))
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2
+    assert f"{bad}: " in err and "refusing to start" in err and "Traceback" not in err
