@@ -20,6 +20,7 @@ from hil.bus import BusError, profile_names, resolve_profile
 from hil.cases import CASES, disturbance_for_case
 from hil.cli.output import print_json
 from hil.codec import Codec
+from hil.rt import apply_realtime, freeze_gc
 from hil.schema import ConfigError, Raw
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
 from plant_emulator.emulator import Emulator, StartupTimeout
@@ -132,9 +133,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"{PROG}: refusing to start: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    # Real-time settings before the bus opens (mlockall and gc.freeze take milliseconds).
+    realtime = apply_realtime(cfg.emulator.realtime)
+    realtime["gc_frozen"] = freeze_gc(cfg.emulator.realtime)
     with _StopOnSignal(stop) as signals:
         try:
             emulator = Emulator(cfg, codec=codec, stop=stop)
+            emulator.realtime = realtime
         except BusError as exc:
             print(f"{PROG}: {exc}", file=sys.stderr)
             return EXIT_BUS

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator
 
-from hil.config import DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams
+from hil.config import RealtimeConfig, DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams
 from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
 from plant_emulator.sensors import SensorModelConfig
 from plant_emulator.valve import ValveAmpConfig
@@ -43,6 +43,7 @@ class EmulatorTiming:
     status_period_s: float = check(between(1e-4, 10.0), default=0.01)
     lockstep_resend_s: float = check(POSITIVE, default=1.0)
     startup_wait_s: float = check(POSITIVE, default=30.0)
+    realtime: RealtimeConfig = RealtimeConfig()
 
     def validate(self) -> Problems:
         for name in ("pressure_period_s", "status_period_s"):

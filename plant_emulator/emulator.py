@@ -35,6 +35,7 @@ import can
 
 from hil.bus import BusError, open_bus
 from hil.codec import Codec
+from hil.rt import restore_scheduler
 from hil.config import Disturbance
 from plant_emulator.config import EmulatorConfig
 from plant_emulator.plant import Plant
@@ -530,6 +531,7 @@ class Emulator:
         self.link = BusLink(self.codec, self.bus, stop=self.stop)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
+        self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         """Run until stopped (``stop.set()``) or ``duration_s`` (simulated in lock-step, wall in real time).
@@ -545,6 +547,7 @@ class Emulator:
         try:
             loop.run()
         finally:
+            restore_scheduler()
             wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
             final = self.core.final_state()
             self._shutdown()
@@ -584,4 +587,5 @@ class Emulator:
             "valve_timeouts": self.core.valve_timeouts,
             "e2e_latency_us": self.link.latency.summary(),
             "final_state": final_state,
+            "realtime": self.realtime,
         }

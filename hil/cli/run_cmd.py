@@ -15,6 +15,7 @@ from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
 from hil.controllers import LAWS, make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
+from hil.rt import apply_realtime, freeze_gc
 from hil.trace.recorder import TraceRecorder
 
 
@@ -67,13 +68,17 @@ def run(args: argparse.Namespace) -> int:
     cfg = daemon_config(args)
     codec = Codec(cfg.dbc_path)
     core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=args.duration)
+    recorder = TraceRecorder(args.record) if args.record else None
+    # Real-time settings before the bus opens: mlockall and gc.freeze take milliseconds,
+    # and frames queued meanwhile would be stale on the first receive.
+    realtime = apply_realtime(cfg.daemon.realtime)
+    realtime["gc_frozen"] = freeze_gc(cfg.daemon.realtime)
     try:
         bus = open_bus(cfg.bus, core.receive_ids)
     except BusError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
         return 3
-    recorder = TraceRecorder(args.record) if args.record else None
-    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder)
+    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder, realtime=realtime)
     status = runner.run()
     summary = runner.summary()
     summary["gains"] = cfg.controller.gains

@@ -24,7 +24,7 @@ import can
 from hil.bench import percentile
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
-from hil.daemon.rt import apply_realtime, freeze_gc, restore_scheduler
+from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 
 log = logging.getLogger("hil.runner")
@@ -34,7 +34,7 @@ class BusRunner:
     """Runs a DaemonCore against an open bus until it finishes or a signal stops it."""
 
     def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor",
-                 recorder: TraceRecorder | None = None) -> None:
+                 recorder: TraceRecorder | None = None, realtime: dict[str, object] | None = None) -> None:
         if trigger not in ("sensor", "timer"):
             raise ValueError(f"trigger must be 'sensor' or 'timer', got {trigger!r}")
         self.core, self.bus, self.trigger, self.recorder = core, bus, trigger, recorder
@@ -45,7 +45,7 @@ class BusRunner:
         self.latency_us: list[float] = []
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
-        self.realtime: dict[str, object] = {}
+        self.realtime = realtime or {}  # what hil.rt granted, for the summary
         self._stop_signal: int | None = None
         self._tx_failing_since: float | None = None
 
@@ -56,13 +56,11 @@ class BusRunner:
         """The loop; returns 0 on a clean finish or stop, 1 when it ended in a latched fault."""
         core = self.core
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        self.realtime = apply_realtime(core.cfg.daemon.realtime)
         clock = time.perf_counter
         period = core.period_s
         status_period = core.cfg.daemon.status_period_s
         core.start_s = start = clock()
         core.configure()
-        self.realtime["gc_frozen"] = freeze_gc(core.cfg.daemon.realtime)
         next_status = start
         next_deadline = start + period
         cpu0 = time.process_time()
