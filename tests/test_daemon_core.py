@@ -115,3 +115,17 @@ def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.001)
     core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.001)
     assert core.state is State.FAULT
+
+
+def test_timer_trigger_steps_on_control_not_on_the_frame(daemon_cfg):
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller),
+                      step_on_encoder=False)
+    core.configure()
+    emu = Codec(daemon_cfg.dbc_path)
+    assert core.control(0.0) is None  # no sample yet: nothing to command
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
+    assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is None
+    cmd = core.control(0.0005)
+    assert cmd is not None and _command(daemon_cfg, bytes(cmd.data))["Enable"] == 0
