@@ -254,8 +254,20 @@ class DaemonSettings:
     realtime: RealtimeConfig = RealtimeConfig()
 
 
+class ProcessFiles:
+    """What both processes' config files have: a DBC path relative to the file, and the file itself."""
+
+    dbc: str
+    source: str
+
+    @property
+    def dbc_path(self) -> Path:
+        """The DBC file, relative to the directory of the config file."""
+        return (Path(self.source).parent / self.dbc).resolve()
+
+
 @dataclass(frozen=True)
-class DaemonConfig:
+class DaemonConfig(ProcessFiles):
     """Everything `hil run` reads from its one YAML file."""
 
     dbc: str
@@ -268,17 +280,18 @@ class DaemonConfig:
     trajectory: Trajectory
     source: str = ""
 
-    @property
-    def dbc_path(self) -> Path:
-        """The DBC file, relative to the directory of the config file."""
-        return (Path(self.source).parent / self.dbc).resolve()
 
 
 def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
     """Load and check the daemon's YAML file, with its bus profile resolved and its DBC present."""
+    return load_process_config(DaemonConfig, path)
+
+
+def load_process_config(cls: type, path: str | Path) -> Any:
+    """A process's whole config file (a ProcessFiles dataclass): built, bus profile resolved, DBC present."""
     from hil.bus import resolve_profile  # hil.bus imports this module
 
-    cfg = build(DaemonConfig, load_yaml(path), path, "")
+    cfg = build(cls, load_yaml(path), path, "")
     cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path))
     if not cfg.dbc_path.is_file():
         raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))

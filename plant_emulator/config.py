@@ -11,12 +11,13 @@ puts it in).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from hil.config import RealtimeConfig, DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams
-from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+from hil.config import (DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams, ProcessFiles, RealtimeConfig,
+                        load_process_config)
+from hil.schema import NON_NEGATIVE, POSITIVE, between, check
 from plant_emulator.sensors import SensorModelConfig
 from plant_emulator.valve import ValveAmpConfig
 
@@ -76,7 +77,7 @@ class SensorSection:
 
 
 @dataclass(frozen=True)
-class EmulatorConfig:
+class EmulatorConfig(ProcessFiles):
     """Everything `plant-emulator` reads from its one YAML file.
 
     After :func:`load_emulator_config`, ``bus`` is the resolved profile (a mapping
@@ -102,11 +103,6 @@ class EmulatorConfig:
             yield "valve.u_max_V", "a number <= 10 (the SpoolCommand range of the DBC)", self.valve.u_max_V
 
     @property
-    def dbc_path(self) -> Path:
-        """The DBC file, relative to the directory of the config file."""
-        return (Path(self.source).parent / self.dbc).resolve()
-
-    @property
     def steps_per_period(self) -> int:
         """Plant steps (``plant.step_s``) per encoder period."""
         return periods_in(self.emulator.encoder_period_s, self.plant.step_s) or 1
@@ -117,10 +113,4 @@ class EmulatorConfig:
 
 def load_emulator_config(path: str | Path = DEFAULT_EMULATOR_CONFIG) -> EmulatorConfig:
     """Load and check the emulator's YAML file, with its bus profile resolved and its DBC present."""
-    from hil.bus import resolve_profile  # hil.bus imports hil.config; keep the import order of the daemon's loader
-
-    cfg = build(EmulatorConfig, load_yaml(path), path, "")
-    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path))
-    if not cfg.dbc_path.is_file():
-        raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
-    return cfg
+    return load_process_config(EmulatorConfig, path)

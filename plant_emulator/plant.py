@@ -154,24 +154,7 @@ class Plant:
         t0 = self._n_steps * self.params.step_s
         y = (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa)
         for k in range(self._n_sub):
-            x, v, p1, p2 = ode3_step(f, t0 + k * h, y, h)
-            if x >= x_max:
-                x = x_max
-                if v > 0.0:
-                    v = 0.0
-            elif x <= x_min:
-                x = x_min
-                if v < 0.0:
-                    v = 0.0
-            if p1 < 0.0:
-                p1 = 0.0
-            elif p1 > ps:
-                p1 = ps
-            if p2 < 0.0:
-                p2 = 0.0
-            elif p2 > ps:
-                p2 = ps
-            y = (x, v, p1, p2)
+            y = _constrain(ode3_step(f, t0 + k * h, y, h), x_min, x_max, ps)
         self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = y
         self._n_steps += 1
         self.t_s = self._n_steps * self.params.step_s
@@ -198,24 +181,8 @@ class Plant:
         h, ps = self._h, self._ps
         k = self._k_sub
         t = self._n_steps * self.params.step_s + k * h
-        x, v, p1, p2 = ode3_step(f, t, (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa), h)
-        if x >= self._x_max:
-            x = self._x_max
-            if v > 0.0:
-                v = 0.0
-        elif x <= self._x_min:
-            x = self._x_min
-            if v < 0.0:
-                v = 0.0
-        if p1 < 0.0:
-            p1 = 0.0
-        elif p1 > ps:
-            p1 = ps
-        if p2 < 0.0:
-            p2 = 0.0
-        elif p2 > ps:
-            p2 = ps
-        self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = x, v, p1, p2
+        self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = _constrain(
+            ode3_step(f, t, (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa), h), self._x_min, self._x_max, ps)
         k += 1
         if k == self._n_sub:
             self._n_steps += 1
@@ -224,3 +191,25 @@ class Plant:
         else:
             self._k_sub = k
             self.t_s = self._n_steps * self.params.step_s + k * h
+
+
+def _constrain(y: State, x_min: float, x_max: float, ps: float) -> State:
+    """After a sub-step: the inelastic end stops and the pressure clamp into [0, p_s] (module docstring)."""
+    x, v, p1, p2 = y
+    if x >= x_max:
+        x = x_max
+        if v > 0.0:
+            v = 0.0
+    elif x <= x_min:
+        x = x_min
+        if v < 0.0:
+            v = 0.0
+    if p1 < 0.0:
+        p1 = 0.0
+    elif p1 > ps:
+        p1 = ps
+    if p2 < 0.0:
+        p2 = 0.0
+    elif p2 > ps:
+        p2 = ps
+    return x, v, p1, p2

@@ -6,14 +6,13 @@ import signal
 import threading
 import time
 
-import can
 import pytest
 
 from hil.bus import open_bus, resolve_profile
 from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG
 from hil.sim import run_offline
-from tests.procs import demo_json, hil, require_private_netns, start
+from tests.procs import demo_json, require_private_netns, start
 
 pytestmark = pytest.mark.netns
 
