@@ -22,6 +22,7 @@ from hil.cli.output import print_json
 from hil.codec import Codec
 from hil.rt import apply_realtime, freeze_gc
 from hil.schema import ConfigError, Raw
+from hil.trace.recorder import TraceRecorder
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
 from plant_emulator.emulator import Emulator, StartupTimeout
 
@@ -64,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds (simulated time in lock-step, wall time in real time)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="record every frame sent and received (.log .asc .blf .csv .trc, by suffix; python-can)")
     p.add_argument("--ready-file", type=Path, metavar="FILE",
                    help="create FILE once the bus is open (lets a launcher start the daemon after it)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
@@ -136,11 +139,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Real-time settings before the bus opens (mlockall and gc.freeze take milliseconds).
     realtime = apply_realtime(cfg.emulator.realtime)
     realtime["gc_frozen"] = freeze_gc(cfg.emulator.realtime)
+    try:
+        recorder = TraceRecorder(args.record) if args.record is not None else None
+    except (ValueError, OSError) as exc:
+        print(f"{PROG}: refusing to start: --record: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     with _StopOnSignal(stop) as signals:
         try:
-            emulator = Emulator(cfg, codec=codec, stop=stop)
+            emulator = Emulator(cfg, codec=codec, stop=stop, recorder=recorder)
             emulator.realtime = realtime
         except BusError as exc:
+            if recorder is not None:
+                recorder.close()
             print(f"{PROG}: {exc}", file=sys.stderr)
             return EXIT_BUS
         status = EXIT_OK
@@ -154,6 +164,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         except BusError as exc:
             print(f"{PROG}: {exc}", file=sys.stderr)
             status = EXIT_BUS
+        finally:
+            if recorder is not None:
+                recorder.close()
     if signals.received is not None:
         logging.getLogger("plant_emulator").info("stopped by %s", signal.Signals(signals.received).name)
     if emulator.summary is not None:

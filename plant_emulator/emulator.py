@@ -215,9 +215,11 @@ class BusLink:
     """
 
     def __init__(self, codec: Codec, bus: can.BusABC, *, clock: Clock = time.perf_counter_ns,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None, recorder: Any = None) -> None:
         self.codec = codec
         self.bus = bus
+        #: a hil.trace.recorder.TraceRecorder (or None): every frame sent (tx) and received (rx), a queue put each
+        self.recorder = recorder
         self.clock = clock
         self.stop = stop
         self.latency = LatencyTracker(slots=self._counter_modulus("EncoderPosition"))
@@ -262,6 +264,8 @@ class BusLink:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             raise BusError(f"cannot send on the CAN bus: {exc}") from exc
+        if self.recorder is not None:
+            self.recorder.tx(msg)
 
     # ------------------------------------------------------------------ send
 
@@ -310,6 +314,8 @@ class BusLink:
         if msg is None:
             return None
         t_ns = self.clock()
+        if self.recorder is not None:
+            self.recorder.rx(msg)
         decoded = self.codec.decode(msg)
         if decoded is None:
             if msg.arbitration_id == self._cmd_id and bool(msg.is_extended_id) == self._cmd_ext:
@@ -516,11 +522,13 @@ class Emulator:
     ``bus``: an open ``can.BusABC`` to use (then the caller shuts it down); by
     default the bus is opened from ``cfg.bus`` with receive filters for
     exactly ValveCommand and ControllerStatus, and shut down at the end.
+    ``recorder``: a :class:`hil.trace.recorder.TraceRecorder` that gets every
+    frame sent and received (the caller closes it after :meth:`run`).
     """
 
     def __init__(self, cfg: EmulatorConfig, *, disturbance: Disturbance | None = None,
                  bus: can.BusABC | None = None, codec: Codec | None = None,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None, recorder: Any = None) -> None:
         self.cfg = cfg
         self.mode = "lockstep" if cfg.lockstep else "realtime"
         self.stop = stop or threading.Event()
@@ -528,7 +536,7 @@ class Emulator:
         self.core = PlantCore(cfg, disturbance)
         self._own_bus = bus is None
         self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec)) if bus is None else bus
-        self.link = BusLink(self.codec, self.bus, stop=self.stop)
+        self.link = BusLink(self.codec, self.bus, stop=self.stop, recorder=recorder)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
         self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary

@@ -5,17 +5,18 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from hil.cli import bench_cmd, demo_cmd, run_cmd, sim_cmd
+from hil.cli import bench_cmd, demo_cmd, replay_cmd, report_cmd, run_cmd, sim_cmd
 from hil.schema import ConfigError
 
-SUBCOMMANDS = (demo_cmd, sim_cmd, run_cmd, bench_cmd)
+SUBCOMMANDS = (demo_cmd, sim_cmd, run_cmd, bench_cmd, replay_cmd, report_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
         description="vccs-hil: hardware-in-the-loop control of a valve-controlled asymmetric cylinder over CAN.",
-        epilog="example: hil sim --controller ardsc --case 2 --json",
+        epilog="examples:\n  hil demo                       # the daemon against the emulator, ARDSC case 2\n"
+               "  hil sim --controller ardsc --case 2 --json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -16,7 +16,7 @@ from hil.controllers import LAWS, make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
 from hil.rt import apply_realtime, freeze_gc
-from hil.trace.recorder import TraceRecorder
+from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -84,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
     summary["gains"] = cfg.controller.gains
     summary["lockstep"] = cfg.lockstep
     summary["exit_status"] = status
+    if recorder is not None:  # the sidecar hil replay reproduces the run from
+        write_meta(args.record, daemon_run_meta(cfg, config_path=args.config, duration_s=args.duration,
+                                                summary=summary, frames=recorder.frames))
     if args.summary:
         args.summary.write_text(json.dumps(summary) + "\n")
     if args.json:

@@ -6,10 +6,13 @@ happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
 
+import json
+import os
 import queue
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -25,6 +28,8 @@ class TraceRecorder:
             self._writer = can.Logger(str(self.path))
         except ValueError as exc:  # unknown suffix
             raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
+        except NotImplementedError as exc:  # .mf4 without asammdf
+            raise ValueError(f"{self.path}: cannot record this format here: {exc}") from None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.frames = 0
         self._thread = threading.Thread(target=self._drain, name="trace-recorder", daemon=True)
@@ -49,4 +54,74 @@ class TraceRecorder:
     def close(self) -> None:
         self._queue.put(_STOP)
         self._thread.join()
+        _let_sqlite_catch_up(self._writer)
         self._writer.stop()
+
+
+def _let_sqlite_catch_up(writer: can.Listener, timeout_s: float = 30.0) -> None:
+    """python-can 4.6's SqliteWriter.stop() writes one batch (~500 frames) of its backlog and drops the
+    rest; let its own thread empty the backlog first."""
+    if not isinstance(writer, can.SqliteWriter):
+        return
+    end = time.monotonic() + timeout_s
+    while not writer.buffer.empty() and time.monotonic() < end:
+        time.sleep(0.01)
+
+
+def write_meta(trace: str | Path, meta: dict[str, Any]) -> Path:
+    """Write ``TRACE.meta.json`` next to a recorded trace: what `hil replay` needs to reproduce the run.
+
+    A ``config`` path in ``meta`` is stored as given and, as ``config_relative``,
+    relative to the trace's directory, so a trace moved together with its
+    config (a repository checkout elsewhere) still finds it.
+    """
+    trace = Path(trace)
+    path = trace.with_name(trace.name + ".meta.json")
+    meta = dict(meta)
+    config = meta.get("config")
+    if config:
+        config = Path(config).resolve()
+        meta["config"] = str(config)
+        meta["config_relative"] = os.path.relpath(config, trace.resolve().parent)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=True) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def _sha256(path: str | Path) -> str | None:
+    import hashlib
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def daemon_run_meta(cfg: Any, *, config_path: str | Path, duration_s: float | None, summary: dict[str, Any],
+                    frames: int) -> dict[str, Any]:
+    """The sidecar of a `hil run --record` trace: the settings that reproduce the run, and what it gave."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        hil_version: str | None = version("vccs-hil")
+    except PackageNotFoundError:
+        hil_version = None
+    return {
+        "meta_version": 1,
+        "role": "daemon",                       # whose view: received frames are the daemon's input
+        "controller": cfg.controller.law,
+        "gains": cfg.controller.gains,
+        "lockstep": bool(cfg.lockstep),
+        "duration_s": duration_s,               # None: ran until signalled
+        "trigger": cfg.daemon.trigger,
+        "config": str(config_path),
+        "config_sha256": _sha256(config_path),
+        "dbc_sha256": _sha256(cfg.dbc_path),
+        "bus": cfg.bus,
+        "frames_recorded": frames,
+        "recorded_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "versions": {"vccs-hil": hil_version, "python-can": can.__version__},
+        "result": {key: summary.get(key) for key in (
+            "steady", "total", "duration_s", "final_state", "faults", "missed_samples", "commands_sha256",
+            "exit_status", "u_max_V")} | {"frames": summary.get("frames")},
+    }

@@ -1,0 +1,190 @@
+"""`hil replay`: a recorded CAN trace through a fresh daemon core (no bus), commands compared; or onto a bus.
+
+Exit status: 0 every command equal (and at least one compared), 1 a mismatch
+(or nothing to compare), 2 an unreadable or damaged trace (or a bad config),
+3 the bus cannot be opened (--to-bus).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil.bus import BusError, open_bus, profile_names, resolve_profile
+from hil.cli.output import print_json, results_table
+from hil.controllers import LAWS
+from hil.trace.reader import FORMATS, TraceError, read_trace
+from hil.trace.replay import (ReplayRun, compare_live, play_to_bus, replay_settings, result, run_core)
+
+EXIT_OK, EXIT_MISMATCH, EXIT_UNREADABLE, EXIT_BUS = 0, 1, 2, 3
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay", help="replay a recorded CAN trace through the daemon core and compare its commands",
+        description="Feed the frames the daemon received in a recorded trace (" + " ".join(FORMATS) +
+                    ", read with python-can) to a fresh daemon core - same codec, estimator and control law as "
+                    "`hil run`, no bus - and compare every command it computes with the recorded ValveCommand "
+                    "frames, in order: payload bytes equal, or SpoolCommand within --tolerance-V. Settings come "
+                    "from the trace's sidecar TRACE.meta.json (written by `hil run --record`); flags override. "
+                    "With --to-bus, play the received frames onto a bus in recorded time instead (like "
+                    "canplayer) and compare the commands a live daemon sends back.",
+        epilog="examples:\n  hil replay tests/data/lockstep_ardsc_case2.blf\n"
+               "  hil replay run.log --json | jq .first_mismatch\n"
+               "  hil replay run.asc --gains tuned          # what would the tuned gains have commanded?\n"
+               "  hil replay run.log --to-bus --bus vcan --wait 10   # against a live `hil run --bus vcan`\n\n"
+               "exit status: 0 all commands equal, 1 mismatch, 2 unreadable trace or bad config, 3 bus error",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("trace", type=Path, metavar="TRACE", help="recorded trace (" + " ".join(FORMATS) + ")")
+    p.add_argument("--config", type=Path, metavar="FILE", help="daemon YAML (default: the sidecar's, else the shipped one)")
+    p.add_argument("--controller", choices=LAWS, help="control law (default: the sidecar's)")
+    p.add_argument("--gains", help="gain set in controller.gain_sets (default: the sidecar's)")
+    p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                   help="lock-step stale timeouts (default: the sidecar's)")
+    p.add_argument("--duration", type=float, metavar="S", help="closed-loop seconds of the run (default: the sidecar's)")
+    p.add_argument("--trigger", choices=("sensor", "timer"), help="control trigger (default: the sidecar's)")
+    p.add_argument("--no-meta", action="store_true", help="ignore the sidecar TRACE.meta.json")
+    p.add_argument("--tolerance-V", type=float, default=0.0, metavar="V", dest="tolerance_V",
+                   help="accept SpoolCommand within V volts (default 0: payload bytes equal)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--to-bus", action="store_true", help="play the received frames onto a bus in recorded time")
+    p.add_argument("--bus", metavar="PROFILE",
+                   help="bus for --to-bus: " + ", ".join(profile_names()) + ", or a YAML path (default: the config's)")
+    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+                   help="--to-bus: first wait up to S seconds for a daemon's ControllerStatus frame")
+    p.add_argument("--rate", type=float, default=1.0, metavar="R",
+                   help="--to-bus: playback speed, 1 = recorded time (default), 0.5 = half speed (a lock-step "
+                        "recording runs as fast as the loop went; a loaded machine may not keep up)")
+    p.set_defaults(run=run)
+
+
+def load(args: argparse.Namespace) -> tuple[ReplayRun | None, int, str | None]:
+    """Read and replay the trace: (run, exit status so far, error message)."""
+    if args.tolerance_V < 0:
+        return None, EXIT_UNREADABLE, "--tolerance-V must be >= 0"
+    if getattr(args, "rate", 1.0) <= 0:
+        return None, EXIT_UNREADABLE, "--rate must be > 0"
+    try:
+        trace = read_trace(args.trace)
+        settings = replay_settings(args.trace, config=args.config, controller=args.controller, gains=args.gains,
+                                   lockstep=args.lockstep, duration_s=args.duration, trigger=args.trigger,
+                                   use_meta=not args.no_meta)
+    except TraceError as exc:
+        return None, EXIT_UNREADABLE, str(exc)
+    return run_core(trace, settings), EXIT_OK, None
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="hil replay: %(levelname)s %(name)s (replayed core): %(message)s")
+    replay, status, error = load(args)
+    if replay is None:
+        if args.json:
+            print_json({"trace": str(args.trace), "error": error, "exit_status": status})
+        print(f"hil replay: {error}", file=sys.stderr)
+        return status
+    out = result(replay, args.tolerance_V)
+    if args.to_bus:
+        bus_status = _to_bus(args, replay, out)
+        if bus_status is not None:
+            return bus_status
+    check = out["live"] if args.to_bus else out
+    if replay.trace.fatal_problems:
+        status = EXIT_UNREADABLE
+    elif check["mismatches"] or not check["commands_compared"]:
+        status = EXIT_MISMATCH
+    out["exit_status"] = status
+    for line in out["warnings"]:
+        print(f"hil replay: warning: {line}", file=sys.stderr)
+    for line in replay.trace.problem_messages():
+        print(f"hil replay: {line}", file=sys.stderr)
+    if args.json:
+        print_json(out)
+    else:
+        print(text_report(out))
+    return status
+
+
+def _to_bus(args: argparse.Namespace, replay: ReplayRun, out: dict[str, Any]) -> int | None:
+    try:
+        profile = resolve_profile(args.bus, "--bus", "bus") if args.bus else replay.settings.cfg.bus
+        codec = replay.core.codec
+        listen = [(codec.frame_id(n), bool(codec.message(n).is_extended_frame))
+                  for n in ("ValveCommand", "ControllerStatus")]
+        bus = open_bus(profile, listen)
+    except BusError as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return EXIT_BUS
+    try:
+        played = play_to_bus(replay.trace, replay.received, bus, codec, wait_s=args.wait,
+                             expected_commands=len(replay.recorded), rate=args.rate)
+    finally:
+        bus.shutdown()
+    live = compare_live(replay, played.commands, args.tolerance_V)
+    live.update({"frames_sent": played.sent, "send_errors": played.send_errors,
+                 "error_frames_not_sent": played.skipped_error_frames, "wall_s": played.wall_s,
+                 "controller_seen": played.controller_seen, "rate": args.rate, "bus": profile})
+    out["live"] = live
+    if args.wait > 0 and not played.controller_seen:
+        out["warnings"].append(f"no ControllerStatus frame within {args.wait:g} s: is a daemon running on the bus?")
+    return None
+
+
+def _signals(d: dict[str, Any] | None) -> str:
+    if not d:
+        return "(none)"
+    if "error" in d:
+        return f"undecodable ({d['error']}) data {d.get('data')}"
+    return (f"SpoolCommand {d['SpoolCommand']:+.3f} V, Enable {int(d['Enable'])}, "
+            f"EncoderCounterEcho {int(d['EncoderCounterEcho'])}, Counter {int(d['Counter'])} (data {d['data']})")
+
+
+def mismatch_text(m: dict[str, Any] | None, label: str = "replayed core") -> str:
+    if m is None:
+        return ""
+    where = [f"command {m['command_index']}"]
+    if m.get("position"):
+        frame = f"frame {m['frame_index']}"
+        where.append(frame if m["position"] == frame else f"{frame} ({m['position']})")
+    if m.get("time_s") is not None:
+        where.append(f"t = {m['time_s']:.6f} s into the trace")
+    if m.get("t_control_s") is not None:
+        where.append(f"control time {m['t_control_s']:.3f} s")
+    lines = [f"first divergence at {', '.join(where)}: {m['reason']}",
+             f"  recorded: {_signals(m.get('expected'))}",
+             f"  {label}: {_signals(m.get('computed'))}"]
+    if m.get("trigger_position"):
+        lines.append(f"  computed on the received frame at {m['trigger_position']}")
+    return "\n".join(lines)
+
+
+def text_report(out: dict[str, Any]) -> str:
+    s = out["settings"]
+    frames = ", ".join(f"{n} {c}" for n, c in out["frames"].items() if c)
+    lines = [f"{out['trace']}: {out['view']} view; {frames}",
+             f"replayed with {s['controller']} / gains {s['gains']}, lockstep {s['lockstep']}, trigger {s['trigger']}, "
+             f"duration {s['duration_s'] if s['duration_s'] is not None else 'until the trace ends'} "
+             f"(config {s['config']})"]
+    rejected = ", ".join(f"{k} {v}" for k, v in out["rejected"].items())
+    if rejected:
+        lines.append(f"rejected by the codec: {rejected}")
+    verdict = "bit-exact" if out["tolerance_V"] == 0 else f"within {out['tolerance_V']:g} V"
+    lines.append(f"commands: {out['commands_recorded']} recorded, {out['commands_computed']} computed, "
+                 f"{out['commands_compared']} compared, {out['mismatches']} mismatches"
+                 + (f": {verdict}" if not out["mismatches"] and out["commands_compared"] else ""))
+    if out["first_mismatch"]:
+        lines.append(mismatch_text(out["first_mismatch"]))
+    live = out.get("live")
+    if live:
+        lines.append(f"live daemon on the bus: {live['frames_sent']} frames played in {live['wall_s']:.2f} s, "
+                     f"{live['commands_heard']} commands heard ({live['not_heard']} recorded ones not heard), "
+                     f"{live['commands_compared']} compared, {live['mismatches']} mismatches")
+        if live["first_mismatch"]:
+            lines.append(mismatch_text(live["first_mismatch"], "live daemon"))
+    for fault in out["faults"]:
+        lines.append(f"replayed core: fault {fault['code']} at t={fault['t_s']:.3f} s: {fault['reason']}")
+    if out["commands_compared"]:
+        lines.append(results_table({**out, "case": "-"}))
+    return "\n".join(lines)

@@ -1,0 +1,73 @@
+"""`hil report`: a recorded CAN trace as a picture (Fig. 4 panels, lifecycle, loop period, latency).
+
+Exit status: 0 picture written, 2 unreadable or damaged trace (a damaged
+trace still gets the picture of what could be read) or bad config.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from hil.cli.output import print_json
+from hil.cli.replay_cmd import EXIT_UNREADABLE, load
+from hil.controllers import LAWS
+from hil.trace.reader import FORMATS
+from hil.trace.replay import result
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report", help="draw a recorded CAN trace: tracking, command, pressures, lifecycle, timing",
+        description="Draw one PNG of a recorded trace (" + " ".join(FORMATS) + "): position and reference [m], "
+                    "tracking error [mm], valve command [V] and pressures [bar] as in the paper's Fig. 4, the "
+                    "controller's lifecycle state, and histograms of the loop period (encoder frame "
+                    "inter-arrival, ms) and of frame-to-command latency (us). The reference comes from replaying "
+                    "the trace through the daemon core (see `hil replay`); settings from the sidecar, flags override.",
+        epilog="example:\n  hil report tests/data/lockstep_ardsc_case2.blf --plot ardsc.png --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("trace", type=Path, metavar="TRACE", help="recorded trace")
+    p.add_argument("--plot", type=Path, metavar="FILE.png", required=True, help="write the picture here")
+    p.add_argument("--json", action="store_true", help="print one JSON object (replay verdict, metrics, timing)")
+    p.add_argument("--config", type=Path, metavar="FILE", help="daemon YAML (default: the sidecar's)")
+    p.add_argument("--controller", choices=LAWS, help="control law (default: the sidecar's)")
+    p.add_argument("--gains", help="gain set (default: the sidecar's)")
+    p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None)
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--trigger", choices=("sensor", "timer"))
+    p.add_argument("--no-meta", action="store_true", help="ignore the sidecar TRACE.meta.json")
+    p.set_defaults(run=run, tolerance_V=0.0)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.trace.report import plot_report, report_summary, series
+
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="hil report: %(levelname)s %(name)s (replayed core): %(message)s")
+    replay, status, error = load(args)
+    if replay is None:
+        if args.json:
+            print_json({"trace": str(args.trace), "error": error, "exit_status": status})
+        print(f"hil report: {error}", file=sys.stderr)
+        return status
+    out = result(replay, 0.0)
+    data = series(replay)
+    path = plot_report(replay, out, args.plot, data)
+    summary = report_summary(replay, data, out)
+    summary["plot"] = str(path)
+    status = EXIT_UNREADABLE if replay.trace.fatal_problems else 0
+    summary["exit_status"] = status
+    for line in out["warnings"]:
+        print(f"hil report: warning: {line}", file=sys.stderr)
+    for line in replay.trace.problem_messages():
+        print(f"hil report: {line}", file=sys.stderr)
+    if args.json:
+        print_json(summary)
+    else:
+        lat, per = summary["latency_us"], summary["loop_period_ms"]
+        period = f"p50 {per['p50']:.3f} ms, p99 {per['p99']:.3f} ms" if per["n"] else "n/a"
+        latency = f"p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us ({lat['n']} pairs)" if lat["n"] else "n/a"
+        print(f"wrote {path}: {summary['commands_compared']} commands compared, {summary['mismatches']} "
+              f"mismatches; loop period {period}; frame-to-command latency {latency}")
+    return status

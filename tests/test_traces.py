@@ -1,0 +1,444 @@
+"""Traces: record every run, replay recorded CAN traces as regression tests, report them as pictures.
+
+Golden traces in tests/data/ were recorded by the project itself (see
+tests/data/README.md); every one must replay bit-exactly through a fresh
+daemon core.  The process tests (udp_multicast) need a private network
+namespace: run them through scripts/test.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+import yaml
+
+from hil.bus import open_bus
+from hil.cli.main import main
+from hil.codec import Codec
+from hil.controllers import make_controller
+from hil.daemon.core import DaemonCore
+from hil.daemon.runner import BusRunner
+from hil.trace.reader import FORMATS, TraceError, meta_path, read_meta, read_trace
+from hil.trace.recorder import TraceRecorder
+from hil.trace.replay import compare, compare_live, play_to_bus, replay_settings, result, run_core
+from tests.procs import ROOT, hil, require_private_netns
+
+DATA = ROOT / "tests" / "data"
+LAWS, CASES, GOLDEN_SUFFIXES = ("pid", "rc", "ardsc"), (1, 2), (".log", ".blf")
+GOLDEN = sorted(p for p in DATA.iterdir() if p.suffix in GOLDEN_SUFFIXES)
+REFERENCE = DATA / "lockstep_ardsc_case2.blf"
+COMMANDS = 2520   # 2.5 s lock-step: 19 inactive + 2501 active control steps (t = 0 ... 2.5 s)
+
+try:
+    import asammdf  # noqa: F401
+    HAVE_MF4 = True
+except ImportError:
+    HAVE_MF4 = False
+
+
+def replay_file(path: Path, **overrides) -> dict:
+    return result(run_core(read_trace(path), replay_settings(path, **overrides)))
+
+
+def run_main(capsys, *argv: str) -> tuple[int, str, str]:
+    status = main(list(argv))
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err, err
+    return status, out, err
+
+
+def write_trace(path: Path, frames: list[can.Message]) -> None:
+    """Frames to a file as recorded: TraceRecorder.rx keeps each frame's timestamp and direction."""
+    rec = TraceRecorder(path)
+    for m in frames:
+        rec.rx(m)
+    rec.close()
+
+
+def copy_meta(src: Path, dst: Path) -> None:
+    meta = read_meta(src)
+    meta["config_relative"] = os.path.relpath(ROOT / "config" / "daemon.yaml", dst.parent)
+    meta_path(dst).write_text(json.dumps(meta))
+
+
+# --------------------------------------------------------------- formats
+
+def odd_frames(t: float) -> list[can.Message]:
+    """One of each kind the daemon refuses: unknown ID, error, remote, CAN FD, extended ID."""
+    return [
+        can.Message(timestamp=t, arbitration_id=0x7AB, is_extended_id=False, data=bytes(8)),
+        can.Message(timestamp=t, is_error_frame=True, arbitration_id=0, is_extended_id=False, dlc=0),
+        can.Message(timestamp=t, arbitration_id=0x110, is_extended_id=False, is_remote_frame=True, dlc=8),
+        can.Message(timestamp=t, arbitration_id=0x123, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                    data=bytes(range(12))),
+        can.Message(timestamp=t, arbitration_id=0x110, is_extended_id=True, data=bytes(8)),
+    ]
+
+
+# what each writer of python-can keeps: error frames, remote frames, CAN FD frames ("fd": as FD, "classic":
+# the frame without its FD flag, "dropped"), direction
+KEEPS = {".log": (1, 1, "fd", 1), ".asc": (1, 1, "fd", 1), ".blf": (1, 1, "fd", 1), ".csv": (1, 1, "classic", 0),
+         ".trc": (0, 0, "dropped", 1), ".db": (1, 1, "classic", 0), ".mf4": (1, 1, "fd", 1)}
+
+
+def test_python_can_has_the_claimed_formats():
+    from can.io.logger import MESSAGE_WRITERS
+    from can.io.player import MESSAGE_READERS
+    for suffix in FORMATS:
+        assert suffix in MESSAGE_READERS and suffix in MESSAGE_WRITERS, suffix
+
+
+@pytest.mark.parametrize("suffix", [s for s in FORMATS if s != ".mf4"] +
+                         [pytest.param(".mf4", marks=pytest.mark.skipif(not HAVE_MF4, reason="asammdf missing"))])
+def test_round_trip_of_every_format(tmp_path, suffix):
+    path = tmp_path / f"t{suffix}"
+    frames = [can.Message(timestamp=100.0 + 0.001 * i, arbitration_id=0x110, is_extended_id=False,
+                          data=bytes([i] * 8), is_rx=i % 2 == 0) for i in range(10)] + odd_frames(100.02)
+    write_trace(path, frames)
+    trace = read_trace(path)
+    err, rtr, fd, direction = KEEPS[suffix]
+    assert len(trace.frames) == 10 + 2 + err + rtr + (fd != "dropped")
+    assert [bytes(m.data) for m in trace.frames[:10]] == [bytes([i] * 8) for i in range(10)]
+    assert trace.has_direction == bool(direction)
+    if direction:
+        assert [m.is_rx for m in trace.frames[:10]] == [i % 2 == 0 for i in range(10)]
+    assert sum(m.is_error_frame for m in trace.frames) == err
+    assert sum(m.is_remote_frame for m in trace.frames) == rtr
+    assert sum(m.is_fd for m in trace.frames) == (fd == "fd")
+    assert any(m.is_extended_id and m.arbitration_id == 0x110 for m in trace.frames)
+    assert not trace.fatal_problems
+
+
+def test_mf4_without_asammdf_is_a_clear_error(tmp_path):
+    if HAVE_MF4:
+        pytest.skip("asammdf is installed")
+    with pytest.raises(ValueError, match="asammdf"):
+        TraceRecorder(tmp_path / "t.mf4")
+    (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    ")
+    with pytest.raises(TraceError, match="asammdf"):
+        read_trace(tmp_path / "t.mf4")
+
+
+# ---------------------------------------------------------------- golden
+
+def test_golden_set_is_complete_and_small():
+    for law in LAWS:
+        for case in CASES:
+            for suffix in GOLDEN_SUFFIXES:
+                path = DATA / f"lockstep_{law}_case{case}{suffix}"
+                assert path.is_file(), f"missing golden trace {path.name}: see tests/data/README.md"
+                assert path.stat().st_size < 1_000_000, path
+                meta = read_meta(path)
+                assert (meta["controller"], meta["lockstep"], meta["duration_s"]) == (law, True, 2.5)
+
+
+@pytest.mark.parametrize("path", GOLDEN, ids=[p.name for p in GOLDEN])
+def test_golden_trace_replays_bit_exact(path):
+    out = replay_file(path)
+    assert out["commands_compared"] == COMMANDS
+    assert out["mismatches"] == 0, (f"{path.name}: {out['first_mismatch']} (if the change is intended, "
+                                    f"re-record the golden traces: tests/data/README.md)")
+    assert out["recorded_run"] == {"commands_sha256_equal": True, "metrics_equal": True}
+    assert out["view"] == "daemon" and out["read_problems"] == [] and out["final_state"] == "finalized"
+
+
+def test_golden_formats_carry_the_same_commands():
+    for law in LAWS:
+        for case in CASES:
+            sha = {read_meta(DATA / f"lockstep_{law}_case{case}{s}")["result"]["commands_sha256"]
+                   for s in GOLDEN_SUFFIXES}
+            assert len(sha) == 1, (law, case)
+
+
+def changed_gain_config(tmp_path: Path, gain: str, factor: float) -> Path:
+    raw = yaml.safe_load((ROOT / "config" / "daemon.yaml").read_text())
+    raw["dbc"] = str((ROOT / "dbc" / "vccs.dbc").resolve())
+    sets = raw["controller"]["gain_sets"]["paper"]
+    sets["ardsc"] = copy.deepcopy(sets["ardsc"])   # rc and ardsc share one YAML anchor
+    sets["ardsc"][gain] *= factor
+    path = tmp_path / "changed.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_a_changed_gain_is_caught_at_the_first_active_command(tmp_path, capsys):
+    """k3 doubled: the first command after activation differs, every one before it is equal.
+
+    The core answers the first activate_after_frames - 1 encoder samples inactive (zero, disabled: no
+    gain involved); on sample number activate_after_frames it activates and runs the law at t = 0 in
+    the same step, so command index activate_after_frames - 1 is the first one a gain can change.
+    k3 shows there at once: it multiplies s3 (pressure force minus the filtered virtual control),
+    which is not zero at activation; k1 and k2 act through s1, s2, which start at ~0 (reference from
+    the measured position, at rest), so their changes show some steps later.
+    """
+    config = changed_gain_config(tmp_path, "k3_m_per_s_sqrtPa", 2.0)
+    trace = read_trace(REFERENCE)
+    settings = replay_settings(REFERENCE, config=config)
+    first_active = settings.cfg.daemon.activate_after_frames - 1
+    replayed = run_core(trace, settings)
+    out = compare(replayed)
+    m = out["first_mismatch"]
+    assert out["mismatches"] > 0 and m["command_index"] == first_active == 19
+    cmd_id = Codec(settings.cfg.dbc_path).frame_id("ValveCommand")
+    commands = [i for i, f in enumerate(trace.frames) if not f.is_rx and f.arbitration_id == cmd_id]
+    encoders = [i for i, f in enumerate(trace.frames) if f.is_rx and f.arbitration_id == 0x110]
+    assert m["frame_index"] == commands[first_active] and m["position"] == f"frame {commands[first_active]}"
+    assert m["trigger_frame_index"] == encoders[first_active]
+    assert m["t_control_s"] == 0.0 and m["expected"]["Enable"] == m["computed"]["Enable"] == 1
+    assert m["expected"]["SpoolCommand"] != m["computed"]["SpoolCommand"]
+    # the same commands within a tolerance wide enough for any difference: accepted
+    assert compare(replayed, tolerance_V=20.0)["mismatches"] == 0
+    status, stdout, _ = run_main(capsys, "replay", str(REFERENCE), "--config", str(config), "--json")
+    cli = json.loads(stdout)
+    assert status == 1 and cli["first_mismatch"]["command_index"] == 19 and cli["exit_status"] == 1
+
+
+def test_replay_cli_json_and_text(capsys):
+    status, stdout, _ = run_main(capsys, "replay", str(DATA / "lockstep_pid_case1.log"), "--json")
+    out = json.loads(stdout)
+    assert status == 0
+    assert out["frames"]["EncoderPosition"] == out["frames"]["ValveCommand"] == COMMANDS
+    assert out["frames"]["unknown"] == 0 and out["rejected"] == {}
+    assert (out["commands_compared"], out["mismatches"], out["first_mismatch"]) == (COMMANDS, 0, None)
+    assert set(out["steady"]) == set(out["total"]) == {"e_min_mm", "e_max_mm", "e_rms_mm"}
+    status, stdout, _ = run_main(capsys, "replay", str(DATA / "lockstep_pid_case1.log"), "--gains", "tuned")
+    assert status == 1 and "first divergence at command" in stdout and "recorded: SpoolCommand" in stdout
+
+
+def test_report_draws_the_picture(tmp_path, capsys):
+    png = tmp_path / "report.png"
+    status, stdout, _ = run_main(capsys, "report", str(REFERENCE), "--plot", str(png), "--json", "--gains", "tuned")
+    out = json.loads(stdout)
+    assert status == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
+    assert out["mismatches"] > 0 and out["lifecycle"] == ["inactive", "active", "finalized"]
+    assert out["loop_period_ms"]["n"] == COMMANDS - 1 and out["latency_us"]["n"] == COMMANDS
+
+
+# ------------------------------------------------------------ robustness
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv", ".trc", ".db"])
+def test_odd_frames_and_timestamps_are_counted(tmp_path, suffix):
+    src = DATA / "lockstep_rc_case2.log"
+    frames = read_trace(src).frames
+    rx = [i for i, m in enumerate(frames) if m.is_rx]
+    a, b, c = rx[1000], rx[1500], rx[2000]
+    frames[b].timestamp = frames[rx[1499]].timestamp            # duplicated
+    frames[c].timestamp = frames[rx[1999]].timestamp - 0.001    # backwards
+    frames[a + 1:a + 1] = odd_frames(frames[a].timestamp)
+    path = tmp_path / f"odd{suffix}"
+    write_trace(path, frames)
+    copy_meta(src, path)
+    out = replay_file(path)
+    err, rtr, fd, _direction = KEEPS[suffix]
+    assert out["mismatches"] == 0 and out["commands_compared"] == COMMANDS, out["first_mismatch"]
+    assert out["view"] == ("daemon" if _direction else "ids")
+    rejected = out["rejected"]
+    assert rejected.get("error_frame", 0) == err and rejected.get("remote_frame", 0) == rtr
+    assert rejected.get("fd_frame", 0) == (fd == "fd")
+    assert rejected["id_type"] == 1 and rejected["unknown_id"] == 1 + (fd == "classic")
+    # unknown: the unknown ID, the error frame, the FD frame (an unknown ID too) and the extended 0x110
+    assert out["frame_kinds"]["extended"] == 1 and out["frames"]["unknown"] == 1 + err + (fd != "dropped") + 1
+    ts = out["timestamps"]["received"]
+    assert ts["duplicated"] >= 1 and ts["backwards"] == 1
+
+
+def _text_trace(tmp_path: Path, suffix: str, n: int = 400) -> tuple[Path, list[str]]:
+    frames = read_trace(DATA / "lockstep_ardsc_case1.log").frames[:n]
+    path = tmp_path / f"cut{suffix}"
+    write_trace(path, frames)
+    return path, path.read_text().splitlines(keepends=True)
+
+
+def _frame_line(lines: list[str], after: int) -> int:
+    """0-based index of a frame line (a line with the encoder's ID) at or after ``after``."""
+    return next(i for i in range(after, len(lines)) if "110" in lines[i] and not lines[i].startswith(";"))
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".csv", ".trc"])
+@pytest.mark.parametrize("damage", ["garbage line", "bad hex", "cut last line"])
+def test_damaged_text_trace(tmp_path, capsys, suffix, damage):
+    path, lines = _text_trace(tmp_path, suffix)
+    i = _frame_line(lines, len(lines) // 2)
+    if damage == "garbage line":
+        lines[i] = "this is !! not a frame\n"
+    elif damage == "bad hex":
+        lines[i] = lines[i].replace("0", "Z", 3) if suffix != ".csv" else lines[i].replace(",", ",Z", 1)
+    else:
+        lines = lines[:i] + [lines[i][: len(lines[i]) // 2]]
+    path.write_text("".join(lines))
+    status, stdout, err = run_main(capsys, "replay", str(path), "--json", "--no-meta", "--lockstep")
+    out = json.loads(stdout)
+    assert status == 2 and out["exit_status"] == 2
+    problems = out["read_problems"]
+    assert problems and problems[0]["position"] == f"line {i + 1}", problems
+    assert problems[0]["kind"] == ("truncated" if damage == "cut last line" else "garbled")
+    assert f"{path}: line {i + 1}" in err
+
+
+@pytest.mark.parametrize("damage", ["cut", "flipped bytes", "unfinished header"])
+def test_damaged_blf(tmp_path, capsys, damage):
+    data = bytearray(REFERENCE.read_bytes())
+    path = tmp_path / "bad.blf"
+    if damage == "cut":
+        data = data[: len(data) * 2 // 3]
+    elif damage == "flipped bytes":
+        for k in range(len(data) // 2, len(data) // 2 + 64):
+            data[k] ^= 0x5A
+    else:
+        data[16:24] = (144).to_bytes(8, "little")   # file size and object count as a killed writer
+        data[32:36] = bytes(4)                       # leaves them (written at the start, never updated)
+    path.write_bytes(bytes(data))
+    status, stdout, err = run_main(capsys, "replay", str(path), "--json", "--no-meta", "--lockstep")
+    out = json.loads(stdout)
+    assert status == 2
+    problem = (out.get("read_problems") or [{"position": out.get("error", ""), "kind": "garbled"}])[0]
+    assert "frame" in problem["position"] or "header" in problem["position"], out
+    assert str(path) in err
+
+
+@pytest.mark.parametrize("content", ["", "hello\n", "\x00\x01\x02garbage"])
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv", ".trc", ".db"])
+def test_not_a_trace(tmp_path, capsys, suffix, content):
+    path = tmp_path / f"x{suffix}"
+    path.write_text(content)
+    status, stdout, err = run_main(capsys, "replay", str(path), "--json")
+    assert status == 2 and json.loads(stdout)["exit_status"] == 2 and str(path) in err
+
+
+def test_missing_file_and_unknown_format(tmp_path, capsys):
+    for name in ("missing.log", "trace.pcap"):
+        status, _, err = run_main(capsys, "replay", str(tmp_path / name))
+        assert status == 2 and name in err
+    status, _, err = run_main(capsys, "report", str(tmp_path / "missing.blf"), "--plot", str(tmp_path / "x.png"))
+    assert status == 2 and "no such file" in err
+
+
+# ------------------------------------------------------------ to the bus
+
+def test_to_bus_virtual_live_daemon_in_process(tmp_path):
+    """The recorded sensor frames played onto a virtual bus in real time: the live daemon commands the same."""
+    trace = read_trace(REFERENCE)
+    settings = replay_settings(REFERENCE)
+    replayed = run_core(trace, settings)
+    profile = {"interface": "virtual", "channel": f"hil-traces-{os.getpid()}"}
+    cfg = replace(settings.cfg, bus=profile)
+    core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller), duration_s=settings.duration_s)
+    codec = replayed.core.codec
+    player_bus = open_bus(profile, [(codec.frame_id(n), False) for n in ("ValveCommand", "ControllerStatus")])
+    runner = BusRunner(core, open_bus(profile, core.receive_ids), recorder=TraceRecorder(tmp_path / "live.blf"))
+    played = {}
+    player = threading.Thread(target=lambda: played.update(res=play_to_bus(
+        trace, replayed.received, player_bus, codec, wait_s=10.0, expected_commands=len(replayed.recorded))))
+    player.start()
+    try:
+        assert runner.run() == 0       # main thread: the runner installs signal handlers
+    finally:
+        player.join(timeout=30)
+        player_bus.shutdown()
+    res = played["res"]
+    assert res.controller_seen and res.send_errors == 0
+    live = compare_live(replayed, res.commands)
+    assert (live["commands_compared"], live["mismatches"], live["not_heard"]) == (COMMANDS, 0, 0), live["first_mismatch"]
+    assert runner.summary()["commands_sha256"] == read_meta(REFERENCE)["result"]["commands_sha256"]
+
+
+def test_live_comparison_tolerates_unheard_commands_not_wrong_ones():
+    replayed = run_core(read_trace(REFERENCE), replay_settings(REFERENCE))
+    recorded = [bytes(replayed.trace.frames[i].data) for i in replayed.recorded]
+    heard = [d for k, d in enumerate(recorded) if k % 7 != 3]           # a listener that missed some
+    live = compare_live(replayed, heard)
+    assert (live["mismatches"], live["not_heard"]) == (0, len(recorded) - len(heard))
+    wrong = list(heard)
+    wrong[500] = bytes(8)
+    live = compare_live(replayed, wrong)
+    assert live["mismatches"] == 1 and live["first_mismatch"]["heard_index"] == 500
+    assert compare_live(replayed, [])["commands_compared"] == 0
+
+
+# --------------------------------------------------- processes (netns)
+
+@pytest.mark.netns
+def test_to_bus_across_processes_over_udp_multicast(tmp_path):
+    require_private_netns()
+    live = tmp_path / "live.log"
+    log = (tmp_path / "daemon.log").open("w")
+    daemon = subprocess.Popen([sys.executable, "-m", "hil.cli.main", "run", "--lockstep", "--duration", "2.5",
+                               "--controller", "ardsc", "--record", str(live)], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        # half speed: the lock-step recording ran as fast as both processes could go
+        proc = hil("replay", str(REFERENCE), "--to-bus", "--wait", "20", "--rate", "0.5", "--json", timeout=120)
+        assert daemon.wait(timeout=60) == 0, (tmp_path / "daemon.log").read_text()
+    finally:
+        if daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+            daemon.wait(timeout=20)
+        log.close()
+    out = json.loads(proc.stdout)
+    again = replay_file(live)       # the live daemon's own recording replays bit-exactly, whatever it got
+    assert again["mismatches"] == 0
+    live_check = out["live"]
+    # a daemon that lost sensor frames (a loaded machine) commands differently: missed_samples says so
+    assert live_check["controller_seen"] and live_check["mismatches"] == 0, \
+        (live_check["first_mismatch"], f"live daemon missed {again['missed_samples']} samples")
+    assert proc.returncode == 0, proc.stderr
+    assert again["commands_sha256"] == out["commands_sha256"] and again["missed_samples"] == 0
+    # the player's listener may miss datagrams under load; most must arrive, every one heard must match
+    assert live_check["commands_compared"] >= COMMANDS // 2
+
+
+@pytest.mark.netns
+def test_plant_emulator_records_its_side(tmp_path):
+    require_private_netns()
+    emu_trace, ready = tmp_path / "emulator.asc", tmp_path / "ready"
+    emu = subprocess.Popen([sys.executable, "-m", "plant_emulator.cli", "--lockstep", "--case", "1",
+                            "--record", str(emu_trace), "--ready-file", str(ready)], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(600):
+            if ready.exists() or emu.poll() is not None:
+                break
+            threading.Event().wait(0.05)
+        proc = hil("run", "--lockstep", "--duration", "2.5", "--controller", "pid", timeout=120)
+        assert proc.returncode == 0, proc.stderr
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        assert emu.wait(timeout=20) == 0, emu.stderr.read()
+    out = replay_file(emu_trace, controller="pid", lockstep=True, duration_s=2.5)
+    assert out["view"] == "emulator"
+    assert out["frames_received"]["EncoderPosition"] >= COMMANDS and out["frames_sent"]["ValveCommand"] == COMMANDS
+    assert (out["commands_compared"], out["mismatches"]) == (COMMANDS, 0), out["first_mismatch"]
+    golden = read_meta(DATA / "lockstep_pid_case1.blf")["result"]["commands_sha256"]
+    assert out["commands_sha256"] == golden
+
+
+@pytest.mark.netns
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_demo_record_then_replay_gives_the_same_metrics(tmp_path, capsys, suffix):
+    require_private_netns()
+    trace = tmp_path / f"run{suffix}"
+    proc = hil("demo", "--lockstep", "--duration", "5.2", "--record", str(trace), "--json", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    demo = json.loads(proc.stdout)
+    assert meta_path(trace).is_file()
+    status, stdout, err = run_main(capsys, "replay", str(trace), "--json")   # `hil replay run.log --json`
+    assert status == 0, stdout[-3000:] + err[-3000:]
+    out = json.loads(stdout)
+    assert out["mismatches"] == 0 and out["commands_compared"] == demo["frames"]["sent"]["ValveCommand"]
+    assert out["steady"] == demo["steady"] and out["total"] == demo["total"]   # to the last bit
+    assert out["steady"]["e_rms_mm"] == out["steady"]["e_rms_mm"]              # not NaN: t reaches 5 s
+    assert out["commands_sha256"] == demo["commands_sha256"]
+    if suffix == ".log":
+        png = tmp_path / "run.png"
+        status, _, err = run_main(capsys, "report", str(trace), "--plot", str(png))
+        assert status == 0, err
+        assert png.read_bytes()[:4] == b"\x89PNG"
