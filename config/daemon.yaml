@@ -7,7 +7,7 @@ lockstep: false                      # true: the emulator advances one period pe
 daemon:
   trigger: sensor                    # sensor: step on each encoder frame (latest pressures); timer: absolute deadlines
   stale_timeout_s: 0.005             # encoder or pressure data older than this -> fault
-  lockstep_stale_timeout_s: 10.0     # the same in lock-step (wall time; the emulator may be slow, e.g. in a VM)
+  lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz
   auto_start: true                   # go active once the sensors are fresh (hil ctl start otherwise)

@@ -58,8 +58,9 @@ emulator:
   encoder_period_s: 0.001            # one plant instant per period: CylinderPressures, then EncoderPosition
   pressure_period_s: 0.001           # a whole multiple of encoder_period_s
   status_period_s: 0.01              # ValveStatus at 100 Hz (simulated time in lock-step)
-  lockstep_resend_s: 1.0             # lock-step: no matching command this long (wall time) -> publish the instant again
-  startup_wait_s: 30.0               # lock-step: wait this long (wall time) for a ControllerStatus, else exit 4
+  lockstep_resend_s: 10.0            # lock-step: no matching command this long (wall time) -> publish the instant again
+                                     # (a liveness backstop: a run with resends is not bit-identical; counted in the summary)
+  startup_wait_s: 120.0              # lock-step: wait this long (wall time) for a ControllerStatus, else exit 4
   realtime:                          # as the daemon's (config/daemon.yaml): the plant must keep time too
     sched_fifo_priority: 80
     lock_memory: true

@@ -244,7 +244,7 @@ class LimitsConfig:
 class DaemonSettings:
     trigger: Literal["sensor", "timer"] = "sensor"
     stale_timeout_s: float = check(POSITIVE, default=0.005)
-    lockstep_stale_timeout_s: float = check(POSITIVE, default=10.0)
+    lockstep_stale_timeout_s: float = check(POSITIVE, default=30.0)
     startup_timeout_s: float = check(POSITIVE, default=10.0)
     status_period_s: float = check(POSITIVE, default=0.01)
     auto_start: bool = True

@@ -42,8 +42,8 @@ class EmulatorTiming:
     encoder_period_s: float = check(between(1e-4, 0.1), default=0.001)
     pressure_period_s: float = check(between(1e-4, 1.0), default=0.001)
     status_period_s: float = check(between(1e-4, 10.0), default=0.01)
-    lockstep_resend_s: float = check(POSITIVE, default=1.0)
-    startup_wait_s: float = check(POSITIVE, default=30.0)
+    lockstep_resend_s: float = check(POSITIVE, default=10.0)
+    startup_wait_s: float = check(POSITIVE, default=120.0)
     realtime: RealtimeConfig = RealtimeConfig()
 
     def validate(self) -> Problems:

@@ -141,7 +141,7 @@ def test_shipped_config_loads_with_its_defaults():
     assert CFG.valve.spool_time_constant_s == 0.0 and CFG.valve.command_timeout_s == 0.02
     e = CFG.emulator
     assert (e.encoder_period_s, e.pressure_period_s, e.status_period_s, e.lockstep_resend_s, e.startup_wait_s) == \
-        (0.001, 0.001, 0.01, 1.0, 30.0)
+        (0.001, 0.001, 0.01, 10.0, 120.0)
     assert (e.pressure_every, e.status_every, CFG.steps_per_period) == (1, 10, 1)
     assert CFG.plant.mass_kg == 600.0 and CFG.disturbance.amplitude_N == 60.0
 

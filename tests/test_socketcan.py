@@ -37,5 +37,7 @@ def test_vcan_lockstep_tracks_inside_the_band(udp_and_vcan):
 
 def test_transport_does_not_change_the_result(udp_and_vcan):
     udp, vcan = udp_and_vcan
+    # a lock-step resend (liveness backstop after emulator.lockstep_resend_s of silence) changes the sequence
+    assert udp["emulator"]["resends"] == 0 and vcan["emulator"]["resends"] == 0
     assert vcan["commands_sha256"] == udp["commands_sha256"]
     assert vcan["steady"] == udp["steady"]
