@@ -263,7 +263,8 @@ def test_boot_failure_exits_125_with_console_tail(tmp_path):
 
 # ------------------------------------------------------------ host path --
 
-@pytest.mark.skipif(not (HOST_HAS_VCAN and IS_ROOT), reason="host kernel has no vcan (the VM path is tested above)")
+@pytest.mark.vcan  # scripts/test runs it inside the VM, whose kernel has vcan: there it is the host path
+@pytest.mark.skipif(not (HOST_HAS_VCAN and IS_ROOT), reason="host kernel has no vcan (scripts/test runs this inside the VM)")
 def test_host_path_runs_directly(tmp_path):
     r = run(["sh", "-c", "echo VCAN_VM_GUEST=${VCAN_VM_GUEST:-}; cat /sys/class/net/vcan0/tx_queue_len; "
              "cat /sys/class/net/vcan0/flags; exit 3"], env=_env(), cwd=tmp_path, timeout=60)
