@@ -74,6 +74,23 @@ def open_bus(profile: Mapping[str, Any], receive: Iterable[tuple[int, bool]]) ->
                        "loopback alone (hil demo makes one; by hand: unshare -n, then ip link set lo up; "
                        "ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo)")
     try:
-        return can.Bus(can_filters=filters, **kwargs)
+        bus = can.Bus(can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         raise BusError(f"cannot open the CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
+    _drain(bus)
+    return bus
+
+
+def _drain(bus: can.BusABC, limit: int = 100_000) -> None:
+    """Drop what arrived before the filters were set.
+
+    python-can's socketcan binds the socket (which then receives every ID) before it
+    sets CAN_RAW_FILTER, and trusts the kernel filter from then on, so frames of any
+    ID queued in that window would reach the caller (seen under a cangen flood).
+    """
+    for _ in range(limit):
+        try:
+            if bus.recv(timeout=0) is None:
+                return
+        except (can.CanError, OSError):
+            return
