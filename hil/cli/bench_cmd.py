@@ -1,49 +1,96 @@
-"""`hil bench`: the figures a rig engineer asks for first, measured in one run on this machine."""
+"""`hil bench`: the figures a rig engineer asks for first, measured side by side in one run on this machine."""
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
+import tempfile
+import time
 from pathlib import Path
 
-from hil import bench
+from hil import bench, bench_bus, bench_busload, bench_codec, bench_report
+from hil.bus import only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_daemon_config, load_sim_config
+from hil.netns import reexec_in_private_netns
+from plant_emulator.config import load_emulator_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "bench", help="measure controller step time and offline run speed",
-        description="Measure the timing figures of this project on this machine: percentiles "
-                    "over many samples. Timings on shared machines are noisy; compare ratios.",
-        epilog="examples:\n  hil bench\n  hil bench --quick --json --out bench.json",
+        "bench", help="measure step, codec, latency, loop jitter, CPU, lock-step speed and bus load",
+        description="Measure the timing figures of this project on this machine, each beside its target: "
+                    "controller step and codec times in-process; daemon latency, sample -> command latency "
+                    "and CPU at 1 kHz against the emulator process; timer-loop jitter and deadline misses "
+                    "with and without the real-time settings; lock-step steps/s over the bus and in-process; "
+                    "bus load from the DBC. Percentiles over many samples; timings on shared machines are "
+                    "noisy. udp_multicast runs inside a private network namespace the command makes for "
+                    "itself. Full run about 2 minutes, --quick under a minute.",
+        epilog="examples:\n  hil bench\n  hil bench --quick --json --out bench.json\n"
+               "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="fewer samples (CI smoke run)")
+    p.add_argument("--quick", action="store_true", help="short runs (5 s instead of 30 s; CI smoke run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--markdown", action="store_true", help="print the table as Markdown (docs/performance.md)")
     p.add_argument("--out", type=Path, help="also write the JSON object to this file")
-    p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG)
-    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG)
+    p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
+    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
+    p.add_argument("--bus", metavar="PROFILE", help="bus profile of the bus runs: udp_multicast (default) or vcan; "
+                                                    "never a rig's bus (the emulator runs on it)")
+    p.add_argument("--keep", type=Path, metavar="DIR", help="keep the derived configs, summaries and logs in DIR")
     p.set_defaults(run=run)
 
 
+def emulator_safe_bus(profile: dict) -> bool:
+    """Whether the bench may run the plant emulator on this bus: udp_multicast or a virtual CAN (vcan*).
+
+    Never a rig's bus: the emulator would publish sensor frames beside the real sensors.
+    """
+    interface, channel = profile.get("interface"), str(profile.get("channel") or "")
+    return interface == "udp_multicast" or (interface == "socketcan" and channel.startswith("vcan"))
+
+
 def run(args: argparse.Namespace) -> int:
+    cfg = load_daemon_config(args.config)  # refuse a bad config before measuring anything
+    profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
+    if not emulator_safe_bus(profile):
+        print(f"hil bench: refusing the bus {profile}: the bench runs the plant emulator on it; use udp_multicast "
+              f"(default) or a vcan interface (--bus vcan), never a rig's bus", file=sys.stderr)
+        return 2
+    if profile.get("interface") == "udp_multicast" and not only_loopback():
+        reexec_in_private_netns()  # does not return
+    emu_cfg = load_emulator_config(args.plant_config)
     sim, plant = load_sim_config(args.config, args.plant_config)
-    steps = 3_000 if args.quick else 20_000
-    result = {
-        "machine": bench.machine(),
-        "controller_step_us": bench.controller_step_us(sim, plant, steps=steps, progress=Progress("controller steps")),
-        "offline_run": bench.offline_run_wall_s(sim, plant, duration_s=10.0),
-    }
+    quick = args.quick
+    start = time.monotonic()
+    machine = bench.machine()
+    steps = bench.controller_step_us(sim, plant, steps=3_000 if quick else 20_000,
+                                     progress=Progress("controller steps"))
+    core = bench.daemon_core_step_us(cfg, plant, steps=2_000 if quick else 10_000)
+    codec = bench_codec.codec_us(cfg.dbc_path, batches=40 if quick else 200, progress=Progress("codec"))
+    free = bench.plant_real_time_factor(emu_cfg, duration_s=3.0 if quick else 15.0)
+    offline = bench.offline_steps_per_s(sim, plant, duration_s=3.0 if quick else 15.0, law=cfg.controller.law)
+    load = bench_busload.bus_load(bench_busload.cyclic_frames(cfg.dbc_path),
+                                  loop_period_ms=cfg.controller.period_s * 1e3)
+    durations = bench_bus.Durations.for_mode(quick)
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
+        workdir = Path(args.keep) if args.keep else Path(tmp)
+        bus = bench_bus.bus_figures(args.config, args.plant_config, workdir, durations=durations,
+                                    controller=cfg.controller.law, bus=args.bus, progress=Progress)
+    result = bench_report.assemble(machine=machine, quick=quick, controller_step_us=steps, codec_us=codec,
+                                   bus_load_pct=load, plant_free_running=free, offline=offline, bus=bus, daemon_core_us=core,
+                                   wall_s=round(time.monotonic() - start, 1),
+                                   loadavg_at_end=[round(x, 2) for x in os.getloadavg()])
     if args.out:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
     if args.json:
         print_json(result)
+    elif args.markdown:
+        print(bench_report.markdown(result))
     else:
-        m = result["machine"]
-        print(f"machine: {m['cpu']}, {m['cores']} cores, kernel {m['kernel']}, Python {m['python']}")
-        print(f"{'law':<8}{'step median [us]':>18}{'step p99 [us]':>16}")
-        for law, fig in result["controller_step_us"].items():
-            print(f"{law:<8}{fig['median']:>18.2f}{fig['p99']:>16.2f}")
-        off = result["offline_run"]
-        print(f"offline run: {off['simulated_s']:g} s simulated in {off['wall_s']:.3f} s wall "
-              f"({off['real_time_factor']:.1f}x real time)")
+        print(bench_report.table(result))
+    if result["problems"]:
+        print("hil bench: not every run was clean (notes below the table, `problems` in the JSON); "
+              "their figures may not stand", file=sys.stderr)
     return 0

@@ -7,19 +7,15 @@ datagram can leave the machine; `--bus vcan` runs on SocketCAN vcan0.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import signal
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from hil.bus import only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json, results_table
 from hil.cli.run_cmd import add_daemon_options
 from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
+from hil.experiment import PairSpec, run_pair
 from hil.netns import reexec_in_private_netns
 
 
@@ -48,39 +44,18 @@ def run(args: argparse.Namespace) -> int:
     if profile.get("interface") == "udp_multicast" and not only_loopback():
         reexec_in_private_netns()  # does not return
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
-    workdir.mkdir(parents=True, exist_ok=True)
-    emu_json, dae_json = workdir / "emulator.json", workdir / "daemon.json"
-    common = (["--lockstep"] if args.lockstep else []) + (["--bus", args.bus] if args.bus else [])
-    ready = workdir / "emulator.ready"
-    ready.unlink(missing_ok=True)
-    emu_cmd = [sys.executable, "-m", "plant_emulator.cli", "--config", str(args.plant_config),
-               "--case", str(args.case), "--summary", str(emu_json), "--ready-file", str(ready), *common]
-    dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(args.config),
-               "--duration", str(args.duration), "--summary", str(dae_json), "--controller", args.controller,
-               *(["--gains", args.gains] if args.gains else []),
-               *(["--record", str(args.record.resolve())] if args.record else []), *common]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with open(workdir / "emulator.log", "w") as emu_log, open(workdir / "daemon.log", "w") as dae_log:
-        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=emu_log, env=env)
-        _wait_ready(ready, emu)  # the emulator listens before the daemon's first frame
-        dae = subprocess.Popen(dae_cmd, stdout=subprocess.DEVNULL, stderr=dae_log, env=env)
-        limit_s = (60.0 + 40.0 * args.duration) if args.lockstep else (30.0 + 2.0 * args.duration)
-        dae_status = _wait(dae, emu, limit_s, args.duration, Progress(f"hil demo ({args.controller}, case {args.case})"))
-        emu.send_signal(signal.SIGTERM)
-        try:
-            emu_status = emu.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            emu.kill()
-            emu_status = emu.wait()
-    logs = {name: (workdir / f"{name}.log").read_text() for name in ("emulator", "daemon")}
-    if not dae_json.exists() or not emu_json.exists():
+    spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
+                    controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
+                    bus=args.bus, record=args.record)
+    pair = run_pair(spec, workdir, Progress(f"hil demo ({args.controller}, case {args.case})"))
+    dae_status, emu_status, logs = pair.dae_status, pair.emu_status, pair.logs
+    if not pair.complete:
         for name, text in logs.items():
             sys.stderr.write(f"--- {name} log ---\n{text}")
         print(f"hil demo: a process ended without its summary (daemon exit {dae_status}, emulator exit {emu_status}); "
               f"logs above", file=sys.stderr)
         return 1
-    daemon, emulator = json.loads(dae_json.read_text()), json.loads(emu_json.read_text())
-    summary = merge(daemon, emulator, case=args.case, dae_status=dae_status, emu_status=emu_status)
+    summary = merge(pair.daemon, pair.emulator, case=args.case, dae_status=dae_status, emu_status=emu_status)
     if args.json:
         print_json(summary)
     else:
@@ -90,34 +65,6 @@ def run(args: argparse.Namespace) -> int:
         if "ERROR" in text or "Traceback" in text:
             sys.stderr.write(f"--- {name} log ---\n{text}")
     return 0 if dae_status == 0 and emu_status == 0 else 1
-
-
-def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) -> None:
-    end = time.monotonic() + timeout_s
-    while not ready.exists() and emu.poll() is None and time.monotonic() < end:
-        time.sleep(0.02)
-
-
-def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float, progress: Progress) -> int:
-    start = time.monotonic()
-    while True:
-        try:
-            status = dae.wait(timeout=0.25)
-            progress(1.0)
-            return status
-        except subprocess.TimeoutExpired:
-            pass
-        elapsed = time.monotonic() - start
-        progress(min(0.99, elapsed / max(duration_s, 1e-3)))
-        if emu.poll() is not None and elapsed > 1.0:
-            dae.send_signal(signal.SIGTERM)  # the daemon latches a stale fault and would wait for nothing
-        if elapsed > limit_s:
-            dae.send_signal(signal.SIGTERM)
-            try:
-                return dae.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                dae.kill()
-                return dae.wait()
 
 
 def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_status: int) -> dict:

@@ -13,8 +13,10 @@ lasting longer than the stale timeout latch a bus fault.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
+import math
 import signal
 import time
 from collections import Counter
@@ -28,6 +30,72 @@ from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 
 log = logging.getLogger("hil.runner")
+
+#: errno values that mean the interface itself is gone (down, removed), not a full queue
+LINK_GONE = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO}
+
+
+def _link_gone(exc: BaseException) -> bool:
+    code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+    cause = exc.__cause__
+    return code in LINK_GONE or (isinstance(cause, OSError) and cause.errno in LINK_GONE)
+
+
+class LoopTiming:
+    """Timer trigger: how late each control step started after its absolute deadline (period jitter).
+
+    A fixed-bin histogram, preallocated: one bin per microsecond up to ``max_us``,
+    the last bin holds everything later (its exact worst case is kept in
+    ``max_us``), so recording a wake-up appends nothing and a long run costs
+    constant memory.  Percentiles are nearest-rank at 1 us resolution (bin
+    lower edges); one that falls in the overflow bin is reported as the maximum.
+    """
+
+    __slots__ = ("period_s", "hist", "n", "max_us", "sum_us", "_last")
+
+    def __init__(self, period_s: float, max_us: int = 20_000) -> None:
+        self.period_s = period_s
+        self.hist = [0] * (max_us + 1)
+        self._last = max_us
+        self.n = 0
+        self.max_us = 0.0
+        self.sum_us = 0.0
+
+    def record(self, late_s: float) -> None:
+        """A control step that started ``late_s`` after its deadline (>= 0)."""
+        us = late_s * 1e6
+        i = int(us)
+        self.hist[i if i < self._last else self._last] += 1
+        self.n += 1
+        self.sum_us += us
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile_us(self, q: float) -> float:
+        if self.n == 0:
+            return float("nan")
+        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
+        seen = 0
+        for us, count in enumerate(self.hist):
+            seen += count
+            if seen >= rank:
+                return float(us) if us < self._last else self.max_us
+        return self.max_us
+
+    def summary(self, deadline_misses: int) -> dict:
+        """Jitter percentiles and the deadline-miss ratio (periods that passed without a control step)."""
+        deadlines = self.n + deadline_misses
+        return {
+            "period_us": round(self.period_s * 1e6, 3),
+            "wakeups": self.n,
+            "jitter_us": {"p50": self.percentile_us(50), "p99": self.percentile_us(99),
+                          "p99.9": self.percentile_us(99.9),
+                          "max": round(self.max_us, 1) if self.n else float("nan"),
+                          "mean": round(self.sum_us / self.n, 2) if self.n else float("nan")},
+            "deadlines": deadlines,
+            "deadline_misses": deadline_misses,
+            "deadline_miss_pct": 100.0 * deadline_misses / deadlines if deadlines else float("nan"),
+        }
 
 
 class BusRunner:
@@ -45,6 +113,7 @@ class BusRunner:
         self.latency_us: list[float] = []
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
+        self.loop_timing = LoopTiming(core.period_s) if trigger == "timer" else None
         self.realtime = realtime or {}  # what hil.rt granted, for the summary
         self._stop_signal: int | None = None
         self._tx_failing_since: float | None = None
@@ -85,6 +154,7 @@ class BusRunner:
                         self.recorder.rx(msg)
                 now = clock()
                 if self.trigger == "timer" and now >= next_deadline:
+                    self.loop_timing.record(now - next_deadline)
                     late_periods = int((now - next_deadline) / period)
                     if late_periods:
                         self.deadline_misses += late_periods
@@ -116,11 +186,13 @@ class BusRunner:
         except (can.CanError, OSError, ValueError) as exc:
             self.tx_errors += 1
             now = time.perf_counter()
-            if self._tx_failing_since is None:
+            if _link_gone(exc):
+                self._fault_bus(now, f"transmit failed, the interface is gone: {exc}")
+            elif self._tx_failing_since is None:
                 self._tx_failing_since = now
                 log.warning("transmit refused (%s); frame dropped, counted", exc)
             elif now - self._tx_failing_since > self.core.stale_s:
-                self._bus_failure(now, f"transmit refused for {(now - self._tx_failing_since) * 1e3:.1f} ms: {exc}")
+                self._fault_bus(now, f"transmit refused for {(now - self._tx_failing_since) * 1e3:.1f} ms: {exc}")
             return
         self._tx_failing_since = None
         if self.recorder is not None:
@@ -137,6 +209,9 @@ class BusRunner:
 
     def _bus_failure(self, now: float, reason: str) -> None:
         self.rx_errors += 1
+        self._fault_bus(now, reason)
+
+    def _fault_bus(self, now: float, reason: str) -> None:
         if self.core.state in (State.INACTIVE, State.ACTIVE):
             self.core.fault(now, FaultCode.BUS_ERROR, reason)
 
@@ -167,6 +242,8 @@ class BusRunner:
                            "max": max(lat, default=float("nan")), "n": len(lat)},
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
+            # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
+            "loop": self.loop_timing.summary(self.deadline_misses) if self.loop_timing is not None else None,
             "frames": {
                 "sent": dict(self.sent),
                 "received": dict(core.codec.accepted),

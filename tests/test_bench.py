@@ -1,0 +1,202 @@
+"""`hil bench`: the pure parts (bus load arithmetic, percentiles, loop-timing histogram), the in-process
+figures on tiny samples, and the JSON shape of a run whose bus part is stubbed.
+
+No timing is asserted anywhere here: timings are figures to read, not to pass.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from hil import bench, bench_bus, bench_busload, bench_codec, bench_report
+from hil.cli.main import build_parser
+from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_daemon_config
+from hil.daemon.runner import LoopTiming
+from hil.experiment import PairResult, PairSpec
+
+DBC = Path(__file__).resolve().parent.parent / "dbc" / "vccs.dbc"
+
+
+# ---------------------------------------------------------------- bus load
+
+def test_frame_bits_match_a_hand_calculation():
+    # 11-bit ID, 8 data bytes: SOF..CRC = 34 + 64 = 98 bits may be stuffed, at worst floor(97/4) = 24 stuff bits;
+    # plus CRC delimiter, ACK slot and delimiter, 7 bits EOF, 3 bits interframe space = 13
+    assert bench_busload.frame_bits(8) == 98 + 24 + 13 == 135
+    assert bench_busload.frame_bits(8, stuffing=False) == 111 == 47 + 8 * 8
+    assert bench_busload.frame_bits(0) == 34 + 13 + 8 == 55
+    assert bench_busload.frame_bits(8, extended=True) == 54 + 64 + 13 + 29 == 160
+    with pytest.raises(ValueError):
+        bench_busload.frame_bits(9)
+
+
+def test_bus_load_of_the_dbc_by_hand():
+    frames = bench_busload.cyclic_frames(DBC)
+    assert {f["name"]: f["cycle_ms"] for f in frames} == {
+        "ValveCommand": 1, "EncoderPosition": 1, "CylinderPressures": 1, "ValveStatus": 10, "ControllerStatus": 10}
+    load = bench_busload.bus_load(frames, loop_period_ms=1.0)
+    # three 135-bit frames every 1 ms and two every 10 ms
+    bps = 3 * 135 * 1000 + 2 * 135 * 100
+    assert load["bits_per_s"] == pytest.approx(bps) == pytest.approx(432_000)
+    assert load["500000"]["load_pct"] == pytest.approx(100 * bps / 500_000)      # 86.4 %
+    assert load["1000000"]["load_pct"] == pytest.approx(43.2)
+    # the 1 ms frames scale with the loop rate f, the 10 ms ones stay: 405 f + 27000 = bitrate
+    assert load["500000"]["max_loop_rate_Hz"] == pytest.approx((500_000 - 27_000) / 405)
+    assert load["1000000"]["max_loop_rate_Hz"] == pytest.approx((1_000_000 - 27_000) / 405)
+    half = bench_busload.bus_load(frames, loop_period_ms=1.0, max_load=0.5)
+    assert half["500000"]["max_loop_rate_Hz"] == pytest.approx((250_000 - 27_000) / 405)
+    assert "Davis" in load["source"]
+
+
+# ------------------------------------------------------------- statistics
+
+def test_percentile_nearest_rank():
+    assert bench.percentile([3.0, 1.0, 2.0], 50) == 2.0
+    assert bench.percentile([5.0, 1.0], 0) == 1.0 and bench.percentile([5.0, 1.0], 100) == 5.0
+    samples = [float(i) for i in range(1, 1001)]
+    assert bench.percentile(samples, 99) == 990.0
+    assert math.isnan(bench.percentile([], 50))
+
+
+def test_loop_timing_histogram():
+    t = LoopTiming(period_s=0.001, max_us=100)
+    for us in [10.4] * 98 + [50.5, 250.0]:   # the last one beyond the histogram
+        t.record(us * 1e-6)
+    s = t.summary(deadline_misses=1)
+    assert s["wakeups"] == 100 and s["deadlines"] == 101 and s["deadline_misses"] == 1
+    assert s["deadline_miss_pct"] == pytest.approx(100 / 101)
+    assert s["jitter_us"]["p50"] == 10.0 and s["jitter_us"]["p99"] == 50.0
+    assert s["jitter_us"]["p99.9"] == s["jitter_us"]["max"] == pytest.approx(250.0)   # overflow: the maximum
+    assert len(t.hist) == 101                                                          # preallocated, fixed
+    assert math.isnan(LoopTiming(0.001).summary(0)["jitter_us"]["p99"])
+
+
+# ----------------------------------------------------------- in-process parts
+
+def test_codec_bench_shape():
+    out = bench_codec.codec_us(DBC, batches=2)
+    assert set(out) == set(bench_codec.HOT_MESSAGES)
+    for ops in out.values():
+        for op in ("encode", "decode"):
+            fig = ops[op]
+            assert fig["hil"] > 0 and fig["cantools"] > 0
+            assert fig["ratio"] == pytest.approx(fig["hil"] / fig["cantools"])
+
+
+def test_in_process_figures_shape(sim_config):
+    steps = bench.controller_step_us(*sim_config, steps=50)
+    assert set(steps) == {"pid", "rc", "ardsc"} and all(f["n"] == 50 for f in steps.values())
+    from plant_emulator.config import load_emulator_config
+    free = bench.plant_real_time_factor(load_emulator_config(DEFAULT_EMULATOR_CONFIG), duration_s=0.05)
+    assert free["simulated_s"] == pytest.approx(0.05) and free["real_time_factor"] > 0
+    off = bench.offline_steps_per_s(*sim_config, duration_s=0.05)
+    assert off["steps"] == 50 and off["steps_per_s"] > 0
+    core = bench.daemon_core_step_us(load_daemon_config(DEFAULT_DAEMON_CONFIG), sim_config[1], steps=20)
+    assert core["n"] == 20 and core["encoder_to_command"]["median"] > 0 and core["pressures"]["p99"] > 0
+    m = bench.machine()
+    assert {"cpu", "cores", "kernel", "python", "sched_fifo_allowed"} <= set(m)
+
+
+def test_derived_config_changes_only_trigger_and_realtime(tmp_path):
+    path = bench_bus.derived_config(DEFAULT_DAEMON_CONFIG, tmp_path / "d.yaml", trigger="timer",
+                                    realtime=bench_bus.REALTIME_OFF)
+    base, cfg = load_daemon_config(DEFAULT_DAEMON_CONFIG), load_daemon_config(path)
+    assert cfg.daemon.trigger == "timer"
+    assert cfg.daemon.realtime.sched_fifo_priority == 0 and not cfg.daemon.realtime.lock_memory
+    assert not cfg.daemon.realtime.gc_freeze and tuple(cfg.daemon.realtime.cpu_affinity) == ()
+    assert cfg.dbc_path == base.dbc_path and cfg.bus == base.bus
+    assert cfg.controller == base.controller and cfg.limits == base.limits
+    assert cfg.daemon.stale_timeout_s == base.daemon.stale_timeout_s
+
+
+# ------------------------------------------------------ a run, bus part stubbed
+
+def _fake_pair(spec: PairSpec, workdir: Path, progress) -> PairResult:
+    """What run_pair returns, without processes: summaries shaped like the real ones."""
+    cfg = load_daemon_config(spec.config)
+    timer = cfg.daemon.trigger == "timer"
+    loop = None
+    if timer:
+        timing = LoopTiming(cfg.controller.period_s)
+        for k in range(1000):
+            timing.record((20 + k % 7) * 1e-6)
+        loop = timing.summary(deadline_misses=0 if cfg.daemon.realtime.sched_fifo_priority else 3)
+    daemon = {"latency_us": {"p50": 80.0, "p99": 140.0, "p99.9": 400.0, "max": 600.0, "n": 1000},
+              "cpu_pct": 25.0, "overruns": 0, "faults": [], "missed_samples": 0, "loop": loop,
+              "realtime": {"sched_fifo": cfg.daemon.realtime.sched_fifo_priority or False},
+              "frames": {"sent": {"ValveCommand": 1020}, "received": {}, "rejected": {}},
+              "wall_s": 0.4 if spec.lockstep else 1.02, "duration_s": 1.0}
+    emulator = {"cpu_pct": 28.0, "realtime": {"sched_fifo": 80},
+                "e2e_latency_us": {"p50": 220, "p99": 400, "p99.9": 700, "max": 900.0, "n": 1000}}
+    progress(1.0)
+    return PairResult(0, 0, daemon, emulator, {"daemon": "", "emulator": ""})
+
+
+def test_bench_json_shape_with_the_bus_stubbed(monkeypatch, capsys, tmp_path):
+    from hil.cli import bench_cmd
+
+    monkeypatch.setattr(bench_bus, "run_pair", _fake_pair)
+    monkeypatch.setattr(bench_cmd, "reexec_in_private_netns", lambda: pytest.fail("must not re-execute"))
+    monkeypatch.setattr(bench_cmd, "only_loopback", lambda: True)
+    monkeypatch.setattr(bench, "controller_step_us", lambda *a, **k: {
+        law: {"median": 1.0, "p99": 2.0, "n": 10} for law in ("pid", "rc", "ardsc")})
+    real_codec_us = bench_codec.codec_us
+    monkeypatch.setattr(bench_codec, "codec_us", lambda *a, **k: real_codec_us(DBC, batches=1))
+    monkeypatch.setattr(bench, "plant_real_time_factor", lambda cfg, **k: {
+        "simulated_s": 1.0, "wall_s": 0.1, "real_time_factor": 10.0})
+    monkeypatch.setattr(bench, "daemon_core_step_us", lambda *a, **k: {
+        "encoder_to_command": {"median": 30.0, "p99": 50.0}, "pressures": {"median": 8.0, "p99": 12.0}, "n": 10})
+    monkeypatch.setattr(bench, "offline_steps_per_s", lambda *a, **k: {
+        "steps": 1000, "wall_s": 0.1, "steps_per_s": 10_000.0})
+    out = tmp_path / "bench.json"
+    args = build_parser().parse_args(["bench", "--quick", "--json", "--out", str(out), "--keep", str(tmp_path / "k")])
+    assert args.run(args) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(out.read_text())
+    assert set(bench_report.FIGURES) | {"machine", "targets"} <= set(printed)
+    assert printed["lockstep_steps_per_s"]["bus"] == pytest.approx(1020 / 0.4)
+    assert printed["lockstep_steps_per_s"]["in_process_over_bus"] == pytest.approx(10_000 / (1020 / 0.4))
+    assert printed["latency_us"]["p99.9"] == 400.0 and printed["e2e_latency_us"]["p50"] == 220
+    assert set(printed["loop"]["realtime"]["jitter_us"]) >= {"p99", "max"}
+    assert printed["loop"]["no_realtime"]["deadline_misses"] == 3
+    assert printed["cpu_pct"]["daemon"] == 25.0 and printed["cpu_pct"]["emulator"] == 28.0
+    assert printed["machine"]["sched_fifo_granted"]["daemon"] == 80
+    assert printed["bus_load_pct"]["500000"]["load_pct"] == pytest.approx(86.4)
+    assert printed["problems"] == {}
+    rows = {r["figure"]: r for r in printed["targets"]}
+    assert rows["cpu daemon at 1 kHz"]["met"] is False and rows["daemon latency p99"]["met"] is True
+    assert rows["deadline misses, real-time off"]["target"] == "-"
+    # the derived configs: the four runs, each a loadable daemon config
+    triggers = {d.name: load_daemon_config(d / "daemon.yaml").daemon.trigger for d in (tmp_path / "k").iterdir()}
+    assert triggers == {"latency": "sensor", "loop_rt": "timer", "loop_no_rt": "timer", "lockstep": "sensor"}
+    table = bench_report.table(printed)
+    assert "figure" in table and "met" in table and "controller step ardsc, median" in table
+    md = bench_report.markdown(printed)
+    assert "| figure | measured | target | met |" in md and md.count("\n|") == len(printed["targets"]) + 2
+
+
+def test_table_survives_a_failed_bus_run():
+    failed = PairResult(1, 0, None, None, {"daemon": "Traceback ...", "emulator": ""})
+    bus = {"latency": bench_bus.latency_figures(failed), "loop": {"realtime": bench_bus.loop_figures(failed),
+           "no_realtime": None}, "lockstep": bench_bus.lockstep_figures(failed, 0.001),
+           "durations_s": {}, "problems": {"latency": bench_bus._problems(failed)}}
+    r = bench_report.assemble(machine={"cpu": "x", "cores": 1, "kernel": "k", "python": "3", "date": "d"},
+                              quick=True, controller_step_us={}, codec_us={}, bus_load_pct={},
+                              plant_free_running={}, offline={}, bus=bus)
+    text = bench_report.table(r)
+    assert "n/a" in text and "without its summary" in text
+    assert all(row["met"] is None for row in r["targets"] if row["figure"].startswith("daemon latency p5"))
+
+
+def test_bench_refuses_a_rig_bus(capsys):
+    from hil.cli import bench_cmd
+
+    assert bench_cmd.emulator_safe_bus({"interface": "udp_multicast", "channel": "239.74.163.2"})
+    assert bench_cmd.emulator_safe_bus({"interface": "socketcan", "channel": "vcan0"})
+    assert not bench_cmd.emulator_safe_bus({"interface": "socketcan", "channel": "can0"})
+    assert not bench_cmd.emulator_safe_bus({})
+    args = build_parser().parse_args(["bench", "--quick", "--bus", "can0"])
+    assert args.run(args) == 2 and "never a rig's bus" in capsys.readouterr().err
