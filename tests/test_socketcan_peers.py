@@ -644,8 +644,8 @@ def test_daemon_on_a_bus_that_refuses_every_send_latches_bus_error(refusing_vcan
     assert fault["code"] == "bus_error"
     assert re.fullmatch(r"transmit refused for \d+\.\d ms: .*No buffer space available \[Error Code 105\]",
                         fault["reason"]), fault
-    # rx_errors counts bus failures: the refused sends after the streak passed the stale timeout too
-    assert s["tx_errors"] >= 2 and s["frames"]["sent"] == {} and s["rx_errors"] >= 1
+    # refused sends are transmit errors only; the receive side saw no failure
+    assert s["tx_errors"] >= 2 and s["frames"]["sent"] == {} and s["rx_errors"] == 0
     print(f"\nrefusing bus: tx_errors {s['tx_errors']}, rx_errors {s['rx_errors']}, fault at {fault['t_s']} s")
     assert daemon.stderr.count("transmit refused (") == 1   # one warning per refusal streak
     assert_no_traceback(daemon)
@@ -662,12 +662,8 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
     * the daemon's recv (it waits there most of the time; 6 of 7 runs here) ->
       bus_error "receive failed: ... Network is down" at once;
     * a send (command or status, the daemon was computing; 2 of 9 runs, host
-      loaded) -> counted and dropped as a transient refusal (transmit policy);
-      every later send fails too, but the sensor watchdog (daemon.
-      lockstep_stale_timeout_s, 30 s) goes first: stale_pressure (the pressure frame of an instant
-      precedes its encoder frame, so its time stamp is the older one; on_tick
-      would say stale_encoder only if both passed the limit in one tick), before
-      the transmit streak, which began after the last sensor frame, passes it.
+      loaded) -> ENETDOWN on send means the interface is gone, not a full
+      queue: bus_error "transmit failed, the interface is gone: ..." at once.
     """
     from hil.config import load_daemon_config
     stale_s = load_daemon_config().daemon.lockstep_stale_timeout_s
@@ -698,15 +694,11 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
           f"tx_errors {s['tx_errors']} rx_errors {s['rx_errors']}")
     assert rc == 1
     (fault,) = s["faults"]
-    if fault["code"] == "bus_error":
-        assert fault["reason"] == "receive failed: Error receiving: Network is down [Error Code 100]", fault
-        assert s["rx_errors"] >= 1
-    else:
-        assert fault["code"] in ("stale_pressure", "stale_encoder"), fault
-        assert re.fullmatch(rf"no valid (CylinderPressures|EncoderPosition) frame for \d+\.\d ms "
-                            rf"\(limit {stale_s * 1e3:g} ms\)", fault["reason"]), fault
-        assert "transmit refused (Failed to transmit: Network is down [Error Code 100])" in daemon.stderr
-        assert s["tx_errors"] >= 1 and t_fault >= stale_s - 1.0
+    assert fault["code"] == "bus_error", fault
+    assert fault["reason"] in ("receive failed: Error receiving: Network is down [Error Code 100]",
+                               "transmit failed, the interface is gone: Failed to transmit: Network is down "
+                               "[Error Code 100]"), fault
+    assert t_fault < 10.0  # at once, not after the 30 s lock-step stale timeout
     assert s["final_state"] == "finalized" and s["frames"]["received"]["EncoderPosition"] > 20
     # the emulator also meets ENETDOWN and stops with its bus-error status
     assert emu_rc == 3, emulator.stderr[-3000:]
