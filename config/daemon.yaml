@@ -10,7 +10,7 @@ daemon:
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz
-  auto_start: true                   # go active once the sensors are fresh (hil ctl start otherwise)
+  auto_start: true                   # go active once the sensors are fresh (false: stay inactive; operator start is not built yet)
   activate_after_frames: 20          # fresh encoder frames seen in inactive before going active
   e2e_fault_count: 5                 # this many rejected sensor frames ...
   e2e_fault_window_s: 1.0            # ... within this window -> fault
