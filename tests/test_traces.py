@@ -97,8 +97,9 @@ def test_python_can_has_the_claimed_formats():
         assert suffix in MESSAGE_READERS and suffix in MESSAGE_WRITERS, suffix
 
 
-@pytest.mark.parametrize("suffix", [s for s in FORMATS if s != ".mf4"] +
-                         [pytest.param(".mf4", marks=pytest.mark.skipif(not HAVE_MF4, reason="asammdf missing"))])
+# .mf4 is not claimed here: it needs asammdf, which this project does not install
+# (test_mf4_without_asammdf_is_a_clear_error checks the message a user gets instead).
+@pytest.mark.parametrize("suffix", [s for s in FORMATS if s != ".mf4"])
 def test_round_trip_of_every_format(tmp_path, suffix):
     path = tmp_path / f"t{suffix}"
     frames = [can.Message(timestamp=100.0 + 0.001 * i, arbitration_id=0x110, is_extended_id=False,
