@@ -76,14 +76,21 @@ def load(args: argparse.Namespace) -> tuple[ReplayRun | None, int, str | None]:
     return run_core(trace, settings), EXIT_OK, None
 
 
-def run(args: argparse.Namespace) -> int:
+def load_or_say_why(args: argparse.Namespace, prog: str):
+    """The replayed trace, or (None, exit status) after telling the user why it could not be read."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
-                        format="hil replay: %(levelname)s %(name)s (replayed core): %(message)s")
+                        format=f"{prog}: %(levelname)s %(name)s (replayed core): %(message)s")
     replay, status, error = load(args)
     if replay is None:
         if args.json:
             print_json({"trace": str(args.trace), "error": error, "exit_status": status})
-        print(f"hil replay: {error}", file=sys.stderr)
+        print(f"{prog}: {error}", file=sys.stderr)
+    return replay, status
+
+
+def run(args: argparse.Namespace) -> int:
+    replay, status = load_or_say_why(args, "hil replay")
+    if replay is None:
         return status
     out = result(replay, args.tolerance_V)
     if args.to_bus:

@@ -6,12 +6,11 @@ trace still gets the picture of what could be read) or bad config.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
 from hil.cli.output import print_json
-from hil.cli.replay_cmd import EXIT_UNREADABLE, load
+from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why
 from hil.controllers import LAWS
 from hil.trace.reader import FORMATS
 from hil.trace.replay import result
@@ -43,13 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil.trace.report import plot_report, report_summary, series
 
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
-                        format="hil report: %(levelname)s %(name)s (replayed core): %(message)s")
-    replay, status, error = load(args)
+    replay, status = load_or_say_why(args, "hil report")
     if replay is None:
-        if args.json:
-            print_json({"trace": str(args.trace), "error": error, "exit_status": status})
-        print(f"hil report: {error}", file=sys.stderr)
         return status
     out = result(replay, 0.0)
     data = series(replay)
