@@ -19,16 +19,8 @@ from collections.abc import Callable
 
 from hil.config import PlantSection, SimSection
 from hil.controllers import LAWS, make_controller
+from hil.metrics import percentile
 from hil.sim import run_offline
-
-
-def percentile(samples: list[float], q: float) -> float:
-    """The q-th percentile (0..100) by nearest rank of sorted samples."""
-    ordered = sorted(samples)
-    if not ordered:
-        return float("nan")
-    k = min(len(ordered) - 1, max(0, int(round(q / 100.0 * (len(ordered) - 1)))))
-    return ordered[k]
 
 
 def sched_fifo_allowed() -> bool:

@@ -21,3 +21,12 @@ def tracking_metrics(times_s: Sequence[float], errors_m: Sequence[float],
     """``steady`` (t >= steady_from_s) and ``total`` error bands."""
     steady = [e for t, e in zip(times_s, errors_m) if t >= steady_from_s]
     return {"steady": error_band_mm(steady), "total": error_band_mm(list(errors_m))}
+
+
+def percentile(samples: Sequence[float], q: float) -> float:
+    """The q-th percentile (0..100) by nearest rank of sorted samples (nan when there are none)."""
+    ordered = sorted(samples)
+    if not ordered:
+        return math.nan
+    k = min(len(ordered) - 1, max(0, int(round(q / 100.0 * (len(ordered) - 1)))))
+    return ordered[k]

@@ -23,7 +23,7 @@ from collections import Counter
 
 import can
 
-from hil.bench import percentile
+from hil.metrics import percentile
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.rt import restore_scheduler

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.gridspec import GridSpec  # noqa: E402
 
-from hil.bench import percentile  # noqa: E402
+from hil.metrics import percentile  # noqa: E402
 from hil.daemon.core import COMMAND, ENCODER, PRESSURES, STATUS  # noqa: E402
 from hil.daemon.lifecycle import State  # noqa: E402
 from hil.trace.replay import ReplayRun  # noqa: E402
