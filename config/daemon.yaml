@@ -11,6 +11,7 @@ daemon:
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz
   auto_start: true                   # go active once the sensors are fresh (false: stay inactive; operator start is not built yet)
+  listen_only: false                 # true: open the bus, decode and check the sensors, send nothing at all
   activate_after_frames: 20          # fresh encoder frames seen in inactive before going active
   e2e_fault_count: 5                 # this many rejected sensor frames ...
   e2e_fault_window_s: 1.0            # ... within this window -> fault
@@ -30,6 +31,10 @@ limits:
   position_min_m: -0.31              # soft stroke limits inside the +-0.32 m end stops
   position_max_m: 0.31
   pressure_max_Pa: 2.0e7             # 200 bar: above the 90 bar supply means a sensor fault
+  command_max_V: 10.0                # a computed command beyond this -> fault (the law saturates at u_max_V)
+  command_slew_V_per_s: 5000.0       # 5 V per 1 ms period; beyond -> fault
+  tracking_error_max_m: 0.02         # |x - x_d| beyond 20 mm while active -> fault (PID runs at about 7 mm)
+  estimator_disagreement_max_m: 0.001  # |x_hat - x_measured| beyond 1 mm: the estimate lost the encoder
 
 controller:
   law: ardsc                         # pid | rc | ardsc

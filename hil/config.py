@@ -234,6 +234,10 @@ class LimitsConfig:
     position_min_m: float = check()
     position_max_m: float = check()
     pressure_max_Pa: float = check(POSITIVE)
+    command_max_V: float = check(POSITIVE, default=10.0)
+    command_slew_V_per_s: float = check(POSITIVE, default=5000.0)
+    tracking_error_max_m: float = check(POSITIVE, default=0.02)
+    estimator_disagreement_max_m: float = check(POSITIVE, default=0.001)
 
     def validate(self) -> Problems:
         if not self.position_min_m < self.position_max_m:
@@ -248,6 +252,7 @@ class DaemonSettings:
     startup_timeout_s: float = check(POSITIVE, default=10.0)
     status_period_s: float = check(POSITIVE, default=0.01)
     auto_start: bool = True
+    listen_only: bool = False
     activate_after_frames: int = check(between(1, 100000), default=20)
     e2e_fault_count: int = check(between(1, 100000), default=5)
     e2e_fault_window_s: float = check(POSITIVE, default=1.0)

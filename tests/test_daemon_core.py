@@ -129,3 +129,83 @@ def test_timer_trigger_steps_on_control_not_on_the_frame(daemon_cfg):
     assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is None
     cmd = core.control(0.0005)
     assert cmd is not None and _command(daemon_cfg, bytes(cmd.data))["Enable"] == 0
+
+
+def _active_core(cfg, **limits):
+    """A core fed 20 quiet samples at x = 0: active, ready for a test frame."""
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    cfg = replace(cfg, limits=replace(cfg.limits, **limits))
+    core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
+    core.configure()
+    emu = Codec(cfg.dbc_path)
+    t = 0.0
+    while core.state is not State.ACTIVE:
+        core.on_frame(emu.encode("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}), t)
+        core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), t)
+        t += 0.001
+    return core, emu, t
+
+
+def _feed(core, emu, t, x):
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}), t)
+    return core.on_frame(emu.encode("EncoderPosition", {"Position": x, "PositionValid": 1}), t)
+
+
+@pytest.mark.parametrize("limits, x, code, names", [
+    ({"tracking_error_max_m": 0.002}, 0.003, FaultCode.TRACKING_ERROR, "limits.tracking_error_max_m"),
+    ({"estimator_disagreement_max_m": 1e-4}, 0.0015, FaultCode.ESTIMATOR_DISAGREEMENT,
+     "limits.estimator_disagreement_max_m"),
+    ({"command_slew_V_per_s": 100.0}, 0.0015, FaultCode.COMMAND_SLEW, "limits.command_slew_V_per_s"),
+    ({"command_max_V": 0.5}, 0.0015, FaultCode.COMMAND_SLEW, "limits.command_max_V"),
+])
+def test_safety_limits_trip_name_the_limit_and_zero_the_valve(daemon_cfg, limits, x, code, names):
+    core, emu, t = _active_core(daemon_cfg, **limits)
+    cmd = _feed(core, emu, t, x)  # a 1.5-3 mm encoder jump while tracking from rest
+    assert core.state is State.FAULT and core.lifecycle.fault_code is code, core.lifecycle.faults
+    assert names in core.lifecycle.faults[0].reason
+    sig = _command(daemon_cfg, bytes(cmd.data))
+    assert sig["SpoolCommand"] == 0 and sig["Enable"] == 0
+
+
+def test_shipped_limits_hold_in_a_clean_run(daemon_cfg, sim_config):
+    core, _ = run_inproc(daemon_cfg, sim_config[1], duration_s=6.0)
+    assert core.lifecycle.faults == []
+
+
+def test_listen_only_decodes_and_sends_nothing(daemon_cfg):
+    """A listen-only runner on a virtual bus: sensor frames decoded, not one frame transmitted, never active."""
+    import signal
+    import threading
+    import time
+
+    from hil.bus import open_bus
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    from hil.daemon.runner import BusRunner
+    cfg = replace(daemon_cfg, daemon=replace(daemon_cfg.daemon, listen_only=True))
+    channel = {"interface": "virtual", "channel": "listen-only-test"}
+    core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
+    runner = BusRunner(core, open_bus(channel, core.receive_ids))
+    sensors = can.Bus(**channel)
+    watcher = can.Bus(**channel, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF}, {"can_id": 0x210, "can_mask": 0x7FF}])
+    emu = Codec(cfg.dbc_path)
+
+    def play():
+        for _ in range(300):
+            sensors.send(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}))
+            sensors.send(emu.encode("EncoderPosition", {"Position": 0.01, "PositionValid": 1}))
+            time.sleep(0.001)
+        runner._stop_signal = signal.SIGTERM
+
+    player = threading.Thread(target=play)
+    player.start()
+    assert runner.run() == 0
+    player.join()
+    seen = [watcher.recv(0.05) for _ in range(3)]
+    sensors.shutdown()
+    watcher.shutdown()
+    s = runner.summary()
+    assert seen == [None, None, None] and s["frames"]["sent"] == {} and s["suppressed"] > 0
+    assert s["frames"]["received"]["EncoderPosition"] >= 250 and s["faults"] == []
+    assert "x 10.000 mm" in core.sensor_line() and core.state is State.FINALIZED and core.t_s == []

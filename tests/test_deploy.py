@@ -545,13 +545,13 @@ def test_readme_polarity_snippet_refuses_a_large_command(readme: str) -> None:
     assert out.returncode != 0 and not out.stdout
 
 
-def test_readme_does_not_claim_a_daemon_listen_only_mode(readme: str) -> None:
-    """The README says there is none (planned); if `hil run` grows one, this page needs rewriting."""
+def test_readme_uses_the_daemon_listen_only_mode(readme: str) -> None:
+    """Section 4 uses `hil run --listen-only`, which must exist with that name."""
     sub = next(a for a in build_parser()._actions if getattr(a, "choices", None) and "run" in a.choices)
     run_options = [o for a in sub.choices["run"]._actions for o in a.option_strings]
-    assert not [o for o in run_options if "listen" in o], \
-        f"`hil run` now has {run_options}: update deploy/README.md section 4"
-    assert "no listen-only mode" in readme and "planned" in readme
+    assert "--listen-only" in run_options
+    assert "hil run --config /etc/vccs-hil/daemon.yaml --bus can0 --listen-only" in readme
+    assert "transmits nothing at all" in readme
 
 
 def test_readme_and_unit_agree_on_paths(readme: str, unit: dict) -> None:

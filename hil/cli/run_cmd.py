@@ -30,6 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil run --bus can0            # a rig (see README, Deploy to a rig)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
+    p.add_argument("--listen-only", action="store_true",
+                   help="open the bus, decode and check the sensors, log them, and send nothing at all")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
@@ -57,15 +59,18 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
         ctl.gain_set(args.gains)  # unknown name -> ConfigError naming the choices
         ctl = replace(ctl, gains=args.gains)
     cfg = replace(cfg, controller=ctl, lockstep=cfg.lockstep or args.lockstep)
+    if getattr(args, "listen_only", False):
+        cfg = replace(cfg, daemon=replace(cfg.daemon, listen_only=True))
     if args.bus:
         cfg = replace(cfg, bus=resolve_profile(args.bus, "--bus", "bus"))
     return cfg
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.WARNING - 10 * args.verbose, stream=sys.stderr,
-                        format="hil run: %(levelname)s %(name)s: %(message)s")
     cfg = daemon_config(args)
+    quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
+    logging.basicConfig(level=quiet - 10 * args.verbose, stream=sys.stderr,
+                        format="hil run: %(levelname)s %(name)s: %(message)s")
     codec = Codec(cfg.dbc_path)
     core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=args.duration)
     recorder = TraceRecorder(args.record) if args.record else None

@@ -81,6 +81,7 @@ class DaemonCore:
         self._encoder: dict[str, float] | None = None
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
+        self._u_previous: float | None = None
 
     # ------------------------------------------------------------------ life
     def configure(self) -> None:
@@ -90,6 +91,7 @@ class DaemonCore:
         """Go active: the reference ramps from where the cylinder stands onto eq (35)."""
         self.lifecycle.activate()
         self.controller.reset()
+        self._u_previous = None
         self.reference = Reference(self.cfg.trajectory, start_m=x_start_m)
         self.samples_active = 0
 
@@ -160,7 +162,8 @@ class DaemonCore:
         u = 0.0
         if state is State.INACTIVE:
             self.fresh_frames += 1
-            if self.cfg.daemon.auto_start and self.fresh_frames >= self.cfg.daemon.activate_after_frames:
+            d = self.cfg.daemon
+            if d.auto_start and not d.listen_only and self.fresh_frames >= d.activate_after_frames:
                 self.activate(x)
                 steps, state = 0, State.ACTIVE
         if state is State.ACTIVE:
@@ -173,10 +176,32 @@ class DaemonCore:
             self.x_m.append(x)
             self.xd_m.append(xd)
             self.u_V.append(u)
+            self._check_step(x, u, steps, now_s)
             if self.duration_s is not None and t >= self.duration_s - 1e-9:
                 self.finished = True
                 self.lifecycle.deactivate()  # the last command of the run is already zero and disabled
         return self.command(u, now_s)
+
+    def _check_step(self, x: float, u: float, steps: int, now_s: float) -> None:
+        """The safety limits of an active step; a trip latches a fault and this step commands zero."""
+        lim = self.cfg.limits
+        e = self.last_error_m
+        previous, self._u_previous = self._u_previous, u
+        slew = abs(u - previous) / (max(steps, 1) * self.period_s) if previous is not None else 0.0
+        if abs(e) > lim.tracking_error_max_m:
+            self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
+                       f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
+        elif abs(self._x_hat - x) > lim.estimator_disagreement_max_m:
+            self.fault(now_s, FaultCode.ESTIMATOR_DISAGREEMENT,
+                       f"estimated position {self._x_hat * 1e3:.3f} mm is {abs(self._x_hat - x) * 1e3:.3f} mm from the "
+                       f"encoder, beyond {lim.estimator_disagreement_max_m * 1e3:g} mm "
+                       f"(limits.estimator_disagreement_max_m)")
+        elif abs(u) > lim.command_max_V:
+            self.fault(now_s, FaultCode.COMMAND_SLEW, f"command {u:.3f} V beyond the limit {lim.command_max_V:g} V "
+                       f"(limits.command_max_V)")
+        elif slew > lim.command_slew_V_per_s:
+            self.fault(now_s, FaultCode.COMMAND_SLEW, f"command slew {slew:.0f} V/s beyond the limit "
+                       f"{lim.command_slew_V_per_s:g} V/s (limits.command_slew_V_per_s)")
 
     def _check_sensors(self, sig: dict[str, float], x: float, now_s: float) -> None:
         lim = self.cfg.limits
@@ -236,6 +261,13 @@ class DaemonCore:
         return self.codec.encode(STATUS, {"LifecycleState": int(self.lifecycle.state),
                                           "FaultCode": int(self.lifecycle.fault_code),
                                           "TrackingError": e, "OverrunCount": min(self.overruns, 65535)})
+
+    def sensor_line(self) -> str:
+        """The newest sensor values and the frame counts, for a person watching a listen-only run."""
+        x = self._encoder["Position"] * 1e3 if self._encoder else float("nan")
+        seen = ", ".join(f"{n} {c}" for n, c in sorted(self.codec.accepted.items())) or "no frames yet"
+        return (f"x {x:.3f} mm, p1 {self.p1_Pa / BAR_Pa:.2f} bar, p2 {self.p2_Pa / BAR_Pa:.2f} bar; "
+                f"accepted: {seen}; rejected: {self._reject_summary()}; state {self.lifecycle.state.name.lower()}")
 
     # ---------------------------------------------------------------- results
     def summary(self) -> dict:

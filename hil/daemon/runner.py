@@ -117,6 +117,8 @@ class BusRunner:
         self.realtime = realtime or {}  # what hil.rt granted, for the summary
         self._stop_signal: int | None = None
         self._tx_failing_since: float | None = None
+        self.listen_only = core.cfg.daemon.listen_only
+        self.suppressed = 0  # frames not sent because of listen-only
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._stop_signal = signum
@@ -130,7 +132,7 @@ class BusRunner:
         status_period = core.cfg.daemon.status_period_s
         core.start_s = start = clock()
         core.configure()
-        next_status = start
+        next_status = next_show = start
         next_deadline = start + period
         cpu0 = time.process_time()
         try:
@@ -169,6 +171,9 @@ class BusRunner:
                 if now >= next_status:
                     self._send(core.status_message(), None)
                     next_status += status_period * (1 + int((now - next_status) / status_period))
+                if self.listen_only and now >= next_show:
+                    next_show = now + 1.0
+                    log.info("listen-only: %s", core.sensor_line())
         finally:
             self.wall_s = clock() - start
             self.cpu_s = time.process_time() - cpu0
@@ -181,6 +186,9 @@ class BusRunner:
         return 1 if core.lifecycle.faults else 0
 
     def _send(self, msg: can.Message, t_rx: float | None) -> None:
+        if self.listen_only:  # first power-up on a rig: decode and check, never transmit
+            self.suppressed += 1
+            return
         try:
             self.bus.send(msg)
         except (can.CanError, OSError, ValueError) as exc:
@@ -256,5 +264,7 @@ class BusRunner:
             "realtime": self.realtime,
             "trigger": self.trigger,
             "commands_sha256": self.commands.hexdigest(),
+            "listen_only": self.listen_only,
+            "suppressed": self.suppressed,
         })
         return out
