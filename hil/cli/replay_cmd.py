@@ -88,6 +88,14 @@ def load_or_say_why(args: argparse.Namespace, prog: str):
     return replay, status
 
 
+def say_problems(replay, out: dict, prog: str) -> None:
+    """The replay's warnings and the trace's reading problems, on stderr."""
+    for line in out["warnings"]:
+        print(f"{prog}: warning: {line}", file=sys.stderr)
+    for line in replay.trace.problem_messages():
+        print(f"{prog}: {line}", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     replay, status = load_or_say_why(args, "hil replay")
     if replay is None:
@@ -103,10 +111,7 @@ def run(args: argparse.Namespace) -> int:
     elif check["mismatches"] or not check["commands_compared"]:
         status = EXIT_MISMATCH
     out["exit_status"] = status
-    for line in out["warnings"]:
-        print(f"hil replay: warning: {line}", file=sys.stderr)
-    for line in replay.trace.problem_messages():
-        print(f"hil replay: {line}", file=sys.stderr)
+    say_problems(replay, out, "hil replay")
     if args.json:
         print_json(out)
     else:

@@ -6,11 +6,10 @@ trace still gets the picture of what could be read) or bad config.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from hil.cli.output import print_json
-from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why
+from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why, say_problems
 from hil.controllers import LAWS
 from hil.trace.reader import FORMATS
 from hil.trace.replay import result
@@ -52,10 +51,7 @@ def run(args: argparse.Namespace) -> int:
     summary["plot"] = str(path)
     status = EXIT_UNREADABLE if replay.trace.fatal_problems else 0
     summary["exit_status"] = status
-    for line in out["warnings"]:
-        print(f"hil report: warning: {line}", file=sys.stderr)
-    for line in replay.trace.problem_messages():
-        print(f"hil report: {line}", file=sys.stderr)
+    say_problems(replay, out, "hil report")
     if args.json:
         print_json(summary)
     else:
