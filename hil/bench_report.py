@@ -131,20 +131,12 @@ def rows(r: dict) -> list[Row]:
     core = _get(r, "daemon_core_us", "encoder_to_command") or {}
     out.append(_row("daemon core in-process, encoder -> command", f"{_num(core.get('median'))} us "
                     f"(p99 {_num(core.get('p99'))})", core.get("median")))
-    lat = r.get("latency_us") or {}
-    out.append(_row("daemon latency p50", f"{_num(lat.get('p50'))} us", lat.get("p50"), "<=",
-                    t["latency_p50_us"], " us"))
-    out.append(_row("daemon latency p99", f"{_num(lat.get('p99'))} us", lat.get("p99"), "<=",
-                    t["latency_p99_us"], " us"))
-    out.append(_row("daemon latency p99.9 / max", f"{_num(lat.get('p99.9'))} / {_num(lat.get('max'))} us",
-                    lat.get("p99.9")))
-    e2e = r.get("e2e_latency_us") or {}
-    out.append(_row("sample -> command p50", f"{_num(e2e.get('p50'))} us", e2e.get("p50"), "<=",
-                    t["e2e_p50_us"], " us"))
-    out.append(_row("sample -> command p99", f"{_num(e2e.get('p99'))} us", e2e.get("p99"), "<=",
-                    t["e2e_p99_us"], " us"))
-    out.append(_row("sample -> command p99.9 / max", f"{_num(e2e.get('p99.9'))} / {_num(e2e.get('max'))} us",
-                    e2e.get("p99.9")))
+    for key, label, target in (("latency_us", "daemon latency", "latency"), ("e2e_latency_us", "sample -> command", "e2e")):
+        lat = r.get(key) or {}
+        for q in ("p50", "p99"):
+            out.append(_row(f"{label} {q}", f"{_num(lat.get(q))} us", lat.get(q), "<=", t[f"{target}_{q}_us"], " us"))
+        out.append(_row(f"{label} p99.9 / max", f"{_num(lat.get('p99.9'))} / {_num(lat.get('max'))} us",
+                        lat.get("p99.9")))
     loop = r.get("loop") or {}
     for key, label in (("realtime", "real-time on"), ("no_realtime", "real-time off")):
         fig = loop.get(key)
