@@ -10,11 +10,13 @@ daemon:
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz
-  auto_start: true                   # go active once the sensors are fresh (false: stay inactive; operator start is not built yet)
+  auto_start: true                   # go active once the sensors are fresh (false: wait for `hil ctl arm` and `hil ctl start`)
   listen_only: false                 # true: open the bus, decode and check the sensors, send nothing at all
   activate_after_frames: 20          # fresh encoder frames seen in inactive before going active
   e2e_fault_count: 5                 # this many rejected sensor frames ...
   e2e_fault_window_s: 1.0            # ... within this window -> fault
+  control_socket: ""                 # `hil ctl` socket (AF_UNIX, mode 0660), e.g. /run/vccs-hil/control.sock; "": none
+  stop_ramp_s: 0.5                   # `hil ctl stop`: reference to rest over this time, then zero valve
   realtime:
     sched_fifo_priority: 80          # 0: do not ask for SCHED_FIFO
     lock_memory: true                # mlockall(MCL_CURRENT | MCL_FUTURE)

@@ -8,6 +8,7 @@ style serve both.  Numbers from the paper are cited in the shipped YAML files.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator, Literal
@@ -17,6 +18,8 @@ from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, chec
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 DEFAULT_DAEMON_CONFIG = CONFIG_DIR / "daemon.yaml"
 DEFAULT_EMULATOR_CONFIG = CONFIG_DIR / "emulator.yaml"
+#: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
+UNIX_PATH_MAX = 107
 
 Problems = Iterator[tuple[str, str, Any]]
 
@@ -256,7 +259,15 @@ class DaemonSettings:
     activate_after_frames: int = check(between(1, 100000), default=20)
     e2e_fault_count: int = check(between(1, 100000), default=5)
     e2e_fault_window_s: float = check(POSITIVE, default=1.0)
+    #: operator control socket (``hil ctl``), AF_UNIX, mode 0660; "" for none
+    control_socket: str = ""
+    #: ``hil ctl stop``: the reference comes to rest over this long, then the valve is zeroed
+    stop_ramp_s: float = check(between(0.001, 60.0), default=0.5)
     realtime: RealtimeConfig = RealtimeConfig()
+
+    def validate(self) -> Problems:
+        if len(os.fsencode(self.control_socket)) > UNIX_PATH_MAX:
+            yield "control_socket", f"a path of at most {UNIX_PATH_MAX} bytes (the AF_UNIX limit)", self.control_socket
 
 
 class ProcessFiles:

@@ -37,3 +37,37 @@ class Reference:
         dsigma = 30.0 * r * r * (1.0 - r) * (1.0 - r) / self.ramp_s
         gap = xd - self.start_m
         return self.start_m + gap * sigma, dxd * sigma + gap * dsigma
+
+
+class StopRamp:
+    """The reference brought to rest (``hil ctl stop``): from (x0, v0) at t0, the velocity fades out over T.
+
+    With s = (t - t0)/T: v = v0*(1 - 3s^2 + 2s^3), x = x0 + v0*T*(s - s^3 + s^4/2).
+    Position and velocity join the running reference without a step, the
+    deceleration is zero at both ends and at most 1.5*|v0|/T, the motion never
+    reverses, and the reference rests at x0 + v0*T/2.  Where that rest point
+    would lie beyond ``[lo_m, hi_m]``, T is shortened so the ramp ends on the
+    bound instead (the cylinder never coasts into the soft limits).
+    """
+
+    def __init__(self, *, t0_s: float, x0_m: float, v0_m_s: float, duration_s: float,
+                 lo_m: float, hi_m: float) -> None:
+        room_m = max(0.0, hi_m - x0_m if v0_m_s > 0 else x0_m - lo_m)
+        if abs(v0_m_s) * duration_s > 2.0 * room_m:
+            duration_s = 2.0 * room_m / abs(v0_m_s)
+        self.t0_s, self.x0_m, self.v0_m_s, self.duration_s = t0_s, x0_m, v0_m_s, duration_s
+        self.rest_m = x0_m + 0.5 * v0_m_s * duration_s
+
+    @property
+    def end_s(self) -> float:
+        """When the reference is at rest (same time base as ``t0_s``)."""
+        return self.t0_s + self.duration_s
+
+    def sample(self, t_s: float) -> tuple[float, float]:
+        """(x_d in m, dx_d/dt in m/s) at time t_s (the time base of the reference it replaces)."""
+        if t_s >= self.end_s:
+            return self.rest_m, 0.0
+        s = max(0.0, t_s - self.t0_s) / self.duration_s
+        s2 = s * s
+        return (self.x0_m + self.v0_m_s * self.duration_s * (s - s2 * s + 0.5 * s2 * s2),
+                self.v0_m_s * (1.0 - 3.0 * s2 + 2.0 * s2 * s))

@@ -13,9 +13,12 @@ from hil.cli.output import print_json, results_table
 from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
 from hil.controllers import LAWS, make_controller
+from hil.daemon.control import ControlError, ControlServer
 from hil.daemon.core import DaemonCore
+from hil.daemon.operator import COMMANDS
 from hil.daemon.runner import BusRunner
 from hil.rt import apply_realtime, freeze_gc
+from hil.schema import ConfigError
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
 
@@ -27,11 +30,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "(latched, zero command). SIGINT/SIGTERM: zero and disable the valve, close the bus.",
         epilog="examples:\n  hil run --config config/daemon.yaml --duration 15 --json\n"
                "  hil run --bus vcan --lockstep --controller rc\n"
-               "  hil run --bus can0            # a rig (see README, Deploy to a rig)",
+               "  hil run --bus can0            # a rig (see README, Deploy to a rig)\n"
+               "  hil run --control-socket /tmp/hil.sock   # then: hil ctl --socket /tmp/hil.sock status",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
     p.add_argument("--listen-only", action="store_true",
                    help="open the bus, decode and check the sensors, log them, and send nothing at all")
+    p.add_argument("--control-socket", metavar="PATH",
+                   help="operator control socket for `hil ctl` (AF_UNIX, mode 0660; default: daemon.control_socket; "
+                        "'' for none)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
@@ -61,6 +68,10 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
     cfg = replace(cfg, controller=ctl, lockstep=cfg.lockstep or args.lockstep)
     if getattr(args, "listen_only", False):
         cfg = replace(cfg, daemon=replace(cfg.daemon, listen_only=True))
+    if getattr(args, "control_socket", None) is not None:
+        cfg = replace(cfg, daemon=replace(cfg.daemon, control_socket=args.control_socket))
+        for _key, expected, got in cfg.daemon.validate():
+            raise ConfigError("command line", "--control-socket", expected, got)
     if args.bus:
         cfg = replace(cfg, bus=resolve_profile(args.bus, "--bus", "bus"))
     return cfg
@@ -78,13 +89,24 @@ def run(args: argparse.Namespace) -> int:
     # and frames queued meanwhile would be stale on the first receive.
     realtime = apply_realtime(cfg.daemon.realtime)
     realtime["gc_frozen"] = freeze_gc(cfg.daemon.realtime)
+    try:  # before the bus: a second daemon must not touch the bus at all
+        control = ControlServer(cfg.daemon.control_socket, commands=COMMANDS) if cfg.daemon.control_socket else None
+    except ControlError as exc:
+        print(f"hil run: refusing to start: {exc}", file=sys.stderr)
+        return 2
     try:
         bus = open_bus(cfg.bus, core.receive_ids)
     except BusError as exc:
         print(f"hil run: {exc}", file=sys.stderr)
+        if control is not None:
+            control.close()
         return 3
-    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder, realtime=realtime)
-    status = runner.run()
+    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder, realtime=realtime, control=control)
+    try:
+        status = runner.run()
+    finally:
+        if control is not None:
+            control.close()
     summary = runner.summary()
     summary["gains"] = cfg.controller.gains
     summary["lockstep"] = cfg.lockstep

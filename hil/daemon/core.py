@@ -13,6 +13,7 @@ emulator's sample clock.
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 
 import can
@@ -23,7 +24,7 @@ from hil.controllers.base import Controller
 from hil.daemon.estimator import VelocityEstimator
 from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.metrics import STEADY_FROM_S, tracking_metrics
-from hil.trajectory import Reference
+from hil.trajectory import Reference, StopRamp
 
 log = logging.getLogger("hil.core")
 
@@ -56,6 +57,9 @@ class DaemonCore:
                             for n in (ENCODER, PRESSURES, VALVE_STATUS)]
         self.start_s = start_s
         self.finished = False
+        #: go active by itself once the sensors are fresh; an operator command (hil ctl) turns this off for good
+        self.auto_start = d.auto_start and not d.listen_only
+        self.stop_at_s = math.inf  # operator stop: when (reference time) the stop ramp is at rest
         self.overruns = 0
         self.missed_samples = 0
         self.spool_feedback_V = 0.0
@@ -94,6 +98,24 @@ class DaemonCore:
         self._u_previous = None
         self.reference = Reference(self.cfg.trajectory, start_m=x_start_m)
         self.samples_active = 0
+        self.stop_at_s = math.inf
+
+    def stop(self) -> StopRamp:
+        """Operator stop: the reference comes to rest from where it is now; at rest, zero valve and inactive."""
+        t = self.samples_active * self.period_s
+        xd, dxd = self.reference.sample(t)
+        lim, tr = self.cfg.limits, self.cfg.trajectory
+        # the rest point stays inside the trajectory's own envelope (and the soft limits)
+        lo = max(lim.position_min_m, min(tr.offset_m - tr.amplitude_m, xd))
+        hi = min(lim.position_max_m, max(tr.offset_m + tr.amplitude_m, xd))
+        ramp = StopRamp(t0_s=t, x0_m=xd, v0_m_s=dxd, duration_s=self.cfg.daemon.stop_ramp_s, lo_m=lo, hi_m=hi)
+        self.reference, self.stop_at_s = ramp, ramp.end_s
+        return ramp
+
+    @property
+    def position_m(self) -> float | None:
+        """The newest accepted encoder position (None before the first)."""
+        return None if self._encoder is None else self._encoder["Position"]
 
     @property
     def state(self) -> State:
@@ -162,8 +184,7 @@ class DaemonCore:
         u = 0.0
         if state is State.INACTIVE:
             self.fresh_frames += 1
-            d = self.cfg.daemon
-            if d.auto_start and not d.listen_only and self.fresh_frames >= d.activate_after_frames:
+            if self.auto_start and self.fresh_frames >= self.cfg.daemon.activate_after_frames:
                 self.activate(x)
                 steps, state = 0, State.ACTIVE
         if state is State.ACTIVE:
@@ -177,6 +198,9 @@ class DaemonCore:
             self.xd_m.append(xd)
             self.u_V.append(u)
             self._check_step(x, u, steps, now_s)
+            if t >= self.stop_at_s - 1e-9 and self.lifecycle.state is State.ACTIVE:
+                self.lifecycle.deactivate()  # at rest: this step's command is already zero and disabled
+                log.info("operator stop: at rest at %.3f mm, valve zeroed", xd * 1e3)
             if self.duration_s is not None and t >= self.duration_s - 1e-9:
                 self.finished = True
                 self.lifecycle.deactivate()  # the last command of the run is already zero and disabled

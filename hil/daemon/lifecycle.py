@@ -1,5 +1,9 @@
 """Lifecycle of the daemon, after ros2_control: unconfigured -> inactive -> active, and a latched fault.
 
+An operator start (``hil ctl``) needs the daemon armed first: ``arm`` is a
+separate, deliberate step in inactive, and leaving active or latching a fault
+disarms it, so every start is armed anew.
+
 The numbers are those of the DBC's VAL_ tables (ControllerStatus.LifecycleState
 and .FaultCode), so the status frame carries them as they are.
 """
@@ -47,12 +51,13 @@ class Fault:
 
 
 class Lifecycle:
-    """The state and the faults raised, in order; a fault latches until ``reset()``."""
+    """The state, the arming and the faults raised, in order; a fault latches until ``reset()``."""
 
     def __init__(self) -> None:
         self.state = State.UNCONFIGURED
         self.fault_code = FaultCode.NONE
         self.faults: list[Fault] = []
+        self.armed = False
 
     def configure(self) -> None:
         self._move(State.UNCONFIGURED, State.INACTIVE)
@@ -62,12 +67,20 @@ class Lifecycle:
 
     def deactivate(self) -> None:
         self._move(State.ACTIVE, State.INACTIVE)
+        self.armed = False
+
+    def arm(self) -> None:
+        """Allow the next operator start (inactive only)."""
+        if self.state is not State.INACTIVE:
+            raise RuntimeError(f"lifecycle: cannot arm in {self.state.name.lower()}")
+        self.armed = True
+        log.info("lifecycle: armed")
 
     def fault(self, t_s: float, code: FaultCode, reason: str) -> bool:
         """Latch a fault; the first cause wins (later ones while latched are not recorded). True if new."""
         if self.state in (State.FAULT, State.FINALIZED):
             return False
-        self.state, self.fault_code = State.FAULT, code
+        self.state, self.fault_code, self.armed = State.FAULT, code, False
         self.faults.append(Fault(t_s, code, reason))
         log.error("FAULT %s at t=%.3f s: %s; valve commanded to zero", code.name.lower(), t_s, reason)
         return True

@@ -10,6 +10,11 @@ Transmit policy: a frame the bus refuses (socketcan ENOBUFS "Transmit buffer
 full", a closed interface) is counted and dropped - the next period's command
 supersedes it and the amplifier's command timeout is the backstop; refusals
 lasting longer than the stale timeout latch a bus fault.
+
+Operator commands (hil.daemon.control, hil.daemon.operator) arrive in a deque
+filled by the control socket's thread; the loop tests it once per iteration
+and applies a request between two frames.  A command that leaves the valve
+disabled (estop) sends the zero command at once, not at the next sample.
 """
 from __future__ import annotations
 
@@ -19,13 +24,15 @@ import logging
 import math
 import signal
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import can
 
 from hil.metrics import percentile
+from hil.daemon.control import ControlServer, Request
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
+from hil.daemon.operator import Operator
 from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 
@@ -102,7 +109,8 @@ class BusRunner:
     """Runs a DaemonCore against an open bus until it finishes or a signal stops it."""
 
     def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor",
-                 recorder: TraceRecorder | None = None, realtime: dict[str, object] | None = None) -> None:
+                 recorder: TraceRecorder | None = None, realtime: dict[str, object] | None = None,
+                 control: ControlServer | None = None) -> None:
         if trigger not in ("sensor", "timer"):
             raise ValueError(f"trigger must be 'sensor' or 'timer', got {trigger!r}")
         self.core, self.bus, self.trigger, self.recorder = core, bus, trigger, recorder
@@ -119,12 +127,14 @@ class BusRunner:
         self._tx_failing_since: float | None = None
         self.listen_only = core.cfg.daemon.listen_only
         self.suppressed = 0  # frames not sent because of listen-only
+        self.control = control
+        self.operator = Operator(self)
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._stop_signal = signum
 
     def run(self) -> int:
-        """The loop; returns 0 on a clean finish or stop, 1 when it ended in a latched fault."""
+        """The loop; returns 0 on a clean finish or stop, 1 when it ended in a latched fault (not reset)."""
         core = self.core
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         clock = time.perf_counter
@@ -135,6 +145,7 @@ class BusRunner:
         next_status = next_show = start
         next_deadline = start + period
         cpu0 = time.process_time()
+        requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
         try:
             while self._stop_signal is None and not core.finished:
                 now = clock()
@@ -168,6 +179,8 @@ class BusRunner:
                 cmd = core.on_tick(now)
                 if cmd is not None:
                     self._send(cmd, now)
+                if requests:
+                    self._serve(requests.popleft(), now)
                 if now >= next_status:
                     self._send(core.status_message(), None)
                     next_status += status_period * (1 + int((now - next_status) / status_period))
@@ -178,12 +191,21 @@ class BusRunner:
             self.wall_s = clock() - start
             self.cpu_s = time.process_time() - cpu0
             restore_scheduler()
+            ended_in_fault = core.state is State.FAULT
             self._shutdown()
             for s, handler in previous.items():
                 signal.signal(s, handler)
         if self._stop_signal is not None:
             log.info("stopped by %s", signal.Signals(self._stop_signal).name)
-        return 1 if core.lifecycle.faults else 0
+        return 1 if ended_in_fault else 0
+
+    def _serve(self, request: Request, now: float) -> None:
+        """Apply one operator command; a valve it disabled gets its zero command now."""
+        reply = self.operator.apply(request.command, now)
+        core = self.core
+        if core.last_command_enabled and not core.lifecycle.commanding:
+            self._send(core.command(0.0, now), None)
+        request.answer(reply)
 
     def _send(self, msg: can.Message, t_rx: float | None) -> None:
         if self.listen_only:  # first power-up on a rig: decode and check, never transmit

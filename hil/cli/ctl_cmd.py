@@ -1,0 +1,125 @@
+"""`hil ctl`: operator control of a running daemon over its local Unix socket (no network listener).
+
+Exit status: 0 the daemon did it, 1 the daemon refused (the reason on stderr),
+2 no daemon listens at the socket path (or it did not answer).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+from typing import Any
+
+from hil.daemon.control import DEFAULT_CONTROL_SOCKET
+from hil.daemon.operator import COMMANDS
+
+EXIT_OK, EXIT_REFUSED, EXIT_NO_DAEMON = 0, 1, 2
+
+EPILOG = f"""\
+commands:
+  status   state, arming, fault, sensor freshness, position, reference, error, pressures, command, counts
+  arm      allow the next start (inactive only)
+  start    go active (refused unless armed, sensors fresh, position inside the soft limits)
+  stop     the reference comes to rest over daemon.stop_ramp_s, then zero valve, inactive, disarmed
+  estop    latch fault operator_estop: zero command at once (any state)
+  reset    leave a latched fault for inactive, disarmed
+
+examples:
+  hil ctl status
+  hil ctl arm && hil ctl start
+  hil ctl --socket /tmp/hil.sock stop
+  hil ctl status --json | jq .position_mm
+
+exit status: 0 done, 1 refused (reason on stderr), 2 no daemon at the socket
+(default socket: {DEFAULT_CONTROL_SOCKET}, the daemon's daemon.control_socket)
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ctl", help="operator control of a running daemon: status, arm, start, stop, estop, reset",
+                       description="Send one operator command to a running `hil run` over its control socket "
+                                   "and print the daemon's reply.",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("cmd", choices=COMMANDS, metavar="COMMAND", help=" | ".join(COMMANDS))
+    p.add_argument("--socket", default=DEFAULT_CONTROL_SOCKET, metavar="PATH",
+                   help="the daemon's control socket (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the daemon's reply as it came (one JSON object)")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="give up after S seconds (default: 5)")
+    p.set_defaults(run=run)
+
+
+def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
+    """Send one command to the daemon at ``path``; its reply. OSError when nobody listens or answers."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout_s)
+        sock.connect(path)
+        sock.sendall(json.dumps({"cmd": command}).encode() + b"\n")
+        with sock.makefile("rb") as stream:
+            line = stream.readline()
+    if not line:
+        raise ConnectionError("the daemon closed the connection without a reply")
+    return json.loads(line)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        reply = request(args.socket, args.cmd, args.timeout)
+    except (OSError, ValueError) as exc:
+        what = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        print(f"hil ctl: no daemon answers at {args.socket}: {what} (is `hil run` running with "
+              f"--control-socket {args.socket} or daemon.control_socket set?)", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    if args.json:
+        print(json.dumps(reply))
+    else:
+        print(readable(reply))
+    if not reply.get("ok"):
+        print(f"hil ctl {args.cmd}: refused: {reply.get('reason', 'no reason given')}", file=sys.stderr)
+        return EXIT_REFUSED
+    return EXIT_OK
+
+
+def readable(reply: dict[str, Any]) -> str:
+    """The reply as a few lines for a person: state first, then what happened or the status fields."""
+    state = reply.get("state", "?")
+    head = f"state {state}" + (", armed" if reply.get("armed") else "")
+    if reply.get("fault"):
+        head += f", fault {reply['fault']}"
+        if reply.get("fault_reason"):
+            head += f": {reply['fault_reason']}"
+    lines = [head]
+    if "message" in reply:
+        lines.append(reply["message"])
+    if reply.get("cmd") == "status" and reply.get("ok"):
+        lines += _status_lines(reply)
+    return "\n".join(lines)
+
+
+def _status_lines(r: dict[str, Any]) -> list[str]:
+    s = r["sensors"]
+    fresh = "fresh" if s["fresh"] else "NOT fresh"
+    lines = [f"sensors {fresh}: encoder {_ms(s['encoder_age_ms'])}, pressures {_ms(s['pressure_age_ms'])} "
+             f"(limit {s['stale_timeout_ms']:g} ms)",
+             f"position {_num(r['position_mm'], 'mm')}, reference {_num(r['reference_mm'], 'mm')}, "
+             f"error {_num(r['error_mm'], 'mm')}",
+             f"p1 {r['p1_bar']:.2f} bar, p2 {r['p2_bar']:.2f} bar; command {r['command_V']:+.3f} V "
+             f"({'enabled' if r['enabled'] else 'disabled'}), spool feedback {r['spool_feedback_V']:+.3f} V"]
+    if r.get("stopping"):
+        lines.append(f"stopping: at rest at {r['stopping']['rest_mm']:.3f} mm in {r['stopping']['at_rest_in_s']:.3f} s")
+    c = r["counts"]
+    lines.append("received " + (", ".join(f"{n} {k}" for n, k in c["received"].items()) or "nothing")
+                 + "; sent " + (", ".join(f"{n} {k}" for n, k in c["sent"].items()) or "nothing"))
+    lines.append(f"rejected {', '.join(f'{n} {k}' for n, k in c['rejected'].items()) or 'none'}; overruns "
+                 f"{c['overruns']}, missed samples {c['missed_samples']}, tx errors {c['tx_errors']}")
+    lines.append(f"auto start {'on' if r['auto_start'] else 'off'}, listen-only {'on' if r['listen_only'] else 'off'}, "
+                 f"up {r['uptime_s']:.1f} s, faults so far {len(r['faults'])}")
+    return lines
+
+
+def _ms(v: float | None) -> str:
+    return "never" if v is None else f"{v:.1f} ms old"
+
+
+def _num(v: float | None, unit: str) -> str:
+    return "-" if v is None else f"{v:.3f} {unit}"

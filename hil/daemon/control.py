@@ -1,0 +1,186 @@
+"""The daemon's operator control socket (`hil ctl`): AF_UNIX, mode 0660, one JSON object per line.
+
+Why a thread and a queue: the control loop must not pay for the socket.  A
+small thread blocks in ``accept``/``recv`` (no wake-ups while nobody talks to
+the daemon), parses and checks each request, and appends it to a deque; the
+loop tests that deque once per iteration (an empty-deque truth test, tens of
+nanoseconds) and, when a request is there, applies it between two frames and
+hands the reply back.  So a request takes effect at most one loop iteration
+later (the receive timeout is at most one control period), is applied by the
+one thread that owns the daemon's state (no lock on the per-frame path), and
+its reply tells what the loop really did.
+
+Protocol: ``{"cmd": "start"}`` in, a JSON object out on one line, e.g.
+``{"ok": false, "cmd": "start", "state": "inactive", "reason": "not armed: ..."}``.
+A connection may send several requests.  There is no network listener.
+
+The socket file: created with mode 0660 (umask set around ``bind``, then
+chmod); a socket file left by a dead daemon (nobody accepts on it) is
+replaced; one a live daemon listens on makes start-up fail with a clear error;
+anything that is not a socket is never removed.  Closing removes the file.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import stat
+import threading
+from collections import deque
+from collections.abc import Collection
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("hil.control")
+
+SOCKET_MODE = 0o660
+#: where `hil ctl` looks by default: the systemd unit's RuntimeDirectory (deploy/vccs-hil.service)
+DEFAULT_CONTROL_SOCKET = "/run/vccs-hil/control.sock"
+MAX_REQUEST_BYTES = 4096
+THREAD_STACK_BYTES = 512 * 1024
+
+
+class ControlError(RuntimeError):
+    """The control socket cannot be created (a live daemon holds it, a bad path, permissions)."""
+
+
+class Request:
+    """One checked request on its way to the control loop, and the loop's reply on its way back."""
+
+    __slots__ = ("command", "reply", "_done")
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+        self.reply: dict[str, Any] | None = None
+        self._done = threading.Event()
+
+    def answer(self, reply: dict[str, Any]) -> None:
+        """Called by the control loop once the request is applied."""
+        self.reply = reply
+        self._done.set()
+
+    def wait(self, timeout_s: float) -> dict[str, Any] | None:
+        return self.reply if self._done.wait(timeout_s) else None
+
+
+class ControlServer:
+    """Listens on ``path``; the control loop pops ``requests`` and answers each one."""
+
+    def __init__(self, path: str | Path, *, commands: Collection[str], reply_timeout_s: float = 2.0,
+                 client_timeout_s: float = 10.0) -> None:
+        self.path = Path(path)
+        self.commands = tuple(commands)
+        self.reply_timeout_s = reply_timeout_s
+        self.client_timeout_s = client_timeout_s
+        #: filled by the socket thread, emptied by the control loop (deque append/popleft are thread-safe)
+        self.requests: deque[Request] = deque()
+        self._sock = _listen(self.path)
+        self._inode = os.stat(self.path).st_ino
+        self._closed = False
+        self._thread = threading.Thread(target=self._accept_loop, name="hil-ctl", daemon=True)
+        # a small stack: under mlockall(MCL_FUTURE) a thread's whole stack is resident (8 MiB by default)
+        previous = threading.stack_size(THREAD_STACK_BYTES)
+        try:
+            self._thread.start()
+        finally:
+            threading.stack_size(previous)
+        log.info("control socket at %s (mode %o)", self.path, SOCKET_MODE)
+
+    def close(self) -> None:
+        """Stop listening, answer what is still queued, remove the socket file (if it is still ours)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)  # wakes the thread out of accept()
+        except OSError:
+            pass
+        self._sock.close()
+        self._thread.join(1.0)  # a client mid-conversation may hold it; it is a daemon thread
+        while self.requests:
+            self.requests.popleft().answer({"ok": False, "reason": "the daemon is shutting down"})
+        try:
+            if os.stat(self.path).st_ino == self._inode:
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+    # ------------------------------------------------------- socket thread
+    def _accept_loop(self) -> None:
+        while True:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:
+                return  # closed
+            with conn:
+                conn.settimeout(self.client_timeout_s)
+                try:
+                    self._converse(conn)
+                except OSError as exc:  # a client that vanished or stalled: its problem, not the daemon's
+                    log.warning("control client: %s", exc)
+
+    def _converse(self, conn: socket.socket) -> None:
+        with conn.makefile("rwb") as stream:
+            while True:
+                line = stream.readline(MAX_REQUEST_BYTES + 1)
+                if not line:
+                    return
+                if not line.strip():
+                    continue
+                reply = self._handle(line)
+                stream.write(json.dumps(reply).encode() + b"\n")
+                stream.flush()
+
+    def _handle(self, line: bytes) -> dict[str, Any]:
+        """Check one request line; queue it for the loop and wait for the reply."""
+        if len(line) > MAX_REQUEST_BYTES:
+            return {"ok": False, "reason": f"request longer than {MAX_REQUEST_BYTES} bytes"}
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            return {"ok": False, "reason": 'not JSON: send one object per line, e.g. {"cmd": "status"}'}
+        if not isinstance(obj, dict) or set(obj) != {"cmd"}:
+            return {"ok": False, "reason": 'expected {"cmd": NAME} with no other key, got ' + json.dumps(obj)[:200]}
+        command = obj["cmd"]
+        if command not in self.commands:
+            return {"ok": False, "reason": f"unknown command {json.dumps(command)[:100]}: one of "
+                                          + ", ".join(self.commands)}
+        request = Request(command)
+        self.requests.append(request)
+        reply = request.wait(self.reply_timeout_s)
+        if reply is None:
+            return {"ok": False, "cmd": command,
+                    "reason": f"the daemon loop did not answer within {self.reply_timeout_s:g} s "
+                              "(the request may still be applied)"}
+        return reply
+
+
+def _listen(path: Path) -> socket.socket:
+    """A listening AF_UNIX socket at ``path``, mode 0660; a stale socket file replaced, a live one refused."""
+    if path.is_symlink() or path.exists():
+        if not stat.S_ISSOCK(path.lstat().st_mode):
+            raise ControlError(f"control socket {path}: the path exists and is not a socket; refusing to replace it")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            log.warning("control socket %s: replacing a stale socket file (no daemon listens on it)", path)
+            path.unlink(missing_ok=True)
+        else:
+            raise ControlError(f"control socket {path}: another daemon is listening on it "
+                               f"(`hil ctl --socket {path} status`); refusing to start a second one")
+        finally:
+            probe.close()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old_umask = os.umask(0o777 & ~SOCKET_MODE)  # the file is born 0660, never wider
+    try:
+        sock.bind(str(path))
+        os.chmod(path, SOCKET_MODE)
+        sock.listen(4)
+    except OSError as exc:
+        sock.close()
+        raise ControlError(f"control socket {path}: cannot create it: {exc.strerror or exc}") from exc
+    finally:
+        os.umask(old_umask)
+    return sock
