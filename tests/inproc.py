@@ -21,8 +21,14 @@ from plant_emulator.sensors import SensorModel, SensorModelConfig
 
 def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, duration_s: float = 15.0,
                max_steps: int | None = None, mangle: Callable[[int, can.Message], can.Message | None] | None = None,
-               noise_Pa: float = 0.0, seed: int = 1) -> tuple[DaemonCore, list[bytes]]:
-    """Run until the core finishes (or max_steps); returns the core and every command payload."""
+               noise_Pa: float = 0.0, seed: int = 1,
+               before: Callable[[DaemonCore, int], list[can.Message]] | None = None,
+               ) -> tuple[DaemonCore, list[bytes]]:
+    """Run until the core finishes (or max_steps); returns the core and every command payload.
+
+    ``before(core, k)`` runs at each instant k before its frames (e.g. an operator's commands) and
+    returns the command frames the daemon sent meanwhile; the valve side decodes them too.
+    """
     cfg = replace(cfg, lockstep=True)
     emu, daemon_codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
     core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s)
@@ -32,6 +38,9 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
     commands: list[bytes] = []
     now, k = 0.0, 0
     while not core.finished and (max_steps is None or k < max_steps):
+        if before is not None:
+            for frame in before(core, k):
+                assert emu.decode(frame) is not None, f"instant {k}: the valve side rejected {frame}"
         x, p1, p2 = sensors.sample(plant.state)
         frames = [emu.encode("CylinderPressures", {"P1": p1 / 1e5, "P2": p2 / 1e5, "P1Valid": 1, "P2Valid": 1}),
                   emu.encode("EncoderPosition", {"Position": x, "PositionValid": 1, "Referenced": 1})]
