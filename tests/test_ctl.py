@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from hil.cli.ctl_cmd import request
 from hil.config import DEFAULT_DAEMON_CONFIG
 from hil.trace.reader import read_trace
 from tests.procs import hil, require_private_netns, start
@@ -65,10 +66,14 @@ class Pair:
         proc = hil("ctl", "--socket", str(self.sock), "--json", *args, timeout=60)
         return proc.returncode, json.loads(proc.stdout) if proc.stdout.strip() else {}, proc.stderr
 
+    def ask(self, command: str) -> dict:
+        """The same request through hil ctl's client function, in this process (quicker than a process)."""
+        return request(str(self.sock), command, timeout_s=30.0)
+
     def status_until(self, ok, timeout_s: float = 30.0) -> dict:
         end = time.monotonic() + timeout_s
         while True:
-            status = self.ctl("status")[1]
+            status = self.ask("status")
             if ok(status):
                 return status
             if time.monotonic() > end:
@@ -99,30 +104,30 @@ def test_operator_session_over_the_socket(tmp_path):
         pair.status_until(lambda s: s["sensors"]["fresh"])
         code, reply, _ = pair.ctl("arm")
         assert code == 0 and reply["armed"] and reply["state"] == "inactive"
-        code, reply, _ = pair.ctl("start")
-        assert code == 0 and reply["state"] == "active", reply
+        reply = pair.ask("start")
+        assert reply["ok"] and reply["state"] == "active", reply
         tracking = pair.status_until(lambda s: s["reference_mm"] is not None and s["counts"]["sent"]["ValveCommand"] > 0
                                      and abs(s["reference_mm"] - s["position_mm"]) < 1.0 and s["enabled"])
         assert tracking["state"] == "active" and abs(tracking["error_mm"]) < 1.0
-        code, reply, _ = pair.ctl("stop")
-        assert code == 0 and "stopping" in reply["message"]
+        reply = pair.ask("stop")
+        assert reply["ok"] and "stopping" in reply["message"]
         rest = pair.status_until(lambda s: s["state"] == "inactive")
         assert rest["armed"] is False and rest["enabled"] is False and rest["command_V"] == 0.0
         first = rest["position_mm"]
         time.sleep(0.5)
-        assert abs(pair.ctl("status")[1]["position_mm"] - first) < 0.5  # at rest, valve off: it stays
+        assert abs(pair.ask("status")["position_mm"] - first) < 0.5  # at rest, valve off: it stays
         # estop from active: latched fault, zero command; start refused naming the fault; reset
-        assert pair.ctl("arm")[0] == 0 and pair.ctl("start")[0] == 0
+        assert pair.ask("arm")["ok"] and pair.ask("start")["state"] == "active"
         code, reply, _ = pair.ctl("estop")
         assert code == 0 and reply["state"] == "fault" and reply["fault"] == "operator_estop"
-        status = pair.ctl("status")[1]
+        status = pair.ask("status")
         assert status["enabled"] is False and status["command_V"] == 0.0
         assert status["fault_reason"] == "operator emergency stop (hil ctl estop)"
         code, reply, err = pair.ctl("start")
         assert code == 1 and "in fault operator_estop" in reply["reason"] and "hil ctl reset" in err
-        assert pair.ctl("arm")[0] == 1
-        code, reply, _ = pair.ctl("reset")
-        assert code == 0 and reply["state"] == "inactive" and not reply["armed"]
+        assert not pair.ask("arm")["ok"]
+        reply = pair.ask("reset")
+        assert reply["ok"] and reply["state"] == "inactive" and not reply["armed"]
         code, reply, _ = pair.ctl("reset")
         assert code == 1 and reply["reason"] == "not in fault (inactive): nothing to reset"
         readable = hil("ctl", "--socket", str(pair.sock), "status", timeout=60)
@@ -148,7 +153,7 @@ def test_a_second_daemon_on_the_same_socket_refuses_to_start(tmp_path):
         second = hil("run", "--config", str(tmp_path / "daemon.yaml"), "--control-socket", str(pair.sock),
                      "--lockstep", timeout=60)
         assert second.returncode == 2 and "another daemon is listening" in second.stderr
-        assert pair.ctl("status")[0] == 0  # the first one's socket still works
+        assert pair.ask("status")["ok"]  # the first one's socket still works
         assert pair.stop() == (0, 0)
     finally:
         pair.kill()
