@@ -1,0 +1,102 @@
+"""`hil monitor` in process on a virtual bus: what it decodes and shows, and that it never sends."""
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import can
+import pytest
+from can.interfaces.virtual import VirtualBus
+from rich.console import Console
+
+from hil.cli.main import main
+from hil.cli.monitor_cmd import render
+from hil.codec import Codec
+from hil.config import load_daemon_config
+
+
+@pytest.fixture
+def bus_profile(tmp_path):
+    path = tmp_path / "virtual.yaml"
+    path.write_text(f"interface: virtual\nchannel: monitor-{id(path)}\n")
+    return path
+
+
+def _play(profile_path, stop: threading.Event, sent: dict) -> None:
+    """A daemon and a rig on the bus: sensor frames at 1 kHz, commands, status (active) and valve status."""
+    channel = profile_path.read_text().split("channel: ")[1].strip()
+    bus = can.Bus(interface="virtual", channel=channel)
+    codec = Codec(load_daemon_config().dbc_path)
+    frames = [("CylinderPressures", {"P1": 30.0, "P2": 60.0, "P1Valid": 1, "P2Valid": 1}),
+              ("EncoderPosition", {"Position": 0.0125, "PositionValid": 1, "Referenced": 1}),
+              ("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1, "EncoderCounterEcho": 0}),
+              ("ControllerStatus", {"LifecycleState": 2, "FaultCode": 0, "TrackingError": 0.0005, "OverrunCount": 3}),
+              ("ValveStatus", {"SpoolFeedback": 1.4, "Saturated": 1})]
+    while not stop.is_set():
+        for name, sig in frames:
+            bus.send(codec.encode(name, sig))
+            sent[name] = sent.get(name, 0) + 1
+        time.sleep(0.001)
+    bus.shutdown()
+
+
+def test_monitor_decodes_every_message_and_never_sends(bus_profile, capsys, monkeypatch):
+    main_thread = threading.get_ident()
+    original = VirtualBus.send
+
+    def send(self, msg, timeout=None):
+        assert threading.get_ident() != main_thread, "hil monitor called send"
+        return original(self, msg, timeout)
+
+    monkeypatch.setattr(VirtualBus, "send", send)
+    stop, sent = threading.Event(), {}
+    snap = _monitor(bus_profile, capsys, 0.5, lambda: _play(bus_profile, stop, sent), stop.set)
+    assert snap["controller"] == {"state": "active", "fault": "none", "tracking_error_mm": 0.5, "overruns": 3}
+    assert snap["position_mm"] == 12.5 and snap["reference_mm"] == 12.0  # position minus tracking error
+    assert snap["pressures"] == {"p1_bar": pytest.approx(30.0), "p2_bar": pytest.approx(60.0), "valid": True}
+    assert snap["command"] == {"spool_V": pytest.approx(1.5), "enable": True}
+    assert snap["valve"]["saturated"] is True and snap["valve"]["spool_feedback_V"] == pytest.approx(1.4)
+    for name, f in snap["frames"].items():
+        assert 0 < f["count"] <= sent[name] and f["rate_hz"] > 50 and f["gap_ms"]["p50"] > 0, (name, f)
+    assert snap["rejected"] == {} and snap["states_seen"] == ["active"]
+    text = _text(render(snap))
+    assert "active" in text and "12.500 mm" in text and "EncoderPosition" in text and "saturated" in text
+
+
+def test_monitor_counts_rejected_frames_as_seen(bus_profile, capsys):
+    channel = bus_profile.read_text().split("channel: ")[1].strip()
+    sender = can.Bus(interface="virtual", channel=channel)
+    codec = Codec(load_daemon_config().dbc_path)
+
+    def noise():
+        time.sleep(0.2)
+        good = codec.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})
+        sender.send(good)
+        sender.send(can.Message(arbitration_id=good.arbitration_id, data=bytes(8), is_extended_id=False))  # bad CRC
+        sender.send(can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False))  # not in the DBC: filtered
+
+    snap = _monitor(bus_profile, capsys, 0.6, noise, sender.shutdown)
+    assert snap["controller"] is None and snap["frames"]["EncoderPosition"]["count"] == 1
+    assert snap["rejected"] == {"EncoderPosition/crc": 1}, snap["rejected"]
+    assert "no ControllerStatus yet" in _text(render(snap))
+
+
+def _monitor(bus_profile, capsys, duration_s, background, finish) -> dict:
+    """`hil monitor --duration S --json` with ``background`` running on the bus; the one snapshot printed."""
+    thread = threading.Thread(target=background)
+    thread.start()
+    try:
+        assert main(["monitor", "--bus", str(bus_profile), "--duration", str(duration_s), "--json"]) == 0
+    finally:
+        finish()
+        thread.join()
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 1, lines
+    return json.loads(lines[0])
+
+
+def _text(renderable) -> str:
+    console = Console(record=True, width=140)
+    console.print(renderable)
+    return console.export_text()
