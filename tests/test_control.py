@@ -236,3 +236,21 @@ def test_no_auto_restart_after_an_operator_stop(sim_config):
     core, _, replies, _ = _session(cfg, sim_config, {1500: ["stop"]}, 3000)
     assert replies[0][1]["ok"] and core.state is State.INACTIVE
     assert core.samples_active * cfg.controller.period_s < 2.0  # started once (frame 20), stopped, never again
+
+
+def test_a_socket_path_beyond_the_af_unix_limit_is_refused_naming_the_key(tmp_path, capsys):
+    import yaml
+
+    from hil.cli.main import main
+    from hil.config import DEFAULT_DAEMON_CONFIG
+    from hil.schema import ConfigError
+
+    long_path = "/run/" + "x" * 120 + ".sock"
+    data = yaml.safe_load(DEFAULT_DAEMON_CONFIG.read_text())
+    data["dbc"] = str((DEFAULT_DAEMON_CONFIG.parent / data["dbc"]).resolve())
+    data["daemon"]["control_socket"] = long_path
+    (tmp_path / "daemon.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"daemon\.control_socket: expected a path of at most 107 bytes"):
+        load_daemon_config(tmp_path / "daemon.yaml")
+    assert main(["run", "--control-socket", long_path]) == 2
+    assert "--control-socket: expected a path of at most 107 bytes" in capsys.readouterr().err
