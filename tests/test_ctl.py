@@ -174,8 +174,13 @@ def test_monitor_beside_a_running_pair_sees_states_and_sends_nothing(tmp_path):
     assert snap["controller"]["state"] == "active" and "active" in snap["states_seen"]
     assert snap["position_mm"] is not None and snap["reference_mm"] is not None and snap["pressures"]["valid"]
     assert snap["command"]["enable"] is True and snap["valve"]["disabled"] is False
+    # every message decoded; a monitor starved of CPU loses frames, and says so: the frame after a gap
+    # is a counter_skip reject as seen from here (the daemon and the emulator lose none, checked below)
     for name in ("EncoderPosition", "CylinderPressures", "ValveCommand", "ValveStatus", "ControllerStatus"):
-        assert snap["frames"][name]["count"] > 0 and snap["frames"][name]["gap_ms"]["max"] > 0, name
+        assert snap["frames"][name]["count"] > 0, (name, snap["frames"][name], snap["rejected"])
+    assert set(snap["rejected"]) <= {f"{n}/{r}" for n in snap["frames"] for r in ("counter_skip", "counter_repeat")}
+    timing = snap["frames"]["EncoderPosition"]
+    assert timing["rate_hz"] > 0 and 0 < timing["gap_ms"]["p50"] <= timing["gap_ms"]["p99"] <= timing["gap_ms"]["max"]
     # nothing extra on the bus: the emulator got exactly what the daemon sent, nothing rejected
     daemon, emulator = json.loads(pair.dae_json.read_text()), json.loads(pair.emu_json.read_text())
     for name in ("ValveCommand", "ControllerStatus"):

@@ -109,7 +109,7 @@ class DaemonCore:
         lo = max(lim.position_min_m, min(tr.offset_m - tr.amplitude_m, xd))
         hi = min(lim.position_max_m, max(tr.offset_m + tr.amplitude_m, xd))
         ramp = StopRamp(t0_s=t, x0_m=xd, v0_m_s=dxd, duration_s=self.cfg.daemon.stop_ramp_s, lo_m=lo, hi_m=hi)
-        self.reference, self.stop_at_s = ramp, ramp.end_s
+        self.reference, self.stop_at_s = ramp, ramp.end_s - 1e-9  # the tolerance of a sum of periods
         return ramp
 
     @property
@@ -198,7 +198,7 @@ class DaemonCore:
             self.xd_m.append(xd)
             self.u_V.append(u)
             self._check_step(x, u, steps, now_s)
-            if t >= self.stop_at_s - 1e-9 and self.lifecycle.state is State.ACTIVE:
+            if t >= self.stop_at_s and self.lifecycle.state is State.ACTIVE:
                 self.lifecycle.deactivate()  # at rest: this step's command is already zero and disabled
                 log.info("operator stop: at rest at %.3f mm, valve zeroed", xd * 1e3)
             if self.duration_s is not None and t >= self.duration_s - 1e-9:
