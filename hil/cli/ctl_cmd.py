@@ -32,7 +32,7 @@ examples:
   hil ctl status --json | jq .position_mm
 
 exit status: 0 done, 1 refused (reason on stderr), 2 no daemon at the socket
-(default socket: {DEFAULT_CONTROL_SOCKET}, the daemon's daemon.control_socket)
+(default socket: {DEFAULT_CONTROL_SOCKET}, where the rig's unit puts it: deploy/vccs-hil.service)
 """
 
 
