@@ -142,7 +142,7 @@ def daemon_core_step_us(cfg, plant: PlantSection, *, steps: int = 5_000) -> dict
     emu, codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
     core = DaemonCore(cfg, codec, make_controller(cfg.controller))
     core.configure()
-    p = Plant(plant.plant, disturbance=disturbance_for_case(2, plant.disturbance).force_N)
+    p = Plant(plant.plant, disturbance=disturbance_for_case(2, plant.disturbance))
     sensors = SensorModel(SensorModelConfig())
     clock, on_frame, period = time.perf_counter_ns, core.on_frame, cfg.controller.period_s
     samples: list[float] = []

@@ -62,7 +62,7 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     """Run one experiment of sec. 4 for ``duration_s`` and return its record."""
     controller = make_controller(sim.controller, law=law, gains=gains)
     disturbance = disturbance_for_case(case, plant_cfg.disturbance)
-    plant = Plant(plant_cfg.plant, disturbance=disturbance.force_N)
+    plant = Plant(plant_cfg.plant, disturbance=disturbance)
     if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
         raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
                          f"({sim.controller.period_s}) offline: one plant step per control period")

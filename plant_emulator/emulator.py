@@ -35,6 +35,7 @@ import can
 
 from hil.bus import BusError, open_bus
 from hil.codec import Codec
+from hil.jit import array
 from hil.rt import restore_scheduler
 from hil.config import Disturbance
 from plant_emulator.config import EmulatorConfig
@@ -78,12 +79,14 @@ class PlantCore:
         self.disturbance = cfg.disturbance if disturbance is None else disturbance
         d = self.disturbance
         # f(t) = 0 (case 1) is no disturbance at all: the same numbers, 12 sin() calls per period less
-        self.plant = Plant(cfg.plant, disturbance=d.force_N if (d.amplitude_N or d.offset_N) else None)
+        self.plant = Plant(cfg.plant, disturbance=d)
         self.valve = ValveAmp(cfg.valve)
         self.sensors = SensorModel(cfg.sensor_model_config())
         self.period_s = cfg.emulator.encoder_period_s
         self.substep_s = self.plant.substep_s
         self.substeps_per_period = cfg.steps_per_period * cfg.plant.substeps
+        self._n_sub = cfg.plant.substeps
+        self._inputs = array([0.0] * self._n_sub)  # valve output of each sub-step of the plant step being collected
         self.steps = 0
         self.valve_timeouts = 0
         self._pending: deque[tuple[float, bool, float]] = deque()
@@ -99,8 +102,8 @@ class PlantCore:
 
     def advance(self) -> None:
         """Integrate one period: each sub-step with the valve output valid at its start."""
-        pending, valve, substep, update = self._pending, self.valve, self.plant.substep, self.valve.update
-        h = self.substep_s
+        pending, valve, update = self._pending, self.valve, self.valve.update
+        h, n_sub, inputs, plant = self.substep_s, self._n_sub, self._inputs, self.plant
         t0 = self.t_s
         timed_out = valve.timed_out
         for j in range(self.substeps_per_period):
@@ -112,7 +115,10 @@ class PlantCore:
                 else:
                     valve.disable(t_cmd)
                 timed_out = valve.timed_out
-            substep(update(s, h))
+            # the valve does not depend on the plant state: collect a step's inputs, integrate them at once
+            inputs[j % n_sub] = update(s, h)
+            if j % n_sub == n_sub - 1:
+                plant.step_with_inputs(inputs)
             if valve.timed_out != timed_out:
                 timed_out = not timed_out
                 if timed_out:

@@ -36,11 +36,11 @@ Inside the stroke and with pressures in [0, p_s] neither effect is active and
 """
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
+from typing import Any
 
-from hil.config import PlantParams
-from plant_emulator.ode3 import ode3_step
+from hil.config import Disturbance, PlantParams
+from hil.jit import array
+from plant_emulator import kernel
 
 State = tuple[float, float, float, float]
 
@@ -48,41 +48,57 @@ State = tuple[float, float, float, float]
 class Plant:
     """The physical plant: states ``x_m, v_m_s, p1_Pa, p2_Pa`` at time ``t_s``.
 
-    ``disturbance`` is f(t) of eq (5) in N (a callable of t in s; None means 0).
+    ``disturbance`` is f(t) of eq (5) in N (None means 0).  The integration runs
+    in :mod:`plant_emulator.kernel` (compiled); :attr:`parameters` is its
+    parameter array, which a fault scenario may change between steps.
     """
 
-    def __init__(self, params: PlantParams, *,
-                 disturbance: Callable[[float], float] | None = None) -> None:
+    def __init__(self, params: PlantParams, *, disturbance: Disturbance | None = None) -> None:
         self.params = params
         self.disturbance = disturbance
+        self.parameters = kernel.parameters(params, disturbance)
         g = params.geometry
         self._A1 = g.area_cap_m2
         self._A2 = g.area_rod_m2
-        self._ps = g.supply_pressure_Pa
-        self._x_min = g.stroke_min_m
-        self._x_max = g.stroke_max_m
         self._h = params.step_s / params.substeps
         self._n_sub = params.substeps
+        self._y = array([0.0] * 4)
+        self._inputs = array([0.0] * params.substeps)  # the held input of each sub-step of one step()
+        self._one = array([0.0])
         self.reset()
+        self.derivatives(0.0, self.state, 0.0)  # compile (or load the cached code) now, not in the first period
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Back to the initial state of ``params`` (at rest) and t = 0."""
         p = self.params
-        self.x_m = float(p.initial_position_m)
-        self.v_m_s = 0.0
-        self.p1_Pa = float(p.initial_p1_Pa)
-        self.p2_Pa = float(p.initial_p2_Pa)
+        y = self._y
+        y[0], y[1], y[2], y[3] = p.initial_position_m, 0.0, p.initial_p1_Pa, p.initial_p2_Pa
         self.t_s = 0.0
         self._n_steps = 0
         self._k_sub = 0                  # sub-steps done in the current step (substep())
-        self._sub_u: float | None = None  # the input of the cached derivative of substep()
-        self._sub_f: Callable[[float, State], State] | None = None
 
     @property
     def state(self) -> State:
         """(x in m, v in m/s, p1 in Pa, p2 in Pa)."""
-        return (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa)
+        y = self._y
+        return float(y[0]), float(y[1]), float(y[2]), float(y[3])
+
+    @property
+    def x_m(self) -> float:
+        return float(self._y[0])
+
+    @property
+    def v_m_s(self) -> float:
+        return float(self._y[1])
+
+    @property
+    def p1_Pa(self) -> float:
+        return float(self._y[2])
+
+    @property
+    def p2_Pa(self) -> float:
+        return float(self._y[3])
 
     @property
     def load_force_N(self) -> float:
@@ -95,51 +111,10 @@ class Plant:
         return self.params.theta
 
     # ------------------------------------------------------------- dynamics
-    def _rhs(self, u_V: float) -> Callable[[float, State], State]:
-        """The derivative f(t, state) for a held input u: a flat closure over precomputed constants."""
-        p, g = self.params, self.params.geometry
-        A1, A2, ps = g.area_cap_m2, g.area_rod_m2, g.supply_pressure_Pa
-        V01 = g.volume_cap_0_m3 + A1 * g.volume_offset_m   # V1 = V01' + A1 x
-        V02 = g.volume_rod_0_m3 - A2 * g.volume_offset_m   # V2 = V02' - A2 x
-        beta, Ci = p.bulk_modulus_Pa, p.internal_leakage_m3_per_s_Pa
-        inv_m, b = 1.0 / p.mass_kg, p.friction_N_s_per_m
-        x_min, x_max = g.stroke_min_m, g.stroke_max_m
-        kqu = p.flow_gain_m3_per_s_V_sqrtPa * u_V
-        extend = u_V >= 0.0                                  # s(u) of eq (3)
-        dist = self.disturbance
-        sqrt = math.sqrt
-
-        def f(t: float, y: State) -> State:
-            x, v, p1, p2 = y
-            if extend:   # P -> A (cap side), B -> T (rod side)
-                d1 = ps - p1
-                d2 = p2
-            else:        # P -> B, A -> T
-                d1 = p1
-                d2 = ps - p2
-            q1 = kqu * sqrt(d1) if d1 > 0.0 else 0.0
-            q2 = kqu * sqrt(d2) if d2 > 0.0 else 0.0
-            leak = Ci * (p1 - p2)
-            dp1 = beta * (q1 - A1 * v - leak) / (V01 + A1 * x)
-            dp2 = beta * (A2 * v + leak - q2) / (V02 - A2 * x)
-            force = A1 * p1 - A2 * p2 - b * v
-            if dist is not None:
-                force -= dist(t)
-            a = force * inv_m
-            # End stops: no outward acceleration while on (or beyond) a stop.
-            if x >= x_max:
-                if v >= 0.0 and a > 0.0:
-                    a = 0.0
-            elif x <= x_min:
-                if v <= 0.0 and a < 0.0:
-                    a = 0.0
-            return (v, a, dp1, dp2)
-
-        return f
-
     def derivatives(self, t_s: float, state: State, u_V: float) -> State:
         """(x', v', p1', p2') at ``state`` and time ``t_s`` under input ``u_V`` (pure; no clamping)."""
-        return self._rhs(u_V)(t_s, tuple(state))
+        x, v, p1, p2 = state
+        return kernel.derivatives(float(t_s), float(x), float(v), float(p1), float(p2), float(u_V), self.parameters)
 
     def step(self, u_V: float) -> None:
         """Advance by ``params.step_s``: ``substeps`` ode3 sub-steps with ``u_V`` held (zero-order hold).
@@ -149,13 +124,11 @@ class Plant:
         """
         if self._k_sub:
             raise RuntimeError(f"step() in the middle of a step ({self._k_sub} of {self._n_sub} sub-steps done)")
-        f = self._rhs(float(u_V))
-        h, ps, x_min, x_max = self._h, self._ps, self._x_min, self._x_max
-        t0 = self._n_steps * self.params.step_s
-        y = (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa)
+        inputs = self._inputs
         for k in range(self._n_sub):
-            y = _constrain(ode3_step(f, t0 + k * h, y, h), x_min, x_max, ps)
-        self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = y
+            inputs[k] = u_V
+        kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s, self._h, self._inputs,
+                        self._n_sub)
         self._n_steps += 1
         self.t_s = self._n_steps * self.params.step_s
 
@@ -173,16 +146,10 @@ class Plant:
         emulator applies a command from the first sub-step after it arrived.
         ``t_s`` is the time at the end of the sub-step.
         """
-        u_V = float(u_V)
-        f = self._sub_f
-        if f is None or u_V != self._sub_u:
-            f = self._sub_f = self._rhs(u_V)
-            self._sub_u = u_V
-        h, ps = self._h, self._ps
+        self._one[0] = u_V
         k = self._k_sub
-        t = self._n_steps * self.params.step_s + k * h
-        self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa = _constrain(
-            ode3_step(f, t, (self.x_m, self.v_m_s, self.p1_Pa, self.p2_Pa), h), self._x_min, self._x_max, ps)
+        kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s + k * self._h, self._h,
+                        self._one, 1)
         k += 1
         if k == self._n_sub:
             self._n_steps += 1
@@ -190,26 +157,15 @@ class Plant:
             self.t_s = self._n_steps * self.params.step_s
         else:
             self._k_sub = k
-            self.t_s = self._n_steps * self.params.step_s + k * h
+            self.t_s = self._n_steps * self.params.step_s + k * self._h
 
+    def step_with_inputs(self, inputs: Any) -> None:
+        """Advance by one step, sub-step k with ``inputs[k]`` held (the emulator's commands within a step).
 
-def _constrain(y: State, x_min: float, x_max: float, ps: float) -> State:
-    """After a sub-step: the inelastic end stops and the pressure clamp into [0, p_s] (module docstring)."""
-    x, v, p1, p2 = y
-    if x >= x_max:
-        x = x_max
-        if v > 0.0:
-            v = 0.0
-    elif x <= x_min:
-        x = x_min
-        if v < 0.0:
-            v = 0.0
-    if p1 < 0.0:
-        p1 = 0.0
-    elif p1 > ps:
-        p1 = ps
-    if p2 < 0.0:
-        p2 = 0.0
-    elif p2 > ps:
-        p2 = ps
-    return x, v, p1, p2
+        Bit for bit ``substep(inputs[k])`` for k in order, in one compiled call.
+        """
+        if self._k_sub:
+            raise RuntimeError(f"step_with_inputs() in the middle of a step ({self._k_sub} sub-steps done)")
+        kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s, self._h, inputs, self._n_sub)
+        self._n_steps += 1
+        self.t_s = self._n_steps * self.params.step_s

@@ -27,7 +27,7 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
     emu, daemon_codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
     core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s)
     core.configure()
-    plant = Plant(plant_cfg.plant, disturbance=disturbance_for_case(case, plant_cfg.disturbance).force_N)
+    plant = Plant(plant_cfg.plant, disturbance=disturbance_for_case(case, plant_cfg.disturbance))
     sensors = SensorModel(SensorModelConfig(pressure_noise_std_Pa=noise_Pa, seed=seed))
     commands: list[bytes] = []
     now, k = 0.0, 0

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.controllers import DscController, PidController, make_controller
+from hil import jit
+from hil.controllers import DscController, PidController, dsc, make_controller
 from hil.controllers.projection import adapt, project
 from hil.sim import run_offline
 
@@ -116,3 +117,19 @@ def test_case1_estimates_of_theta1_and_theta2_move_toward_truth(sim_config):
     final = rec.theta_hat[-1]
     for i in (0, 1):
         assert abs(final[i] - true[i]) < 0.5 * abs(start[i] - true[i]), (i, start[i], final[i], true[i])
+
+
+@pytest.mark.skipif(not jit.ENABLED, reason="VCCS_HIL_JIT=0: the kernels run as their Python source already")
+@pytest.mark.parametrize("law", ["rc", "ardsc"])
+def test_compiled_dsc_step_equals_its_python_source(sim_config, law):
+    """hil.jit promises bit-for-bit results of the source: the compiled step against its py_func."""
+    sim, plant = sim_config
+    rec = run_offline(sim, plant, law="ardsc", case=2, duration_s=3.0)
+    compiled = make_controller(sim.controller, law=law)
+    state = list(compiled._state)
+    dt = sim.controller.period_s
+    for i in range(1, len(rec.t_s)):
+        args = (rec.x_m[i], (rec.x_m[i] - rec.x_m[i - 1]) / dt, rec.p1_Pa[i], rec.p2_Pa[i], rec.xd_m[i],
+                (rec.xd_m[i] - rec.xd_m[i - 1]) / dt)
+        assert compiled.step(*args) == dsc._step.py_func(state, list(compiled._constants), *args)
+        assert list(compiled._state) == state

@@ -183,7 +183,9 @@ def test_listen_only_decodes_and_sends_nothing(daemon_cfg):
     from hil.controllers import make_controller
     from hil.daemon.core import DaemonCore
     from hil.daemon.runner import BusRunner
-    cfg = replace(daemon_cfg, daemon=replace(daemon_cfg.daemon, listen_only=True))
+    # a thread plays the sensors with sleep(): a loaded machine may stretch a gap beyond 5 ms,
+    # which is not what this test is about
+    cfg = replace(daemon_cfg, daemon=replace(daemon_cfg.daemon, listen_only=True, stale_timeout_s=1.0))
     channel = {"interface": "virtual", "channel": "listen-only-test"}
     core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
     runner = BusRunner(core, open_bus(channel, core.receive_ids))

@@ -198,8 +198,8 @@ def test_cli_lockstep_without_controller_exits_4(tmp_path, capsys):
 # ------------------------------------------------------------- physics/time
 
 def test_substeps_of_plant_are_bit_identical_to_step():
-    a = Plant(CFG.plant, disturbance=CFG.disturbance.force_N)
-    b = Plant(CFG.plant, disturbance=CFG.disturbance.force_N)
+    a = Plant(CFG.plant, disturbance=CFG.disturbance)
+    b = Plant(CFG.plant, disturbance=CFG.disturbance)
     for k in range(300):
         u = 4.0 * math.sin(k / 17.0)
         a.step(u)
@@ -217,7 +217,7 @@ def test_command_applies_from_the_first_substep_after_its_arrival():
     core.command(1.2 * h, True, 2.0)          # after sub-step 1 started: applies from sub-step 2
     core.command(3.5 * h, True, -1.0)         # after the last sub-step started: next period
     core.advance()
-    ref = Plant(CFG.plant, disturbance=CFG.disturbance.force_N)
+    ref = Plant(CFG.plant, disturbance=CFG.disturbance)
     for u in (0.0, 0.0, 2.0, 2.0):
         ref.substep(u)
     assert core.plant.state == ref.state

@@ -82,7 +82,7 @@ def test_third_order_on_the_plant_self_convergence():
     ps = base.geometry.supply_pressure_Pa
 
     def run(substeps):
-        plant = Plant(dataclasses.replace(base, substeps=substeps), disturbance=sec.disturbance.force_N)
+        plant = Plant(dataclasses.replace(base, substeps=substeps), disturbance=sec.disturbance)
         for k in range(30):                               # 0.3 s, u piecewise constant per step
             plant.step(0.5 + 0.3 * math.sin(0.2 * k))
         return plant.state

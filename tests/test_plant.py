@@ -9,7 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.config import DEFAULT_EMULATOR_CONFIG, PlantSection, load_section
+from hil.config import DEFAULT_EMULATOR_CONFIG, Disturbance, PlantSection, load_section
+from hil import jit
+from plant_emulator import kernel
 from plant_emulator.ode3 import ode3_step
 from plant_emulator.plant import Plant
 
@@ -64,7 +66,7 @@ inputs = st.one_of(st.floats(-10.0, -1e-6), st.floats(1e-6, 10.0), st.just(0.0))
 @given(state=states, u=inputs, t=st.floats(0.0, 20.0))
 def test_derivatives_match_eq6(state, u, t):
     f = SEC.disturbance.force_N
-    plant = Plant(PARAMS, disturbance=f)
+    plant = Plant(PARAMS, disturbance=SEC.disturbance)
     before = plant.state
     xd, vd, p1d, p2d = plant.derivatives(t, state, u)
     assert plant.state == before                       # pure
@@ -91,7 +93,8 @@ def test_disturbance_sign_follows_eq5():
     """A1 p1 - A2 p2 = m a + b v + f: a positive f decelerates (d = -f/m)."""
     state = (0.0, 0.0, PARAMS.initial_p1_Pa, PARAMS.initial_p2_Pa)
     a0 = Plant(PARAMS).derivatives(0.0, state, 0.0)[1]
-    a1 = Plant(PARAMS, disturbance=lambda t: 600.0).derivatives(0.0, state, 0.0)[1]
+    a1 = Plant(PARAMS, disturbance=Disturbance(amplitude_N=0.0, frequency_Hz=0.0, offset_N=600.0)).derivatives(
+        0.0, state, 0.0)[1]
     assert a1 - a0 == pytest.approx(-600.0 / PARAMS.mass_kg, rel=1e-12)
 
 
@@ -111,27 +114,32 @@ def test_state_attributes_reset_and_time():
     assert plant.t_s == 0.0
 
 
-def test_step_is_substeps_ode3_steps_with_u_held():
-    plant = Plant(PARAMS, disturbance=SEC.disturbance.force_N)
+def test_step_is_substeps_ode3_steps_with_u_held_bit_for_bit():
+    """The compiled kernel equals the pure-Python reference ode3 over the derivatives, bit for bit.
+
+    The disturbance varies in time, so this also pins the stage times t, t + h/2, t + 3h/4 of each sub-step.
+    """
+    plant = Plant(PARAMS, disturbance=SEC.disturbance)
     for _ in range(50):
         plant.step(3.0)
-    y, t0 = plant.state, plant.t_s
-    h = PARAMS.step_s / PARAMS.substeps
-    for k in range(PARAMS.substeps):
-        y = ode3_step(lambda t, z: plant.derivatives(t, z, -2.0), t0 + k * h, y, h)
-    plant.step(-2.0)
-    assert plant.state == pytest.approx(y, rel=1e-14)
+    for u in (-2.0, 0.0, 7.5):
+        y, t0 = plant.state, plant.t_s
+        h = PARAMS.step_s / PARAMS.substeps
+        for k in range(PARAMS.substeps):
+            y = ode3_step(lambda t, z: plant.derivatives(t, z, u), t0 + k * h, y, h)
+        plant.step(u)
+        assert plant.state == y
 
 
-def test_disturbance_is_evaluated_at_stage_times_within_the_step():
-    seen = []
-    plant = Plant(PARAMS, disturbance=lambda t: seen.append(t) or 0.0)
-    for _ in range(3):
-        plant.step(0.0)
-    assert len(seen) == 3 * PARAMS.substeps * 3
-    h = PARAMS.step_s / PARAMS.substeps
-    expected = [k * h + c * h for k in range(3 * PARAMS.substeps) for c in (0.0, 0.5, 0.75)]
-    assert seen == pytest.approx(expected, abs=1e-15)
+@pytest.mark.skipif(not jit.ENABLED, reason="VCCS_HIL_JIT=0: the kernels run as their Python source already")
+def test_kernel_derivatives_equal_their_python_source():
+    """numba compiles kernel.derivatives without fastmath: the same IEEE operations as the Python source."""
+    c = kernel.parameters(PARAMS, SEC.disturbance)
+    rng = random.Random(5)
+    for _ in range(2000):
+        args = (rng.uniform(0, 20), rng.uniform(-0.33, 0.33), rng.uniform(-1, 1), rng.uniform(-1e5, PS * 1.1),
+                rng.uniform(-1e5, PS * 1.1), rng.choice([0.0, rng.uniform(-10, 10)]))
+        assert kernel.derivatives(*args, c) == kernel.derivatives.py_func(*args, c)
 
 
 def test_rest_stays_at_rest_with_u_zero():
@@ -178,7 +186,7 @@ def test_positive_command_extends_negative_retracts(u):
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pressures_stay_physical_under_bang_bang(seed):
     rng = random.Random(seed)
-    plant = Plant(PARAMS, disturbance=SEC.disturbance.force_N)
+    plant = Plant(PARAMS, disturbance=SEC.disturbance)
     u = 10.0
     hit_bounds = set()
     for k in range(3000):                                   # 3 s
@@ -202,7 +210,7 @@ def test_derivative_is_finite_outside_the_physical_pressure_range():
 
 @pytest.mark.parametrize("u", [10.0, -10.0])
 def test_end_stop_holds_under_full_command(u):
-    plant = Plant(PARAMS, disturbance=SEC.disturbance.force_N)
+    plant = Plant(PARAMS, disturbance=SEC.disturbance)
     stop = G.stroke_max_m if u > 0 else G.stroke_min_m
     for _ in range(3000):
         plant.step(u)

@@ -1,7 +1,13 @@
-"""The discontinuous projection of eq (25) and its discrete-time use in eq (23)."""
+"""The discontinuous projection of eq (25) and its discrete-time use in eq (23).
+
+Kernels (hil.jit) because the ARDSC step calls them from its own kernel; callable from Python as they are.
+"""
 from __future__ import annotations
 
+from hil.jit import kernel
 
+
+@kernel
 def project(theta_hat: float, rate: float, theta_min: float, theta_max: float) -> float:
     """Proj of eq (25): stop adapting outward once an estimate sits on its bound."""
     if theta_hat >= theta_max and rate > 0.0:
@@ -11,6 +17,7 @@ def project(theta_hat: float, rate: float, theta_min: float, theta_max: float) -
     return rate
 
 
+@kernel
 def adapt(theta_hat: float, rate: float, dt_s: float, theta_min: float, theta_max: float) -> float:
     """One forward-Euler step of eq (23) with eq (25), kept inside [theta_min, theta_max].
 

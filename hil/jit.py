@@ -1,0 +1,42 @@
+"""Compiled numeric kernels: numba where it is on, the very same Python source where it is off.
+
+The per-period arithmetic (the plant's ode3 sub-steps, the DSC law) is where
+CPython spends most of a 1 ms period; compiled with ``numba.njit`` (no
+fastmath: the IEEE operations of the Python source in its order, so results
+are bit for bit those of the source, which tests/test_plant.py and
+tests/test_controllers.py check) it costs a few percent of that.
+
+``VCCS_HIL_JIT=0`` in the environment turns compiling off: the kernels run as
+plain Python on lists (same source, same results, the speed of the earlier
+pure-Python code) and numba is not even imported - for machines where
+importing and compiling is dearer than running, e.g. the TCG virtual machine
+of scripts/with-vcan, where ``import numba`` alone takes about 20 s.
+Compiled code is cached beside the sources (``cache=True``; or in
+``NUMBA_CACHE_DIR``), so only the first process on a machine compiles.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from typing import Any, TypeVar
+
+import numpy as np
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: Whether kernels are compiled (environment ``VCCS_HIL_JIT``, default on).
+ENABLED = os.environ.get("VCCS_HIL_JIT", "1").strip() not in ("0", "false", "no", "off")
+
+
+def kernel(fn: F) -> F:
+    """Decorator: ``numba.njit(cache=True)`` when :data:`ENABLED`, else ``fn`` itself."""
+    if not ENABLED:
+        return fn
+    from numba import njit
+    return njit(cache=True)(fn)
+
+
+def array(values: Iterable[float]) -> Any:
+    """The container kernels index: a float64 array when compiled, a list of floats when not."""
+    values = [float(v) for v in values]
+    return np.array(values) if ENABLED else values
