@@ -70,7 +70,7 @@ def test_loop_timing_histogram():
     assert s["deadline_miss_pct"] == pytest.approx(100 / 101)
     assert s["jitter_us"]["p50"] == 10.0 and s["jitter_us"]["p99"] == 50.0
     assert s["jitter_us"]["p99.9"] == s["jitter_us"]["max"] == pytest.approx(250.0)   # overflow: the maximum
-    assert len(t.hist) == 101                                                          # preallocated, fixed
+    assert len(t.late.hist) == 101                                                     # preallocated, fixed
     assert math.isnan(LoopTiming(0.001).summary(0)["jitter_us"]["p99"])
 
 

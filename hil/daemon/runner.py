@@ -16,16 +16,15 @@ from __future__ import annotations
 import errno
 import hashlib
 import logging
-import math
 import signal
 import time
 from collections import Counter
 
 import can
 
-from hil.metrics import percentile
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
+from hil.histogram import HistogramUs
 from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 
@@ -42,56 +41,27 @@ def _link_gone(exc: BaseException) -> bool:
 
 
 class LoopTiming:
-    """Timer trigger: how late each control step started after its absolute deadline (period jitter).
+    """Timer trigger: how late each control step started after its absolute deadline (period jitter)."""
 
-    A fixed-bin histogram, preallocated: one bin per microsecond up to ``max_us``,
-    the last bin holds everything later (its exact worst case is kept in
-    ``max_us``), so recording a wake-up appends nothing and a long run costs
-    constant memory.  Percentiles are nearest-rank at 1 us resolution (bin
-    lower edges); one that falls in the overflow bin is reported as the maximum.
-    """
-
-    __slots__ = ("period_s", "hist", "n", "max_us", "sum_us", "_last")
+    __slots__ = ("period_s", "late")
 
     def __init__(self, period_s: float, max_us: int = 20_000) -> None:
         self.period_s = period_s
-        self.hist = [0] * (max_us + 1)
-        self._last = max_us
-        self.n = 0
-        self.max_us = 0.0
-        self.sum_us = 0.0
+        self.late = HistogramUs(max_us)
 
     def record(self, late_s: float) -> None:
         """A control step that started ``late_s`` after its deadline (>= 0)."""
-        us = late_s * 1e6
-        i = int(us)
-        self.hist[i if i < self._last else self._last] += 1
-        self.n += 1
-        self.sum_us += us
-        if us > self.max_us:
-            self.max_us = us
-
-    def percentile_us(self, q: float) -> float:
-        if self.n == 0:
-            return float("nan")
-        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
-        seen = 0
-        for us, count in enumerate(self.hist):
-            seen += count
-            if seen >= rank:
-                return float(us) if us < self._last else self.max_us
-        return self.max_us
+        self.late.record_us(late_s * 1e6)
 
     def summary(self, deadline_misses: int) -> dict:
         """Jitter percentiles and the deadline-miss ratio (periods that passed without a control step)."""
-        deadlines = self.n + deadline_misses
+        late = self.late.summary()
+        n = late.pop("n")
+        deadlines = n + deadline_misses
         return {
             "period_us": round(self.period_s * 1e6, 3),
-            "wakeups": self.n,
-            "jitter_us": {"p50": self.percentile_us(50), "p99": self.percentile_us(99),
-                          "p99.9": self.percentile_us(99.9),
-                          "max": round(self.max_us, 1) if self.n else float("nan"),
-                          "mean": round(self.sum_us / self.n, 2) if self.n else float("nan")},
+            "wakeups": n,
+            "jitter_us": late,
             "deadlines": deadlines,
             "deadline_misses": deadline_misses,
             "deadline_miss_pct": 100.0 * deadline_misses / deadlines if deadlines else float("nan"),
@@ -110,7 +80,7 @@ class BusRunner:
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
-        self.latency_us: list[float] = []
+        self.latency = HistogramUs()  # encoder frame received -> its command handed to the bus
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
         self.loop_timing = LoopTiming(core.period_s) if trigger == "timer" else None
@@ -211,7 +181,7 @@ class BusRunner:
             self.commands.update(msg.data)
             if t_rx is not None:
                 dt = time.perf_counter() - t_rx
-                self.latency_us.append(dt * 1e6)
+                self.latency.record_us(dt * 1e6)
                 if dt > self.core.period_s:
                     self.core.overruns += 1
 
@@ -243,11 +213,9 @@ class BusRunner:
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
         core = self.core
-        lat = self.latency_us
         out = core.summary()
         out.update({
-            "latency_us": {"p50": percentile(lat, 50), "p99": percentile(lat, 99), "p99.9": percentile(lat, 99.9),
-                           "max": max(lat, default=float("nan")), "n": len(lat)},
+            "latency_us": self.latency.summary(),
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
