@@ -5,7 +5,8 @@ A profile is a mapping of python-can ``Bus`` keyword arguments, shipped as
 unset, python-can's own conventions (CAN_INTERFACE / CAN_CHANNEL, ~/.canrc)
 apply.  Each side installs receive filters for exactly the IDs it reads; on
 udp_multicast, which loops every datagram back to its sender, those filters
-also drop the side's own frames.
+also drop the side's own frames, and a kernel socket filter (hil.udp_filter)
+drops them before python-can unpacks them, as SocketCAN's CAN_RAW_FILTER does.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Any
 
 import can
 
+from hil import udp_filter
 from hil.config import CONFIG_DIR
 from hil.schema import ConfigError, load_yaml
 
@@ -66,8 +68,9 @@ def only_loopback() -> bool:
 
 def open_bus(profile: Mapping[str, Any], receive: Iterable[tuple[int, bool]]) -> can.BusABC:
     """Open ``can.Bus(**profile)`` with receive filters for the (arbitration ID, extended) pairs in ``receive``."""
+    receive_list = list(receive)
     filters = [{"can_id": can_id, "can_mask": EXTENDED_MASK if ext else STANDARD_MASK, "extended": ext}
-               for can_id, ext in receive]
+               for can_id, ext in receive_list]
     kwargs = dict(profile)
     if kwargs.get("interface") == "udp_multicast" and not only_loopback():
         raise BusError("udp_multicast sends IP multicast: run it only inside a private network namespace with "
@@ -77,6 +80,8 @@ def open_bus(profile: Mapping[str, Any], receive: Iterable[tuple[int, bool]]) ->
         bus = can.Bus(can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         raise BusError(f"cannot open the CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
+    if kwargs.get("interface") == "udp_multicast":
+        udp_filter.attach(bus, receive_list)  # drop unwanted datagrams (own frames) in the kernel
     _drain(bus)
     return bus
 
