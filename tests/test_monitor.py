@@ -70,7 +70,7 @@ def test_monitor_counts_rejected_frames_as_seen(bus_profile, capsys):
     codec = Codec(load_daemon_config().dbc_path)
 
     def noise():
-        time.sleep(0.2)
+        _wait_for_listener(channel)
         good = codec.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})
         sender.send(good)
         sender.send(can.Message(arbitration_id=good.arbitration_id, data=bytes(8), is_extended_id=False))  # bad CRC
@@ -80,6 +80,14 @@ def test_monitor_counts_rejected_frames_as_seen(bus_profile, capsys):
     assert snap["controller"] is None and snap["frames"]["EncoderPosition"]["count"] == 1
     assert snap["rejected"] == {"EncoderPosition/crc": 1}, snap["rejected"]
     assert "no ControllerStatus yet" in _text(render(snap))
+
+
+def _wait_for_listener(channel: str, timeout_s: float = 10.0) -> None:
+    """Until the monitor's bus has joined the virtual channel (a frame sent before that reaches no one)."""
+    from can.interfaces import virtual
+    end = time.monotonic() + timeout_s
+    while len(virtual.channels.get(channel, ())) < 2 and time.monotonic() < end:  # the sender's and the monitor's
+        time.sleep(0.005)
 
 
 def _monitor(bus_profile, capsys, duration_s, background, finish) -> dict:
