@@ -11,15 +11,29 @@ tests cross-check this path against plain cantools.
 
 Supported DBC subset (anything else is refused at construction with a
 ``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
-not containers) whose signals are little endian (Intel) integers with linear
-scaling.  That is what ``dbc/vccs.dbc`` uses.
+not containers) with standard (11-bit) or extended (29-bit) IDs, whose
+signals are integers with linear scaling (any scale and offset, signed or
+unsigned), all signals of one message in one byte order: little endian
+(Intel) or big endian (Motorola).
+
+Bit positions
+    Each signal is compiled to a shift and a mask on one integer per frame:
+    ``int.from_bytes(data, "little")`` for an Intel message, where the DBC
+    start bit is the LSB's position; ``int.from_bytes(data, "big")`` for a
+    Motorola message, where the DBC start bit ``s`` names the MSB in sawtooth
+    numbering (byte ``s // 8``, bit ``s % 8`` counted from that byte's LSB), so
+    the MSB sits at ``(dlc - 1 - s // 8) * 8 + s % 8`` of the big endian
+    integer and the shift is that minus ``length - 1``.
 
 E2E (see :mod:`hil.e2e`)
-    For a message with E2E on, the sender fills the ``Counter`` signal from a
-    per-message :class:`~hil.e2e.AliveCounter` and the ``Crc`` signal (byte 0)
-    from :func:`~hil.e2e.frame_crc`; values for those two signals passed to
+    Switchable per message (the ``e2e`` argument).  For a message with E2E on,
+    the sender fills the alive counter signal from a per-message
+    :class:`~hil.e2e.AliveCounter` and the CRC signal (byte 0) from
+    :func:`~hil.e2e.frame_crc`; values for those two signals passed to
     :meth:`Codec.encode` are ignored.  The receiver checks the CRC and then
-    the counter with a per-message :class:`~hil.e2e.CounterMonitor`.
+    the counter with a per-message :class:`~hil.e2e.CounterMonitor`.  The two
+    signals' names are per message (default ``Crc`` and ``Counter``); a
+    message with E2E off needs neither and is decoded as it comes.
 
 Decode checks, in this order (first failure wins; the reason is counted in
 ``Codec.rejected[(message name, reason)]``):
@@ -100,6 +114,7 @@ class _Msg:
         "dlc",
         "e2e",
         "crc_state",
+        "byteorder",
         "counter_shift",
         "counter_mask",
         "tx_signals",
@@ -124,12 +139,15 @@ class Codec:
     :param dbc_path: DBC file; loaded with ``cantools.database.load_file(...,
         strict=True)``.
     :param e2e: message name -> whether E2E (CRC + alive counter) is applied
-        and checked.  Messages not named get the default: on when the message
-        has both ``crc_signal`` and ``counter_signal``, off otherwise.
+        and checked: ``False``, ``True`` (with the signals ``crc_signal`` and
+        ``counter_signal``) or a pair ``(crc signal, counter signal)`` naming
+        that message's own signals.  Messages not named get the default: on
+        when the message has both ``crc_signal`` and ``counter_signal``, off
+        otherwise.
     :param max_counter_delta: largest counter step still accepted (1: any
         lost frame is reported as ``counter_skip``).
-    :param crc_signal: name of the CRC signal (must be byte 0: start bit 0,
-        8 bit unsigned).
+    :param crc_signal: default name of the CRC signal (must be exactly byte 0,
+        8 bit unsigned, unscaled).
     :param counter_signal: name of the alive counter signal (unsigned, not in
         byte 0); its width gives the counter modulus.
     """
@@ -138,7 +156,7 @@ class Codec:
         self,
         dbc_path: str | os.PathLike[str],
         *,
-        e2e: Mapping[str, bool] | None = None,
+        e2e: Mapping[str, bool | tuple[str, str]] | None = None,
         max_counter_delta: int = 1,
         crc_signal: str = "Crc",
         counter_signal: str = "Counter",
@@ -148,8 +166,7 @@ class Codec:
         self.dbc_path = os.fspath(dbc_path)
         db = cantools.database.load_file(self.dbc_path, database_format="dbc", strict=True)
         self._db = db
-        self._crc_signal = crc_signal
-        self._counter_signal = counter_signal
+        self._e2e_default = (crc_signal, counter_signal)
         self._max_counter_delta = max_counter_delta
 
         by_name_db = {m.name: m for m in db.messages}
@@ -177,19 +194,21 @@ class Codec:
     def _fail(self, cm: cantools.database.Message, what: str) -> ValueError:
         return ValueError(f"{self.dbc_path}: message {cm.name!r} ({cm.frame_id:#x}): {what}")
 
-    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | None) -> _Msg:
+    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | tuple[str, str] | None) -> _Msg:
         if cm.is_fd or cm.length > 8:
             raise self._fail(cm, "only classical CAN messages (DLC <= 8) are supported")
         if cm.is_multiplexed() or cm.is_container:
             raise self._fail(cm, "multiplexed/container messages are not supported")
+        orders = {s.byte_order for s in cm.signals}
+        if len(orders) > 1:
+            raise self._fail(cm, "signals in both byte orders; one message must use one byte order")
         for s in cm.signals:
-            if s.byte_order != "little_endian":
-                raise self._fail(cm, f"signal {s.name!r}: only little endian (Intel) signals are supported")
             if s.is_float:
                 raise self._fail(cm, f"signal {s.name!r}: float signals are not supported")
 
         sig = {s.name: s for s in cm.signals}
-        has_e2e_signals = self._crc_signal in sig and self._counter_signal in sig
+        crc_name, counter_name = e2e_wanted if isinstance(e2e_wanted, tuple) else self._e2e_default
+        has_e2e_signals = crc_name in sig and counter_name in sig
         e2e_on = has_e2e_signals if e2e_wanted is None else bool(e2e_wanted)
 
         m = _Msg()
@@ -197,6 +216,7 @@ class Codec:
         m.frame_id = cm.frame_id
         m.extended = bool(cm.is_extended_frame)
         m.dlc = cm.length
+        m.byteorder = "big" if orders == {"big_endian"} else "little"
         m.e2e = e2e_on
         m.cantools_message = cm
         m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
@@ -209,20 +229,22 @@ class Codec:
         skip_tx: set[str] = set()
         if e2e_on:
             if not has_e2e_signals:
-                raise self._fail(
-                    cm, f"E2E requested but signals {self._crc_signal!r}/{self._counter_signal!r} missing"
-                )
-            crc = sig[self._crc_signal]
-            cnt = sig[self._counter_signal]
-            if (crc.start, crc.length, crc.is_signed, crc.scale, crc.offset) != (0, 8, False, 1, 0):
-                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal at bit 0")
-            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or cnt.start < 8 or cnt.length < 2:
+                raise self._fail(cm, f"E2E requested but signals {crc_name!r}/{counter_name!r} missing "
+                                     f"(it has {', '.join(sig)})")
+            crc = sig[crc_name]
+            cnt = sig[counter_name]
+            byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
+            if (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset) != (byte0_shift, 8, False, 1, 0):
+                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
+            cnt_shift = self._shift(cnt, m.dlc)
+            in_byte0 = cnt_shift < 8 if m.byteorder == "little" else cnt_shift + cnt.length > byte0_shift
+            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_byte0 or cnt.length < 2:
                 raise self._fail(
                     cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits outside byte 0"
                 )
             modulus = 1 << cnt.length
             m.crc_state = crc8(data_id_bytes(cm.frame_id, extended=m.extended)) ^ CRC8_XOR_OUT
-            m.counter_shift = cnt.start
+            m.counter_shift = cnt_shift
             m.counter_mask = modulus - 1
             m.tx_counter = AliveCounter(modulus=modulus)
             m.monitor = CounterMonitor(max_delta=self._max_counter_delta, modulus=modulus)
@@ -252,13 +274,24 @@ class Codec:
                 raise self._fail(cm, f"signal {s.name!r}: no raw value lies in [{phys_lo}, {phys_hi}]")
             mask = (1 << bits) - 1
             signbit = 1 << (bits - 1) if s.is_signed else 0
-            rx.append((s.name, s.start, mask, signbit, 1 << bits, scale, offset, raw_lo, raw_hi))
+            shift = self._shift(s, m.dlc)
+            rx.append((s.name, shift, mask, signbit, 1 << bits, scale, offset, raw_lo, raw_hi))
             tx[s.name] = (
-                None if s.name in skip_tx else (s.start, mask, phys_lo, phys_hi, scale, offset, raw_lo, raw_hi)
+                None if s.name in skip_tx else (shift, mask, phys_lo, phys_hi, scale, offset, raw_lo, raw_hi)
             )
         m.rx_signals = tuple(rx)
         m.tx_signals = tx
         return m
+
+    @staticmethod
+    def _shift(s: cantools.database.Signal, dlc: int) -> int:
+        """Position of the signal's LSB in the frame's integer (little or big endian, by byte order).
+
+        cantools (strict) has already checked that the signal lies inside the frame.
+        """
+        if s.byte_order == "little_endian":
+            return s.start
+        return (dlc - 1 - s.start // 8) * 8 + s.start % 8 - (s.length - 1)  # Motorola: start is the MSB
 
     # ------------------------------------------------------------- look-ups
 
@@ -289,6 +322,18 @@ class Codec:
         """Whether E2E (CRC + counter) is applied/checked for ``name``."""
         return self._msg(name).e2e
 
+    def counter_modulus(self, name: str) -> int | None:
+        """Number of alive counter values of an E2E message; None when E2E is off for it."""
+        m = self._msg(name)
+        return m.counter_mask + 1 if m.e2e else None
+
+    def sent_counter(self, msg: can.Message) -> int:
+        """The alive counter in a frame that :meth:`encode` built for an E2E message (ValueError if E2E is off)."""
+        m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
+        if not m.e2e:
+            raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
+        return (int.from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
+
     # ------------------------------------------------------------ statistics
 
     def rejected_total(self) -> int:
@@ -309,8 +354,8 @@ class Codec:
     def encode(self, name: str, signals: Mapping[str, float]) -> can.Message:
         """Build the frame for message ``name`` from physical ``signals``.
 
-        Signals not given are sent as raw 0.  With E2E on, ``Counter`` and
-        ``Crc`` are filled in here.  Raises ``KeyError`` for an unknown message,
+        Signals not given are sent as raw 0.  With E2E on, the alive counter
+        and the CRC are filled in here.  Raises ``KeyError`` for an unknown message,
         ``ValueError`` for an unknown signal or a value outside the DBC
         min/max (NaN included) - saturate before calling.
         """
@@ -324,7 +369,7 @@ class Codec:
                 spec = tx[sname]
             except KeyError:
                 raise ValueError(f"{m.name}: unknown signal {sname!r} (not in {self.dbc_path})") from None
-            if spec is None or v is None:  # Crc/Counter under E2E; None = not given
+            if spec is None or v is None:  # CRC/counter under E2E; None = not given
                 continue
             start, mask, lo, hi, scale, offset, raw_lo, raw_hi = spec
             if not lo <= v <= hi:
@@ -338,10 +383,10 @@ class Codec:
             value |= (raw & mask) << start
         if m.e2e:
             value |= m.tx_counter.next() << m.counter_shift
-            data = bytearray(value.to_bytes(m.dlc, "little"))
+            data = bytearray(value.to_bytes(m.dlc, m.byteorder))
             data[0] = crc8(data[1:], m.crc_state)
         else:
-            data = bytearray(value.to_bytes(m.dlc, "little"))
+            data = bytearray(value.to_bytes(m.dlc, m.byteorder))
         return can.Message(
             arbitration_id=m.frame_id,
             is_extended_id=m.extended,
@@ -372,7 +417,7 @@ class Codec:
                 return self._reject(name, "dlc")
             if m.e2e and data[0] != crc8(data[1:], m.crc_state):
                 return self._reject(name, "crc")
-            value = int.from_bytes(data, "little")
+            value = int.from_bytes(data, m.byteorder)
             out = {}
             for sname, start, mask, signbit, full, scale, offset, raw_lo, raw_hi in m.rx_signals:
                 raw = (value >> start) & mask

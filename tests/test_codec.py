@@ -505,9 +505,9 @@ def test_limit_with_float_rounding(tmp_path):
 
 
 def test_unsupported_dbc_features_refused(tmp_path):
-    big_endian = _tmp_dbc(tmp_path, ' SG_ Y : 23|16@0+ (1,0) [0|65535] "-" B')
-    with pytest.raises(ValueError, match="little endian"):
-        Codec(big_endian)
+    mixed_orders = _tmp_dbc(tmp_path, ' SG_ Y : 23|16@0+ (1,0) [0|65535] "-" B')  # Motorola beside Intel
+    with pytest.raises(ValueError, match="M1.*one byte order"):
+        Codec(mixed_orders)
     float_signal = _tmp_dbc(tmp_path, ' SG_ Y : 16|32@1- (1,0) [0|0] "-" B\nSIG_VALTYPE_ 256 Y : 1;')
     with pytest.raises(ValueError, match="float"):
         Codec(float_signal)
