@@ -1,6 +1,7 @@
 # hil run configuration: the controller daemon. SI units inside.
 
 dbc: ../dbc/vccs.dbc                 # relative to this file
+signals: vccs                        # the signal map: a name in config/signals/, a YAML path or a mapping
 bus: udp_multicast                   # a profile in config/bus/ (vcan, can0, udp_multicast, virtual, env) or a mapping
 lockstep: false                      # true: the emulator advances one period per command (deterministic runs)
 

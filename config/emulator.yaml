@@ -2,6 +2,7 @@
 # SI units inside (m, m/s, Pa, N, V, s). Numbers from the paper cite their source.
 
 dbc: ../dbc/vccs.dbc                 # relative to this file
+signals: vccs                        # the signal map: a name in config/signals/, a YAML path or a mapping
 bus: udp_multicast                   # a profile in config/bus/ (udp_multicast, vcan, can0, virtual, env), a YAML path, or a mapping
 lockstep: false                      # true (or --lockstep): advance one period per matching ValveCommand, deterministic
 seed: 1                              # the one seed of the emulator (sensor noise); --seed N overrides

@@ -305,6 +305,11 @@ class Codec:
         """Arbitration ID of message ``name``."""
         return self._msg(name).frame_id
 
+    def key(self, name: str) -> tuple[int, bool]:
+        """(arbitration ID, extended) of message ``name``: what a frame of it carries, and a receive filter."""
+        m = self._msg(name)
+        return m.frame_id, m.extended
+
     def message(self, name: str) -> cantools.database.Message:
         """The cantools message object for ``name``."""
         return self._msg(name).cantools_message

@@ -12,7 +12,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
-from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+from hil.codec import Codec
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, Raw, between, build, check, load_yaml
+from hil.signals import load_signal_map
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 DEFAULT_DAEMON_CONFIG = CONFIG_DIR / "daemon.yaml"
@@ -260,9 +262,10 @@ class DaemonSettings:
 
 
 class ProcessFiles:
-    """What both processes' config files have: a DBC path relative to the file, and the file itself."""
+    """What both processes' config files have: a DBC path relative to the file, the signal map, the file itself."""
 
     dbc: str
+    signals: Any
     source: str
 
     @property
@@ -270,12 +273,26 @@ class ProcessFiles:
         """The DBC file, relative to the directory of the config file."""
         return (Path(self.source).parent / self.dbc).resolve()
 
+    def make_codec(self) -> Codec:
+        """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`).
+
+        A DBC that cantools or the codec refuses is a ConfigError on ``dbc``; a
+        map that does not fit the DBC one on the map's key.
+        """
+        try:
+            return self.signals.make_codec(self.dbc_path)
+        except ConfigError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
+            raise ConfigError(self.source, "dbc", "a DBC file the codec accepts", Raw(str(exc))) from None
+
 
 @dataclass(frozen=True)
 class DaemonConfig(ProcessFiles):
     """Everything `hil run` reads from its one YAML file."""
 
     dbc: str
+    signals: Any                     # a SignalMap after load (hil/signals.py): file, shipped name or mapping
     bus: Any
     lockstep: bool
     daemon: DaemonSettings
@@ -288,16 +305,18 @@ class DaemonConfig(ProcessFiles):
 
 
 def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
-    """Load and check the daemon's YAML file, with its bus profile resolved and its DBC present."""
+    """Load and check the daemon's YAML file: bus profile resolved, DBC present, signal map checked against it."""
     return load_process_config(DaemonConfig, path)
 
 
 def load_process_config(cls: type, path: str | Path) -> Any:
-    """A process's whole config file (a ProcessFiles dataclass): built, bus profile resolved, DBC present."""
+    """A process's whole config file (a ProcessFiles dataclass): built, bus profile resolved, DBC present,
+    signal map loaded and checked against the DBC."""
     from hil.bus import resolve_profile  # hil.bus imports this module
 
     cfg = build(cls, load_yaml(path), path, "")
-    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path))
+    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path), signals=load_signal_map(cfg.signals, path))
     if not cfg.dbc_path.is_file():
         raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
+    cfg.make_codec()  # every name of the map against the DBC, now rather than when the bus is open
     return cfg

@@ -19,9 +19,8 @@ from typing import Any
 from hil.bus import BusError, profile_names, resolve_profile
 from hil.cases import CASES, disturbance_for_case
 from hil.cli.output import print_json
-from hil.codec import Codec
 from hil.rt import apply_realtime, freeze_gc
-from hil.schema import ConfigError, Raw
+from hil.schema import ConfigError
 from hil.trace.recorder import TraceRecorder
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
 from plant_emulator.emulator import Emulator, StartupTimeout
@@ -129,10 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     try:
         cfg = configure(args)
-        try:
-            codec = Codec(cfg.dbc_path)
-        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
-            raise ConfigError(cfg.source, "dbc", "a DBC file the codec accepts", Raw(str(exc))) from None
+        codec = cfg.make_codec()
     except ConfigError as exc:
         print(f"{PROG}: refusing to start: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -148,11 +144,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             emulator = Emulator(cfg, codec=codec, stop=stop, recorder=recorder)
             emulator.realtime = realtime
-        except BusError as exc:
+        except (BusError, ConfigError) as exc:
             if recorder is not None:
                 recorder.close()
-            print(f"{PROG}: {exc}", file=sys.stderr)
-            return EXIT_BUS
+            print(f"{PROG}: {exc}" if isinstance(exc, BusError) else f"{PROG}: refusing to start: {exc}",
+                  file=sys.stderr)
+            return EXIT_BUS if isinstance(exc, BusError) else EXIT_CONFIG
         status = EXIT_OK
         if args.ready_file is not None:
             args.ready_file.touch()

@@ -17,11 +17,13 @@ from typing import Any, Iterator
 
 from hil.config import (DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams, ProcessFiles, RealtimeConfig,
                         load_process_config)
-from hil.schema import NON_NEGATIVE, POSITIVE, between, check
+from hil.codec import Codec
+from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, between, check
 from plant_emulator.sensors import SensorModelConfig
 from plant_emulator.valve import ValveAmpConfig
 
-__all__ = ["EmulatorConfig", "EmulatorTiming", "SensorSection", "load_emulator_config", "DEFAULT_EMULATOR_CONFIG"]
+__all__ = ["EmulatorConfig", "EmulatorTiming", "SensorSection", "load_emulator_config", "check_signal_map",
+           "DEFAULT_EMULATOR_CONFIG"]
 
 Problems = Iterator[tuple[str, str, Any]]
 
@@ -85,6 +87,7 @@ class EmulatorConfig(ProcessFiles):
     """
 
     dbc: str
+    signals: Any                     # a SignalMap after load (hil/signals.py), the daemon's map of the same DBC
     bus: Any
     plant: PlantParams
     disturbance: Disturbance
@@ -109,6 +112,32 @@ class EmulatorConfig(ProcessFiles):
 
     def sensor_model_config(self) -> SensorModelConfig:
         return self.sensors.model_config(self.seed)
+
+
+def _on_grid(value: float, step: float) -> bool:
+    """``value`` is a whole multiple of ``step`` (to 1e-6 of a step)."""
+    n = value / step
+    return abs(n - round(n)) <= 1e-6
+
+
+def check_signal_map(cfg: EmulatorConfig, codec: Codec) -> None:
+    """What the emulator needs of the signal map beyond the names: sensor steps the DBC carries exactly,
+    and a status message to start lock-step on.  ConfigError otherwise."""
+    smap = cfg.signals
+    s = smap.sensors
+    for key, ref, resolution in (("encoder_resolution_m", s.position_m, cfg.sensors.encoder_resolution_m),
+                                 ("pressure_resolution_Pa", s.p1_Pa, cfg.sensors.pressure_resolution_Pa),
+                                 ("pressure_resolution_Pa", s.p2_Pa, cfg.sensors.pressure_resolution_Pa)):
+        sig = codec.message(ref.message).get_signal_by_name(ref.signal)
+        step = abs(ref.scale * sig.scale)                  # SI per raw count
+        zero = ref.to_si(sig.offset)                       # SI at raw count 0
+        if not (resolution >= step * (1 - 1e-6) and _on_grid(resolution, step) and _on_grid(zero, step)):
+            raise ConfigError(cfg.source, f"sensors.{key}",
+                              f"a whole multiple of the step of {ref.message}.{ref.signal} ({step:g} SI units per "
+                              f"count, zero at {zero:g}), so that each sensor value is one raw value", resolution)
+    if cfg.lockstep and smap.status_message is None:
+        raise ConfigError(smap.source, smap._key("status"), "a status message: lock-step starts when the "
+                          "controller's status frame arrives", NOTHING)
 
 
 def load_emulator_config(path: str | Path = DEFAULT_EMULATOR_CONFIG) -> EmulatorConfig:

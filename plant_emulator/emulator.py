@@ -1,5 +1,8 @@
 """The plant emulator on the bus: the VCCS, its valve amplifier and its sensors, as CAN nodes.
 
+Frame and signal names below are those of ``dbc/vccs.dbc``; which frames they
+are on another bus is the config's signal map (:mod:`hil.signals`).
+
 One concept per class:
 
 * :class:`PlantCore` - the physics on emulator time (seconds since instant 0):
@@ -35,22 +38,19 @@ import can
 
 from hil.bus import BusError, open_bus
 from hil.codec import Codec
-from hil.rt import restore_scheduler
 from hil.config import Disturbance
-from plant_emulator.config import EmulatorConfig
+from hil.e2e import AliveCounter
+from hil.rt import restore_scheduler
+from hil.signals import SignalMap, dbc_range
+from plant_emulator.config import EmulatorConfig, check_signal_map
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import SensorModel
 from plant_emulator.valve import ValveAmp
 
 __all__ = ["PlantCore", "LatencyTracker", "BusLink", "Received", "RealtimeLoop", "LockstepLoop",
-           "RunStats", "Emulator", "StartupTimeout", "PA_PER_BAR", "TX_FRAMES", "RX_FRAMES"]
+           "RunStats", "Emulator", "StartupTimeout"]
 
 log = logging.getLogger("plant_emulator")
-
-PA_PER_BAR = 1e5
-#: Frames the emulator sends / receives (it installs receive filters for exactly RX_FRAMES).
-TX_FRAMES = ("CylinderPressures", "EncoderPosition", "ValveStatus")
-RX_FRAMES = ("ValveCommand", "ControllerStatus")
 
 Clock = Callable[[], int]
 
@@ -208,13 +208,22 @@ class Received:
 class BusLink:
     """The emulator's frames on one bus: what it sends, what it receives, and the counts of both.
 
-    Physical values are clamped to the DBC range before encoding (the codec
-    refuses out-of-range values); pressures go out in bar.  A ValveCommand the
-    codec rejects (CRC, alive counter, ...) is what the amplifier reports as
-    CommandInvalid (until the next ValveStatus) and counts in CommandsRejected.
+    Which frames and signals, and their units, come from the signal map
+    (:mod:`hil.signals`), read once here into keys, factors and one reusable
+    dict of values per frame.  Physical values are clamped to the DBC range
+    before encoding (the codec refuses out-of-range values).  A command frame
+    the codec rejects (CRC, alive counter, ...) is what the amplifier reports
+    as CommandInvalid (until the next valve status frame) and counts in
+    CommandsRejected.
+
+    The encoder frame's sequence number (:attr:`encoder_counter`) is its alive
+    counter on the wire: filled by the codec when it is the message's E2E
+    counter, else by this class; with no counter in the map, a count kept
+    here (mod 16) that never goes on the bus.  A command answers the encoder
+    frame its echo names; without an echo in the map, the newest one.
     """
 
-    def __init__(self, codec: Codec, bus: can.BusABC, *, clock: Clock = time.perf_counter_ns,
+    def __init__(self, codec: Codec, bus: can.BusABC, signals: SignalMap, *, clock: Clock = time.perf_counter_ns,
                  stop: threading.Event | None = None, recorder: Any = None) -> None:
         self.codec = codec
         self.bus = bus
@@ -222,32 +231,54 @@ class BusLink:
         self.recorder = recorder
         self.clock = clock
         self.stop = stop
-        self.latency = LatencyTracker(slots=self._counter_modulus("EncoderPosition"))
-        self.sent: dict[str, int] = dict.fromkeys(TX_FRAMES, 0)
+        s, c, v = signals.sensors, signals.command, signals.valve
+        self.encoder_message, self.command_message = signals.encoder_message, signals.command_message
+        self.status_message = signals.status_message      # the controller's, received
+        self.valve_message = signals.valve_message        # the amplifier's, sent (None: not on this bus)
+        tx = [*signals.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
+        self.sent: dict[str, int] = dict.fromkeys(tx, 0)
         self.commands_rejected = 0
         self.command_invalid = False
-        #: alive counter of the last EncoderPosition frame sent (None before the first)
+        #: sequence number (alive counter) of the last encoder frame sent (None before the first)
         self.encoder_counter: int | None = None
-        self._cmd_id = codec.frame_id("ValveCommand")
-        self._cmd_ext = codec.message("ValveCommand").is_extended_frame
-        self._limits = {name: self._signal_limits(name) for name in TX_FRAMES}
-        sig = codec.message("EncoderPosition").get_signal_by_name("Counter")
-        self._enc_counter_shift, self._enc_counter_mask = sig.start, (1 << sig.length) - 1
+        self._cmd_key = codec.key(self.command_message)
+        self._limits = {name: self._signal_limits(name) for name in tx}
+        # encoder frame: position, fixed status flags, the counter (codec, here, or off the wire)
+        self._position = (s.position_m.signal, s.position_m.scale, s.position_m.offset)
+        flags = ((s.position_valid, 1), (s.position_referenced, 1), (s.sensor_error, 0))
+        self._encoder_values: dict[str, float] = {r.signal: value for r, value in flags if r is not None}
+        e2e = signals.e2e.get(self.encoder_message)
+        self._codec_counter = s.encoder_counter is not None and e2e is not None and e2e.counter == s.encoder_counter.signal
+        self._counter_key = None if s.encoder_counter is None or self._codec_counter else s.encoder_counter.signal
+        modulus = signals.counter_modulus(codec) or 16
+        self._sequence = AliveCounter(modulus=modulus)
+        self.latency = LatencyTracker(slots=modulus)
+        # pressure frames: (message, its reusable values, its chambers as (signal, 0 = p1 / 1 = p2, scale, offset))
+        plans = {name: ({}, []) for name in signals.pressure_messages}
+        for i, (p, valid) in enumerate(((s.p1_Pa, s.p1_valid), (s.p2_Pa, s.p2_valid))):
+            values, chambers = plans[p.message]
+            chambers.append((p.signal, i, p.scale, p.offset))
+            if valid is not None:
+                values[valid.signal] = 1
+        self._pressure_plans = tuple((name, values, tuple(ch)) for name, (values, ch) in plans.items())
+        # valve status frame: the amplifier's state by signal (None: not in the map)
+        self._valve = {k: (getattr(v, k).signal, getattr(v, k).scale, getattr(v, k).offset) if v and getattr(v, k)
+                       else None for k in ("spool_feedback_V", "command_timeout", "command_invalid", "saturated",
+                                           "disabled", "commands_rejected")}
+        rejected = v.commands_rejected if v else None
+        self._rejected_modulus = int(signals.si_range(codec, rejected)[1]) + 1 if rejected else 1
+        # command frame: (valve signal, scale, offset), enable and echo signals (None: not in the map)
+        self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
+        self._enable = c.enable.signal if c.enable else None
+        self._echo = c.encoder_counter_echo.signal if c.encoder_counter_echo else None
 
     @staticmethod
-    def receive_filters(codec: Codec) -> list[tuple[int, bool]]:
-        """(arbitration ID, extended) of exactly the frames the emulator reads."""
-        return [(codec.frame_id(n), bool(codec.message(n).is_extended_frame)) for n in RX_FRAMES]
-
-    def _counter_modulus(self, name: str) -> int:
-        return 1 << self.codec.message(name).get_signal_by_name("Counter").length
+    def receive_filters(codec: Codec, signals: SignalMap) -> list[tuple[int, bool]]:
+        """(arbitration ID, extended) of exactly the frames the emulator reads: the command and the status."""
+        return [codec.key(n) for n in (signals.command_message, signals.status_message) if n is not None]
 
     def _signal_limits(self, name: str) -> dict[str, tuple[float, float]]:
-        out = {}
-        for s in self.codec.message(name).signals:
-            if s.minimum is not None and s.maximum is not None:
-                out[s.name] = (s.minimum, s.maximum)
-        return out
+        return {s.name: dbc_range(s) for s in self.codec.message(name).signals}
 
     def _clamped(self, name: str, signals: dict[str, float]) -> dict[str, float]:
         limits = self._limits[name]
@@ -270,33 +301,42 @@ class BusLink:
     # ------------------------------------------------------------------ send
 
     def send_pressures(self, p1_Pa: float, p2_Pa: float) -> None:
-        msg = self.codec.encode("CylinderPressures", self._clamped("CylinderPressures", {
-            "P1": p1_Pa / PA_PER_BAR, "P2": p2_Pa / PA_PER_BAR, "P1Valid": 1, "P2Valid": 1}))
-        self._send(msg)
-        self.sent["CylinderPressures"] += 1
+        """The pressure frame(s): both chambers in one message, or one message each."""
+        for name, values, chambers in self._pressure_plans:
+            for key, i, scale, offset in chambers:
+                values[key] = ((p2_Pa if i else p1_Pa) - offset) / scale
+            self._send(self.codec.encode(name, self._clamped(name, values)))
+            self.sent[name] += 1
 
     def send_encoder(self, x_m: float) -> int:
-        """Send EncoderPosition; returns its alive counter (the echo a command answering it carries)."""
-        msg = self.codec.encode("EncoderPosition", self._clamped("EncoderPosition", {
-            "Position": x_m, "PositionValid": 1, "Referenced": 1, "SensorError": 0}))
-        counter = (int.from_bytes(msg.data, "little") >> self._enc_counter_shift) & self._enc_counter_mask
+        """Send the encoder frame; returns its sequence number (what a command answering it echoes)."""
+        name, values = self.encoder_message, self._encoder_values
+        key, scale, offset = self._position
+        values[key] = (x_m - offset) / scale
+        if not self._codec_counter:
+            counter = self._sequence.next()
+            if self._counter_key is not None:
+                values[self._counter_key] = counter
+        msg = self.codec.encode(name, self._clamped(name, values))
+        if self._codec_counter:
+            counter = self.codec.sent_counter(msg)
         self.latency.sent(counter, self.clock())
         self._send(msg)
-        self.sent["EncoderPosition"] += 1
+        self.sent[name] += 1
         self.encoder_counter = counter
         return counter
 
     def send_status(self, valve: ValveAmp) -> None:
-        msg = self.codec.encode("ValveStatus", self._clamped("ValveStatus", {
-            "SpoolFeedback": valve.spool_V,
-            "CommandTimeout": int(valve.timed_out),
-            "CommandInvalid": int(self.command_invalid),
-            "Saturated": int(valve.saturated),
-            "Disabled": int(not valve.enabled),
-            "CommandsRejected": self.commands_rejected % 65536,
-        }))
-        self._send(msg)
-        self.sent["ValveStatus"] += 1
+        """The valve amplifier's status frame (nothing where the map has none)."""
+        name = self.valve_message
+        if name is None:
+            return
+        state = {"spool_feedback_V": valve.spool_V, "command_timeout": int(valve.timed_out),
+                 "command_invalid": int(self.command_invalid), "saturated": int(valve.saturated),
+                 "disabled": int(not valve.enabled), "commands_rejected": self.commands_rejected % self._rejected_modulus}
+        values = {ref[0]: (state[k] - ref[2]) / ref[1] for k, ref in self._valve.items() if ref is not None}
+        self._send(self.codec.encode(name, self._clamped(name, values)))
+        self.sent[name] += 1
         self.command_invalid = False
 
     # --------------------------------------------------------------- receive
@@ -318,19 +358,31 @@ class BusLink:
             self.recorder.rx(msg)
         decoded = self.codec.decode(msg)
         if decoded is None:
-            if msg.arbitration_id == self._cmd_id and bool(msg.is_extended_id) == self._cmd_ext:
+            if (msg.arbitration_id, bool(msg.is_extended_id)) == self._cmd_key:
                 self.commands_rejected += 1
                 self.command_invalid = True
             return None
         name, signals = decoded
-        if name == "ValveCommand":
-            self.latency.answered(int(signals["EncoderCounterEcho"]), t_ns)
+        if name == self.command_message:
+            echo = self.echo(signals)
+            self.latency.answered(self.encoder_counter if echo is None else echo, t_ns)
         return Received(name, signals, t_ns)
+
+    def command(self, rx: Received) -> tuple[bool, float]:
+        """(enable, u in V) of a received command frame (enabled when the map has no enable signal)."""
+        sig = rx.signals
+        key, scale, offset = self._command
+        return (self._enable is None or sig[self._enable] >= 0.5), float(sig[key] * scale + offset)
+
+    def echo(self, signals: Mapping[str, float]) -> int | None:
+        """The encoder sequence number a command answers; None without an echo in the map (the newest)."""
+        return int(signals[self._echo]) if self._echo is not None else None
 
     # --------------------------------------------------------------- summary
 
     def frame_counts(self) -> dict[str, Any]:
-        received = {n: self.codec.accepted.get(n, 0) for n in RX_FRAMES}
+        rx = (self.command_message, self.status_message)
+        received = {n: self.codec.accepted.get(n, 0) for n in rx if n is not None}
         received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
         return {"sent": dict(self.sent), "received": received,
                 "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}}
@@ -346,10 +398,6 @@ class RunStats:
     resends: int = 0
     late_periods: int = 0
     max_lateness_ns: int = 0
-
-
-def _command(rx: Received) -> tuple[bool, float]:
-    return rx.signals["Enable"] >= 0.5, float(rx.signals["SpoolCommand"])
 
 
 class RealtimeLoop:
@@ -395,8 +443,8 @@ class RealtimeLoop:
             now = clock()
             if now < deadline:
                 rx = link.receive((deadline - now) * 1e-9)
-                if rx is not None and rx.name == "ValveCommand":
-                    enable, u = _command(rx)
+                if rx is not None and rx.name == link.command_message:
+                    enable, u = link.command(rx)
                     core.command((rx.t_ns - t0) * 1e-9, enable, u)
                 continue
             late = now - deadline
@@ -425,7 +473,9 @@ class LockstepLoop:
        command, 0: disable), the plant advances exactly one period, and the new
        instant is published: ValveStatus when due (every status_period of
        simulated time), CylinderPressures (when due), EncoderPosition.  Any
-       other echo is a stale command: ignored and counted.
+       other echo is a stale command: ignored and counted.  Where the signal
+       map has no echo, every command matches (the daemon sends one per
+       encoder frame; a stale one cannot be told apart).
     3. No matching command within ``lockstep_resend_s`` of wall time: the
        current instant is published again (same values, new counters) and
        counted as a resend.
@@ -451,17 +501,17 @@ class LockstepLoop:
         """True once a ControllerStatus arrived; False when stopped; StartupTimeout after startup_wait_s."""
         clock, link = self.clock, self.link
         give_up = clock() + self._startup_ns
-        log.info("lock-step: waiting up to %g s for a ControllerStatus frame",
-                 self.core.cfg.emulator.startup_wait_s)
+        log.info("lock-step: waiting up to %g s for a %s frame", self.core.cfg.emulator.startup_wait_s,
+                 link.status_message)
         while not self.stop.is_set():
             left = give_up - clock()
             if left <= 0:
                 raise StartupTimeout(
-                    f"lock-step: no ControllerStatus frame from a controller within "
+                    f"lock-step: no {link.status_message} frame from a controller within "
                     f"{self.core.cfg.emulator.startup_wait_s:g} s (emulator.startup_wait_s); is `hil run` "
                     f"running on the same bus?")
             rx = link.receive(min(left * 1e-9, self.WAIT_SLICE_S))
-            if rx is not None and rx.name == "ControllerStatus":
+            if rx is not None and rx.name == link.status_message:
                 self.controller_seen = True
                 log.info("lock-step: controller seen, publishing instant 0")
                 return True
@@ -493,16 +543,17 @@ class LockstepLoop:
             resend_at = last_pub + self._resend_ns
             if now >= resend_at:
                 stats.resends += 1
-                log.warning("lock-step: no matching ValveCommand for %g s, publishing instant %d again",
-                            self._resend_ns * 1e-9, core.steps)
+                log.warning("lock-step: no matching %s for %g s, publishing instant %d again",
+                            link.command_message, self._resend_ns * 1e-9, core.steps)
                 self._republish()
                 last_pub = clock()
                 continue
             rx = link.receive(min((resend_at - now) * 1e-9, self.WAIT_SLICE_S))
-            if rx is None or rx.name != "ValveCommand":
+            if rx is None or rx.name != link.command_message:
                 continue
-            enable, u = _command(rx)
-            if int(rx.signals["EncoderCounterEcho"]) != link.encoder_counter:
+            enable, u = link.command(rx)
+            echo = link.echo(rx.signals)
+            if echo is not None and echo != link.encoder_counter:
                 stats.stale_commands += 1
                 if not enable:  # a disable is honoured whatever instant it answers (safe state first)
                     core.command(core.t_s, False, 0.0)
@@ -532,11 +583,12 @@ class Emulator:
         self.cfg = cfg
         self.mode = "lockstep" if cfg.lockstep else "realtime"
         self.stop = stop or threading.Event()
-        self.codec = codec or Codec(cfg.dbc_path)
+        self.codec = codec or cfg.make_codec()
+        check_signal_map(cfg, self.codec)
         self.core = PlantCore(cfg, disturbance)
         self._own_bus = bus is None
-        self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec)) if bus is None else bus
-        self.link = BusLink(self.codec, self.bus, stop=self.stop, recorder=recorder)
+        self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec, cfg.signals)) if bus is None else bus
+        self.link = BusLink(self.codec, self.bus, cfg.signals, stop=self.stop, recorder=recorder)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
         self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary
@@ -567,7 +619,7 @@ class Emulator:
     def _shutdown(self) -> None:
         self.core.zero_valve()
         try:
-            if self.link.sent["EncoderPosition"]:
+            if self.link.sent[self.link.encoder_message]:
                 self.link.send_status(self.core.valve)   # tell the controller the amplifier is off
         except BusError as exc:
             log.debug("final ValveStatus not sent: %s", exc)

@@ -435,7 +435,7 @@ def test_realtime_integrates_missed_periods_and_publishes_the_newest_instant():
     """A fake monotonic clock (0.3 ms per reading) that jumps 5.2 ms once: the plant keeps up with the clock."""
     cfg = virtual_cfg()
     core, codec = PlantCore(cfg), Codec(DBC)
-    bus = open_bus(cfg.bus, BusLink.receive_filters(codec))
+    bus = open_bus(cfg.bus, BusLink.receive_filters(codec, cfg.signals))
     now = [10**9]
 
     def clock() -> int:
@@ -444,7 +444,7 @@ def test_realtime_integrates_missed_periods_and_publishes_the_newest_instant():
             now[0] += 5_200_000
         return now[0]
 
-    loop = RealtimeLoop(core, BusLink(codec, bus), threading.Event(), duration_s=0.03, clock=clock)
+    loop = RealtimeLoop(core, BusLink(codec, bus, cfg.signals), threading.Event(), duration_s=0.03, clock=clock)
     try:
         stats = loop.run()
     finally:

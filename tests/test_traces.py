@@ -338,7 +338,7 @@ def test_to_bus_virtual_live_daemon_in_process(tmp_path):
     runner = BusRunner(core, open_bus(profile, core.receive_ids), recorder=TraceRecorder(tmp_path / "live.blf"))
     played = {}
     player = threading.Thread(target=lambda: played.update(res=play_to_bus(
-        trace, replayed.received, player_bus, codec, wait_s=10.0, expected_commands=len(replayed.recorded))))
+        trace, replayed.received, player_bus, replayed.core, wait_s=10.0, expected_commands=len(replayed.recorded))))
     player.start()
     try:
         assert runner.run() == 0       # main thread: the runner installs signal handlers

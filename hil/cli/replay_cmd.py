@@ -122,15 +122,14 @@ def run(args: argparse.Namespace) -> int:
 def _to_bus(args: argparse.Namespace, replay: ReplayRun, out: dict[str, Any]) -> int | None:
     try:
         profile = resolve_profile(args.bus, "--bus", "bus") if args.bus else replay.settings.cfg.bus
-        codec = replay.core.codec
-        listen = [(codec.frame_id(n), bool(codec.message(n).is_extended_frame))
-                  for n in ("ValveCommand", "ControllerStatus")]
+        core = replay.core
+        listen = [core.codec.key(n) for n in (core.command_message, core.status_message_name) if n is not None]
         bus = open_bus(profile, listen)
     except BusError as exc:
         print(f"hil replay: {exc}", file=sys.stderr)
         return EXIT_BUS
     try:
-        played = play_to_bus(replay.trace, replay.received, bus, codec, wait_s=args.wait,
+        played = play_to_bus(replay.trace, replay.received, bus, core, wait_s=args.wait,
                              expected_commands=len(replay.recorded), rate=args.rate)
     finally:
         bus.shutdown()

@@ -10,7 +10,6 @@ from pathlib import Path
 
 from hil.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json, results_table
-from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
 from hil.controllers import LAWS, make_controller
 from hil.daemon.core import DaemonCore
@@ -71,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
     logging.basicConfig(level=quiet - 10 * args.verbose, stream=sys.stderr,
                         format="hil run: %(levelname)s %(name)s: %(message)s")
-    codec = Codec(cfg.dbc_path)
+    codec = cfg.make_codec()
     core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=args.duration)
     recorder = TraceRecorder(args.record) if args.record else None
     # Real-time settings before the bus opens: mlockall and gc.freeze take milliseconds,

@@ -7,8 +7,13 @@ the source of frames changes.
 
 Time base of the reference: the count of encoder sample periods since
 activation, advanced by the alive counter's step (a lost frame still advances
-time), so a lock-step run is deterministic and a real-time run follows the
-emulator's sample clock.
+time; without a counter in the signal map, one period per encoder frame), so
+a lock-step run is deterministic and a real-time run follows the emulator's
+sample clock.
+
+Which frames and signals carry what, and in which units, is the signal map of
+the config (:mod:`hil.signals`); the core reads it once, here, into plain
+keys and factors, so the per-frame path does no name building.
 """
 from __future__ import annotations
 
@@ -23,14 +28,16 @@ from hil.controllers.base import Controller
 from hil.daemon.estimator import VelocityEstimator
 from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.metrics import STEADY_FROM_S, tracking_metrics
+from hil.signals import SignalMap, SignalRef
 from hil.trajectory import Reference
 
 log = logging.getLogger("hil.core")
 
-ENCODER, PRESSURES, VALVE_STATUS = "EncoderPosition", "CylinderPressures", "ValveStatus"
-COMMAND, STATUS = "ValveCommand", "ControllerStatus"
-BAR_Pa = 1e5
-COUNTER_MODULUS = 16
+BAR_Pa = 1e5  # for messages to people only: the bus units come from the signal map
+
+
+def _key(ref: SignalRef | None) -> str | None:
+    return ref.signal if ref is not None else None
 
 
 class DaemonCore:
@@ -51,9 +58,7 @@ class DaemonCore:
                                            accel_noise_m_s2=cfg.estimator.accel_noise_m_s2,
                                            position_noise_m=cfg.estimator.position_noise_m)
         self.lifecycle = Lifecycle()
-        self.sensor_ids = {codec.frame_id(ENCODER), codec.frame_id(PRESSURES)}
-        self.receive_ids = [(codec.frame_id(n), codec.message(n).is_extended_frame)
-                            for n in (ENCODER, PRESSURES, VALVE_STATUS)]
+        self._wire(cfg.signals, codec)
         self.start_s = start_s
         self.finished = False
         self.overruns = 0
@@ -67,9 +72,44 @@ class DaemonCore:
         self.xd_m: list[float] = []
         self.u_V: list[float] = []
 
+    def _wire(self, smap: SignalMap, codec: Codec) -> None:
+        """The signal map as plain keys, factors and frame IDs for the per-frame path."""
+        self.signals = smap
+        s, c, st = smap.sensors, smap.command, smap.status
+        self.encoder_message, self.command_message = smap.encoder_message, smap.command_message
+        self.status_message_name = smap.status_message
+        self._position = (s.position_m.signal, s.position_m.scale, s.position_m.offset)
+        self._position_valid, self._sensor_error = _key(s.position_valid), _key(s.sensor_error)
+        flags = [f"{k} = {v}" for k, v in ((self._position_valid, 0), (self._sensor_error, 1)) if k]
+        self._encoder_status_text = f"{self.encoder_message}: {' or '.join(flags)}"
+        self._counter = _key(s.encoder_counter)
+        self._counter_modulus = smap.counter_modulus(codec)
+        # per pressure message: its chambers as (index 0 = p1 / 1 = p2, signal, scale, offset, valid flag or None)
+        chambers: dict[str, list[tuple]] = {}
+        for i, (p, valid) in enumerate(((s.p1_Pa, s.p1_valid), (s.p2_Pa, s.p2_valid))):
+            chambers.setdefault(p.message, []).append((i, p.signal, p.scale, p.offset, _key(valid)))
+        self._pressure_frames = {name: tuple(ch) for name, ch in chambers.items()}
+        self._pressure_names = "/".join(self._pressure_frames)
+        fb = smap.valve.spool_feedback_V if smap.valve else None
+        self._feedback = (fb.message, fb.signal, fb.scale, fb.offset) if fb else None
+        sensors = [self.encoder_message, *self._pressure_frames]
+        self.sensor_keys = {(codec.frame_id(n), bool(codec.message(n).is_extended_frame)) for n in sensors}
+        received = sensors + ([smap.valve_message] if smap.valve_message else [])
+        self.receive_ids = [(codec.frame_id(n), codec.message(n).is_extended_frame) for n in received]
+        # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
+        self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
+        self._enable, self._echo = _key(c.enable), _key(c.encoder_counter_echo)
+        self._command_values: dict[str, float] = {k: 0.0 for k in (c.valve_V.signal, self._enable, self._echo) if k}
+        self._status = st
+        if st is not None and st.tracking_error_m is not None:
+            self._tracking_error_range_m = smap.si_range(codec, st.tracking_error_m)
+        if st is not None and st.overrun_count is not None:
+            self._overrun_max = int(smap.si_range(codec, st.overrun_count)[1])
+
     def _reset_inputs(self) -> None:
         self.p1_Pa = self.p2_Pa = 0.0
         self.pressure_time_s: float | None = None
+        self._chamber_time_s: list[float | None] = [None, None]
         self.encoder_time_s: float | None = None
         self.last_counter: int | None = None
         self.fresh_frames = 0
@@ -78,7 +118,7 @@ class DaemonCore:
         self.last_error_m = 0.0
         self.last_command_time_s: float | None = None
         self.last_command_enabled = False
-        self._encoder: dict[str, float] | None = None
+        self._x_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
         self._u_previous: float | None = None
@@ -107,21 +147,35 @@ class DaemonCore:
         """A received frame; returns the command frame to send when it triggered a control step."""
         decoded = self.codec.decode(msg)
         if decoded is None:
-            if msg.arbitration_id in self.sensor_ids and not msg.is_error_frame:
+            if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
                 self._count_e2e_reject(now_s)
             return None
         name, sig = decoded
-        if name == PRESSURES:
-            if not (sig["P1Valid"] and sig["P2Valid"]):
-                self.fault(now_s, FaultCode.SENSOR_STATUS, "CylinderPressures: P1Valid/P2Valid = 0")
-            self.p1_Pa, self.p2_Pa = sig["P1"] * BAR_Pa, sig["P2"] * BAR_Pa
-            self.pressure_time_s = now_s
+        chambers = self._pressure_frames.get(name)
+        if chambers is not None:
+            self._pressures(name, chambers, sig, now_s)
             return None
-        if name == ENCODER:
+        if name == self.encoder_message:
             return self._step(sig, now_s)
-        if name == VALVE_STATUS:
-            self.spool_feedback_V = sig["SpoolFeedback"]
+        fb = self._feedback
+        if fb is not None and name == fb[0]:
+            self.spool_feedback_V = sig[fb[1]] * fb[2] + fb[3]
         return None
+
+    def _pressures(self, name: str, chambers: tuple, sig: dict[str, float], now_s: float) -> None:
+        """A pressure frame (one chamber or both): values in Pa, validity, and when both were last fresh."""
+        times = self._chamber_time_s
+        for i, key, scale, offset, valid in chambers:
+            if valid is not None and not sig[valid]:
+                self.fault(now_s, FaultCode.SENSOR_STATUS, f"{name}: {valid} = 0")
+            if i:
+                self.p2_Pa = sig[key] * scale + offset
+            else:
+                self.p1_Pa = sig[key] * scale + offset
+            times[i] = now_s
+        t1, t2 = times
+        if t1 is not None and t2 is not None:
+            self.pressure_time_s = t1 if t1 < t2 else t2
 
     def _count_e2e_reject(self, now_s: float) -> None:
         window = self._e2e_rejects
@@ -138,26 +192,28 @@ class DaemonCore:
 
     def _step(self, sig: dict[str, float], now_s: float) -> can.Message | None:
         """An accepted encoder sample: checks; then, when stepping on the sensor, the control step."""
-        counter = int(sig["Counter"])
-        steps = 1 if self.last_counter is None else (counter - self.last_counter) % COUNTER_MODULUS or 1
+        if self._counter is None:
+            steps = 1
+        else:
+            counter = int(sig[self._counter])
+            steps = 1 if self.last_counter is None else (counter - self.last_counter) % self._counter_modulus or 1
+            self.last_counter = counter
         self.missed_samples += steps - 1
-        self.last_counter = counter
         self.encoder_time_s = now_s
         self._pending_steps += steps
-        self._encoder = sig
+        key, scale, offset = self._position
+        self._x_m = x = sig[key] * scale + offset
         if self.lifecycle.state in (State.INACTIVE, State.ACTIVE):
-            self._check_sensors(sig, sig["Position"], now_s)
-        self._x_hat, self._v_hat = self.estimator.update(
-            sig["Position"], self._a1 * self.p1_Pa - self._a2 * self.p2_Pa)
+            self._check_sensors(sig, x, now_s)
+        self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa)
         return self.control(now_s) if self.step_on_encoder else None
 
     def control(self, now_s: float) -> can.Message | None:
         """One control step on the newest encoder sample (the timer trigger calls this on its deadlines)."""
-        sig = self._encoder
-        if sig is None:
+        x = self._x_m
+        if x is None:
             return None
         steps, self._pending_steps = self._pending_steps, 0
-        x = sig["Position"]
         state = self.lifecycle.state
         u = 0.0
         if state is State.INACTIVE:
@@ -205,12 +261,13 @@ class DaemonCore:
 
     def _check_sensors(self, sig: dict[str, float], x: float, now_s: float) -> None:
         lim = self.cfg.limits
-        if not sig["PositionValid"] or sig["SensorError"]:
-            self.fault(now_s, FaultCode.SENSOR_STATUS, "EncoderPosition: PositionValid = 0 or SensorError = 1")
+        valid, error = self._position_valid, self._sensor_error
+        if (valid is not None and not sig[valid]) or (error is not None and sig[error]):
+            self.fault(now_s, FaultCode.SENSOR_STATUS, self._encoder_status_text)
         elif self.pressure_time_s is None or now_s - self.pressure_time_s > self.stale_s:
             age = "never received" if self.pressure_time_s is None else f"{(now_s - self.pressure_time_s) * 1e3:.1f} ms old"
             self.fault(now_s, FaultCode.STALE_PRESSURE,
-                       f"CylinderPressures {age} at an encoder sample (limit {self.stale_s * 1e3:g} ms)")
+                       f"{self._pressure_names} {age} at an encoder sample (limit {self.stale_s * 1e3:g} ms)")
         elif not lim.position_min_m <= x <= lim.position_max_m:
             self.fault(now_s, FaultCode.POSITION_LIMIT,
                        f"position {x * 1e3:.3f} mm outside the soft limits [{lim.position_min_m * 1e3:g}, "
@@ -228,14 +285,14 @@ class DaemonCore:
             if self.encoder_time_s is None:
                 if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
                     self.fault(now_s, FaultCode.STALE_ENCODER,
-                               f"no EncoderPosition frame within {self.cfg.daemon.startup_timeout_s:g} s of start-up")
+                               f"no {self.encoder_message} frame within {self.cfg.daemon.startup_timeout_s:g} s of start-up")
             elif now_s - self.encoder_time_s > self.stale_s:
                 self.fault(now_s, FaultCode.STALE_ENCODER,
-                           f"no valid EncoderPosition frame for {(now_s - self.encoder_time_s) * 1e3:.1f} ms "
+                           f"no valid {self.encoder_message} frame for {(now_s - self.encoder_time_s) * 1e3:.1f} ms "
                            f"(limit {self.stale_s * 1e3:g} ms)")
             elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
                 self.fault(now_s, FaultCode.STALE_PRESSURE,
-                           f"no valid CylinderPressures frame for {(now_s - self.pressure_time_s) * 1e3:.1f} ms "
+                           f"no valid {self._pressure_names} frame for {(now_s - self.pressure_time_s) * 1e3:.1f} ms "
                            f"(limit {self.stale_s * 1e3:g} ms)")
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
         if self.lifecycle.state is State.FAULT and encoder_silent and (
@@ -249,22 +306,39 @@ class DaemonCore:
 
     # ------------------------------------------------------------ frames out
     def command(self, u_V: float, now_s: float) -> can.Message:
-        """The ValveCommand frame: u while active, else zero with the amplifier disabled."""
+        """The valve command frame: u while active, else zero with the amplifier disabled."""
         active = self.lifecycle.commanding
         self.last_command_time_s = now_s
         self.last_command_enabled = active
-        return self.codec.encode(COMMAND, {"SpoolCommand": u_V if active else 0.0, "Enable": 1 if active else 0,
-                                           "EncoderCounterEcho": self.last_counter or 0})
+        values = self._command_values
+        key, scale, offset = self._command
+        values[key] = ((u_V if active else 0.0) - offset) / scale
+        if self._enable is not None:
+            values[self._enable] = 1 if active else 0
+        if self._echo is not None:
+            values[self._echo] = self.last_counter or 0
+        return self.codec.encode(self.command_message, values)
 
-    def status_message(self) -> can.Message:
-        e = max(-8.0, min(8.0, self.last_error_m))
-        return self.codec.encode(STATUS, {"LifecycleState": int(self.lifecycle.state),
-                                          "FaultCode": int(self.lifecycle.fault_code),
-                                          "TrackingError": e, "OverrunCount": min(self.overruns, 65535)})
+    def status_message(self) -> can.Message | None:
+        """The controller status frame; None when the signal map has no status message."""
+        st = self._status
+        if st is None:
+            return None
+        values: dict[str, float] = {}
+        if st.lifecycle_state is not None:
+            values[st.lifecycle_state.signal] = int(self.lifecycle.state)
+        if st.fault_code is not None:
+            values[st.fault_code.signal] = int(self.lifecycle.fault_code)
+        if st.tracking_error_m is not None:
+            lo, hi = self._tracking_error_range_m
+            values[st.tracking_error_m.signal] = st.tracking_error_m.to_dbc(max(lo, min(hi, self.last_error_m)))
+        if st.overrun_count is not None:
+            values[st.overrun_count.signal] = min(self.overruns, self._overrun_max)
+        return self.codec.encode(self.status_message_name, values)
 
     def sensor_line(self) -> str:
         """The newest sensor values and the frame counts, for a person watching a listen-only run."""
-        x = self._encoder["Position"] * 1e3 if self._encoder else float("nan")
+        x = self._x_m * 1e3 if self._x_m is not None else float("nan")
         seen = ", ".join(f"{n} {c}" for n, c in sorted(self.codec.accepted.items())) or "no frames yet"
         return (f"x {x:.3f} mm, p1 {self.p1_Pa / BAR_Pa:.2f} bar, p2 {self.p2_Pa / BAR_Pa:.2f} bar; "
                 f"accepted: {seen}; rejected: {self._reject_summary()}; state {self.lifecycle.state.name.lower()}")

@@ -185,7 +185,9 @@ class BusRunner:
             log.info("stopped by %s", signal.Signals(self._stop_signal).name)
         return 1 if core.lifecycle.faults else 0
 
-    def _send(self, msg: can.Message, t_rx: float | None) -> None:
+    def _send(self, msg: can.Message | None, t_rx: float | None) -> None:
+        if msg is None:  # a status frame where the signal map has none
+            return
         if self.listen_only:  # first power-up on a rig: decode and check, never transmit
             self.suppressed += 1
             return
@@ -207,7 +209,7 @@ class BusRunner:
             self.recorder.tx(msg)
         name = self.core.codec.name_of(msg.arbitration_id, msg.is_extended_id)
         self.sent[name] += 1
-        if name == "ValveCommand":
+        if name == self.core.command_message:
             self.commands.update(msg.data)
             if t_rx is not None:
                 dt = time.perf_counter() - t_rx

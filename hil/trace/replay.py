@@ -42,11 +42,10 @@ import can
 from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig
 from hil.controllers import make_controller
-from hil.daemon.core import COMMAND, ENCODER, STATUS, DaemonCore
+from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import State
 from hil.trace.reader import Trace, read_meta
 
-SIGNALS_SHOWN = ("SpoolCommand", "Enable", "EncoderCounterEcho", "Counter")
 MAX_GAP_TICKS = 200_000  # watchdog ticks simulated across one gap in the trace, at most
 
 
@@ -147,10 +146,16 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
 
 # -------------------------------------------------------------- which frames
 
-def classify(trace: Trace, codec: Codec) -> tuple[str, list[bool]]:
+def _controller_keys(core: DaemonCore) -> tuple[tuple[int, bool], tuple[int, bool] | None]:
+    """(ID, extended) of the daemon's command frame and of its status frame (None where the map has none)."""
+    codec, status = core.codec, core.status_message_name
+    return codec.key(core.command_message), codec.key(status) if status is not None else None
+
+
+def classify(trace: Trace, core: DaemonCore) -> tuple[str, list[bool]]:
     """(view, received): per frame of the trace, whether the daemon received it (see the module doc)."""
-    ctrl = {(codec.frame_id(n), bool(codec.message(n).is_extended_frame)) for n in (COMMAND, STATUS)}
-    cmd_id = (codec.frame_id(COMMAND), bool(codec.message(COMMAND).is_extended_frame))
+    cmd_id, status_id = _controller_keys(core)
+    ctrl = {cmd_id, status_id}
 
     def key(m: can.Message) -> tuple[int, bool]:
         return m.arbitration_id, bool(m.is_extended_id)
@@ -215,12 +220,12 @@ class ReplayRun:
 def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
     """Feed the trace's received frames to a fresh DaemonCore built as `hil run` builds it."""
     cfg = settings.cfg
-    codec = Codec(cfg.dbc_path)
+    codec = cfg.make_codec()
     core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=settings.duration_s)
     timer = settings.trigger == "timer"
     core.step_on_encoder = not timer
-    view, received = classify(trace, codec)
-    cmd_key = (codec.frame_id(COMMAND), bool(codec.message(COMMAND).is_extended_frame))
+    view, received = classify(trace, core)
+    cmd_key = codec.key(core.command_message)
     recorded = [i for i, (m, rx) in enumerate(zip(trace.frames, received))
                 if not rx and not m.is_error_frame and (m.arbitration_id, bool(m.is_extended_id)) == cmd_key]
     frames = trace.frames
@@ -259,11 +264,11 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
             next_deadline += 1
             n = len(core.t_s)
             emit(core.control(d), d, None, "deadline", len(core.t_s) > n)
-        n_enc, n_steps = accepted.get(ENCODER, 0), len(core.t_s)
+        n_enc, n_steps = accepted.get(core.encoder_message, 0), len(core.t_s)
         cmd = core.on_frame(msg, now)
         grew = len(core.t_s) > n_steps
         emit(cmd, now, i, "frame", grew)
-        if accepted.get(ENCODER, 0) > n_enc:
+        if accepted.get(core.encoder_message, 0) > n_enc:
             samples.append((i, len(core.t_s) - 1 if grew else -1, int(core.state)))
         emit(core.on_tick(now), now, None, "tick", False)
         last = max(last, now)
@@ -278,18 +283,35 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
 
 # --------------------------------------------------------------- comparison
 
-def _decode(codec: Codec, data: bytes) -> dict[str, float]:
+def _decode(core: DaemonCore, data: bytes) -> dict[str, float]:
+    """A command payload's signals (the DBC's names, the CRC left out), or {"error": why}."""
+    crc = core.signals.e2e.get(core.command_message)
     try:
-        sig = codec.message(COMMAND).decode(bytes(data), decode_choices=False)
+        sig = core.codec.message(core.command_message).decode(bytes(data), decode_choices=False)
     except Exception as exc:  # noqa: BLE001 - a recorded frame may be anything
         return {"error": str(exc)}
-    out = {k: sig[k] for k in SIGNALS_SHOWN if k in sig}
-    return out
+    return {k: v for k, v in sig.items() if crc is None or k != crc.crc}
+
+
+def _command_V(core: DaemonCore, sig: dict[str, float]) -> float:
+    """The valve command of decoded command signals, in V."""
+    v = core.signals.command.valve_V
+    return v.to_si(sig[v.signal])
+
+
+def _equal_within(core: DaemonCore, a: bytes, b: bytes, tolerance_V: float) -> bool:
+    """Two command payloads alike but for at most ``tolerance_V`` of valve command (enable and echo equal)."""
+    x, y = _decode(core, a), _decode(core, b)
+    if "error" in x or "error" in y:
+        return False
+    flags = [k for k in (core.signals.command.enable, core.signals.command.encoder_counter_echo) if k is not None]
+    return (all(x[f.signal] == y[f.signal] for f in flags)
+            and abs(_command_V(core, x) - _command_V(core, y)) <= tolerance_V + 1e-12)
 
 
 def compare(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
     """commands_compared, mismatches and first_mismatch of a replay (tolerance 0: payload bytes equal)."""
-    codec = run.core.codec
+    core = run.core
     frames = run.trace.frames
     rec, comp = run.recorded, run.computed
     n = min(len(rec), len(comp))
@@ -301,12 +323,8 @@ def compare(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
         if expected is not None and got is not None:
             if expected == got:
                 continue
-            if tolerance_V > 0:
-                e, c = _decode(codec, expected), _decode(codec, got)
-                if ("error" not in e and "error" not in c and e["Enable"] == c["Enable"]
-                        and e["EncoderCounterEcho"] == c["EncoderCounterEcho"]
-                        and abs(e["SpoolCommand"] - c["SpoolCommand"]) <= tolerance_V + 1e-12):
-                    continue
+            if tolerance_V > 0 and _equal_within(core, expected, got, tolerance_V):
+                continue
         mismatches += 1
         if first is None:
             first = _mismatch(run, k, expected, got)
@@ -315,7 +333,7 @@ def compare(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
 
 
 def _mismatch(run: ReplayRun, k: int, expected: bytes | None, got: bytes | None) -> dict[str, Any]:
-    codec, trace, core = run.core.codec, run.trace, run.core
+    trace, core = run.trace, run.core
     out: dict[str, Any] = {"command_index": k}
     if expected is None:
         out["reason"] = f"the replayed core computed a command the trace does not have (trace has {len(run.recorded)})"
@@ -327,12 +345,12 @@ def _mismatch(run: ReplayRun, k: int, expected: bytes | None, got: bytes | None)
         index = run.recorded[k]
         msg = trace.frames[index]
         out.update({"frame_index": index, "position": trace.where(index), "time_s": msg.timestamp - run.t0,
-                    "expected": {**_decode(codec, expected), "data": expected.hex()}})
+                    "expected": {**_decode(core, expected), "data": expected.hex()}})
     else:
         out.update({"frame_index": None, "position": None, "expected": None})
     if got is not None:
         c = run.computed[k]
-        out["computed"] = {**_decode(codec, got), "data": got.hex()}
+        out["computed"] = {**_decode(core, got), "data": got.hex()}
         out["computed_by"] = c.source
         if c.trigger_index is not None:
             out["trigger_frame_index"] = c.trigger_index
@@ -345,8 +363,8 @@ def _mismatch(run: ReplayRun, k: int, expected: bytes | None, got: bytes | None)
         out["computed"] = None
     if expected is not None and got is not None:
         e, c2 = out["expected"], out["computed"]
-        if "SpoolCommand" in e and "SpoolCommand" in c2:
-            out["difference_V"] = c2["SpoolCommand"] - e["SpoolCommand"]
+        if "error" not in e and "error" not in c2:
+            out["difference_V"] = _command_V(core, c2) - _command_V(core, e)
     return out
 
 
@@ -432,13 +450,14 @@ class PlayResult:
     commands: list[bytes] = field(default_factory=list)   # ValveCommand payloads heard while playing
 
 
-def play_to_bus(trace: Trace, received: list[bool], bus: can.BusABC, codec: Codec, *, wait_s: float = 0.0,
+def play_to_bus(trace: Trace, received: list[bool], bus: can.BusABC, core: DaemonCore, *, wait_s: float = 0.0,
                 listen_s: float = 0.5, expected_commands: int | None = None, rate: float = 1.0,
                 stop: threading.Event | None = None) -> PlayResult:
     """Send the received frames onto ``bus`` in recorded time (``can.MessageSync``), like canplayer.
 
-    Meanwhile a thread collects the ValveCommand frames a live daemon sends
-    back; ``wait_s`` > 0 first waits that long for its ControllerStatus frame.
+    Meanwhile a thread collects the command frames a live daemon sends back
+    (``core``, the replayed core, names them); ``wait_s`` > 0 first waits that
+    long for its status frame.
     After the last frame, listens up to ``listen_s`` more (less once
     ``expected_commands`` have arrived).
     """
@@ -446,8 +465,7 @@ def play_to_bus(trace: Trace, received: list[bool], bus: can.BusABC, codec: Code
     res = PlayResult()
     res.skipped_error_frames = sum(1 for m, rx in zip(trace.frames, received) if rx and m.is_error_frame)
     frames = played_frames(trace, received, rate)
-    cmd_key = (codec.frame_id(COMMAND), bool(codec.message(COMMAND).is_extended_frame))
-    status_key = (codec.frame_id(STATUS), bool(codec.message(STATUS).is_extended_frame))
+    cmd_key, status_key = _controller_keys(core)
     seen_status = threading.Event()
     done = threading.Event()
 
@@ -504,19 +522,12 @@ def compare_live(run: ReplayRun, heard: list[bytes], tolerance_V: float = 0.0, w
     recorded one still unmatched, else it is a mismatch.  Any mismatch, or
     nothing heard, fails the check.
     """
-    codec = run.core.codec
+    core = run.core
     frames = run.trace.frames
     expected = [bytes(frames[i].data) for i in run.recorded]
 
     def equal(a: bytes, b: bytes) -> bool:
-        if a == b:
-            return True
-        if tolerance_V <= 0:
-            return False
-        x, y = _decode(codec, a), _decode(codec, b)
-        return ("error" not in x and "error" not in y and x["Enable"] == y["Enable"]
-                and x["EncoderCounterEcho"] == y["EncoderCounterEcho"]
-                and abs(x["SpoolCommand"] - y["SpoolCommand"]) <= tolerance_V + 1e-12)
+        return a == b or (tolerance_V > 0 and _equal_within(core, a, b, tolerance_V))
 
     j = matched = mismatches = 0
     not_heard = 0
@@ -535,9 +546,9 @@ def compare_live(run: ReplayRun, heard: list[bytes], tolerance_V: float = 0.0, w
                      "reason": "payload differs" if j < len(expected) else "more commands than the recording has",
                      "frame_index": index, "position": run.trace.where(index) if index is not None else None,
                      "time_s": frames[index].timestamp - run.t0 if index is not None else None,
-                     "expected": {**_decode(codec, expected[j]), "data": expected[j].hex()} if j < len(expected)
+                     "expected": {**_decode(core, expected[j]), "data": expected[j].hex()} if j < len(expected)
                      else None,
-                     "computed": {**_decode(codec, h), "data": h.hex()}}
+                     "computed": {**_decode(core, h), "data": h.hex()}}
         j += 1   # the heard command stands for the recorded one at j
     not_heard += max(0, len(expected) - j)
     return {"commands_recorded": len(expected), "commands_heard": len(heard), "commands_compared": matched + mismatches,

@@ -2,15 +2,17 @@
 
 Left column, on the control time base (encoder samples since activation x
 period, as `hil sim --plot`; negative before activation): position x from
-the recorded EncoderPosition frames and the reference x_d of the replayed
-core [m]; tracking error x - x_d [mm]; valve command from the recorded
-ValveCommand frames (and the replayed core's where they differ) [V];
-pressures p1, p2 from the recorded CylinderPressures frames [bar]; the
-lifecycle state from the recorded ControllerStatus frames.  Right column,
-on the recording's clock: loop period (inter-arrival of received
-EncoderPosition frames) [ms] and frame-to-command latency (received
-EncoderPosition to the sent ValveCommand echoing its alive counter) [us],
-when the trace has both directions.
+the recorded encoder frames and the reference x_d of the replayed core [m];
+tracking error x - x_d [mm]; valve command from the recorded command frames
+(and the replayed core's where they differ) [V]; pressures p1, p2 from the
+recorded pressure frames [bar]; the lifecycle state from the recorded
+status frames.  Right column, on the recording's clock: loop period
+(inter-arrival of received encoder frames) [ms] and frame-to-command
+latency (received encoder frame to the sent command echoing its alive
+counter; only where the signal map has counter and echo) [us], when the
+trace has both directions.  Which frames and signals those are, and their
+units, comes from the config's signal map (:mod:`hil.signals`); the names
+above are those of ``dbc/vccs.dbc``.
 """
 from __future__ import annotations
 
@@ -26,12 +28,19 @@ import numpy as np  # noqa: E402
 from matplotlib.gridspec import GridSpec  # noqa: E402
 
 from hil.metrics import percentile  # noqa: E402
-from hil.daemon.core import COMMAND, ENCODER, PRESSURES, STATUS  # noqa: E402
 from hil.daemon.lifecycle import State  # noqa: E402
+from hil.signals import SignalRef  # noqa: E402
 from hil.trace.replay import ReplayRun  # noqa: E402
 
 STATE_NAMES = [s.name.lower() for s in State]
 STATE_COLOURS = {"unconfigured": "0.6", "inactive": "C0", "active": "C2", "fault": "C3", "finalized": "0.3"}
+
+
+def _si(sig: dict[str, float] | None, ref: SignalRef | None, default: float) -> float:
+    """The quantity ``ref`` in SI from a decoded frame; ``default`` without the frame, the entry or the signal."""
+    if sig is None or ref is None or ref.signal not in sig:
+        return default
+    return ref.to_si(sig[ref.signal])
 
 
 def _decoder(run: ReplayRun, name: str):
@@ -49,20 +58,17 @@ def series(run: ReplayRun) -> dict[str, Any]:
     """The arrays the picture and the JSON are made of."""
     trace, core = run.trace, run.core
     frames, received = trace.frames, run.received
-    codec = core.codec
+    codec, smap = core.codec, core.signals
+    sensors, command, status = smap.sensors, smap.command, smap.status
     period = core.period_s
-    keys = {n: (codec.frame_id(n), bool(codec.message(n).is_extended_frame))
-            for n in (ENCODER, PRESSURES, COMMAND, STATUS)}
+    names = (smap.encoder_message, *smap.pressure_messages, smap.command_message, smap.status_message)
+    kinds = {codec.key(n): n for n in names if n is not None}
 
     def kind(i: int) -> str | None:
         m = frames[i]
         if m.is_error_frame or m.is_remote_frame or m.is_fd:
             return None
-        k = (m.arbitration_id, bool(m.is_extended_id))
-        for name, key in keys.items():
-            if key == k:
-                return name
-        return None
+        return kinds.get((m.arbitration_id, bool(m.is_extended_id)))
 
     # encoder samples the core accepted: control time base
     idx = np.array([s[0] for s in run.samples], dtype=int)
@@ -79,12 +85,12 @@ def series(run: ReplayRun) -> dict[str, Any]:
     else:
         t = np.arange(len(idx)) * period
         activated = False
-    dec_enc = _decoder(run, ENCODER)
+    dec_enc = _decoder(run, smap.encoder_message)
     x, counters, enc_ts = [], [], []
     for i in idx:
-        sig = dec_enc(frames[i].data) or {}
-        x.append(sig.get("Position", math.nan))
-        counters.append(int(sig.get("Counter", -1)))
+        sig = dec_enc(frames[i].data)
+        x.append(_si(sig, sensors.position_m, math.nan))
+        counters.append(int(_si(sig, sensors.encoder_counter, -1)))  # -1: no counter (no latency figure)
         enc_ts.append(frames[i].timestamp)
     enc_ts_arr = np.asarray(enc_ts, dtype=float)
     order = np.argsort(enc_ts_arr, kind="stable")
@@ -97,30 +103,39 @@ def series(run: ReplayRun) -> dict[str, Any]:
     xd = np.full(len(idx), np.nan)
     xd[active] = np.asarray(core.xd_m)[act[active]] if len(active) else []
     # recorded frames by kind and direction
-    p_ts, p1, p2 = [], [], []
+    chambers = {"p1": sensors.p1_Pa, "p2": sensors.p2_Pa}
+    p_ts: dict[str, list[float]] = {c: [] for c in chambers}
+    p: dict[str, list[float]] = {c: [] for c in chambers}
     c_ts, u_rec, echo = [], [], []
     s_ts, s_state, s_fault = [], [], []
-    dec_p, dec_c, dec_s = _decoder(run, PRESSURES), _decoder(run, COMMAND), _decoder(run, STATUS)
+    decoders = {n: _decoder(run, n) for n in kinds.values()}
+    dec_c = decoders[smap.command_message]
+
+    def command_V(sig: dict[str, float]) -> float:
+        return _si(sig, command.valve_V, math.nan) if _si(sig, command.enable, 1.0) else 0.0
+
     for i, msg in enumerate(frames):
         k = kind(i)
-        if k == PRESSURES and received[i]:
-            sig = dec_p(msg.data)
-            if sig:
-                p_ts.append(msg.timestamp)
-                p1.append(sig["P1"])
-                p2.append(sig["P2"])
-        elif k == COMMAND and not received[i]:
+        if k is None:
+            continue
+        if received[i] and k in smap.pressure_messages:
+            sig = decoders[k](msg.data)
+            for c, ref in chambers.items():
+                if sig and ref.message == k:
+                    p_ts[c].append(msg.timestamp)
+                    p[c].append(_si(sig, ref, math.nan) / 1e5)  # bar on the plot
+        elif k == smap.command_message and not received[i]:
             sig = dec_c(msg.data)
             if sig:
                 c_ts.append(msg.timestamp)
-                u_rec.append(sig["SpoolCommand"] if sig["Enable"] else 0.0)
-                echo.append(int(sig["EncoderCounterEcho"]))
-        elif k == STATUS and not received[i]:
-            sig = dec_s(msg.data)
+                u_rec.append(command_V(sig))
+                echo.append(int(_si(sig, command.encoder_counter_echo, -2)))  # -2: no echo, matches nothing
+        elif k == smap.status_message and not received[i]:
+            sig = decoders[k](msg.data)
             if sig:
                 s_ts.append(msg.timestamp)
-                s_state.append(int(sig["LifecycleState"]))
-                s_fault.append(int(sig["FaultCode"]))
+                s_state.append(int(_si(sig, status.lifecycle_state, -1)))
+                s_fault.append(int(_si(sig, status.fault_code, 0)))
     # computed commands on the same axis (by the encoder sample that triggered them)
     u_comp_t, u_comp = [], []
     pos_of = {int(i): j for j, i in enumerate(idx)}
@@ -130,20 +145,22 @@ def series(run: ReplayRun) -> dict[str, Any]:
         sig = dec_c(c.data)
         if sig:
             u_comp_t.append(t[pos_of[c.trigger_index]])
-            u_comp.append(sig["SpoolCommand"] if sig["Enable"] else 0.0)
+            u_comp.append(command_V(sig))
     # replayed minus recorded, command by command (small divergences vanish in the V scale)
     diff = []
     for k, c in enumerate(run.computed[:len(u_rec)]):
         sig = dec_c(c.data)
-        diff.append((sig["SpoolCommand"] if sig["Enable"] else 0.0) - u_rec[k] if sig else math.nan)
+        diff.append(command_V(sig) - u_rec[k] if sig else math.nan)
     u_t_all = to_control_time(c_ts)
     # timing on the recording's clock
     enc_rx_ts = [frames[i].timestamp for i in idx]
     loop_ms = np.diff(np.asarray(enc_rx_ts, dtype=float)) * 1e3 if len(enc_rx_ts) > 1 else np.array([])
-    latency_us = _latencies_us(enc_rx_ts, counters, c_ts, echo, modulus=16, period_s=period)
+    modulus = smap.counter_modulus(codec) or 1
+    latency_us = _latencies_us(enc_rx_ts, counters, c_ts, echo, modulus=modulus, period_s=period)
     return {
         "t": t, "x": np.asarray(x), "xd": xd, "states": states, "activated": activated,
-        "p_t": to_control_time(p_ts), "p1": np.asarray(p1), "p2": np.asarray(p2),
+        "p1_t": to_control_time(p_ts["p1"]), "p1": np.asarray(p["p1"]),
+        "p2_t": to_control_time(p_ts["p2"]), "p2": np.asarray(p["p2"]),
         "u_t": u_t_all, "u": np.asarray(u_rec), "u_diff": np.asarray(diff) * 1e3,
         "u_comp_t": np.asarray(u_comp_t), "u_comp": np.asarray(u_comp),
         "s_t": to_control_time(s_ts), "s_state": np.asarray(s_state, dtype=int), "s_fault": np.asarray(s_fault),
@@ -270,8 +287,8 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
         twin.legend(handles[0] + extra[0], handles[1] + extra[1], loc="lower left", fontsize=8, framealpha=0.95)
 
     ax = left[3]
-    ax.plot(data["p_t"], data["p1"], "C1", lw=1.0, label="$p_1$ (cap side)")
-    ax.plot(data["p_t"], data["p2"], "C4", lw=1.0, label="$p_2$ (rod side)")
+    ax.plot(data["p1_t"], data["p1"], "C1", lw=1.0, label="$p_1$ (cap side)")
+    ax.plot(data["p2_t"], data["p2"], "C4", lw=1.0, label="$p_2$ (rod side)")
     ax.set_ylabel("pressure [bar]")
     ax.legend(loc="best", fontsize=8)
 
