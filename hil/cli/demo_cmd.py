@@ -27,6 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "and frame counts, and stop both cleanly. udp_multicast runs inside a private network "
                     "namespace that the command makes for itself.",
         epilog="examples:\n  hil demo\n  hil demo --controller ardsc --case 2 --gains tuned --lockstep --json\n"
+               "  hil demo --config config/rig_example/daemon.yaml --plant-config config/rig_example/emulator.yaml"
+               "   # another DBC\n"
                "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
@@ -55,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil demo: a process ended without its summary (daemon exit {dae_status}, emulator exit {emu_status}); "
               f"logs above", file=sys.stderr)
         return 1
-    summary = merge(pair.daemon, pair.emulator, case=args.case, dae_status=dae_status, emu_status=emu_status)
+    summary = merge(pair.daemon, pair.emulator, case=args.case, dae_status=dae_status, emu_status=emu_status,
+                    encoder_message=cfg.signals.encoder_message)
     if args.json:
         print_json(summary)
     else:
@@ -67,11 +70,16 @@ def run(args: argparse.Namespace) -> int:
     return 0 if dae_status == 0 and emu_status == 0 else 1
 
 
-def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_status: int) -> dict:
-    """The demo's JSON: the daemon's run summary, the case, the emulator's view and frame losses."""
+def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_status: int,
+          encoder_message: str) -> dict:
+    """The demo's JSON: the daemon's run summary, the case, the emulator's view and frame losses.
+
+    Losses: what the daemon sent (command, status) and the emulator did not receive, by message;
+    encoder frames the daemon missed (alive counter gaps) under the encoder message's name.
+    """
     sent, received = daemon["frames"]["sent"], emulator["frames"]["received"]
-    lost = {name: sent.get(name, 0) - received.get(name, 0) for name in ("ValveCommand", "ControllerStatus")}
-    lost["EncoderPosition"] = daemon["missed_samples"]
+    lost = {name: count - received.get(name, 0) for name, count in sent.items()}
+    lost[encoder_message] = daemon["missed_samples"]
     return {**daemon, "case": case, "e2e_latency_us": emulator.get("e2e_latency_us"),
             "frames_lost": lost, "emulator": emulator,
             "exit_status": {"daemon": dae_status, "emulator": emu_status}}
