@@ -59,7 +59,7 @@ from typing import Any
 import cantools
 
 from hil.codec import Codec
-from hil.schema import ConfigError, build, check, load_yaml
+from hil.schema import ConfigError, Raw, build, check, load_yaml
 
 __all__ = ["SignalRef", "E2ESignals", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
            "SignalMap", "load_signal_map", "map_names", "dbc_range", "MAP_DIR"]
@@ -158,8 +158,8 @@ class SignalMap:
     valve: ValveSignals | None = None
     status: StatusSignals | None = None
     e2e: dict[str, E2ESignals] = dataclasses.field(default_factory=dict)
-    source: str = dataclasses.field(default="", init=False)
-    key: str = dataclasses.field(default="", init=False)
+    source: str = dataclasses.field(default="", init=False, compare=False)
+    key: str = dataclasses.field(default="", init=False, compare=False)
 
     # ------------------------------------------------------------ messages
     @property
@@ -195,7 +195,13 @@ class SignalMap:
         """The codec of ``dbc_path`` with this map's E2E settings (the map checked against the DBC first)."""
         db = cantools.database.load_file(str(dbc_path), database_format="dbc", strict=True)
         self.check(db, dbc_path)
-        return Codec(dbc_path, e2e=self.codec_e2e(m.name for m in db.messages))
+        names = [m.name for m in db.messages]
+        try:
+            return Codec(dbc_path, e2e=self.codec_e2e(names))
+        except ValueError as exc:
+            Codec(dbc_path, e2e=dict.fromkeys(names, False))  # raises if the DBC itself is the trouble
+            raise ConfigError(self.source, self._key("e2e"), "CRC and alive counter signals the codec can use",
+                              Raw(str(exc))) from None
 
     # -------------------------------------------------------------- checks
     def _key(self, *parts: str) -> str:

@@ -1,0 +1,260 @@
+"""The signal map (hil/signals.py): checked against the DBC, converted both ways, and one daemon on two DBCs.
+
+The closed-loop tests run the same `hil demo` against config/daemon.yaml + config/emulator.yaml
+(dbc/vccs.dbc) and config/rig_example/ (dbc/rig_example.dbc, different in every way) and hold
+both to the same band: no code differs between the two, only the files.
+"""
+from __future__ import annotations
+
+import functools
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.bus import open_bus
+from hil.config import load_daemon_config
+from hil.controllers import make_controller
+from hil.daemon.core import DaemonCore
+from hil.schema import ConfigError, load_yaml
+from hil.signals import SignalRef, load_signal_map
+from plant_emulator.config import check_signal_map, load_emulator_config
+from plant_emulator.emulator import BusLink
+from plant_emulator.valve import ValveAmp
+from tests.procs import demo_json, require_private_netns
+
+ROOT = Path(__file__).resolve().parents[1]
+RIG = ROOT / "config" / "rig_example"
+CONFIG_SETS = {
+    "vccs": (ROOT / "config" / "daemon.yaml", ROOT / "config" / "emulator.yaml"),
+    "rig_example": (RIG / "daemon.yaml", RIG / "emulator.yaml"),
+}
+#: what the daemon must have received from the emulator on each bus
+SENSOR_FRAMES = {"vccs": ("EncoderPosition", "CylinderPressures", "ValveStatus"),
+                 "rig_example": ("RIG_ENC_POS", "RigPressCap", "RIG_P_ROD", "RIG_AMP_FB")}
+
+
+def _rig_map_data() -> dict:
+    return load_yaml(RIG / "signals.yaml")
+
+
+def _config_with_map(tmp_path: Path, smap: dict, source: Path = RIG / "daemon.yaml") -> Path:
+    """A copy of a daemon config whose signal map is ``smap``, inline; the DBC by absolute path."""
+    data = load_yaml(source)
+    data["dbc"] = str((source.parent / data["dbc"]).resolve())
+    data["signals"] = smap
+    path = tmp_path / "daemon.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+# ------------------------------------------------------------- map errors
+
+def test_shipped_maps_load_for_both_processes():
+    for daemon, emulator in CONFIG_SETS.values():
+        d, e = load_daemon_config(daemon), load_emulator_config(emulator)
+        assert d.signals == e.signals            # one map, two readers
+        check_signal_map(e, e.make_codec())
+
+
+def test_inline_map_is_the_same_as_the_file(tmp_path):
+    cfg = load_daemon_config(_config_with_map(tmp_path, _rig_map_data()))
+    assert cfg.signals == load_daemon_config(RIG / "daemon.yaml").signals
+    assert cfg.signals.key == "signals" and cfg.signals.source.endswith("daemon.yaml")
+
+
+def test_unknown_message_names_key_and_lists_the_dbc(tmp_path):
+    smap = _rig_map_data()
+    smap["sensors"]["p1_Pa"]["message"] = "RigPressureCap"
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(_config_with_map(tmp_path, smap))
+    assert info.value.key == "signals.sensors.p1_Pa.message" and info.value.got == "RigPressureCap"
+    assert "RigPressCap" in info.value.expected and "RIG_ENC_POS" in info.value.expected
+
+
+def test_unknown_signal_names_key_and_lists_the_message(tmp_path):
+    smap = _rig_map_data()
+    smap["command"]["valve_V"]["signal"] = "SpoolCommand"   # the vccs name, not this DBC's
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(_config_with_map(tmp_path, smap))
+    assert info.value.key == "signals.command.valve_V.signal"
+    assert "RIG_CMD" in info.value.expected and "SpoolDemand" in info.value.expected
+
+
+def test_error_in_a_map_file_names_that_file(tmp_path):
+    smap = _rig_map_data()
+    smap["e2e"]["RIG_P_ROD"]["counter"] = "RodCounter"
+    (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
+    path = _config_with_map(tmp_path, "signals.yaml")
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(path)
+    assert info.value.file == str(tmp_path / "signals.yaml") and info.value.key == "e2e.RIG_P_ROD.counter"
+    assert "RodAlive" in info.value.expected
+
+
+@pytest.mark.parametrize("mutate, key, expected", [
+    (lambda m: m["sensors"].update(position_speed={"message": "RIG_ENC_POS", "signal": "ENC_COUNTS"}),
+     "signals.sensors.position_speed", "known keys"),
+    (lambda m: m["sensors"].pop("p2_Pa"), "signals.sensors.p2_Pa", "this key to be set"),
+    (lambda m: m["sensors"]["p1_Pa"].update(scale=0), "signals.sensors.p1_Pa.scale", "non-zero"),
+    (lambda m: m["command"]["enable"].update(message="RIG_CTRL_STAT", signal="CtrlState"),
+     "signals.command.enable.message", "share a frame"),
+    (lambda m: m["sensors"].pop("encoder_counter"), "signals.sensors.encoder_counter", "echoes it"),
+    (lambda m: m["sensors"]["encoder_counter"].update(signal="ENC_COUNTS"), "signals.command.encoder_counter_echo",
+     "at least as wide"),
+    (lambda m: m["command"]["encoder_counter_echo"].update(signal="SpoolDemand"),
+     "signals.command.encoder_counter_echo", "unsigned integer"),
+    (lambda m: m["e2e"].update(RIG_AMP_FB={"crc": "CoilCurrent", "counter": "AmpOff"}), "signals.e2e",
+     "CRC and alive counter"),
+])
+def test_map_mistakes_are_config_errors(tmp_path, mutate, key, expected):
+    smap = _rig_map_data()
+    mutate(smap)
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(_config_with_map(tmp_path, smap))
+    assert info.value.key == key and expected in info.value.expected, str(info.value)
+
+
+def test_a_map_name_that_is_neither_shipped_nor_a_file(tmp_path):
+    with pytest.raises(ConfigError, match=r"signals: expected a shipped signal map \(.*vccs.*\)"):
+        load_signal_map("rig_nowhere", tmp_path / "daemon.yaml")
+
+
+def test_emulator_sensor_steps_must_be_what_the_dbc_carries(tmp_path):
+    data = load_yaml(RIG / "emulator.yaml")
+    data["dbc"] = str((RIG / data["dbc"]).resolve())
+    data["signals"] = str(RIG / "signals.yaml")
+    data["sensors"]["encoder_resolution_m"] = 7.0e-7       # not a whole number of 0.5 um counts
+    path = tmp_path / "emulator.yaml"
+    path.write_text(yaml.safe_dump(data))
+    cfg = load_emulator_config(path)
+    with pytest.raises(ConfigError) as info:
+        check_signal_map(cfg, cfg.make_codec())
+    assert info.value.key == "sensors.encoder_resolution_m" and "RIG_ENC_POS.ENC_COUNTS" in info.value.expected
+    check_signal_map(replace(cfg, sensors=replace(cfg.sensors, encoder_resolution_m=1.0e-6)), cfg.make_codec())
+
+
+def test_lockstep_needs_a_status_message(tmp_path):
+    smap = _rig_map_data()
+    del smap["status"]
+    (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
+    data = load_yaml(RIG / "emulator.yaml")
+    data.update(dbc=str((RIG / data["dbc"]).resolve()), signals="signals.yaml", lockstep=True)
+    path = tmp_path / "emulator.yaml"
+    path.write_text(yaml.safe_dump(data))
+    cfg = load_emulator_config(path)
+    with pytest.raises(ConfigError) as info:
+        check_signal_map(cfg, cfg.make_codec())
+    assert info.value.file == str(tmp_path / "signals.yaml") and info.value.key == "status"
+    check_signal_map(replace(cfg, lockstep=False), cfg.make_codec())   # real time does without
+
+
+# ------------------------------------------------------------- conversion
+
+finite = st.floats(-1e7, 1e7, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(finite, st.floats(1e-7, 1e7).flatmap(lambda s: st.sampled_from([s, -s])), finite)
+def test_conversion_round_trip(si, scale, offset):
+    ref = SignalRef("M", "S", scale, offset)
+    assert ref.to_si(ref.to_dbc(si)) == pytest.approx(si, rel=1e-9, abs=1e-9 * (abs(offset) + 1))
+
+
+@pytest.mark.parametrize("name", list(CONFIG_SETS))
+def test_emulator_frames_read_back_by_the_daemon_in_si(name):
+    """The emulator's BusLink encodes sensors, the daemon core decodes them: the same SI values (to one step);
+    the daemon's command comes back to the emulator as the same volts."""
+    daemon_path, emulator_path = CONFIG_SETS[name]
+    dcfg, ecfg = load_daemon_config(daemon_path), load_emulator_config(emulator_path)
+    channel = {"interface": "virtual", "channel": f"signal-map-{name}-{threading.get_ident()}"}
+    core = DaemonCore(dcfg, dcfg.make_codec(), make_controller(dcfg.controller))
+    core.configure()
+    core_bus = open_bus(channel, core.receive_ids)
+    emu_bus = open_bus(channel, BusLink.receive_filters(ecfg.make_codec(), ecfg.signals))
+    link = BusLink(ecfg.make_codec(), emu_bus, ecfg.signals)
+    try:
+        x_m, p1_Pa, p2_Pa = 0.1234561, 3.0e6 + 500.0, 6.0405e6
+        link.send_pressures(p1_Pa, p2_Pa)
+        link.send_encoder(x_m)
+        valve = ValveAmp(ecfg.valve)
+        valve.command(2.5, 0.0)
+        valve.update(0.0, 1e-3)
+        link.send_status(valve)
+        cmd = None
+        for _ in range(sum(link.sent.values())):
+            msg = core_bus.recv(timeout=1.0)
+            assert msg is not None
+            cmd = core.on_frame(msg, 0.0) or cmd
+        step_x = ecfg.sensors.encoder_resolution_m
+        assert core._x_m == pytest.approx(x_m, abs=step_x / 2)
+        assert core.p1_Pa == pytest.approx(p1_Pa, abs=1e-6) and core.p2_Pa == pytest.approx(p2_Pa, abs=1e-6)
+        assert core.spool_feedback_V == pytest.approx(valve.spool_V, abs=1e-3)
+        assert core.codec.rejected == {}
+        # the daemon's answer (inactive: zero, disabled), then a command of 3.21 V as active would send it
+        core.lifecycle.activate()
+        core_bus.send(core.command(3.21, 0.0))
+        rx = link.receive(1.0)
+        assert rx is not None and rx.name == link.command_message
+        assert link.command(rx) == (True, pytest.approx(3.21, abs=1e-9))
+        assert link.echo(rx.signals) == link.encoder_counter
+        assert link.latency.n == 1
+    finally:
+        core_bus.shutdown()
+        emu_bus.shutdown()
+
+
+# ------------------------------------------------------------ closed loop
+
+@functools.lru_cache(maxsize=None)
+def _lockstep(name: str) -> dict:
+    daemon, emulator = CONFIG_SETS[name]
+    return demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
+                     "--config", str(daemon), "--plant-config", str(emulator))
+
+
+def _clean(run: dict) -> None:
+    assert run["exit_status"] == {"daemon": 0, "emulator": 0}
+    assert run["final_state"] == "finalized" and run["faults"] == []
+    assert sum(run["frames_lost"].values()) == 0, run["frames_lost"]
+    assert run["frames"]["rejected"] == {} and run["emulator"]["frames"]["rejected"] == {}
+    assert run["emulator"]["stale_commands"] == 0 and run["emulator"]["resends"] == 0
+
+
+def _inside(band: dict, lo: float, hi: float) -> bool:
+    return lo <= band["e_min_mm"] and band["e_max_mm"] <= hi
+
+
+@pytest.mark.netns
+@pytest.mark.parametrize("name", list(CONFIG_SETS))
+def test_lockstep_ardsc_case_2_same_band_on_both_dbcs(name):
+    require_private_netns()
+    run = _lockstep(name)
+    _clean(run)
+    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
+    assert run["e2e_latency_us"]["n"] >= 15_000      # every command echoed its encoder frame
+    assert all(run["frames"]["received"][n] > 0 for n in SENSOR_FRAMES[name]), run["frames"]["received"]
+
+
+@pytest.mark.netns
+def test_the_two_dbcs_track_alike():
+    """Same plant, law and gains; only the wire differs (finer encoder steps on the rig): within 0.05 mm."""
+    require_private_netns()
+    a, b = _lockstep("vccs"), _lockstep("rig_example")
+    for key in ("e_min_mm", "e_max_mm"):
+        assert abs(a["steady"][key] - b["steady"][key]) < 0.05, (a["steady"], b["steady"])
+
+
+@pytest.mark.netns
+def test_real_time_on_the_rig_dbc():
+    require_private_netns()
+    daemon, emulator = CONFIG_SETS["rig_example"]
+    run = demo_json("--duration", "15", "--config", str(daemon), "--plant-config", str(emulator))
+    _clean(run)
+    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
+    assert run["latency_us"]["n"] >= 15_000
+
