@@ -66,6 +66,11 @@ __all__ = ["SignalRef", "E2ESignals", "SensorSignals", "CommandSignals", "ValveS
 
 _NONZERO = ("a non-zero number", lambda v: v != 0)
 
+#: Entries used as they are on the wire (flags, counters, states): no scale or offset in the map.
+AS_IS = frozenset({"position_valid", "sensor_error", "position_referenced", "encoder_counter", "p1_valid", "p2_valid",
+                   "enable", "encoder_counter_echo", "command_timeout", "command_invalid", "saturated", "disabled",
+                   "commands_rejected", "lifecycle_state", "fault_code", "overrun_count"})
+
 
 @dataclass(frozen=True)
 class SignalRef:
@@ -255,12 +260,17 @@ class SignalMap:
                                       f"the message of {section}.{first_name} ({first.message}): these share a frame",
                                       ref.message)
 
+        for section, refs in groups.values():
+            for name, ref in refs.items():
+                if name in AS_IS and (ref.scale, ref.offset) != (1.0, 0.0):
+                    raise ConfigError(self.source, self._key(section, name), "no scale or offset: flags, counters "
+                                      "and states are used as they are", f"scale {ref.scale:g}, offset {ref.offset:g}")
         counter, echo = s.encoder_counter, self.command.encoder_counter_echo
         for key, ref in (("sensors.encoder_counter", counter), ("command.encoder_counter_echo", echo)):
             if ref is None:
                 continue
             sig = signal_of(self._key(key), ref)
-            if sig.is_signed or (sig.scale, sig.offset) != (1, 0) or (ref.scale, ref.offset) != (1.0, 0.0):
+            if sig.is_signed or (sig.scale, sig.offset) != (1, 0):
                 raise ConfigError(self.source, self._key(key), "an unscaled unsigned integer signal", ref.signal)
         if echo is not None:
             if counter is None:

@@ -261,12 +261,15 @@ class BusLink:
             if valid is not None:
                 values[valid.signal] = 1
         self._pressure_plans = tuple((name, values, tuple(ch)) for name, (values, ch) in plans.items())
-        # valve status frame: the amplifier's state by signal (None: not in the map)
-        self._valve = {k: (getattr(v, k).signal, getattr(v, k).scale, getattr(v, k).offset) if v and getattr(v, k)
-                       else None for k in ("spool_feedback_V", "command_timeout", "command_invalid", "saturated",
-                                           "disabled", "commands_rejected")}
+        # valve status frame: the spool feedback (signal, scale, offset) and the flags' signals (None: not in the map)
+        fb = v.spool_feedback_V if v else None
+        self._feedback = (fb.signal, fb.scale, fb.offset) if fb else None
+        self._timeout, self._invalid, self._saturated, self._disabled, self._rejected = (
+            getattr(v, k).signal if v and getattr(v, k) else None
+            for k in ("command_timeout", "command_invalid", "saturated", "disabled", "commands_rejected"))
         rejected = v.commands_rejected if v else None
         self._rejected_modulus = int(signals.si_range(codec, rejected)[1]) + 1 if rejected else 1
+        self._valve_values: dict[str, float] = {}
         # command frame: (valve signal, scale, offset), enable and echo signals (None: not in the map)
         self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
         self._enable = c.enable.signal if c.enable else None
@@ -331,10 +334,16 @@ class BusLink:
         name = self.valve_message
         if name is None:
             return
-        state = {"spool_feedback_V": valve.spool_V, "command_timeout": int(valve.timed_out),
-                 "command_invalid": int(self.command_invalid), "saturated": int(valve.saturated),
-                 "disabled": int(not valve.enabled), "commands_rejected": self.commands_rejected % self._rejected_modulus}
-        values = {ref[0]: (state[k] - ref[2]) / ref[1] for k, ref in self._valve.items() if ref is not None}
+        values = self._valve_values
+        if self._feedback is not None:
+            key, scale, offset = self._feedback
+            values[key] = (valve.spool_V - offset) / scale
+        for key, flag in ((self._timeout, valve.timed_out), (self._invalid, self.command_invalid),
+                          (self._saturated, valve.saturated), (self._disabled, not valve.enabled)):
+            if key is not None:
+                values[key] = int(flag)
+        if self._rejected is not None:
+            values[self._rejected] = self.commands_rejected % self._rejected_modulus
         self._send(self.codec.encode(name, self._clamped(name, values)))
         self.sent[name] += 1
         self.command_invalid = False

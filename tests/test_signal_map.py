@@ -108,6 +108,7 @@ def test_error_in_a_map_file_names_that_file(tmp_path):
      "at least as wide"),
     (lambda m: m["command"]["encoder_counter_echo"].update(signal="SpoolDemand"),
      "signals.command.encoder_counter_echo", "unsigned integer"),
+    (lambda m: m["valve"]["command_timeout"].update(scale=2.0), "signals.valve.command_timeout", "as they are"),
     (lambda m: m["e2e"].update(RIG_AMP_FB={"crc": "CoilCurrent", "counter": "AmpOff"}), "signals.e2e",
      "CRC and alive counter"),
 ])
