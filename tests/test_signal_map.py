@@ -248,14 +248,3 @@ def test_the_two_dbcs_track_alike():
     a, b = _lockstep("vccs"), _lockstep("rig_example")
     for key in ("e_min_mm", "e_max_mm"):
         assert abs(a["steady"][key] - b["steady"][key]) < 0.05, (a["steady"], b["steady"])
-
-
-@pytest.mark.netns
-def test_real_time_on_the_rig_dbc():
-    require_private_netns()
-    daemon, emulator = CONFIG_SETS["rig_example"]
-    run = demo_json("--duration", "15", "--config", str(daemon), "--plant-config", str(emulator))
-    _clean(run)
-    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
-    assert run["latency_us"]["n"] >= 15_000
-

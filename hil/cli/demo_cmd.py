@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_daemon_options(p)
     p.set_defaults(duration=15.0, controller="ardsc")
     p.add_argument("--case", type=int, choices=(1, 2), default=2, help="paper case (default 2)")
-    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
+    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG,
+                   help="emulator YAML, with the same DBC and signal map as --config (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep both processes' summaries and logs in DIR")
     p.set_defaults(run=run)
