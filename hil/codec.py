@@ -234,7 +234,8 @@ class Codec:
             crc = sig[crc_name]
             cnt = sig[counter_name]
             byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
-            if (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset) != (byte0_shift, 8, False, 1, 0):
+            crc_layout = (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset)
+            if crc_layout != (byte0_shift, 8, False, 1, 0):
                 raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
             cnt_shift = self._shift(cnt, m.dlc)
             in_byte0 = cnt_shift < 8 if m.byteorder == "little" else cnt_shift + cnt.length > byte0_shift

@@ -59,7 +59,7 @@ from typing import Any
 import cantools
 
 from hil.codec import Codec
-from hil.schema import ConfigError, Raw, build, check, load_yaml
+from hil.schema import NOTHING, ConfigError, Raw, build, check, load_yaml
 
 __all__ = ["SignalRef", "E2ESignals", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
            "SignalMap", "load_signal_map", "map_names", "dbc_range", "MAP_DIR"]
@@ -275,7 +275,7 @@ class SignalMap:
         if echo is not None:
             if counter is None:
                 raise ConfigError(self.source, self._key("sensors.encoder_counter"),
-                                  "the encoder's alive counter (command.encoder_counter_echo echoes it)", None)
+                                  "the encoder's alive counter (command.encoder_counter_echo echoes it)", NOTHING)
             if signal_of("", echo).length < signal_of("", counter).length:
                 raise ConfigError(self.source, self._key("command.encoder_counter_echo"),
                                   f"a signal at least as wide as {counter.message}.{counter.signal}", echo.signal)

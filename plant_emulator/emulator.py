@@ -248,7 +248,8 @@ class BusLink:
         flags = ((s.position_valid, 1), (s.position_referenced, 1), (s.sensor_error, 0))
         self._encoder_values: dict[str, float] = {r.signal: value for r, value in flags if r is not None}
         e2e = signals.e2e.get(self.encoder_message)
-        self._codec_counter = s.encoder_counter is not None and e2e is not None and e2e.counter == s.encoder_counter.signal
+        counter = s.encoder_counter
+        self._codec_counter = counter is not None and e2e is not None and e2e.counter == counter.signal
         self._counter_key = None if s.encoder_counter is None or self._codec_counter else s.encoder_counter.signal
         modulus = signals.counter_modulus(codec) or 16
         self._sequence = AliveCounter(modulus=modulus)

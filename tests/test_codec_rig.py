@@ -1,4 +1,7 @@
-"""hil.codec.Codec on dbc/rig_example.dbc: Motorola signals, 29-bit IDs, per-message E2E names, cross-checked with cantools."""
+"""hil.codec.Codec on dbc/rig_example.dbc: Motorola signals, 29-bit IDs, per-message E2E names.
+
+Cross-checked with plain cantools both ways and on random payloads.
+"""
 from __future__ import annotations
 
 import math
@@ -102,7 +105,7 @@ def test_cantools_encode_accepted_by_codec(nr, counter):
 @settings(max_examples=500, deadline=None)
 @given(st.sampled_from(NAMES), st.binary(min_size=8, max_size=8))
 def test_decode_matches_cantools_on_random_payloads(name, payload):
-    """Any payload: the same values as cantools, or a range rejection exactly where cantools' values leave the DBC range."""
+    """Any payload: cantools' values, or a range rejection exactly where those leave the DBC range."""
     m = DB.get_message_by_name(name)
     data = payload[:m.length]
     before = PLAIN.rejected.get((name, "range"), 0)
@@ -117,7 +120,7 @@ def test_decode_matches_cantools_on_random_payloads(name, payload):
 
 
 def test_motorola_layout_by_hand():
-    """SpoolDemand -12.34 % = raw -1234 = 0xFB2E, MSB at bit 23: bytes 2, 3 = FB 2E; AmpEnable at bit 39 = byte 4 bit 7."""
+    """SpoolDemand -12.34 % = raw -1234 = 0xFB2E, MSB at bit 23: bytes 2, 3 = FB 2E; AmpEnable: bit 39 = byte 4 bit 7."""
     msg = plain_codec().encode("RIG_CMD", {"SpoolDemand": -12.34, "AmpEnable": 1, "CMD_ECHO": 0x5, "CMD_ALIVE": 0xA})
     assert bytes(msg.data) == bytes([0x00, 0xA5, 0xFB, 0x2E, 0x80, 0x00])
     msg = plain_codec().encode("RIG_ENC_POS", {"ENC_COUNTS": 0x0A1B2C, "ENC_POS_OK": 1})

@@ -285,7 +285,8 @@ class DaemonCore:
             if self.encoder_time_s is None:
                 if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
                     self.fault(now_s, FaultCode.STALE_ENCODER,
-                               f"no {self.encoder_message} frame within {self.cfg.daemon.startup_timeout_s:g} s of start-up")
+                               f"no {self.encoder_message} frame within {self.cfg.daemon.startup_timeout_s:g} s "
+                               f"of start-up")
             elif now_s - self.encoder_time_s > self.stale_s:
                 self.fault(now_s, FaultCode.STALE_ENCODER,
                            f"no valid {self.encoder_message} frame for {(now_s - self.encoder_time_s) * 1e3:.1f} ms "
