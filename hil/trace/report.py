@@ -240,6 +240,8 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
                 data: dict[str, Any] | None = None) -> Path:
     """Write the PNG; returns its path."""
     data = data or series(run)
+    smap = run.core.signals   # frame names in the labels, as the rig's DBC has them
+    enc, cmd, status = smap.encoder_message, smap.command_message, smap.status_message
     fig = plt.figure(figsize=(15, 11.5), constrained_layout=True)
     gs = GridSpec(6, 2, figure=fig, width_ratios=[2.3, 1], height_ratios=[1.25, 1, 1, 1, 0.6, 0.05])
     left = [fig.add_subplot(gs[0, 0])]
@@ -249,7 +251,7 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
     pre = t < 0 if data["activated"] else np.zeros(len(t), dtype=bool)
 
     ax = left[0]
-    ax.plot(t, x, "C0", lw=2.2, alpha=0.8, label="position $x$ (recorded EncoderPosition)")
+    ax.plot(t, x, "C0", lw=2.2, alpha=0.8, label=f"position $x$ (recorded {enc})")
     ax.plot(t, xd, "k--", lw=1.0, label="reference $x_d$ (replayed core)")
     ax.set_ylabel("position [m]")
     ax.legend(loc="best", fontsize=8)
@@ -266,7 +268,7 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
         ax.set_ylim(lo - pad, hi + pad)
 
     ax = left[2]
-    ax.plot(data["u_t"], data["u"], "C2", lw=1.0, label="recorded ValveCommand")
+    ax.plot(data["u_t"], data["u"], "C2", lw=1.0, label=f"recorded {cmd}")
     mismatched = replay.get("mismatches", 0) > 0
     if mismatched and len(data["u_comp"]):
         ax.plot(data["u_comp_t"], data["u_comp"], color="C1", lw=0.9, ls="--", label="replayed core")
@@ -294,8 +296,8 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
 
     ax = left[4]
     if len(data["s_state"]):
-        ax.step(data["s_t"], data["s_state"], where="post", color="k", lw=1.2, label="recorded ControllerStatus")
-        source = "recorded ControllerStatus"
+        ax.step(data["s_t"], data["s_state"], where="post", color="k", lw=1.2, label=f"recorded {status}")
+        source = f"recorded {status}"
     else:
         ax.step(t, data["states"], where="post", color="k", lw=1.2)
         source = "replayed core"
@@ -317,13 +319,13 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path,
     lockstep = run.settings.cfg.lockstep
     h1 = fig.add_subplot(gs[0:2, 1])
     _hist(h1, data["loop_ms"], "ms", "encoder frame inter-arrival",
-          "loop period: received EncoderPosition frames" + ("\n(lock-step: paced by the round trip, not 1 ms)"
+          f"loop period: received {enc} frames" + ("\n(lock-step: paced by the round trip, not 1 ms)"
                                                              if lockstep else ""),
           "C0", "fewer than two encoder frames")
     h2 = fig.add_subplot(gs[2:4, 1])
-    _hist(h2, data["latency_us"], "µs", "received EncoderPosition -> sent ValveCommand",
-          "frame-to-command latency\n(ValveCommand echoing the encoder's alive counter)", "C2",
-          "needs both directions in the trace:\nreceived EncoderPosition and sent ValveCommand")
+    _hist(h2, data["latency_us"], "µs", f"received {enc} -> sent {cmd}",
+          f"frame-to-command latency\n({cmd} echoing the encoder's alive counter)", "C2",
+          f"needs both directions in the trace:\nreceived {enc} and sent {cmd}")
     box = fig.add_subplot(gs[4:6, 1])
     box.axis("off")
     box.text(0.0, 1.0, _summary_text(replay), transform=box.transAxes, va="top", ha="left", fontsize=8,
