@@ -248,3 +248,26 @@ def test_the_two_dbcs_track_alike():
     a, b = _lockstep("vccs"), _lockstep("rig_example")
     for key in ("e_min_mm", "e_max_mm"):
         assert abs(a["steady"][key] - b["steady"][key]) < 0.05, (a["steady"], b["steady"])
+
+
+@pytest.mark.netns
+def test_without_counter_and_echo_the_loop_is_the_same(tmp_path):
+    """The rig map less encoder_counter and encoder_counter_echo (the encoder frame keeps its E2E counter):
+    one period per encoder frame, lock-step matches any command, and the loop is the same to the bit."""
+    require_private_netns()
+    smap = _rig_map_data()
+    del smap["sensors"]["encoder_counter"], smap["command"]["encoder_counter_echo"]
+    (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
+    paths = []
+    for source in CONFIG_SETS["rig_example"]:
+        data = load_yaml(source)
+        data.update(dbc=str((source.parent / data["dbc"]).resolve()), signals="signals.yaml")
+        paths.append(tmp_path / source.name)
+        paths[-1].write_text(yaml.safe_dump(data))
+    run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
+                    "--config", str(paths[0]), "--plant-config", str(paths[1]))
+    _clean(run)
+    full = _lockstep("rig_example")
+    assert run["steady"] == full["steady"] and run["theta_hat_final"] == full["theta_hat_final"]
+    assert run["commands_sha256"] != full["commands_sha256"]       # the echo bits are gone from the payload
+    assert run["e2e_latency_us"]["n"] >= 15_000                   # answered the newest encoder frame
