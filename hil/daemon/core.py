@@ -93,9 +93,9 @@ class DaemonCore:
         fb = smap.valve.spool_feedback_V if smap.valve else None
         self._feedback = (fb.message, fb.signal, fb.scale, fb.offset) if fb else None
         sensors = [self.encoder_message, *self._pressure_frames]
-        self.sensor_keys = {(codec.frame_id(n), bool(codec.message(n).is_extended_frame)) for n in sensors}
+        self.sensor_keys = {codec.key(n) for n in sensors}
         received = sensors + ([smap.valve_message] if smap.valve_message else [])
-        self.receive_ids = [(codec.frame_id(n), codec.message(n).is_extended_frame) for n in received]
+        self.receive_ids = [codec.key(n) for n in received]
         # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
         self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
         self._enable, self._echo = _key(c.enable), _key(c.encoder_counter_echo)
