@@ -7,9 +7,9 @@ count the gaps as this node sees them.  Frame timing uses each frame's
 receive timestamp (kernel time on socketcan and udp_multicast) over a sliding
 window of the newest ``window`` frames per message.
 
-Reference = EncoderPosition.Position - ControllerStatus.TrackingError (the
-daemon sends measured minus reference); both are the newest values, so the
-reference shown is as old as the older of the two frames.
+Reference = position - the status frame's tracking error (the daemon sends
+measured minus reference); both are the newest values, so the reference shown
+is as old as the older of the two frames.
 """
 from __future__ import annotations
 
@@ -22,20 +22,26 @@ import numpy as np
 
 from hil.codec import Codec
 from hil.daemon.lifecycle import FaultCode, State
+from hil.signals import SignalMap, SignalRef, StatusSignals, ValveSignals
 
-ENCODER, PRESSURES, VALVE_STATUS = "EncoderPosition", "CylinderPressures", "ValveStatus"
-COMMAND, STATUS = "ValveCommand", "ControllerStatus"
-
+BAR_Pa = 1e5
 
 class BusWatch:
-    """The newest decoded signals of each DBC message, their arrival statistics and the decoder's rejects."""
+    """The newest decoded signals of each DBC message, their arrival statistics and the decoder's rejects.
 
-    def __init__(self, codec: Codec, *, window: int = 2000) -> None:
-        self.codec = codec
+    Which message and signal carries what, and in which unit, comes from the signal map
+    (``signals:`` of the config, hil.signals), as for the daemon: a rig's DBC needs no other code.
+    """
+
+    def __init__(self, codec: Codec, signals: SignalMap, *, window: int = 2000) -> None:
+        self.codec, self.signals = codec, signals
         self.latest: dict[str, dict[str, float]] = {}
         self.arrivals: dict[str, deque[float]] = {name: deque(maxlen=window) for name in codec.names}
         self.states_seen: list[str] = []   # lifecycle states in the order first seen
         self.faults_seen: list[str] = []   # fault codes in the order first seen
+        st = signals.status
+        self._state_ref = st.lifecycle_state if st is not None else None
+        self._fault_ref = st.fault_code if st is not None else None
 
     def feed(self, msg: can.Message) -> None:
         """One received frame: decoded (or counted as rejected by the codec) and timed."""
@@ -45,34 +51,59 @@ class BusWatch:
         name, sig = decoded
         self.latest[name] = sig
         self.arrivals[name].append(msg.timestamp)
-        if name == STATUS:
-            _note(self.states_seen, _enum_name(State, sig["LifecycleState"]))
-            if sig["FaultCode"]:
-                _note(self.faults_seen, _enum_name(FaultCode, sig["FaultCode"]))
+        state, fault = self._state_ref, self._fault_ref
+        if state is not None and name == state.message:
+            _note(self.states_seen, _enum_name(State, sig[state.signal]))
+        if fault is not None and name == fault.message and sig[fault.signal]:
+            _note(self.faults_seen, _enum_name(FaultCode, sig[fault.signal]))
+
+    def _si(self, ref: SignalRef | None) -> float | None:
+        """The newest value of a map entry in SI units; None when not mapped or not seen yet."""
+        if ref is None:
+            return None
+        sig = self.latest.get(ref.message)
+        return None if sig is None else ref.to_si(sig[ref.signal])
+
+    def _flag(self, ref: SignalRef | None, default: bool | None = None) -> bool | None:
+        value = self._si(ref)
+        return default if value is None else bool(value)
 
     def snapshot(self) -> dict[str, Any]:
         """Everything known now, JSON-ready (SI values at the edges in mm, bar, V)."""
-        enc, prs = self.latest.get(ENCODER), self.latest.get(PRESSURES)
-        st, cmd, vs = self.latest.get(STATUS), self.latest.get(COMMAND), self.latest.get(VALVE_STATUS)
-        x_mm = None if enc is None else round(enc["Position"] * 1e3, 4)
-        e_mm = None if st is None else round(st["TrackingError"] * 1e3, 4)
+        m, si, flag = self.signals, self._si, self._flag
+        sen, cmd = m.sensors, m.command
+        st = m.status or StatusSignals()
+        vs = m.valve or ValveSignals()
+        seen = self.latest
+        x = si(sen.position_m)
+        e = si(st.tracking_error_m)
+        state = si(st.lifecycle_state)
+        x_mm = None if x is None else round(x * 1e3, 4)
+        e_mm = None if e is None else round(e * 1e3, 4)
+        p1, p2 = si(sen.p1_Pa), si(sen.p2_Pa)
+        u = si(cmd.valve_V)
+        valve_seen = m.valve_message is not None and m.valve_message in seen
+        overruns = si(st.overrun_count)
         return {
-            "controller": None if st is None else {
-                "state": _enum_name(State, st["LifecycleState"]), "fault": _enum_name(FaultCode, st["FaultCode"]),
-                "tracking_error_mm": e_mm, "overruns": int(st["OverrunCount"])},
+            "controller": None if state is None else {
+                "state": _enum_name(State, state), "fault": _enum_name(FaultCode, si(st.fault_code) or 0),
+                "tracking_error_mm": e_mm, "overruns": None if overruns is None else int(overruns)},
             "states_seen": list(self.states_seen),
             "faults_seen": list(self.faults_seen),
             "position_mm": x_mm,
             "reference_mm": None if x_mm is None or e_mm is None else round(x_mm - e_mm, 4),
-            "encoder": None if enc is None else {"valid": bool(enc["PositionValid"]), "referenced": bool(enc["Referenced"]),
-                                                 "sensor_error": bool(enc["SensorError"])},
-            "pressures": None if prs is None else {"p1_bar": prs["P1"], "p2_bar": prs["P2"],
-                                                   "valid": bool(prs["P1Valid"] and prs["P2Valid"])},
-            "command": None if cmd is None else {"spool_V": cmd["SpoolCommand"], "enable": bool(cmd["Enable"])},
-            "valve": None if vs is None else {
-                "spool_feedback_V": vs["SpoolFeedback"], "command_timeout": bool(vs["CommandTimeout"]),
-                "command_invalid": bool(vs["CommandInvalid"]), "saturated": bool(vs["Saturated"]),
-                "disabled": bool(vs["Disabled"]), "commands_rejected": int(vs["CommandsRejected"])},
+            "encoder": None if x is None else {"valid": flag(sen.position_valid, True),
+                                               "referenced": flag(sen.position_referenced, True),
+                                               "sensor_error": flag(sen.sensor_error, False)},
+            "pressures": None if p1 is None or p2 is None else {
+                "p1_bar": p1 / BAR_Pa, "p2_bar": p2 / BAR_Pa,
+                "valid": bool(flag(sen.p1_valid, True) and flag(sen.p2_valid, True))},
+            "command": None if u is None else {"spool_V": u, "enable": flag(cmd.enable, True)},
+            "valve": None if not valve_seen else {
+                "spool_feedback_V": si(vs.spool_feedback_V), "command_timeout": flag(vs.command_timeout),
+                "command_invalid": flag(vs.command_invalid), "saturated": flag(vs.saturated),
+                "disabled": flag(vs.disabled),
+                "commands_rejected": None if vs.commands_rejected is None else int(si(vs.commands_rejected))},
             "frames": {name: self._timing(name) for name in self.codec.names},
             "rejected": {f"{m}/{r}": n for (m, r), n in sorted(self.codec.rejected.items())},
         }

@@ -11,6 +11,7 @@ from can.interfaces.virtual import VirtualBus
 from rich.console import Console
 
 from hil.cli.main import main
+from tests.procs import ROOT
 from hil.cli.monitor_cmd import render
 from hil.codec import Codec
 from hil.config import load_daemon_config
@@ -108,3 +109,32 @@ def _text(renderable) -> str:
     console = Console(record=True, width=140)
     console.print(renderable)
     return console.export_text()
+
+
+def test_monitor_reads_a_rig_dbc_through_its_signal_map():
+    """config/rig_example: other names, Motorola, counts, MPa, percent, mA - the same snapshot in SI at the edges."""
+    from hil.monitor import BusWatch
+    cfg = load_daemon_config(ROOT / "config" / "rig_example" / "daemon.yaml")
+    sender, watch = cfg.make_codec(), BusWatch(cfg.make_codec(), cfg.signals)
+    m = cfg.signals
+
+    def frame(*entries):
+        values = {ref.signal: ref.to_dbc(v) for ref, v in entries}
+        return sender.encode(entries[0][0].message, values)
+
+    watch.feed(frame((m.sensors.position_m, 0.0125), (m.sensors.position_valid, 1), (m.sensors.position_referenced, 1)))
+    watch.feed(frame((m.sensors.p1_Pa, 3.0e6), (m.sensors.p1_valid, 1)))
+    watch.feed(frame((m.sensors.p2_Pa, 6.0e6), (m.sensors.p2_valid, 1)))
+    watch.feed(frame((m.command.valve_V, 1.5), (m.command.enable, 1)))
+    watch.feed(frame((m.valve.spool_feedback_V, 1.25), (m.valve.disabled, 0)))
+    watch.feed(frame((m.status.lifecycle_state, 2), (m.status.fault_code, 0)))
+    snap = watch.snapshot()
+    assert snap["rejected"] == {}
+    assert snap["position_mm"] == pytest.approx(12.5, abs=1e-3)
+    assert snap["pressures"] == {"p1_bar": pytest.approx(30.0, abs=0.01), "p2_bar": pytest.approx(60.0, abs=0.01),
+                                 "valid": True}
+    assert snap["command"] == {"spool_V": pytest.approx(1.5, abs=0.01), "enable": True}
+    assert snap["valve"]["spool_feedback_V"] == pytest.approx(1.25, abs=0.01) and snap["valve"]["saturated"] is None
+    assert snap["controller"] == {"state": "active", "fault": "none", "tracking_error_mm": None, "overruns": None}
+    assert snap["reference_mm"] is None   # this status frame carries no tracking error
+    assert "active" in _text(render({"bus": "virtual", "elapsed_s": 0.0, **snap}))

@@ -20,7 +20,6 @@ from rich.table import Table
 
 from hil.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json
-from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
 from hil.monitor import BusWatch
 from hil.schema import ConfigError
@@ -62,8 +61,8 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("command line", "--duration", "a positive number of seconds", args.duration)
     duration_s = ONCE_S if args.once else args.duration
-    codec = Codec(cfg.dbc_path)
-    watch = BusWatch(codec)
+    codec = cfg.make_codec()
+    watch = BusWatch(codec, cfg.signals)
     try:
         bus = open_bus(profile, [(codec.frame_id(n), codec.message(n).is_extended_frame) for n in codec.names])
     except BusError as exc:
@@ -148,10 +147,10 @@ def render(snap: dict[str, Any]) -> Group:
     c, v = snap["command"], snap["valve"]
     head.add_row("command", "-" if c is None else f"{c['spool_V']:+.3f} V  " + ("enabled" if c["enable"] else "disabled"))
     head.add_row("valve", "-" if v is None else
-                 f"spool feedback {v['spool_feedback_V']:+.3f} V   " +
+                 f"spool feedback {_v(v['spool_feedback_V'], 'V', '+.3f')}   " +
                  " ".join(k for k in ("command_timeout", "command_invalid", "saturated", "disabled") if v[k]) +
-                 f"   rejected commands {v['commands_rejected']}")
-    head.add_row("overruns", "-" if ctl is None else str(ctl["overruns"]))
+                 f"   rejected commands {_v(v['commands_rejected'], '', 'd')}")
+    head.add_row("overruns", _v(ctl and ctl["overruns"], "", "d"))
     head.add_row("rejected", ", ".join(f"{k} {n}" for k, n in snap["rejected"].items()) or "none")
     frames = Table(title="frames (sliding window)", title_justify="left")
     for col in ("message", "count", "rate [Hz]", "gap p50 [ms]", "gap p99 [ms]", "gap max [ms]"):
