@@ -155,7 +155,7 @@ class DaemonCore:
     @property
     def position_m(self) -> float | None:
         """The newest accepted encoder position (None before the first)."""
-        return None if self._encoder is None else self._encoder["Position"]
+        return self._x_m
 
     @property
     def state(self) -> State:
