@@ -25,6 +25,7 @@ from hil.schema import ConfigError, Raw
 from hil.trace.recorder import TraceRecorder
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
 from plant_emulator.emulator import Emulator, StartupTimeout
+from plant_emulator.faults import Scenario, configured_scenario, load_scenario
 
 PROG = "plant-emulator"
 EXIT_OK, EXIT_CONFIG, EXIT_BUS, EXIT_STARTUP = 0, 2, 3, 4
@@ -35,6 +36,8 @@ examples:
       real time, 1 kHz, on the configured bus (udp_multicast: inside a private network namespace)
   {PROG} --lockstep --duration 15 --json --summary emulator.json
       lock-step with `hil run`: one period per command, 15 s of simulated time
+  {PROG} --faults config/faults/encoder_jump.yaml
+      inject the scenario's faults on emulator time (docs/reliability.md); the summary lists them
 
   udp_multicast only inside a network namespace with loopback alone, e.g.
   unshare -n sh -c 'ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo; exec {PROG} ...'
@@ -67,10 +70,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every frame sent and received (.log .asc .blf .csv .trc, by suffix; python-can)")
+    p.add_argument("--faults", type=Path, metavar="FILE",
+                   help="fault scenario YAML (docs/reliability.md); overrides the config's `faults:`")
     p.add_argument("--ready-file", type=Path, metavar="FILE",
                    help="create FILE once the bus is open (lets a launcher start the daemon after it)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     return p
+
+
+def scenario(args: argparse.Namespace, cfg: EmulatorConfig) -> Scenario | None:
+    """The fault scenario: --faults FILE, else the config's ``faults:`` key; ConfigError when it is bad."""
+    if args.faults is not None:
+        return load_scenario(args.faults)
+    return configured_scenario(cfg.faults, cfg.source)
 
 
 def configure(args: argparse.Namespace) -> EmulatorConfig:
@@ -129,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     try:
         cfg = configure(args)
+        faults = scenario(args, cfg)
         try:
             codec = Codec(cfg.dbc_path)
         except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
@@ -146,8 +159,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_CONFIG
     with _StopOnSignal(stop) as signals:
         try:
-            emulator = Emulator(cfg, codec=codec, stop=stop, recorder=recorder)
+            emulator = Emulator(cfg, codec=codec, stop=stop, recorder=recorder, faults=faults)
             emulator.realtime = realtime
+        except ConfigError as exc:
+            if recorder is not None:
+                recorder.close()
+            print(f"{PROG}: refusing to start: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
         except BusError as exc:
             if recorder is not None:
                 recorder.close()

@@ -93,12 +93,16 @@ class EmulatorConfig(ProcessFiles):
     sensors: SensorSection = SensorSection()
     valve: ValveAmpConfig = ValveAmpConfig()
     emulator: EmulatorTiming = EmulatorTiming()
+    #: fault scenario (plant_emulator.faults): a YAML file relative to this one, or the list of entries inline
+    faults: Any = None
     source: str = ""
 
     def validate(self) -> Problems:
         if periods_in(self.emulator.encoder_period_s, self.plant.step_s) is None:
             yield ("emulator.encoder_period_s",
                    f"a whole multiple of plant.step_s ({self.plant.step_s:g})", self.emulator.encoder_period_s)
+        if self.faults is not None and not isinstance(self.faults, (str, list)):
+            yield "faults", "a scenario file (relative to this file) or a list of fault entries", self.faults
         if self.valve.u_max_V > 10.0:
             yield "valve.u_max_V", "a number <= 10 (the SpoolCommand range of the DBC)", self.valve.u_max_V
 

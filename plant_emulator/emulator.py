@@ -38,6 +38,7 @@ from hil.codec import Codec
 from hil.rt import restore_scheduler
 from hil.config import Disturbance
 from plant_emulator.config import EmulatorConfig
+from plant_emulator.faults import FaultInjector, Scenario
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import SensorModel
 from plant_emulator.valve import ValveAmp
@@ -87,6 +88,8 @@ class PlantCore:
         self.steps = 0
         self.valve_timeouts = 0
         self._pending: deque[tuple[float, bool, float]] = deque()
+        #: a plant_emulator.faults.FaultInjector (FaultInjector.attach sets it), or None: no faults, no cost
+        self.faults: Any = None
 
     @property
     def t_s(self) -> float:
@@ -121,8 +124,11 @@ class PlantCore:
         self.steps += 1
 
     def sample(self) -> tuple[float, float, float]:
-        """What the sensors read now: (x in m, p1 in Pa, p2 in Pa)."""
-        return self.sensors.sample(self.plant.state)
+        """What the sensors read now: (x in m, p1 in Pa, p2 in Pa), through the injected faults if any."""
+        faults = self.faults
+        if faults is None:
+            return self.sensors.sample(self.plant.state)
+        return faults.sample(self.steps, self.sensors.sample(self.plant.state))
 
     def zero_valve(self) -> None:
         """Shutdown: disable the amplifier (spool target 0) and drop queued commands."""
@@ -233,6 +239,10 @@ class BusLink:
         self._limits = {name: self._signal_limits(name) for name in TX_FRAMES}
         sig = codec.message("EncoderPosition").get_signal_by_name("Counter")
         self._enc_counter_shift, self._enc_counter_mask = sig.start, (1 << sig.length) - 1
+        #: set by a FaultInjector while a frame fault is active: hook(msg, transmit) sends what it decides
+        self.frame_hook: Callable[[can.Message, Callable[[can.Message], None]], None] | None = None
+        #: set by a FaultInjector: observer(name, signals, t_ns) of every accepted frame received
+        self.observer: Callable[[str, Mapping[str, float], int], None] | None = None
 
     @staticmethod
     def receive_filters(codec: Codec) -> list[tuple[int, bool]]:
@@ -260,6 +270,14 @@ class BusLink:
         return signals
 
     def _send(self, msg: can.Message) -> None:
+        hook = self.frame_hook
+        if hook is None:
+            self.transmit(msg)
+        else:
+            hook(msg, self.transmit)
+
+    def transmit(self, msg: can.Message) -> None:
+        """Put one frame on the bus (and in the recording); the frame hook's way out."""
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
@@ -325,6 +343,8 @@ class BusLink:
         name, signals = decoded
         if name == "ValveCommand":
             self.latency.answered(int(signals["EncoderCounterEcho"]), t_ns)
+        if self.observer is not None:
+            self.observer(name, signals, t_ns)
         return Received(name, signals, t_ns)
 
     # --------------------------------------------------------------- summary
@@ -524,19 +544,26 @@ class Emulator:
     exactly ValveCommand and ControllerStatus, and shut down at the end.
     ``recorder``: a :class:`hil.trace.recorder.TraceRecorder` that gets every
     frame sent and received (the caller closes it after :meth:`run`).
+    ``faults``: a scenario to inject (:mod:`plant_emulator.faults`); its
+    injections and the controller's answer go into the summary's ``faults``.
     """
 
     def __init__(self, cfg: EmulatorConfig, *, disturbance: Disturbance | None = None,
                  bus: can.BusABC | None = None, codec: Codec | None = None,
-                 stop: threading.Event | None = None, recorder: Any = None) -> None:
+                 stop: threading.Event | None = None, recorder: Any = None, faults: Scenario | None = None) -> None:
         self.cfg = cfg
         self.mode = "lockstep" if cfg.lockstep else "realtime"
         self.stop = stop or threading.Event()
         self.codec = codec or Codec(cfg.dbc_path)
         self.core = PlantCore(cfg, disturbance)
+        self.injector = None if faults is None else FaultInjector(
+            faults, codec=self.codec, period_s=self.core.period_s, seed=cfg.seed,
+            full_scale_Pa=cfg.sensors.pressure_full_scale_Pa)
         self._own_bus = bus is None
         self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec)) if bus is None else bus
         self.link = BusLink(self.codec, self.bus, stop=self.stop, recorder=recorder)
+        if self.injector is not None:
+            self.injector.attach(self.core, self.link)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
         self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary
@@ -596,4 +623,5 @@ class Emulator:
             "e2e_latency_us": self.link.latency.summary(),
             "final_state": final_state,
             "realtime": self.realtime,
+            "faults": self.injector.summary() if self.injector is not None else None,
         }

@@ -95,10 +95,27 @@ class Plant:
         return self.params.theta
 
     # ------------------------------------------------------------- dynamics
+    @property
+    def supply_pressure_Pa(self) -> float:
+        """p_s now (the configured one unless a fault changed it)."""
+        return self._ps
+
+    def set_supply_pressure(self, p_Pa: float) -> None:
+        """A new supply pressure p_s from the next sub-step on (a fault of the power unit)."""
+        if not p_Pa > 0.0:
+            raise ValueError(f"supply pressure must be positive, got {p_Pa!r} Pa")
+        self._ps = float(p_Pa)
+        self._sub_f = None  # the cached derivative holds the old p_s
+
+    def set_disturbance(self, force_N: Callable[[float], float] | None) -> None:
+        """A new f(t) of eq (5) in N from the next sub-step on (None: 0), e.g. a load step."""
+        self.disturbance = force_N
+        self._sub_f = None
+
     def _rhs(self, u_V: float) -> Callable[[float, State], State]:
         """The derivative f(t, state) for a held input u: a flat closure over precomputed constants."""
         p, g = self.params, self.params.geometry
-        A1, A2, ps = g.area_cap_m2, g.area_rod_m2, g.supply_pressure_Pa
+        A1, A2, ps = g.area_cap_m2, g.area_rod_m2, self._ps
         V01 = g.volume_cap_0_m3 + A1 * g.volume_offset_m   # V1 = V01' + A1 x
         V02 = g.volume_rod_0_m3 - A2 * g.volume_offset_m   # V2 = V02' - A2 x
         beta, Ci = p.bulk_modulus_Pa, p.internal_leakage_m3_per_s_Pa

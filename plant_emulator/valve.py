@@ -21,6 +21,8 @@ Behaviour:
 * ``disable(now)`` drops the target to 0 and disarms the watchdog; the spool
   returns to centre through the same lag.  The next valid command enables again.
   Before the first command the amplifier is disabled (spool 0, watchdog unarmed).
+* ``hold(True)`` (a stuck spool, injected by plant_emulator.faults) freezes the
+  spool where it is: commands, disable and watchdog change nothing until ``hold(False)``.
 """
 from __future__ import annotations
 
@@ -60,6 +62,7 @@ class ValveAmp:
         self._target_V = 0.0
         self._spool_V = 0.0
         self._last_command_s: float | None = None
+        self._held = False
 
     # ------------------------------------------------------------- inputs
     def command(self, u_V: float, now_s: float) -> None:
@@ -83,6 +86,8 @@ class ValveAmp:
 
     def update(self, now_s: float, dt_s: float) -> float:
         """Advance the spool by ``dt_s`` to time ``now_s``; returns the spool signal in V."""
+        if self._held:
+            return self._spool_V
         if (self._enabled and not self._timed_out and self._last_command_s is not None
                 and now_s - self._last_command_s > self.config.command_timeout_s + _TIME_EPS_S):
             self._timed_out = True
@@ -97,6 +102,10 @@ class ValveAmp:
                 self._alpha = -math.expm1(-dt_s / T) if dt_s > 0.0 else 0.0
             self._spool_V += self._alpha * (self._target_V - self._spool_V)
         return self._spool_V
+
+    def hold(self, stuck: bool) -> None:
+        """A stuck spool (a fault): while held it stays where it is whatever the commands and the watchdog."""
+        self._held = stuck
 
     # -------------------------------------------------------------- flags
     @property

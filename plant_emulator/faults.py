@@ -1,0 +1,481 @@
+"""Faults injected by the emulator, scripted in time: the scenario file and the injector.
+
+Why here: a HIL rig is where the daemon's fail-safe reactions are rehearsed, and
+the emulator is the one place that can make a sensor lie, a frame go missing or
+the plant change under the controller's feet.
+
+A scenario is a YAML mapping with one key ``faults``: a list of entries
+``{at_s, fault, duration_s?, ...params}`` on emulator time (``steps *
+encoder_period_s``: simulated time in lock-step, so a lock-step fault run is
+deterministic).  ``at_s`` is rounded up to the next encoder instant; an entry
+lasts ``duration_s`` (rounded to whole periods), or for frame faults ``count``
+affected frames, or, with neither, until the end of the run.  The catalogue
+(parameters in SI units, docs/reliability.md has an example of each):
+
+=================  =======  =====================================================
+fault              level    parameters (default)
+=================  =======  =====================================================
+drop               frame    frame (EncoderPosition), count
+delay              frame    frame, count, periods (each frame sent k periods late)
+duplicate          frame    frame, count (each frame sent twice)
+reorder            frame    frame, count (frames swapped in pairs)
+crc                frame    frame, count (CRC byte inverted)
+counter_repeat     frame    frame, count (alive counter of the previous frame)
+counter_skip       frame    frame, count (alive counter one ahead)
+dlc                frame    frame, count (last data byte cut: DLC 7)
+unknown_id_flood   frame    rate_hz, arbitration_id (0x7F0, not in the DBC)
+silence            frame    - (no frame at all)
+exit               process  - (the emulator kills itself with SIGKILL)
+encoder_stuck      sensor   value_m (the reading at the onset)
+encoder_jump       sensor   offset_m
+encoder_noise      sensor   std_m (Gaussian, seeded by the emulator's seed)
+pressure_low       sensor   sensor (p1 or p2): reads 0
+pressure_high      sensor   sensor: reads the transducer full scale
+pressure_noise     sensor   std_Pa, on both transducers
+supply_drop        plant    fraction (of the configured supply pressure)
+load_step          plant    force_N (added to f(t) of eq (5))
+valve_stuck        plant    - (spool held where it is, commands ignored)
+=================  =======  =====================================================
+
+Cost when nothing is active: :meth:`FaultInjector.sample` is called once per
+published instant and returns after one integer comparison until the next
+scheduled change; the frame hook of :class:`~plant_emulator.emulator.BusLink`
+is installed only while a frame fault is active.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import random
+import signal
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+
+from hil.e2e import frame_crc
+from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, Raw, between, build, check, load_yaml
+
+__all__ = ["FAULTS", "FaultEntry", "Scenario", "load_scenario", "parse_scenario", "configured_scenario",
+           "FaultInjector"]
+
+log = logging.getLogger("plant_emulator.faults")
+
+#: frames the emulator sends (plant_emulator.emulator.TX_FRAMES; not imported: that module imports this one)
+SENT_FRAMES = ("CylinderPressures", "EncoderPosition", "ValveStatus")
+Transmit = Callable[[can.Message], None]
+
+
+# ---------------------------------------------------------------- the entries
+
+@dataclass(frozen=True, kw_only=True)
+class FaultEntry:
+    """What every entry has: when it starts and how long it lasts (None: until the end of the run)."""
+
+    at_s: float = check(NON_NEGATIVE)
+    duration_s: float | None = check(POSITIVE, default=None)
+
+    @property
+    def fault(self) -> str:
+        return _NAMES[type(self)]
+
+    def params(self) -> dict[str, Any]:
+        """The entry's own parameters (for the log and the summary)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name not in ("at_s", "duration_s") and getattr(self, f.name) is not None}
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameFault(FaultEntry):
+    """A fault on the frames of one message, after encoding; ``count``: frames affected, then it ends."""
+
+    frame: Literal["EncoderPosition", "CylinderPressures", "ValveStatus"] = "EncoderPosition"
+    count: int | None = check(between(1, 10**9), default=None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Drop(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class Delay(FrameFault):
+    periods: int = check(between(1, 10**6), default=2)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Duplicate(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reorder(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class CrcCorrupt(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class CounterRepeat(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class CounterSkip(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class WrongDlc(FrameFault):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class UnknownIdFlood(FaultEntry):
+    rate_hz: float = check(between(1.0, 1e5), default=2000.0)
+    arbitration_id: int = check(between(0, 0x7FF), default=0x7F0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Silence(FaultEntry):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class Exit(FaultEntry):
+    pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderStuck(FaultEntry):
+    value_m: float | None = check(default=None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderJump(FaultEntry):
+    offset_m: float = check(between(-1.0, 1.0))
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderNoise(FaultEntry):
+    std_m: float = check(POSITIVE)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PressureLow(FaultEntry):
+    sensor: Literal["p1", "p2"] = "p1"
+
+
+@dataclass(frozen=True, kw_only=True)
+class PressureHigh(FaultEntry):
+    sensor: Literal["p1", "p2"] = "p1"
+
+
+@dataclass(frozen=True, kw_only=True)
+class PressureNoise(FaultEntry):
+    std_Pa: float = check(POSITIVE)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SupplyDrop(FaultEntry):
+    fraction: float = check(between(0.01, 1.0), default=0.5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoadStep(FaultEntry):
+    force_N: float = check(between(-1e6, 1e6), default=2000.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ValveStuck(FaultEntry):
+    pass
+
+
+FAULTS: dict[str, type[FaultEntry]] = {
+    "drop": Drop, "delay": Delay, "duplicate": Duplicate, "reorder": Reorder, "crc": CrcCorrupt,
+    "counter_repeat": CounterRepeat, "counter_skip": CounterSkip, "dlc": WrongDlc,
+    "unknown_id_flood": UnknownIdFlood, "silence": Silence, "exit": Exit,
+    "encoder_stuck": EncoderStuck, "encoder_jump": EncoderJump, "encoder_noise": EncoderNoise,
+    "pressure_low": PressureLow, "pressure_high": PressureHigh, "pressure_noise": PressureNoise,
+    "supply_drop": SupplyDrop, "load_step": LoadStep, "valve_stuck": ValveStuck,
+}
+_NAMES = {cls: name for name, cls in FAULTS.items()}
+SENSOR_FAULTS = (EncoderStuck, EncoderJump, EncoderNoise, PressureLow, PressureHigh, PressureNoise)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """The checked entries, in the order of the file, and where they came from."""
+
+    entries: tuple[FaultEntry, ...]
+    source: str
+
+
+def parse_scenario(items: Any, file: str | Path, key: str = "faults") -> Scenario:
+    """Entries from a YAML list; a ConfigError names the file, ``faults[i].key`` and what was expected."""
+    if not isinstance(items, list):
+        raise ConfigError(file, key, "a list of fault entries {at_s, fault, duration_s?, ...}", items)
+    entries = []
+    for i, item in enumerate(items):
+        where = f"{key}[{i}]"
+        if not isinstance(item, dict):
+            raise ConfigError(file, where, "a mapping {at_s, fault, ...}", item)
+        kind = item.get("fault")
+        if kind not in FAULTS:
+            raise ConfigError(file, f"{where}.fault", "one of " + ", ".join(FAULTS),
+                              NOTHING if kind is None else kind)
+        entries.append(build(FAULTS[kind], {k: v for k, v in item.items() if k != "fault"}, file, where))
+    return Scenario(entries=tuple(entries), source=str(file))
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A scenario file: a mapping with the one key ``faults`` (a list of entries)."""
+    data = load_yaml(path)
+    for name in data:
+        if name != "faults":
+            raise ConfigError(path, str(name), "the one key faults (a list of entries)", Raw("an unknown key"))
+    if "faults" not in data:
+        raise ConfigError(path, "faults", "this key to be set", NOTHING)
+    return parse_scenario(data["faults"], path)
+
+
+def configured_scenario(faults: Any, source: str | Path) -> Scenario | None:
+    """The emulator config's ``faults`` key: None, a file relative to the config file, or inline entries."""
+    if faults is None:
+        return None
+    if isinstance(faults, str):
+        return load_scenario(Path(source).parent / faults)
+    return parse_scenario(faults, source)
+
+
+# --------------------------------------------------------------- the injector
+
+class _Active:
+    """One entry while it acts: its schedule, frames left, and its state (held frames, stuck value)."""
+
+    __slots__ = ("entry", "record", "end_step", "left", "frame_id", "value", "held", "owed")
+
+    def __init__(self, entry: FaultEntry, record: dict[str, Any], end_step: int | None, frame_id: int | None) -> None:
+        self.entry, self.record, self.end_step, self.frame_id = entry, record, end_step, frame_id
+        self.left = getattr(entry, "count", None)
+        self.value: float | None = getattr(entry, "value_m", None)
+        self.held: deque[tuple[int, can.Message]] = deque()
+        self.owed = 0.0  # flood: frames due but not yet sent (fractions carry over)
+
+
+class FaultInjector:
+    """Applies a :class:`Scenario` to one emulator: its plant core (sensors, plant, valve) and its bus link.
+
+    :meth:`attach` hooks it in; from then on :meth:`sample` (called by
+    ``PlantCore.sample`` once per published instant k) starts and ends the
+    entries and alters the sensor readings, the frame hook alters the frames,
+    and :meth:`observe` watches what the controller answers (the first zero or
+    disabled ValveCommand after the first injection, the first non-zero
+    FaultCode in ControllerStatus), all on the link's monotonic clock.
+    """
+
+    def __init__(self, scenario: Scenario, *, codec: Any, period_s: float, seed: int, full_scale_Pa: float) -> None:
+        for i, entry in enumerate(scenario.entries):
+            if isinstance(entry, UnknownIdFlood) and codec.name_of(entry.arbitration_id) != "unknown":
+                raise ConfigError(scenario.source, f"faults[{i}].arbitration_id",
+                                  "an 11-bit ID that is not in the DBC", hex(entry.arbitration_id))
+        choices = codec.message("ControllerStatus").get_signal_by_name("FaultCode").choices or {}
+        self._fault_names = {int(k): str(v) for k, v in choices.items()}
+        self.scenario = scenario
+        self.period_s = period_s
+        self.full_scale_Pa = full_scale_Pa
+        self._rng = random.Random(seed)
+        order = sorted(range(len(scenario.entries)), key=lambda i: scenario.entries[i].at_s)
+        self._pending = deque((self._step_of(scenario.entries[i].at_s), i) for i in order)
+        self._active: list[_Active] = []
+        self._frame: list[_Active] = []    # active frame faults (the link's hook runs while there are any)
+        self._instant: list[_Active] = []  # active sensor faults and floods (run once per instant)
+        self._next_step = self._pending[0][0] if self._pending else math.inf
+        self.injected: list[dict[str, Any]] = []
+        self.first_injection_ns: int | None = None
+        self.first_zero_command_ns: int | None = None
+        self.first_status_fault: dict[str, Any] | None = None
+        self.core: Any = None
+        self.link: Any = None
+
+    def _step_of(self, t_s: float) -> int:
+        return max(0, math.ceil(t_s / self.period_s - 1e-9))
+
+    def attach(self, core: Any, link: Any) -> None:
+        """Hook into a PlantCore and a BusLink (plant_emulator.emulator)."""
+        self.core, self.link = core, link
+        core.faults = self
+        link.observer = self.observe
+        self._supply_Pa = core.plant.supply_pressure_Pa
+        self._disturbance = core.plant.disturbance
+
+    # ---------------------------------------------------------- schedule
+    def sample(self, k: int, reading: tuple[float, float, float]) -> tuple[float, float, float]:
+        """Instant k's sensor reading (x m, p1 Pa, p2 Pa), altered by the active sensor faults."""
+        if k >= self._next_step:
+            self._advance(k)
+        if not self._instant:
+            return reading
+        x, p1, p2 = reading
+        for a in self._instant:
+            e = a.entry
+            if isinstance(e, EncoderStuck):
+                if a.value is None:
+                    a.value = x
+                x = a.value
+            elif isinstance(e, EncoderJump):
+                x += e.offset_m
+            elif isinstance(e, EncoderNoise):
+                x += self._rng.gauss(0.0, e.std_m)
+            elif isinstance(e, PressureNoise):
+                p1 = min(max(p1 + self._rng.gauss(0.0, e.std_Pa), 0.0), self.full_scale_Pa)
+                p2 = min(max(p2 + self._rng.gauss(0.0, e.std_Pa), 0.0), self.full_scale_Pa)
+            elif isinstance(e, (PressureLow, PressureHigh)):
+                value = 0.0 if isinstance(e, PressureLow) else self.full_scale_Pa
+                p1, p2 = (value, p2) if e.sensor == "p1" else (p1, value)
+            else:  # UnknownIdFlood
+                self._flood(a)
+        return x, p1, p2
+
+    def _advance(self, k: int) -> None:
+        for a in [a for a in self._active if a.end_step is not None and a.end_step <= k]:
+            self._end(a, k)
+        while self._pending and self._pending[0][0] <= k:
+            _, i = self._pending.popleft()
+            self._start(self.scenario.entries[i], k)
+        due = [a.end_step for a in self._active if a.end_step is not None]
+        if self._pending:
+            due.append(self._pending[0][0])
+        self._next_step = min(due, default=math.inf)
+
+    def _start(self, e: FaultEntry, k: int) -> None:
+        t_ns = self.link.clock()
+        if self.first_injection_ns is None:
+            self.first_injection_ns = t_ns
+        record = {"fault": e.fault, **e.params(), "at_s": e.at_s, "duration_s": e.duration_s,
+                  "t_emulator_s": round(k * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9, "ended_t_emulator_s": None}
+        self.injected.append(record)
+        log.warning("fault injected at t = %.3f s: %s %s", k * self.period_s, e.fault, e.params() or "")
+        if isinstance(e, Exit):
+            for handler in logging.getLogger().handlers:
+                handler.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        end = None if e.duration_s is None else k + max(1, round(e.duration_s / self.period_s))
+        frame_id = self.link.codec.frame_id(e.frame) if isinstance(e, FrameFault) else None
+        a = _Active(e, record, end, frame_id)
+        self._active.append(a)
+        plant = self.core.plant
+        if isinstance(e, SupplyDrop):
+            plant.set_supply_pressure(self._supply_Pa * e.fraction)
+        elif isinstance(e, LoadStep):
+            base, step = self._disturbance, e.force_N
+            plant.set_disturbance((lambda t: step) if base is None else (lambda t: step + base(t)))
+        elif isinstance(e, ValveStuck):
+            self.core.valve.hold(True)
+        elif isinstance(e, (FrameFault, Silence)):
+            self._frame.append(a)
+            self.link.frame_hook = self._on_frame
+        elif isinstance(e, (*SENSOR_FAULTS, UnknownIdFlood)):
+            self._instant.append(a)
+
+    def _end(self, a: _Active, k: int) -> None:
+        e = a.entry
+        self._active.remove(a)
+        a.record["ended_t_emulator_s"] = round(k * self.period_s, 9)
+        log.warning("fault ended at t = %.3f s: %s", k * self.period_s, e.fault)
+        plant = self.core.plant
+        if isinstance(e, SupplyDrop):
+            plant.set_supply_pressure(self._supply_Pa)
+        elif isinstance(e, LoadStep):
+            plant.set_disturbance(self._disturbance)
+        elif isinstance(e, ValveStuck):
+            self.core.valve.hold(False)
+        elif a in self._frame:
+            self._frame.remove(a)
+            if not self._frame:
+                self.link.frame_hook = None
+            while a.held:  # delayed or reordered frames still owed go out now, in order
+                self.link.transmit(a.held.popleft()[1])
+        elif a in self._instant:
+            self._instant.remove(a)
+
+    # ------------------------------------------------------------- frames
+    def _on_frame(self, msg: can.Message, transmit: Transmit) -> None:
+        """The link's send hook while a frame fault is active: the first matching fault alters ``msg``."""
+        k = self.core.steps
+        for a in self._frame:
+            if a.frame_id is not None and a.frame_id != msg.arbitration_id:
+                continue
+            e = a.entry
+            if isinstance(e, Delay):
+                a.held.append((k + e.periods, msg))
+                while a.held and a.held[0][0] <= k:
+                    transmit(a.held.popleft()[1])
+            elif isinstance(e, Duplicate):
+                transmit(msg)
+                transmit(msg)
+            elif isinstance(e, Reorder):
+                if a.held:
+                    transmit(msg)
+                    transmit(a.held.popleft()[1])
+                else:
+                    a.held.append((k, msg))
+            elif isinstance(e, (CrcCorrupt, CounterRepeat, CounterSkip, WrongDlc)):
+                transmit(self._mangled(e, msg))
+            # Drop, Silence: nothing goes out
+            if a.left is not None:
+                a.left -= 1
+                if a.left <= 0:
+                    self._end(a, k)
+            return
+        transmit(msg)
+
+    def _mangled(self, e: FaultEntry, msg: can.Message) -> can.Message:
+        data = bytearray(msg.data)
+        if isinstance(e, CrcCorrupt):
+            data[0] ^= 0xFF
+        elif isinstance(e, WrongDlc):
+            data = data[:-1]
+        else:  # the alive counter (low nibble of byte 1, hil.e2e) one back or one ahead, with a valid CRC
+            step = -1 if isinstance(e, CounterRepeat) else 1
+            data[1] = (data[1] & 0xF0) | ((data[1] + step) & 0x0F)
+            data[0] = frame_crc(msg.arbitration_id, data)
+        return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           dlc=len(data), data=data, is_rx=False)
+
+    def _flood(self, a: _Active) -> None:
+        e = a.entry
+        a.owed += e.rate_hz * self.period_s
+        while a.owed >= 1.0:
+            a.owed -= 1.0
+            self.link.transmit(can.Message(arbitration_id=e.arbitration_id, is_extended_id=False, dlc=8,
+                                           data=bytes(8), is_rx=False))
+
+    # -------------------------------------------------------------- watch
+    def observe(self, name: str, signals: dict[str, float], t_ns: int) -> None:
+        """An accepted frame from the controller: note the first zero command and the first fault code."""
+        if self.first_injection_ns is None:
+            return
+        if name == "ValveCommand":
+            if self.first_zero_command_ns is None and (signals["Enable"] < 0.5 or signals["SpoolCommand"] == 0.0):
+                self.first_zero_command_ns = t_ns
+        elif name == "ControllerStatus" and self.first_status_fault is None and signals["FaultCode"]:
+            code = int(signals["FaultCode"])
+            self.first_status_fault = {"code": self._fault_names.get(code, str(code)), "t_monotonic_s": t_ns * 1e-9,
+                                       "after_injection_ms": round((t_ns - self.first_injection_ns) * 1e-6, 3)}
+
+    def summary(self) -> dict[str, Any]:
+        """The injections in order, and the controller's answer as the emulator saw it."""
+        zero = self.first_zero_command_ns
+        return {"scenario": self.scenario.source, "injected": self.injected,
+                "zero_command_after_ms": None if zero is None or self.first_injection_ns is None
+                else round((zero - self.first_injection_ns) * 1e-6, 3),
+                "status_fault": self.first_status_fault}
