@@ -34,7 +34,8 @@ limits:
   command_max_V: 10.0                # a computed command beyond this -> fault (the law saturates at u_max_V)
   command_slew_V_per_s: 5000.0       # 5 V per 1 ms period; beyond -> fault
   tracking_error_max_m: 0.02         # |x - x_d| beyond 20 mm while active -> fault (PID runs at about 7 mm)
-  estimator_disagreement_max_m: 0.001  # |x_hat - x_measured| beyond 1 mm: the estimate lost the encoder
+  estimator_disagreement_max_m: 0.001  # encoder sample beyond 1 mm from the estimator's prediction: a jump
+  spool_feedback_error_max_V: 1.0    # ValveStatus.SpoolFeedback this far from the command, 2 frames running: valve fault
 
 controller:
   law: ardsc                         # pid | rc | ardsc

@@ -238,6 +238,7 @@ class LimitsConfig:
     command_slew_V_per_s: float = check(POSITIVE, default=5000.0)
     tracking_error_max_m: float = check(POSITIVE, default=0.02)
     estimator_disagreement_max_m: float = check(POSITIVE, default=0.001)
+    spool_feedback_error_max_V: float = check(POSITIVE, default=1.0)
 
     def validate(self) -> Problems:
         if not self.position_min_m < self.position_max_m:

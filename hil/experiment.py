@@ -35,13 +35,14 @@ class PairSpec:
     bus: str | None = None         # a bus profile for both (--bus); None: as configured
     record: Path | None = None     # the daemon's --record
     wall_limit_s: float | None = None  # stop the daemon (SIGTERM) after this long; None: see limit_s
+    faults: Path | None = None     # a fault scenario for the emulator (--faults)
 
     @property
     def limit_s(self) -> float:
         """Wall-clock limit of the daemon before it is stopped (lock-step may be slow, e.g. in a VM).
 
-        A daemon that latched a fault keeps running (zero command) until it is
-        signalled, so this limit is also when such a run ends.
+        A daemon that latched a fault still ends at its ``--duration`` (closed-loop
+        time keeps counting while latched); this limit is the backstop.
         """
         if self.wall_limit_s is not None:
             return self.wall_limit_s
@@ -71,7 +72,8 @@ def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -
     ready = workdir / "emulator.ready"
     ready.unlink(missing_ok=True)
     emu_cmd = [sys.executable, "-m", "plant_emulator.cli", "--config", str(spec.plant_config),
-               "--case", str(spec.case), "--summary", str(emu_json), "--ready-file", str(ready), *common]
+               "--case", str(spec.case), "--summary", str(emu_json), "--ready-file", str(ready), *common,
+               *(["--faults", str(spec.faults)] if spec.faults else [])]
     dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(spec.config),
                "--duration", str(spec.duration_s), "--summary", str(dae_json), "--controller", spec.controller,
                *(["--gains", spec.gains] if spec.gains else []),

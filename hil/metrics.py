@@ -30,3 +30,63 @@ def percentile(samples: Sequence[float], q: float) -> float:
         return math.nan
     k = min(len(ordered) - 1, max(0, int(round(q / 100.0 * (len(ordered) - 1)))))
     return ordered[k]
+
+
+class StepStats:
+    """Tracking error band and largest command of a run's control steps, one step at a time, in constant memory.
+
+    Why: a rig daemon runs for hours; keeping every step (32 bytes each) grows
+    without bound.  The sum of squares is kept exactly (Shewchuk's partials, as
+    ``math.fsum``), so :meth:`band_mm` gives bit for bit what
+    :func:`error_band_mm` gives for the same errors, and two halves of a run
+    merge exactly (:meth:`merged`).
+    """
+
+    __slots__ = ("n", "e_min_m", "e_max_m", "u_max_V", "_partials")
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.e_min_m = math.inf
+        self.e_max_m = -math.inf
+        self.u_max_V = 0.0
+        self._partials: list[float] = []
+
+    def add(self, e_m: float, u_V: float) -> None:
+        """One step: tracking error e = x - x_d in m, command u in V."""
+        self.n += 1
+        if e_m < self.e_min_m:
+            self.e_min_m = e_m
+        if e_m > self.e_max_m:
+            self.e_max_m = e_m
+        if abs(u_V) > self.u_max_V:
+            self.u_max_V = abs(u_V)
+        x = e_m * e_m
+        partials = self._partials
+        i = 0
+        for y in partials:
+            if abs(x) < abs(y):
+                x, y = y, x
+            hi = x + y
+            lo = y - (hi - x)
+            if lo:
+                partials[i] = lo
+                i += 1
+            x = hi
+        del partials[i:]
+        partials.append(x)
+
+    def merged(self, other: StepStats) -> StepStats:
+        """The statistics of both runs of steps together."""
+        out = StepStats()
+        out.n = self.n + other.n
+        out.e_min_m, out.e_max_m = min(self.e_min_m, other.e_min_m), max(self.e_max_m, other.e_max_m)
+        out.u_max_V = max(self.u_max_V, other.u_max_V)
+        out._partials = [math.fsum(self._partials + other._partials)]
+        return out
+
+    def band_mm(self) -> dict[str, float]:
+        """As :func:`error_band_mm`: {"e_min_mm", "e_max_mm", "e_rms_mm"} (nan without steps)."""
+        if not self.n:
+            return {"e_min_mm": math.nan, "e_max_mm": math.nan, "e_rms_mm": math.nan}
+        rms = math.sqrt(math.fsum(self._partials) / self.n)
+        return {"e_min_mm": self.e_min_m * 1e3, "e_max_mm": self.e_max_m * 1e3, "e_rms_mm": rms * 1e3}

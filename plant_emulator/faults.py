@@ -301,7 +301,9 @@ class FaultInjector:
         self._next_step = self._pending[0][0] if self._pending else math.inf
         self.injected: list[dict[str, Any]] = []
         self.first_injection_ns: int | None = None
+        self.first_injection_step: int | None = None
         self.first_zero_command_ns: int | None = None
+        self.first_zero_command_step: int | None = None
         self.first_status_fault: dict[str, Any] | None = None
         self.core: Any = None
         self.link: Any = None
@@ -359,7 +361,7 @@ class FaultInjector:
     def _start(self, e: FaultEntry, k: int) -> None:
         t_ns = self.link.clock()
         if self.first_injection_ns is None:
-            self.first_injection_ns = t_ns
+            self.first_injection_ns, self.first_injection_step = t_ns, k
         record = {"fault": e.fault, **e.params(), "at_s": e.at_s, "duration_s": e.duration_s,
                   "t_emulator_s": round(k * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9, "ended_t_emulator_s": None}
         self.injected.append(record)
@@ -429,7 +431,7 @@ class FaultInjector:
                 else:
                     a.held.append((k, msg))
             elif isinstance(e, (CrcCorrupt, CounterRepeat, CounterSkip, WrongDlc)):
-                transmit(self._mangled(e, msg))
+                transmit(self._mangled(a, msg))
             # Drop, Silence: nothing goes out
             if a.left is not None:
                 a.left -= 1
@@ -438,15 +440,22 @@ class FaultInjector:
             return
         transmit(msg)
 
-    def _mangled(self, e: FaultEntry, msg: can.Message) -> can.Message:
-        data = bytearray(msg.data)
+    def _mangled(self, a: _Active, msg: can.Message) -> can.Message:
+        e, data = a.entry, bytearray(msg.data)
         if isinstance(e, CrcCorrupt):
             data[0] ^= 0xFF
         elif isinstance(e, WrongDlc):
             data = data[:-1]
-        else:  # the alive counter (low nibble of byte 1, hil.e2e) one back or one ahead, with a valid CRC
-            step = -1 if isinstance(e, CounterRepeat) else 1
-            data[1] = (data[1] & 0xF0) | ((data[1] + step) & 0x0F)
+        else:  # the alive counter (low nibble of byte 1, hil.e2e), with a valid CRC
+            counter = data[1] & 0x0F
+            if isinstance(e, CounterRepeat):  # stuck at the value of the frame before the fault
+                if a.value is None:
+                    a.value = (counter - 1) % 16
+                new = int(a.value)
+            else:                              # each frame one value further ahead: it advances by 2
+                a.value = 1 if a.value is None else a.value + 1
+                new = (counter + int(a.value)) % 16
+            data[1] = (data[1] & 0xF0) | new
             data[0] = frame_crc(msg.arbitration_id, data)
         return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                            dlc=len(data), data=data, is_rx=False)
@@ -466,7 +475,7 @@ class FaultInjector:
             return
         if name == "ValveCommand":
             if self.first_zero_command_ns is None and (signals["Enable"] < 0.5 or signals["SpoolCommand"] == 0.0):
-                self.first_zero_command_ns = t_ns
+                self.first_zero_command_ns, self.first_zero_command_step = t_ns, self.core.steps
         elif name == "ControllerStatus" and self.first_status_fault is None and signals["FaultCode"]:
             code = int(signals["FaultCode"])
             self.first_status_fault = {"code": self._fault_names.get(code, str(code)), "t_monotonic_s": t_ns * 1e-9,
@@ -474,8 +483,10 @@ class FaultInjector:
 
     def summary(self) -> dict[str, Any]:
         """The injections in order, and the controller's answer as the emulator saw it."""
-        zero = self.first_zero_command_ns
+        zero, step = self.first_zero_command_ns, self.first_zero_command_step
         return {"scenario": self.scenario.source, "injected": self.injected,
-                "zero_command_after_ms": None if zero is None or self.first_injection_ns is None
-                else round((zero - self.first_injection_ns) * 1e-6, 3),
+                # monotonic (wall) time, and emulator time (periods: deterministic in lock-step)
+                "zero_command_after_ms": None if zero is None else round((zero - self.first_injection_ns) * 1e-6, 3),
+                "zero_command_after_sim_ms": None if step is None
+                else round((step - self.first_injection_step) * self.period_s * 1e3, 6),
                 "status_fault": self.first_status_fault}

@@ -25,7 +25,7 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
     """Run until the core finishes (or max_steps); returns the core and every command payload."""
     cfg = replace(cfg, lockstep=True)
     emu, daemon_codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
-    core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s)
+    core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s, keep_steps=True)
     core.configure()
     plant = Plant(plant_cfg.plant, disturbance=disturbance_for_case(case, plant_cfg.disturbance).force_N)
     sensors = SensorModel(SensorModelConfig(pressure_noise_std_Pa=noise_Pa, seed=seed))

@@ -156,12 +156,12 @@ def _feed(core, emu, t, x):
     ({"tracking_error_max_m": 0.002}, 0.003, FaultCode.TRACKING_ERROR, "limits.tracking_error_max_m"),
     ({"estimator_disagreement_max_m": 1e-4}, 0.0015, FaultCode.ESTIMATOR_DISAGREEMENT,
      "limits.estimator_disagreement_max_m"),
-    ({"command_slew_V_per_s": 100.0}, 0.0015, FaultCode.COMMAND_SLEW, "limits.command_slew_V_per_s"),
-    ({"command_max_V": 0.5}, 0.0015, FaultCode.COMMAND_SLEW, "limits.command_max_V"),
+    ({"command_slew_V_per_s": 100.0}, 0.0008, FaultCode.COMMAND_SLEW, "limits.command_slew_V_per_s"),
+    ({"command_max_V": 0.5}, 0.0008, FaultCode.COMMAND_SLEW, "limits.command_max_V"),
 ])
 def test_safety_limits_trip_name_the_limit_and_zero_the_valve(daemon_cfg, limits, x, code, names):
     core, emu, t = _active_core(daemon_cfg, **limits)
-    cmd = _feed(core, emu, t, x)  # a 1.5-3 mm encoder jump while tracking from rest
+    cmd = _feed(core, emu, t, x)  # a 0.8-3 mm encoder jump while tracking from rest
     assert core.state is State.FAULT and core.lifecycle.fault_code is code, core.lifecycle.faults
     assert names in core.lifecycle.faults[0].reason
     sig = _command(daemon_cfg, bytes(cmd.data))

@@ -48,6 +48,7 @@ SIGNALS = {
 
 LIFECYCLE = {0: "unconfigured", 1: "inactive", 2: "active", 3: "fault", 4: "finalized"}
 FAULT_CODES = {
+    12: "valve_feedback",
     0: "none",
     1: "stale_encoder",
     2: "stale_pressure",

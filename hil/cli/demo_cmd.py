@@ -7,6 +7,7 @@ datagram can leave the machine; `--bus vcan` runs on SocketCAN vcan0.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -17,6 +18,7 @@ from hil.cli.run_cmd import add_daemon_options
 from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
 from hil.experiment import PairSpec, run_pair
 from hil.netns import reexec_in_private_netns
+from plant_emulator.faults import load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "and frame counts, and stop both cleanly. udp_multicast runs inside a private network "
                     "namespace that the command makes for itself.",
         epilog="examples:\n  hil demo\n  hil demo --controller ardsc --case 2 --gains tuned --lockstep --json\n"
-               "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)",
+               "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)\n"
+               "  hil demo --faults config/faults/encoder_jump.yaml --lockstep --duration 4 --json\n"
+               "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
     p.set_defaults(duration=15.0, controller="ardsc")
@@ -35,20 +39,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep both processes' summaries and logs in DIR")
+    p.add_argument("--faults", type=Path, metavar="FILE",
+                   help="fault scenario for the emulator (docs/reliability.md); a run ending in the expected "
+                        "fault exits 0 and reports final_state, faults and valve_zero_after_fault_ms")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_daemon_config(args.config)  # refuse a bad config before starting anything
+    scenario = load_scenario(args.faults) if args.faults else None
     profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
     if profile.get("interface") == "udp_multicast" and not only_loopback():
         reexec_in_private_netns()  # does not return
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
                     controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
-                    bus=args.bus, record=args.record)
+                    bus=args.bus, record=args.record, faults=args.faults)
     pair = run_pair(spec, workdir, Progress(f"hil demo ({args.controller}, case {args.case})"))
     dae_status, emu_status, logs = pair.dae_status, pair.emu_status, pair.logs
+    emulator_exits = scenario is not None and any(e.fault == "exit" for e in scenario.entries)
+    if emulator_exits and pair.daemon is not None and pair.emulator is None and emu_status == -signal.SIGKILL:
+        pair.emulator = {"frames": {"sent": {}, "received": {}, "rejected": {}}, "faults": None,
+                         "exited": "the scenario's exit fault killed the emulator (SIGKILL): no summary"}
+        emu_status = 0  # what the scenario asked for
     if not pair.complete:
         for name, text in logs.items():
             sys.stderr.write(f"--- {name} log ---\n{text}")
@@ -56,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
               f"logs above", file=sys.stderr)
         return 1
     summary = merge(pair.daemon, pair.emulator, case=args.case, dae_status=dae_status, emu_status=emu_status)
+    if scenario is not None:
+        summary.update(fault_outcome(pair.daemon, pair.emulator))
     if args.json:
         print_json(summary)
     else:
@@ -64,13 +79,39 @@ def run(args: argparse.Namespace) -> int:
     for name, text in logs.items():
         if "ERROR" in text or "Traceback" in text:
             sys.stderr.write(f"--- {name} log ---\n{text}")
+    if scenario is not None:  # a latched fault (daemon exit 1) is the expected end of a fault scenario
+        return 0 if dae_status in (0, 1) and emu_status == 0 else 1
     return 0 if dae_status == 0 and emu_status == 0 else 1
+
+
+def fault_outcome(daemon: dict, emulator: dict) -> dict:
+    """What a fault scenario adds: the faults raised, and the time from the first injection to a zero command.
+
+    ``valve_zero_after_fault_ms`` is measured by the emulator on its monotonic
+    clock: from the first injection to the first ValveCommand with Enable 0 or
+    SpoolCommand 0 it received after it.  It is null, with
+    ``valve_zero_reason`` saying why, when there was none or no fault was raised.
+    """
+    faults = emulator.get("faults") or {}
+    zero, zero_sim = faults.get("zero_command_after_ms"), faults.get("zero_command_after_sim_ms")
+    reason = None
+    if "exited" in emulator:
+        zero, reason = None, emulator["exited"]
+    elif not daemon["faults"]:
+        zero, zero_sim, reason = None, None, "no fault was raised (ride-through)"
+    elif zero is None:
+        reason = "no zero or disabled ValveCommand reached the emulator after the injection"
+    return {"final_state": daemon["final_state"], "state_at_stop": daemon["state_at_stop"],
+            "faults": daemon["faults"], "valve_zero_after_fault_ms": zero, "valve_zero_reason": reason,
+            "valve_zero_after_fault_sim_ms": zero_sim,
+            "injected": faults.get("injected", []), "status_fault": faults.get("status_fault")}
 
 
 def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_status: int) -> dict:
     """The demo's JSON: the daemon's run summary, the case, the emulator's view and frame losses."""
     sent, received = daemon["frames"]["sent"], emulator["frames"]["received"]
-    lost = {name: sent.get(name, 0) - received.get(name, 0) for name in ("ValveCommand", "ControllerStatus")}
+    lost = {name: None if "exited" in emulator else sent.get(name, 0) - received.get(name, 0)
+            for name in ("ValveCommand", "ControllerStatus")}
     lost["EncoderPosition"] = daemon["missed_samples"]
     return {**daemon, "case": case, "e2e_latency_us": emulator.get("e2e_latency_us"),
             "frames_lost": lost, "emulator": emulator,
@@ -80,10 +121,16 @@ def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_statu
 def demo_table(s: dict) -> str:
     lat, e2e = s["latency_us"], s.get("e2e_latency_us") or {}
     rejected = sum(s["frames"]["rejected"].values()) + sum(s["emulator"]["frames"]["rejected"].values())
-    return "\n".join([
+    faults = [f"fault {f['code']} at t={f['t_s']:.3f} s: {f['reason']}" for f in s["faults"]]
+    if "valve_zero_after_fault_ms" in s:
+        zero = s["valve_zero_after_fault_ms"]
+        faults.append(f"state at stop {s['state_at_stop']}; valve zero after the first injection: "
+                      + (f"{zero:.1f} ms" if zero is not None else s["valve_zero_reason"]))
+    return "\n".join(faults + [
         f"bus round trip: {'lock-step' if s.get('lockstep') else 'real time'}, final state {s['final_state']}",
         f"latency in daemon [us]  p50 {lat['p50']:.0f}  p99 {lat['p99']:.0f}  max {lat['max']:.0f}",
         f"sample -> command [us]  p50 {e2e.get('p50', float('nan')):.0f}  p99 {e2e.get('p99', float('nan')):.0f}",
-        f"overruns {s['overruns']}  frames lost {sum(s['frames_lost'].values())}  rejected {rejected}  "
-        f"cpu daemon {s['cpu_pct']:.1f} %  emulator {s['emulator'].get('cpu_pct', float('nan')):.1f} %",
+        f"overruns {s['overruns']}  frames lost {sum(n or 0 for n in s['frames_lost'].values())}  rejected {rejected}  "
+        f"cpu daemon {s['cpu_pct']:.1f} %  emulator {s['emulator'].get('cpu_pct', float('nan')):.1f} %  "
+        f"RSS daemon {s['rss_kB']['start']} -> {s['rss_kB']['end']} kB",
     ])

@@ -22,7 +22,7 @@ from hil.config import DaemonConfig
 from hil.controllers.base import Controller
 from hil.daemon.estimator import VelocityEstimator
 from hil.daemon.lifecycle import FaultCode, Lifecycle, State
-from hil.metrics import STEADY_FROM_S, tracking_metrics
+from hil.metrics import STEADY_FROM_S, StepStats
 from hil.trajectory import Reference
 
 log = logging.getLogger("hil.core")
@@ -31,13 +31,16 @@ ENCODER, PRESSURES, VALVE_STATUS = "EncoderPosition", "CylinderPressures", "Valv
 COMMAND, STATUS = "ValveCommand", "ControllerStatus"
 BAR_Pa = 1e5
 COUNTER_MODULUS = 16
+#: consecutive ValveStatus frames whose spool feedback is off before a valve_feedback fault (one is a glitch)
+SPOOL_FEEDBACK_FRAMES = 2
 
 
 class DaemonCore:
     """Lifecycle, watchdogs, estimator and control law wired between decoded frames and commands."""
 
     def __init__(self, cfg: DaemonConfig, codec: Codec, controller: Controller, *,
-                 duration_s: float | None = None, start_s: float = 0.0, step_on_encoder: bool = True) -> None:
+                 duration_s: float | None = None, start_s: float = 0.0, step_on_encoder: bool = True,
+                 keep_steps: bool = False) -> None:
         self.cfg, self.codec, self.controller = cfg, codec, controller
         self.period_s = cfg.controller.period_s
         self.duration_s = duration_s
@@ -59,9 +62,18 @@ class DaemonCore:
         self.overruns = 0
         self.missed_samples = 0
         self.spool_feedback_V = 0.0
+        self._spool_off_frames = 0
+        self._u_sent_V = self._u_sent_before_V = 0.0  # the last two commands, what the spool may show
         self._reset_inputs()
         self._e2e_rejects: deque[float] = deque()
-        # records of the active phase, one entry per control step
+        #: the state the run ended in, before the shutdown finalised it (the runner sets it)
+        self.state_at_stop: State | None = None
+        # tracking figures of the active phase, streaming (constant memory, however long the run)
+        self._transient, self._steady = StepStats(), StepStats()
+        self.last_t_s = 0.0
+        # every control step of the active phase, only when asked (hil replay and its reports; a live
+        # daemon must not grow without bound)
+        self.keep_steps = keep_steps
         self.t_s: list[float] = []
         self.x_m: list[float] = []
         self.xd_m: list[float] = []
@@ -82,6 +94,7 @@ class DaemonCore:
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
         self._u_previous: float | None = None
+        self.active_since_s: float | None = None
 
     # ------------------------------------------------------------------ life
     def configure(self) -> None:
@@ -121,7 +134,21 @@ class DaemonCore:
             return self._step(sig, now_s)
         if name == VALVE_STATUS:
             self.spool_feedback_V = sig["SpoolFeedback"]
+            if self.lifecycle.state is State.ACTIVE:
+                self._check_valve(sig["SpoolFeedback"], now_s)
         return None
+
+    def _check_valve(self, feedback_V: float, now_s: float) -> None:
+        """The spool must follow the command: one of the last two (the status may precede or follow this
+        period's command); off by more than the limit in SPOOL_FEEDBACK_FRAMES frames running: a stuck valve."""
+        limit = self.cfg.limits.spool_feedback_error_max_V
+        off = min(abs(feedback_V - self._u_sent_V), abs(feedback_V - self._u_sent_before_V))
+        self._spool_off_frames = self._spool_off_frames + 1 if off > limit else 0
+        if self._spool_off_frames >= SPOOL_FEEDBACK_FRAMES:
+            self.fault(now_s, FaultCode.VALVE_FEEDBACK,
+                       f"ValveStatus.SpoolFeedback {feedback_V:.3f} V is {off:.3f} V from the last commands "
+                       f"({self._u_sent_before_V:.3f}, {self._u_sent_V:.3f} V) in {self._spool_off_frames} frames "
+                       f"running, beyond {limit:g} V (limits.spool_feedback_error_max_V)")
 
     def _count_e2e_reject(self, now_s: float) -> None:
         window = self._e2e_rejects
@@ -148,7 +175,7 @@ class DaemonCore:
         if self.lifecycle.state in (State.INACTIVE, State.ACTIVE):
             self._check_sensors(sig, sig["Position"], now_s)
         self._x_hat, self._v_hat = self.estimator.update(
-            sig["Position"], self._a1 * self.p1_Pa - self._a2 * self.p2_Pa)
+            sig["Position"], self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
         return self.control(now_s) if self.step_on_encoder else None
 
     def control(self, now_s: float) -> can.Message | None:
@@ -165,22 +192,33 @@ class DaemonCore:
             d = self.cfg.daemon
             if d.auto_start and not d.listen_only and self.fresh_frames >= d.activate_after_frames:
                 self.activate(x)
+                self.active_since_s = now_s
                 steps, state = 0, State.ACTIVE
         if state is State.ACTIVE:
             self.samples_active += steps
-            t = self.samples_active * self.period_s
+            t = self.last_t_s = self.samples_active * self.period_s
             xd, dxd = self.reference.sample(t)
             u = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
-            self.last_error_m = x - xd
-            self.t_s.append(t)
-            self.x_m.append(x)
-            self.xd_m.append(xd)
-            self.u_V.append(u)
+            e = self.last_error_m = x - xd
+            (self._steady if t >= STEADY_FROM_S else self._transient).add(e, u)
+            if self.keep_steps:
+                self.t_s.append(t)
+                self.x_m.append(x)
+                self.xd_m.append(xd)
+                self.u_V.append(u)
             self._check_step(x, u, steps, now_s)
-            if self.duration_s is not None and t >= self.duration_s - 1e-9:
-                self.finished = True
+            if self._run_over(t) and self.lifecycle.state is State.ACTIVE:
                 self.lifecycle.deactivate()  # the last command of the run is already zero and disabled
+        elif state is State.FAULT and self.reference is not None:
+            self.samples_active += steps  # a latched run keeps its clock: it still ends at duration_s
+            self._run_over(self.samples_active * self.period_s)
         return self.command(u, now_s)
+
+    def _run_over(self, t_s: float) -> bool:
+        """True (and finished) once ``t_s`` of closed loop reached ``duration_s``."""
+        if self.duration_s is not None and t_s >= self.duration_s - 1e-9:
+            self.finished = True
+        return self.finished
 
     def _check_step(self, x: float, u: float, steps: int, now_s: float) -> None:
         """The safety limits of an active step; a trip latches a fault and this step commands zero."""
@@ -191,10 +229,12 @@ class DaemonCore:
         if abs(e) > lim.tracking_error_max_m:
             self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
                        f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
-        elif abs(self._x_hat - x) > lim.estimator_disagreement_max_m:
+        elif abs(self.estimator.innovation_m) > lim.estimator_disagreement_max_m:
+            # the sample against the estimator's prediction over the elapsed periods (an encoder jump
+            # shows here; |x_hat - x| after the update is only (1 - gain) of it)
             self.fault(now_s, FaultCode.ESTIMATOR_DISAGREEMENT,
-                       f"estimated position {self._x_hat * 1e3:.3f} mm is {abs(self._x_hat - x) * 1e3:.3f} mm from the "
-                       f"encoder, beyond {lim.estimator_disagreement_max_m * 1e3:g} mm "
+                       f"encoder sample {x * 1e3:.3f} mm is {self.estimator.innovation_m * 1e3:+.3f} mm from the "
+                       f"estimator's prediction, beyond {lim.estimator_disagreement_max_m * 1e3:g} mm "
                        f"(limits.estimator_disagreement_max_m)")
         elif abs(u) > lim.command_max_V:
             self.fault(now_s, FaultCode.COMMAND_SLEW, f"command {u:.3f} V beyond the limit {lim.command_max_V:g} V "
@@ -238,9 +278,11 @@ class DaemonCore:
                            f"no valid CylinderPressures frame for {(now_s - self.pressure_time_s) * 1e3:.1f} ms "
                            f"(limit {self.stale_s * 1e3:g} ms)")
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
-        if self.lifecycle.state is State.FAULT and encoder_silent and (
-                self.last_command_time_s is None or now_s - self.last_command_time_s >= self.period_s):
-            return self.command(0.0, now_s)
+        if self.lifecycle.state is State.FAULT and encoder_silent:
+            if self.duration_s is not None:  # no samples to count: a run of duration_s ends on the wall clock
+                self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
+            if self.last_command_time_s is None or now_s - self.last_command_time_s >= self.period_s:
+                return self.command(0.0, now_s)
         return None
 
     def next_tick_s(self, now_s: float) -> float:
@@ -253,6 +295,7 @@ class DaemonCore:
         active = self.lifecycle.commanding
         self.last_command_time_s = now_s
         self.last_command_enabled = active
+        self._u_sent_before_V, self._u_sent_V = self._u_sent_V, u_V if active else 0.0
         return self.codec.encode(COMMAND, {"SpoolCommand": u_V if active else 0.0, "Enable": 1 if active else 0,
                                            "EncoderCounterEcho": self.last_counter or 0})
 
@@ -271,17 +314,18 @@ class DaemonCore:
 
     # ---------------------------------------------------------------- results
     def summary(self) -> dict:
-        metrics = tracking_metrics(self.t_s, [x - xd for x, xd in zip(self.x_m, self.xd_m)])
+        total = self._transient.merged(self._steady)
         return {
             "controller": self.controller.name,
             "gains": None,
-            "duration_s": round(self.t_s[-1], 9) if self.t_s else 0.0,
-            "steady": metrics["steady"],
-            "total": metrics["total"],
-            "u_max_V": max((abs(u) for u in self.u_V), default=0.0),
-            "u_max_steady_V": max((abs(u) for t, u in zip(self.t_s, self.u_V) if t >= STEADY_FROM_S), default=0.0),
+            "duration_s": round(self.last_t_s, 9) if total.n else 0.0,
+            "steady": self._steady.band_mm(),
+            "total": total.band_mm(),
+            "u_max_V": total.u_max_V,
+            "u_max_steady_V": self._steady.u_max_V,
             "theta_hat_final": list(self.controller.theta_hat),
             "final_state": self.lifecycle.state.name.lower(),
+            "state_at_stop": (self.lifecycle.state if self.state_at_stop is None else self.state_at_stop).name.lower(),
             "faults": [f.as_dict() for f in self.lifecycle.faults],
             "missed_samples": self.missed_samples,
         }

@@ -36,6 +36,8 @@ class VelocityEstimator:
         self.x_m = self.v_m_s = 0.0
         self._force_N = 0.0
         self._started = False
+        #: the last sample minus its one-period prediction, in m (0 at the first sample)
+        self.innovation_m = 0.0
 
     def _steady_gain(self, T: float, sigma_a: float, sigma_x: float) -> tuple[float, float]:
         a01, a11 = self._a01, self._a11
@@ -61,14 +63,20 @@ class VelocityEstimator:
     def reset(self) -> None:
         self._started = False
 
-    def update(self, x_meas_m: float, force_N: float) -> tuple[float, float]:
-        """One sample: the measured position and pressure force of this instant -> (x_hat, v_hat)."""
+    def update(self, x_meas_m: float, force_N: float, periods: int = 1) -> tuple[float, float]:
+        """One sample, ``periods`` after the previous one (more than 1: samples were lost on the way):
+        the measured position and pressure force of this instant -> (x_hat, v_hat).
+
+        The prediction covers every elapsed period (force held), so a lost sample
+        does not show up as a jump in position and velocity.
+        """
         if not self._started:
             self.x_m, self.v_m_s, self._started = x_meas_m, 0.0, True
         else:
-            xp = self.x_m + self._a01 * self.v_m_s + self._bx * self._force_N
-            vp = self._a11 * self.v_m_s + self._bv * self._force_N
-            innovation = x_meas_m - xp
+            xp, vp = self.x_m, self.v_m_s
+            for _ in range(periods):
+                xp, vp = xp + self._a01 * vp + self._bx * self._force_N, self._a11 * vp + self._bv * self._force_N
+            innovation = self.innovation_m = x_meas_m - xp
             self.x_m = xp + self.gain_x * innovation
             self.v_m_s = vp + self.gain_v * innovation
         self._force_N = force_N

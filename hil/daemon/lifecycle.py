@@ -33,6 +33,7 @@ class FaultCode(IntEnum):
     COMMAND_SLEW = 9
     OPERATOR_ESTOP = 10
     SENSOR_STATUS = 11
+    VALVE_FEEDBACK = 12
     INTERNAL = 255
 
 

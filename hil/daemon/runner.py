@@ -17,6 +17,7 @@ import errno
 import hashlib
 import logging
 import math
+import resource
 import signal
 import time
 from collections import Counter
@@ -33,6 +34,18 @@ log = logging.getLogger("hil.runner")
 
 #: errno values that mean the interface itself is gone (down, removed), not a full queue
 LINK_GONE = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO}
+
+
+def rss_kB() -> int:
+    """Resident set size of this process in kB (VmRSS; the peak from getrusage where /proc is missing)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _link_gone(exc: BaseException) -> bool:
@@ -135,6 +148,7 @@ class BusRunner:
         next_status = next_show = start
         next_deadline = start + period
         cpu0 = time.process_time()
+        self.rss_start_kB = rss_kB()
         try:
             while self._stop_signal is None and not core.finished:
                 now = clock()
@@ -177,6 +191,7 @@ class BusRunner:
         finally:
             self.wall_s = clock() - start
             self.cpu_s = time.process_time() - cpu0
+            self.rss_end_kB = rss_kB()
             restore_scheduler()
             self._shutdown()
             for s, handler in previous.items():
@@ -226,6 +241,7 @@ class BusRunner:
     def _shutdown(self) -> None:
         """Zero and disable the valve, say so in the status frame, then close the bus."""
         core = self.core
+        core.state_at_stop = core.state
         if core.state is State.ACTIVE:
             core.lifecycle.deactivate()
         if core.last_command_enabled or core.last_command_time_s is None:
@@ -261,6 +277,9 @@ class BusRunner:
             "rx_errors": self.rx_errors,
             "wall_s": self.wall_s,
             "cpu_pct": 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else float("nan"),
+            # memory: at the start of the loop and at its end (a long run must not grow)
+            "rss_kB": {"start": self.rss_start_kB, "end": self.rss_end_kB,
+                       "growth": self.rss_end_kB - self.rss_start_kB},
             "realtime": self.realtime,
             "trigger": self.trigger,
             "commands_sha256": self.commands.hexdigest(),

@@ -216,7 +216,7 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
     """Feed the trace's received frames to a fresh DaemonCore built as `hil run` builds it."""
     cfg = settings.cfg
     codec = Codec(cfg.dbc_path)
-    core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=settings.duration_s)
+    core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=settings.duration_s, keep_steps=True)
     timer = settings.trigger == "timer"
     core.step_on_encoder = not timer
     view, received = classify(trace, codec)

@@ -1,0 +1,3 @@
+# The cap-side transducer (p1) failed low (reads 0) from t = 3 s.
+faults:
+  - {at_s: 3.0, fault: pressure_low, sensor: p1}
