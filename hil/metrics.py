@@ -90,3 +90,45 @@ class StepStats:
             return {"e_min_mm": math.nan, "e_max_mm": math.nan, "e_rms_mm": math.nan}
         rms = math.sqrt(math.fsum(self._partials) / self.n)
         return {"e_min_mm": self.e_min_m * 1e3, "e_max_mm": self.e_max_m * 1e3, "e_rms_mm": rms * 1e3}
+
+
+class DurationHistogram:
+    """Durations (latency, lateness) in fixed bins of ``resolution_us``, preallocated: constant memory.
+
+    The last bin holds everything from ``max_us`` on (its exact worst case is
+    kept in ``max_us``), so recording appends nothing however long the run.
+    Percentiles are nearest-rank at the bin resolution (bin lower edges); one
+    that falls in the overflow bin is reported as the maximum.
+    """
+
+    __slots__ = ("hist", "n", "max_us", "sum_us", "_last", "_per_us")
+
+    def __init__(self, max_us: int = 20_000, resolution_us: float = 1.0) -> None:
+        self._per_us = 1.0 / resolution_us
+        self._last = round(max_us * self._per_us)
+        self.hist = [0] * (self._last + 1)
+        self.n = 0
+        self.max_us = 0.0
+        self.sum_us = 0.0
+
+    def record(self, duration_s: float) -> None:
+        """One duration in seconds (>= 0)."""
+        us = duration_s * 1e6
+        i = int(us * self._per_us)
+        self.hist[i if i < self._last else self._last] += 1
+        self.n += 1
+        self.sum_us += us
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile_us(self, q: float) -> float:
+        """Nearest-rank percentile ``q`` (0..100) in microseconds; nan without samples."""
+        if self.n == 0:
+            return math.nan
+        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
+        seen = 0
+        for i, count in enumerate(self.hist):
+            seen += count
+            if seen >= rank:
+                return i / self._per_us if i < self._last else self.max_us
+        return self.max_us

@@ -278,10 +278,12 @@ class DaemonCore:
                            f"no valid CylinderPressures frame for {(now_s - self.pressure_time_s) * 1e3:.1f} ms "
                            f"(limit {self.stale_s * 1e3:g} ms)")
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
-        if self.lifecycle.state is State.FAULT and encoder_silent:
-            if self.duration_s is not None:  # no samples to count: a run of duration_s ends on the wall clock
+        if self.lifecycle.state is State.FAULT:
+            if self.duration_s is not None and (encoder_silent or self.reference is None):
+                # no closed-loop samples to count: a run of duration_s ends on the wall clock
                 self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
-            if self.last_command_time_s is None or now_s - self.last_command_time_s >= self.period_s:
+            if encoder_silent and (self.last_command_time_s is None
+                                   or now_s - self.last_command_time_s >= self.period_s):
                 return self.command(0.0, now_s)
         return None
 

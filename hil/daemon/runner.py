@@ -24,7 +24,7 @@ from collections import Counter
 
 import can
 
-from hil.metrics import percentile
+from hil.metrics import DurationHistogram
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.rt import restore_scheduler
@@ -54,46 +54,17 @@ def _link_gone(exc: BaseException) -> bool:
     return code in LINK_GONE or (isinstance(cause, OSError) and cause.errno in LINK_GONE)
 
 
-class LoopTiming:
+class LoopTiming(DurationHistogram):
     """Timer trigger: how late each control step started after its absolute deadline (period jitter).
 
-    A fixed-bin histogram, preallocated: one bin per microsecond up to ``max_us``,
-    the last bin holds everything later (its exact worst case is kept in
-    ``max_us``), so recording a wake-up appends nothing and a long run costs
-    constant memory.  Percentiles are nearest-rank at 1 us resolution (bin
-    lower edges); one that falls in the overflow bin is reported as the maximum.
+    A :class:`~hil.metrics.DurationHistogram` of 1 us bins up to ``max_us``.
     """
 
-    __slots__ = ("period_s", "hist", "n", "max_us", "sum_us", "_last")
+    __slots__ = ("period_s",)
 
     def __init__(self, period_s: float, max_us: int = 20_000) -> None:
+        super().__init__(max_us)
         self.period_s = period_s
-        self.hist = [0] * (max_us + 1)
-        self._last = max_us
-        self.n = 0
-        self.max_us = 0.0
-        self.sum_us = 0.0
-
-    def record(self, late_s: float) -> None:
-        """A control step that started ``late_s`` after its deadline (>= 0)."""
-        us = late_s * 1e6
-        i = int(us)
-        self.hist[i if i < self._last else self._last] += 1
-        self.n += 1
-        self.sum_us += us
-        if us > self.max_us:
-            self.max_us = us
-
-    def percentile_us(self, q: float) -> float:
-        if self.n == 0:
-            return float("nan")
-        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
-        seen = 0
-        for us, count in enumerate(self.hist):
-            seen += count
-            if seen >= rank:
-                return float(us) if us < self._last else self.max_us
-        return self.max_us
 
     def summary(self, deadline_misses: int) -> dict:
         """Jitter percentiles and the deadline-miss ratio (periods that passed without a control step)."""
@@ -123,7 +94,8 @@ class BusRunner:
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
-        self.latency_us: list[float] = []
+        #: receive -> command sent, 0.1 us bins (constant memory: a rig daemon runs for hours)
+        self.latency = DurationHistogram(max_us=20_000, resolution_us=0.1)
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
         self.loop_timing = LoopTiming(core.period_s) if trigger == "timer" else None
@@ -226,7 +198,7 @@ class BusRunner:
             self.commands.update(msg.data)
             if t_rx is not None:
                 dt = time.perf_counter() - t_rx
-                self.latency_us.append(dt * 1e6)
+                self.latency.record(dt)
                 if dt > self.core.period_s:
                     self.core.overruns += 1
 
@@ -259,11 +231,12 @@ class BusRunner:
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
         core = self.core
-        lat = self.latency_us
+        lat = self.latency
         out = core.summary()
         out.update({
-            "latency_us": {"p50": percentile(lat, 50), "p99": percentile(lat, 99), "p99.9": percentile(lat, 99.9),
-                           "max": max(lat, default=float("nan")), "n": len(lat)},
+            "latency_us": {"p50": lat.percentile_us(50), "p99": lat.percentile_us(99),
+                           "p99.9": lat.percentile_us(99.9), "max": lat.max_us if lat.n else float("nan"),
+                           "n": lat.n},
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
