@@ -1,0 +1,264 @@
+"""The fault scenario parser and the injector, in process: a real PlantCore and BusLink on a virtual bus."""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.codec import Codec
+from hil.schema import ConfigError
+from plant_emulator.config import load_emulator_config
+from plant_emulator.emulator import BusLink, PlantCore
+from plant_emulator.faults import FAULTS, FaultInjector, configured_scenario, load_scenario, parse_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = sorted((ROOT / "config" / "faults").glob("*.yaml"))
+CFG = load_emulator_config()
+PERIOD = CFG.emulator.encoder_period_s
+_channels = itertools.count()
+
+
+# ------------------------------------------------------------------ parser
+
+def test_every_shipped_scenario_parses_and_every_fault_has_one():
+    kinds = {load_scenario(path).entries[0].fault for path in SCENARIOS}
+    assert kinds == set(FAULTS), set(FAULTS) - kinds
+
+
+@pytest.mark.parametrize("items, key, expected", [
+    ([{"at_s": 1.0, "fault": "jump"}], "faults[0].fault", "one of drop, delay"),
+    ([{"at_s": 1.0}], "faults[0].fault", "got nothing"),
+    ([{"fault": "drop"}], "faults[0].at_s", "this key to be set"),
+    ([{"at_s": -1.0, "fault": "drop"}], "faults[0].at_s", "a number >= 0"),
+    ([{"at_s": 1.0, "fault": "silence"}, {"at_s": 1.0, "fault": "encoder_jump", "offset": 0.1}],
+     "faults[1].offset", "one of the known keys (at_s, duration_s, offset_m)"),
+    ([{"at_s": 1.0, "fault": "drop", "frame": "ValveCommand"}], "faults[0].frame", "one of EncoderPosition"),
+    ([{"at_s": 1.0, "fault": "supply_drop", "fraction": 2.0}], "faults[0].fraction", "a number in [0.01, 1]"),
+    ([{"at_s": 1.0, "fault": "drop", "count": 0}], "faults[0].count", "a number in [1, 1e+09]"),
+    ([{"at_s": 1.0, "fault": "encoder_noise"}], "faults[0].std_m", "this key to be set"),
+    ({"at_s": 1.0}, "faults", "a list of fault entries"),
+    (["drop"], "faults[0]", "a mapping"),
+])
+def test_bad_entries_name_file_index_and_key(items, key, expected):
+    with pytest.raises(ConfigError) as err:
+        parse_scenario(items, "scenario.yaml")
+    assert str(err.value).startswith(f"scenario.yaml: {key}: expected ") and expected in str(err.value)
+
+
+def test_scenario_file_has_the_one_key_faults(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text("fault: [{at_s: 1, fault: drop}]\n")
+    with pytest.raises(ConfigError, match=r"s.yaml: fault: expected the one key faults"):
+        load_scenario(path)
+
+
+def test_emulator_config_key_takes_a_file_or_inline_entries(tmp_path):
+    (tmp_path / "f.yaml").write_text("faults:\n  - {at_s: 2, fault: valve_stuck}\n")
+    from_file = configured_scenario("f.yaml", tmp_path / "emulator.yaml")
+    inline = configured_scenario([{"at_s": 2, "fault": "valve_stuck"}], tmp_path / "emulator.yaml")
+    assert from_file.entries == inline.entries and configured_scenario(None, "x") is None
+    with pytest.raises(ConfigError, match=r"emulator.yaml: faults\[0\].at_s"):
+        configured_scenario([{"fault": "drop"}], tmp_path / "emulator.yaml")
+
+
+def test_flood_id_must_not_be_a_dbc_message():
+    scenario = parse_scenario([{"at_s": 0, "fault": "unknown_id_flood", "arbitration_id": 0x110}], "s.yaml")
+    with pytest.raises(ConfigError, match=r"faults\[0\].arbitration_id: expected an 11-bit ID that is not in the DBC"):
+        FaultInjector(scenario, codec=Codec(CFG.dbc_path), period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+
+
+# ---------------------------------------------------------------- injector
+
+class Rig:
+    """PlantCore + BusLink with an injector on a virtual bus, published by hand one instant at a time."""
+
+    def __init__(self, entries: list[dict]) -> None:
+        channel = {"interface": "virtual", "channel": f"fault-injector-{next(_channels)}"}
+        self.tx, self.rx = can.Bus(**channel), can.Bus(**channel)
+        self.codec = Codec(CFG.dbc_path)
+        self.core = PlantCore(CFG)
+        self.link = BusLink(self.codec, self.tx)
+        self.injector = FaultInjector(parse_scenario(entries, "test.yaml"), codec=self.codec, period_s=PERIOD,
+                                      seed=3, full_scale_Pa=CFG.sensors.pressure_full_scale_Pa)
+        self.injector.attach(self.core, self.link)
+
+    def publish(self, n: int, u_V: float = 0.0) -> list[list[can.Message]]:
+        """n instants: sample, send pressures and encoder, advance with u; the frames that arrived per instant."""
+        out = []
+        for _ in range(n):
+            x, p1, p2 = self.core.sample()
+            self.link.send_pressures(p1, p2)
+            self.link.send_encoder(x)
+            self.core.command(self.core.t_s, True, u_V)
+            self.core.advance()
+            frames = []
+            while (msg := self.rx.recv(0)) is not None:
+                frames.append(msg)
+            out.append(frames)
+        return out
+
+    def close(self) -> None:
+        self.tx.shutdown()
+        self.rx.shutdown()
+
+
+@pytest.fixture
+def rig(request):
+    made = []
+
+    def make(entries):
+        made.append(Rig(entries))
+        return made[-1]
+    yield make
+    for r in made:
+        r.close()
+
+
+def _encoder(frames):
+    return [m for m in frames if m.arbitration_id == 0x110]
+
+
+def _counters(per_instant):
+    return [[m.data[1] & 0x0F for m in _encoder(f)] for f in per_instant]
+
+
+def test_drop_one_frame_at_its_instant(rig):
+    r = rig([{"at_s": 0.003, "fault": "drop", "count": 1}])
+    per = r.publish(6)
+    assert [len(_encoder(f)) for f in per] == [1, 1, 1, 0, 1, 1]
+    assert all(len(f) == 2 for i, f in enumerate(per) if i != 3)   # the pressures are untouched
+    assert r.injector.injected[0]["t_emulator_s"] == 0.003 and r.injector.injected[0]["ended_t_emulator_s"] == 0.003
+
+
+def test_delay_holds_frames_k_periods_then_flushes_in_order(rig):
+    r = rig([{"at_s": 0.002, "fault": "delay", "periods": 2, "duration_s": 0.003}])
+    per = r.publish(7)
+    counters = _counters(per)
+    assert counters[:2] == [[0], [1]] and counters[2] == [] and counters[3] == []
+    assert counters[4] == [2] and counters[5] == [3, 4, 5] and counters[6] == [6]  # window over: the rest at once
+
+
+def test_duplicate_reorder_and_mangling_as_the_daemon_codec_sees_them(rig):
+    r = rig([{"at_s": 0.001, "fault": "duplicate", "count": 1},
+             {"at_s": 0.003, "fault": "reorder", "count": 2},
+             {"at_s": 0.006, "fault": "crc", "count": 1},
+             {"at_s": 0.007, "fault": "dlc", "count": 1},
+             {"at_s": 0.008, "fault": "counter_repeat", "count": 1},
+             {"at_s": 0.010, "fault": "counter_skip", "count": 1}])
+    daemon = Codec(CFG.dbc_path)
+    for frames in r.publish(12):
+        for m in _encoder(frames):
+            daemon.decode(m)
+    rejected = {reason: n for (name, reason), n in daemon.rejected.items() if name == "EncoderPosition"}
+    # counters 0..11 as sent: 0 1 1 2 | 4 3 5 | crc 7 dlc | 7 9 | 11 11
+    # duplicate: 1 repeat; reorder: 4, 3 and 5 skip; crc and dlc rejected before the counter check (the
+    # monitor stays at 5); the repeated 7 then skips from 5, 9 skips; the skipped 11, and 11 again repeats
+    assert rejected == {"counter_repeat": 2, "counter_skip": 6, "crc": 1, "dlc": 1}, rejected
+
+
+def test_silence_sends_nothing_then_frames_resume(rig):
+    r = rig([{"at_s": 0.002, "fault": "silence", "duration_s": 0.003}])
+    per = r.publish(7)
+    assert [len(f) for f in per] == [2, 2, 0, 0, 0, 2, 2]
+    assert r.link.frame_hook is None  # no cost once it is over
+
+
+def test_flood_of_an_unknown_id_at_its_rate(rig):
+    r = rig([{"at_s": 0.0, "fault": "unknown_id_flood", "rate_hz": 2500.0, "duration_s": 0.004}])
+    per = r.publish(6)
+    floods = [sum(m.arbitration_id == 0x7F0 for m in f) for f in per]
+    assert floods == [2, 3, 2, 3, 0, 0]  # 2.5 per period, fractions carried over
+
+
+def test_sensor_faults_alter_the_readings(rig):
+    r = rig([{"at_s": 0.002, "fault": "encoder_stuck", "duration_s": 0.01},
+             {"at_s": 0.002, "fault": "pressure_high", "sensor": "p2", "duration_s": 0.002},
+             {"at_s": 0.004, "fault": "pressure_low", "sensor": "p1", "duration_s": 0.002}])
+    readings = []
+    for _ in range(8):
+        readings.append(r.core.sample())
+        r.core.command(r.core.t_s, True, 5.0)  # the cylinder moves; the encoder must not
+        r.core.advance()
+    x = [s[0] for s in readings]
+    assert x[2] == x[3] == x[7] and x[1] != x[2]
+    assert [s[2] for s in readings[2:4]] == [250e5, 250e5] and readings[4][2] < 250e5
+    assert [s[1] for s in readings[4:6]] == [0.0, 0.0] and readings[6][1] > 0.0
+
+
+def test_jump_and_noise_are_seeded(rig):
+    entries = [{"at_s": 0.001, "fault": "encoder_jump", "offset_m": 0.005, "duration_s": 0.001},
+               {"at_s": 0.003, "fault": "encoder_noise", "std_m": 0.001, "duration_s": 0.002}]
+
+    def positions() -> list[float]:
+        r, out = rig(entries), []
+        for _ in range(6):
+            out.append(r.core.sample()[0])
+            r.core.advance()
+        return out
+    first = positions()
+    assert positions() == first  # the noise is seeded
+    assert first[1] == pytest.approx(0.005, abs=2e-6) and abs(first[2]) < 1e-5 and abs(first[0]) < 1e-5
+    assert min(abs(first[3]), abs(first[4])) > 1e-5 and abs(first[5]) < 1e-5
+
+
+def test_plant_faults_change_and_restore_the_plant(rig):
+    r = rig([{"at_s": 0.001, "fault": "supply_drop", "fraction": 0.5, "duration_s": 0.002},
+             {"at_s": 0.001, "fault": "load_step", "force_N": 2000.0, "duration_s": 0.002},
+             {"at_s": 0.001, "fault": "valve_stuck", "duration_s": 0.002}])
+    plant, valve = r.core.plant, r.core.valve
+    r.publish(1, u_V=2.0)
+    assert valve.spool_V == 2.0
+    r.core.sample()  # instant 1: the faults start
+    assert plant.supply_pressure_Pa == 4.5e6 and plant.disturbance(0.625) == pytest.approx(2000.0 + 60.0)
+    r.core.command(r.core.t_s, True, -3.0)
+    r.core.advance()
+    assert valve.spool_V == 2.0  # stuck: the command changed nothing
+    r.publish(2, u_V=-3.0)       # instant 3: over, the spool follows again
+    assert plant.supply_pressure_Pa == 9.0e6 and plant.disturbance(0.625) == pytest.approx(60.0)
+    assert valve.spool_V == -3.0
+
+
+def test_observe_notes_the_first_zero_command_and_status_fault_after_the_injection(rig):
+    r = rig([{"at_s": 0.002, "fault": "valve_stuck"}])
+    inj = r.injector
+    inj.observe("ValveCommand", {"Enable": 0.0, "SpoolCommand": 0.0}, 1)  # before any injection: ignored
+    r.publish(3)
+    t0 = inj.first_injection_ns
+    inj.observe("ValveCommand", {"Enable": 1.0, "SpoolCommand": 0.5}, t0 + 1_000_000)
+    inj.observe("ControllerStatus", {"FaultCode": 12.0, "LifecycleState": 3.0}, t0 + 2_000_000)
+    inj.observe("ValveCommand", {"Enable": 0.0, "SpoolCommand": 0.0}, t0 + 2_500_000)
+    s = inj.summary()
+    assert s["zero_command_after_ms"] == 2.5 and s["zero_command_after_sim_ms"] == 1.0
+    assert s["status_fault"]["code"] == "valve_feedback" and s["status_fault"]["after_injection_ms"] == 2.0
+    assert [e["fault"] for e in s["injected"]] == ["valve_stuck"]
+
+
+def test_injector_costs_next_to_nothing_while_no_fault_is_active():
+    """Per-period cost of PlantCore.sample with a scenario whose entry is far ahead vs none (reported, and
+    bounded loosely: a quiet machine shows a few percent; the bound only catches a per-period hook gone wild)."""
+    plain, hooked = PlantCore(CFG), PlantCore(CFG)
+    channel = {"interface": "virtual", "channel": f"fault-cost-{next(_channels)}"}
+    bus = can.Bus(**channel)
+    try:
+        inj = FaultInjector(parse_scenario([{"at_s": 1e6, "fault": "silence"}], "t.yaml"), codec=Codec(CFG.dbc_path),
+                            period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+        inj.attach(hooked, BusLink(Codec(CFG.dbc_path), bus))
+
+        def cost(core: PlantCore) -> float:
+            best = math.inf
+            for _ in range(5):
+                t = time.perf_counter()
+                for _ in range(2000):
+                    core.sample()
+                    core.advance()
+                best = min(best, time.perf_counter() - t)
+            return best / 2000
+        base, with_hook = cost(plain), cost(hooked)
+    finally:
+        bus.shutdown()
+    print(f"per period: {base * 1e6:.2f} us without a scenario, {with_hook * 1e6:.2f} us with one idle")
+    assert with_hook < 1.25 * base
