@@ -238,8 +238,11 @@ def test_observe_notes_the_first_zero_command_and_status_fault_after_the_injecti
 
 
 def test_injector_costs_next_to_nothing_while_no_fault_is_active():
-    """Per-period cost of PlantCore.sample with a scenario whose entry is far ahead vs none (reported, and
-    bounded loosely: a quiet machine shows a few percent; the bound only catches a per-period hook gone wild)."""
+    """Per-period cost (sample + advance) with a scenario whose entry is far ahead vs none.
+
+    The idle hook is one call and one integer comparison, about 0.3 us of a 45-100 us period (< 1 %);
+    the 15 % bound leaves room for the load of a shared machine and catches a hook that does work per period.
+    """
     plain, hooked = PlantCore(CFG), PlantCore(CFG)
     channel = {"interface": "virtual", "channel": f"fault-cost-{next(_channels)}"}
     bus = can.Bus(**channel)
@@ -248,17 +251,15 @@ def test_injector_costs_next_to_nothing_while_no_fault_is_active():
                             period_s=PERIOD, seed=1, full_scale_Pa=250e5)
         inj.attach(hooked, BusLink(Codec(CFG.dbc_path), bus))
 
-        def cost(core: PlantCore) -> float:
-            best = math.inf
-            for _ in range(5):
-                t = time.perf_counter()
-                for _ in range(2000):
-                    core.sample()
-                    core.advance()
-                best = min(best, time.perf_counter() - t)
-            return best / 2000
-        base, with_hook = cost(plain), cost(hooked)
+        def once(core: PlantCore) -> float:
+            t = time.perf_counter()
+            for _ in range(1000):
+                core.sample()
+                core.advance()
+            return (time.perf_counter() - t) / 1000
+        rounds = [(once(plain), once(hooked)) for _ in range(7)]  # interleaved: the machine's load hits both
+        base, with_hook = min(r[0] for r in rounds), min(r[1] for r in rounds)
     finally:
         bus.shutdown()
     print(f"per period: {base * 1e6:.2f} us without a scenario, {with_hook * 1e6:.2f} us with one idle")
-    assert with_hook < 1.25 * base
+    assert with_hook < 1.15 * base
