@@ -1,0 +1,149 @@
+"""The fault catalogue against the real processes: `hil demo --faults config/faults/X.yaml` per fault.
+
+Lock-step wherever the fault allows (deterministic: the bounds are in simulated
+time, from the emulator's first injection to the first zero or disabled
+ValveCommand it received); real time for the faults that are about time (the
+stale timeout). docs/reliability.md has the table these tests check.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
+from hil.schema import load_yaml
+from tests.procs import ROOT, demo_json, require_private_netns
+
+pytestmark = pytest.mark.netns
+
+FAULTS = ROOT / "config" / "faults"
+LIMITS = load_daemon_config(DEFAULT_DAEMON_CONFIG).limits
+#: a lost frame in lock-step is published again after this long (wall time) instead of 10 s
+RESEND_S = 0.2
+
+
+@pytest.fixture(autouse=True)
+def _netns():
+    require_private_netns()
+
+
+@pytest.fixture(scope="module")
+def plant_config(tmp_path_factory) -> Path:
+    """The shipped emulator config with a short lock-step resend (frame faults lose frames on purpose)."""
+    data = load_yaml(ROOT / "config" / "emulator.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    data["emulator"]["lockstep_resend_s"] = RESEND_S
+    path = tmp_path_factory.mktemp("faults") / "emulator.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _run(name: str, tmp_path: Path, plant_config: Path, *, lockstep: bool, duration_s: float = 4.0) -> dict:
+    args = ["--faults", str(FAULTS / f"{name}.yaml"), "--duration", str(duration_s), "--keep", str(tmp_path),
+            "--plant-config", str(plant_config)] + (["--lockstep"] if lockstep else [])
+    run = demo_json(*args, timeout=180)
+    logs = {n: (tmp_path / f"{n}.log").read_text() for n in ("daemon", "emulator")}
+    assert all("Traceback" not in text for text in logs.values()), logs
+    if "exited" not in run["emulator"]:  # (the exit fault leaves no emulator summary)
+        assert [i["fault"] for i in run["injected"]] == [load_yaml(FAULTS / f"{name}.yaml")["faults"][0]["fault"]]
+    run["logs"] = logs
+    return run
+
+
+def _faulted(run: dict, codes: set[str]) -> dict:
+    """One fault of the expected code, in the log and in the status frame; latched after the source recovered."""
+    assert len(run["faults"]) == 1 and run["faults"][0]["code"] in codes, run["faults"]
+    fault = run["faults"][0]
+    assert f"FAULT {fault['code']}" in run["logs"]["daemon"] and fault["reason"] in run["logs"]["daemon"]
+    assert run["state_at_stop"] == "fault" and run["final_state"] == "finalized"
+    assert run["status_fault"]["code"] == fault["code"], run["status_fault"]
+    ended = run["injected"][0]["ended_t_emulator_s"]
+    if ended is not None:  # the source recovered well before the end, and the daemon stayed latched
+        assert run["emulator"]["sim_time_s"] > ended + 0.1, (ended, run["emulator"]["sim_time_s"])
+    assert run["valve_zero_reason"] is None
+    return fault
+
+
+def _rode_through(run: dict) -> None:
+    assert run["faults"] == [] and run["state_at_stop"] == "inactive", run["faults"]  # ended at --duration
+    assert run["valve_zero_after_fault_ms"] is None and run["valve_zero_reason"].startswith("no fault")
+    assert run["exit_status"] == {"daemon": 0, "emulator": 0}
+
+
+# ----------------------------------------------------------- lock-step
+
+# scenario, fault code (None: ride-through), bound in simulated ms from the injection to the zero command
+LOCKSTEP = [
+    ("unknown_id_flood", None, None),
+    ("pressure_noise", None, None),
+    ("duplicate", "e2e_errors", 5.0),        # the 5th copy: 4 periods after the first
+    ("crc", "e2e_errors", 1.0),              # rejected frames are published again: no time passes
+    ("counter_repeat", "e2e_errors", 1.0),
+    ("counter_skip", "e2e_errors", 1.0),
+    ("dlc", "e2e_errors", 5.0),              # CylinderPressures: the encoder frames keep the clock going
+    ("encoder_jump", "estimator_disagreement", 1.0),
+    ("encoder_noise", "estimator_disagreement", 20.0),
+    ("encoder_stuck", "tracking_error", 100.0),  # 20 mm at |dx_d/dt| ~ 0.3 m/s: ~ 67 ms
+    ("pressure_high", "pressure_limit", 1.0),
+    ("pressure_low", "command_slew", 5.0),
+    ("valve_stuck", "valve_feedback", 200.0),
+]
+
+
+@pytest.mark.parametrize("name, code, bound_ms", LOCKSTEP, ids=[c[0] for c in LOCKSTEP])
+def test_lockstep_fault(name, code, bound_ms, tmp_path, plant_config):
+    run = _run(name, tmp_path, plant_config, lockstep=True)
+    if code is None:
+        _rode_through(run)
+        assert run["frames"]["rejected"] == {} and run["total"]["e_max_mm"] < 1.0  # nothing reached the loop
+        return
+    _faulted(run, {code})
+    assert 0.0 <= run["valve_zero_after_fault_sim_ms"] <= bound_ms, run["valve_zero_after_fault_sim_ms"]
+
+
+@pytest.mark.parametrize("name", ["supply_drop", "load_step"])
+def test_lockstep_plant_change_degrades_without_a_fault(name, tmp_path, plant_config):
+    run = _run(name, tmp_path, plant_config, lockstep=True)
+    _rode_through(run)
+    worst = max(-run["total"]["e_min_mm"], run["total"]["e_max_mm"])
+    assert 1.0 < worst < LIMITS.tracking_error_max_m * 1e3 / 2, run["total"]  # felt, and well inside the limit
+
+
+# ----------------------------------------------------------- real time
+
+STALE_BOUND_MS = (0.005 + 0.001 + 0.010) * 1e3  # stale timeout + one period + scheduling slack (shared machine)
+
+
+@pytest.mark.parametrize("name, codes", [
+    ("drop_burst", {"stale_encoder"}),
+    # both watchdogs see their frame vanish; the pressure frame of a period goes out first
+    ("silence", {"stale_encoder", "stale_pressure"}),
+], ids=["drop_burst", "silence"])
+def test_realtime_stale_fault_within_the_timeout(name, codes, tmp_path, plant_config):
+    run = _run(name, tmp_path, plant_config, lockstep=False)
+    _faulted(run, codes)
+    assert run["valve_zero_after_fault_ms"] <= STALE_BOUND_MS, run["valve_zero_after_fault_ms"]
+
+
+# Frame losses ride through in real time only: in lock-step a lost frame is published again for the same
+# instant with a new alive counter, which the daemon counts as elapsed periods.
+@pytest.mark.parametrize("name, rejected, missed", [
+    ("drop_one", {"EncoderPosition/counter_skip": 1}, 2),      # the next frame skips; 2 samples missed
+    ("reorder", {"EncoderPosition/counter_skip": 3}, 3),       # n+1, n and n+2 skip
+    ("delay", {}, 0),                                          # 2 ms late < the 5 ms stale timeout
+], ids=["drop_one", "reorder", "delay"])
+def test_realtime_frame_fault_rides_through_and_is_counted(name, rejected, missed, tmp_path, plant_config):
+    run = _run(name, tmp_path, plant_config, lockstep=False)
+    _rode_through(run)
+    assert run["frames"]["rejected"] == rejected and run["missed_samples"] == missed
+
+
+def test_realtime_emulator_exit_faults_stale_and_the_demo_still_reports(tmp_path, plant_config):
+    run = _run("exit", tmp_path, plant_config, lockstep=False)
+    assert [f["code"] for f in run["faults"]] == ["stale_encoder"] and run["state_at_stop"] == "fault"
+    age_ms = float(run["faults"][0]["reason"].split(" for ")[1].split(" ms")[0])
+    assert age_ms <= STALE_BOUND_MS, run["faults"][0]["reason"]
+    assert run["valve_zero_after_fault_ms"] is None and "SIGKILL" in run["valve_zero_reason"]
+    assert run["exit_status"] == {"daemon": 1, "emulator": 0}
