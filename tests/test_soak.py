@@ -1,0 +1,30 @@
+"""The 60 s soak of CI: a real-time `hil demo` whose daemon must lose nothing and not grow.
+
+`hil demo --duration 600` is the benchmark version (docs/reliability.md); this
+one runs in CI. The RSS bound: the daemon keeps no per-step record (streaming
+tracking metrics, preallocated histograms), so its RSS should not move at all
+over the loop; 60 s at 1 kHz is 60 000 steps, and 512 kB allows less than 9
+bytes per step: any per-step record (a float in a list is 32 bytes) fails it.
+"""
+from __future__ import annotations
+
+import pytest
+
+from tests.procs import demo_json, require_private_netns
+
+pytestmark = pytest.mark.netns
+
+DURATION_S = 60.0
+RSS_GROWTH_MAX_KB = 512
+
+
+def test_sixty_second_real_time_soak_loses_nothing_and_does_not_grow():
+    require_private_netns()
+    run = demo_json("--duration", str(DURATION_S), timeout=300)
+    assert run["faults"] == [] and run["state_at_stop"] == "inactive", run["faults"]  # closed loop throughout
+    assert run["duration_s"] == pytest.approx(DURATION_S)
+    assert run["frames_lost"] == {"ValveCommand": 0, "ControllerStatus": 0, "EncoderPosition": 0}, run["frames_lost"]
+    assert run["frames"]["rejected"] == {} and run["emulator"]["frames"]["rejected"] == {}
+    assert run["latency_us"]["n"] >= DURATION_S * 1000
+    rss = run["rss_kB"]
+    assert 0 < rss["start"] and rss["growth"] <= RSS_GROWTH_MAX_KB, rss
