@@ -654,7 +654,7 @@ def test_daemon_on_a_bus_that_refuses_every_send_latches_bus_error(refusing_vcan
 # ------------------------------------------------------ 7. link down mid-run
 
 def test_link_down_mid_run_latches_a_fault(tmp_path):
-    """`ip link set vcan0 down` once the daemon is active with the emulator (lock-step).
+    """`ip link set vcan0 down` once the daemon is active with the emulator (lock-step), then up again.
 
     Which fault depends on which system call meets the socket's pending ENETDOWN
     first (the kernel reports it once, then only sends fail):
@@ -684,6 +684,7 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
             emu_rc = emulator.proc.wait(timeout=60)
         finally:
             sh("ip", "link", "set", "vcan0", "up")
+        time.sleep(0.5)  # the link is back: the daemon must stay latched until reset
         assert daemon.proc.poll() is None, "the daemon ended by itself"
         rc = daemon.stop(signal.SIGTERM)
     finally:
@@ -700,6 +701,7 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
                                "[Error Code 100]"), fault
     assert t_fault < 10.0  # at once, not after the 30 s lock-step stale timeout
     assert s["final_state"] == "finalized" and s["frames"]["received"]["EncoderPosition"] > 20
+    assert s["state_at_stop"] == "fault"  # still latched with the interface up again
     # the emulator also meets ENETDOWN and stops with its bus-error status
     assert emu_rc == 3, emulator.stderr[-3000:]
     assert re.search(r"cannot (receive from|send on) the CAN bus: .*Network is down", emulator.stderr)
