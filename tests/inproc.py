@@ -46,7 +46,11 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
                 commands.append(bytes(cmd.data))
                 _, sig = emu.decode(cmd)
                 u = sig["SpoolCommand"] if sig["Enable"] else 0.0
-        core.on_tick(now)
+        tick = core.on_tick(now)  # the runner sends what on_tick returns, too
+        if tick is not None:
+            commands.append(bytes(tick.data))
+            _, sig = emu.decode(tick)
+            u = sig["SpoolCommand"] if sig["Enable"] else 0.0
         plant.step(u)
         now += cfg.controller.period_s
         k += 1

@@ -79,9 +79,6 @@ LOCKSTEP = [
     ("unknown_id_flood", None, None),
     ("pressure_noise", None, None),
     ("duplicate", "e2e_errors", 5.0),        # the 5th copy: 4 periods after the first
-    ("crc", "e2e_errors", 1.0),              # rejected frames are published again: no time passes
-    ("counter_repeat", "e2e_errors", 1.0),
-    ("counter_skip", "e2e_errors", 1.0),
     ("dlc", "e2e_errors", 5.0),              # CylinderPressures: the encoder frames keep the clock going
     ("encoder_jump", "estimator_disagreement", 1.0),
     ("encoder_noise", "estimator_disagreement", 20.0),
@@ -113,18 +110,27 @@ def test_lockstep_plant_change_degrades_without_a_fault(name, tmp_path, plant_co
 
 # ----------------------------------------------------------- real time
 
-STALE_BOUND_MS = (0.005 + 0.001 + 0.010) * 1e3  # stale timeout + one period + scheduling slack (shared machine)
+SLACK_MS = 10.0  # scheduling slack on a shared machine
+STALE_BOUND_MS = (0.005 + 0.001) * 1e3 + SLACK_MS  # stale timeout + one period
+#: rejected encoder frames: e2e_errors at the 5th (daemon.e2e_fault_count), 4 periods after the first, which is
+#: 5 ms after the last valid frame: the stale timeout races it (1 ms margin at 1 kHz); both are the safe answer
+E2E_OR_STALE = {"e2e_errors", "stale_encoder"}
 
 
-@pytest.mark.parametrize("name, codes", [
-    ("drop_burst", {"stale_encoder"}),
+# Real time: the stale timeout is wall time; and a rejected EncoderPosition in lock-step is published again
+# for the same instant, so emulator time would stand still until the lock-step stale timeout (30 s).
+@pytest.mark.parametrize("name, codes, bound_ms", [
+    ("drop_burst", {"stale_encoder"}, STALE_BOUND_MS),
     # both watchdogs see their frame vanish; the pressure frame of a period goes out first
-    ("silence", {"stale_encoder", "stale_pressure"}),
-], ids=["drop_burst", "silence"])
-def test_realtime_stale_fault_within_the_timeout(name, codes, tmp_path, plant_config):
+    ("silence", {"stale_encoder", "stale_pressure"}, STALE_BOUND_MS),
+    ("crc", E2E_OR_STALE, STALE_BOUND_MS),
+    ("counter_repeat", E2E_OR_STALE, STALE_BOUND_MS),
+    ("counter_skip", E2E_OR_STALE, STALE_BOUND_MS),
+], ids=["drop_burst", "silence", "crc", "counter_repeat", "counter_skip"])
+def test_realtime_fault_within_its_bound(name, codes, bound_ms, tmp_path, plant_config):
     run = _run(name, tmp_path, plant_config, lockstep=False)
     _faulted(run, codes)
-    assert run["valve_zero_after_fault_ms"] <= STALE_BOUND_MS, run["valve_zero_after_fault_ms"]
+    assert run["valve_zero_after_fault_ms"] <= bound_ms, run["valve_zero_after_fault_ms"]
 
 
 # Frame losses ride through in real time only: in lock-step a lost frame is published again for the same

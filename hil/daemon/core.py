@@ -262,7 +262,8 @@ class DaemonCore:
 
     # ------------------------------------------------------------ time passes
     def on_tick(self, now_s: float) -> can.Message | None:
-        """Watchdogs between frames; while the encoder is silent, a zero command every period."""
+        """Watchdogs between frames; a zero command at once on a fault latched outside a control step,
+        then every period while the encoder is silent."""
         state = self.lifecycle.state
         if state in (State.INACTIVE, State.ACTIVE):
             if self.encoder_time_s is None:
@@ -282,6 +283,8 @@ class DaemonCore:
             if self.duration_s is not None and (encoder_silent or self.reference is None):
                 # no closed-loop samples to count: a run of duration_s ends on the wall clock
                 self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
+            if self.last_command_enabled:  # latched between control steps (a rejected frame, a status): zero now
+                return self.command(0.0, now_s)
             if encoder_silent and (self.last_command_time_s is None
                                    or now_s - self.last_command_time_s >= self.period_s):
                 return self.command(0.0, now_s)
