@@ -98,9 +98,21 @@ class FrameFault(FaultEntry):
     count: int | None = check(between(1, 10**9), default=None)
 
 
-@dataclass(frozen=True, kw_only=True)
-class Drop(FrameFault):
-    pass
+def _plain(base: type[FaultEntry], name: str, doc: str) -> type[FaultEntry]:
+    """A fault with no parameters of its own: what it does is all in its name (FaultInjector acts on it)."""
+    return type(name, (base,), {"__doc__": doc, "__module__": __name__, "__slots__": ()})
+
+
+Drop = _plain(FrameFault, "Drop", "The frames are not sent.")
+Duplicate = _plain(FrameFault, "Duplicate", "Each frame is sent twice.")
+Reorder = _plain(FrameFault, "Reorder", "The frames are swapped in pairs.")
+CrcCorrupt = _plain(FrameFault, "CrcCorrupt", "The CRC byte is inverted.")
+CounterRepeat = _plain(FrameFault, "CounterRepeat", "The alive counter stuck at the value of the frame before.")
+CounterSkip = _plain(FrameFault, "CounterSkip", "The alive counter advancing by 2 per frame.")
+WrongDlc = _plain(FrameFault, "WrongDlc", "The last data byte cut off: DLC 7.")
+Silence = _plain(FaultEntry, "Silence", "No frame at all.")
+Exit = _plain(FaultEntry, "Exit", "The emulator process kills itself (SIGKILL).")
+ValveStuck = _plain(FaultEntry, "ValveStuck", "The valve spool held where it is; commands ignored.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,49 +121,9 @@ class Delay(FrameFault):
 
 
 @dataclass(frozen=True, kw_only=True)
-class Duplicate(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class Reorder(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class CrcCorrupt(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class CounterRepeat(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class CounterSkip(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class WrongDlc(FrameFault):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
 class UnknownIdFlood(FaultEntry):
     rate_hz: float = check(between(1.0, 1e5), default=2000.0)
     arbitration_id: int = check(between(0, 0x7FF), default=0x7F0)
-
-
-@dataclass(frozen=True, kw_only=True)
-class Silence(FaultEntry):
-    pass
-
-
-@dataclass(frozen=True, kw_only=True)
-class Exit(FaultEntry):
-    pass
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -192,11 +164,6 @@ class SupplyDrop(FaultEntry):
 @dataclass(frozen=True, kw_only=True)
 class LoadStep(FaultEntry):
     force_N: float = check(between(-1e6, 1e6), default=2000.0)
-
-
-@dataclass(frozen=True, kw_only=True)
-class ValveStuck(FaultEntry):
-    pass
 
 
 FAULTS: dict[str, type[FaultEntry]] = {
