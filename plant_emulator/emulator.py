@@ -18,7 +18,9 @@ One concept per class:
 * :class:`LockstepLoop` - one period per matching ValveCommand; all emulated
   time is simulated time (steps * period), so runs are reproducible.
 * :class:`Emulator` - builds the above from an :class:`EmulatorConfig`, runs
-  one mode, writes the summary.
+  one mode, writes the summary; with a fault scenario, a
+  :class:`~plant_emulator.faults.FaultInjector` hooked into PlantCore.sample
+  (sensors, plant) and BusLink (frames) while its faults are active.
 """
 from __future__ import annotations
 

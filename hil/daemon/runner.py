@@ -10,6 +10,9 @@ Transmit policy: a frame the bus refuses (socketcan ENOBUFS "Transmit buffer
 full", a closed interface) is counted and dropped - the next period's command
 supersedes it and the amplifier's command timeout is the backstop; refusals
 lasting longer than the stale timeout latch a bus fault.
+
+Memory: nothing grows per frame (latency and jitter in preallocated histograms,
+the core's metrics streaming); the summary's ``rss_kB`` shows it.
 """
 from __future__ import annotations
 
