@@ -5,6 +5,7 @@ dbc: ../dbc/vccs.dbc                 # relative to this file
 bus: udp_multicast                   # a profile in config/bus/ (udp_multicast, vcan, can0, virtual, env), a YAML path, or a mapping
 lockstep: false                      # true (or --lockstep): advance one period per matching ValveCommand, deterministic
 seed: 1                              # the one seed of the emulator (sensor noise); --seed N overrides
+# faults: faults/encoder_jump.yaml  # a fault scenario (relative to this file) or a list of entries; --faults FILE overrides
 
 plant:
   geometry:
