@@ -105,6 +105,7 @@ def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) ->
 def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float,
           progress: Callable[[float], None]) -> int:
     start = time.monotonic()
+    emulator_gone_s: float | None = None
     while True:
         try:
             status = dae.wait(timeout=0.25)
@@ -114,8 +115,10 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
             pass
         elapsed = time.monotonic() - start
         progress(min(0.99, elapsed / max(duration_s, 1e-3)))
-        if emu.poll() is not None and elapsed > 1.0:
-            dae.send_signal(signal.SIGTERM)  # the daemon latches a stale fault and would wait for nothing
+        if emu.poll() is not None:
+            emulator_gone_s = elapsed if emulator_gone_s is None else emulator_gone_s
+            if elapsed - emulator_gone_s > 1.0:  # its stale watchdog had its time: the fault is in the summary
+                dae.send_signal(signal.SIGTERM)
         if elapsed > limit_s:
             dae.send_signal(signal.SIGTERM)
             try:
