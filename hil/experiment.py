@@ -35,13 +35,14 @@ class PairSpec:
     bus: str | None = None         # a bus profile for both (--bus); None: as configured
     record: Path | None = None     # the daemon's --record
     wall_limit_s: float | None = None  # stop the daemon (SIGTERM) after this long; None: see limit_s
+    faults: Path | None = None     # a fault scenario for the emulator (--faults)
 
     @property
     def limit_s(self) -> float:
         """Wall-clock limit of the daemon before it is stopped (lock-step may be slow, e.g. in a VM).
 
-        A daemon that latched a fault keeps running (zero command) until it is
-        signalled, so this limit is also when such a run ends.
+        A daemon that latched a fault still ends at its ``--duration`` (closed-loop
+        time keeps counting while latched); this limit is the backstop.
         """
         if self.wall_limit_s is not None:
             return self.wall_limit_s
@@ -71,7 +72,8 @@ def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -
     ready = workdir / "emulator.ready"
     ready.unlink(missing_ok=True)
     emu_cmd = [sys.executable, "-m", "plant_emulator.cli", "--config", str(spec.plant_config),
-               "--case", str(spec.case), "--summary", str(emu_json), "--ready-file", str(ready), *common]
+               "--case", str(spec.case), "--summary", str(emu_json), "--ready-file", str(ready), *common,
+               *(["--faults", str(spec.faults)] if spec.faults else [])]
     dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(spec.config),
                "--duration", str(spec.duration_s), "--summary", str(dae_json), "--controller", spec.controller,
                *(["--gains", spec.gains] if spec.gains else []),
@@ -103,6 +105,7 @@ def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) ->
 def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float,
           progress: Callable[[float], None]) -> int:
     start = time.monotonic()
+    emulator_gone_s: float | None = None
     while True:
         try:
             status = dae.wait(timeout=0.25)
@@ -112,8 +115,10 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
             pass
         elapsed = time.monotonic() - start
         progress(min(0.99, elapsed / max(duration_s, 1e-3)))
-        if emu.poll() is not None and elapsed > 1.0:
-            dae.send_signal(signal.SIGTERM)  # the daemon latches a stale fault and would wait for nothing
+        if emu.poll() is not None:
+            emulator_gone_s = elapsed if emulator_gone_s is None else emulator_gone_s
+            if elapsed - emulator_gone_s > 1.0:  # its stale watchdog had its time: the fault is in the summary
+                dae.send_signal(signal.SIGTERM)
         if elapsed > limit_s:
             dae.send_signal(signal.SIGTERM)
             try:

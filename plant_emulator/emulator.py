@@ -21,7 +21,9 @@ One concept per class:
 * :class:`LockstepLoop` - one period per matching ValveCommand; all emulated
   time is simulated time (steps * period), so runs are reproducible.
 * :class:`Emulator` - builds the above from an :class:`EmulatorConfig`, runs
-  one mode, writes the summary.
+  one mode, writes the summary; with a fault scenario, a
+  :class:`~plant_emulator.faults.FaultInjector` hooked into PlantCore.sample
+  (sensors, plant) and BusLink (frames) while its faults are active.
 """
 from __future__ import annotations
 
@@ -44,6 +46,7 @@ from hil.jit import array
 from hil.rt import restore_scheduler
 from hil.signals import SignalMap, dbc_range
 from plant_emulator.config import EmulatorConfig, check_signal_map
+from plant_emulator.faults import FaultInjector, Scenario
 from plant_emulator.plant import Plant
 from plant_emulator.sensors import SensorModel
 from plant_emulator.valve import ValveAmp
@@ -90,6 +93,8 @@ class PlantCore:
         self.steps = 0
         self.valve_timeouts = 0
         self._pending: deque[tuple[float, bool, float]] = deque()
+        #: a plant_emulator.faults.FaultInjector (FaultInjector.attach sets it), or None: no faults, no cost
+        self.faults: Any = None
 
     @property
     def t_s(self) -> float:
@@ -127,8 +132,11 @@ class PlantCore:
         self.steps += 1
 
     def sample(self) -> tuple[float, float, float]:
-        """What the sensors read now: (x in m, p1 in Pa, p2 in Pa)."""
-        return self.sensors.sample(self.plant.state)
+        """What the sensors read now: (x in m, p1 in Pa, p2 in Pa), through the injected faults if any."""
+        faults = self.faults
+        if faults is None:
+            return self.sensors.sample(self.plant.state)
+        return faults.sample(self.steps, self.sensors.sample(self.plant.state))
 
     def zero_valve(self) -> None:
         """Shutdown: disable the amplifier (spool target 0) and drop queued commands."""
@@ -281,6 +289,11 @@ class BusLink:
         self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
         self._enable = c.enable.signal if c.enable else None
         self._echo = c.encoder_counter_echo.signal if c.encoder_counter_echo else None
+        #: set by a FaultInjector while a frame fault is active: hook(msg, transmit) sends what it decides
+        self.frame_hook: Callable[[can.Message, Callable[[can.Message], None]], None] | None = None
+        #: set by a FaultInjector: observer(received) of every accepted frame received
+        self.observer: Callable[[Received], None] | None = None
+        self.signals = signals
 
     @staticmethod
     def receive_filters(codec: Codec, signals: SignalMap) -> list[tuple[int, bool]]:
@@ -301,6 +314,14 @@ class BusLink:
         return signals
 
     def _send(self, msg: can.Message) -> None:
+        hook = self.frame_hook
+        if hook is None:
+            self.transmit(msg)
+        else:
+            hook(msg, self.transmit)
+
+    def transmit(self, msg: can.Message) -> None:
+        """Put one frame on the bus (and in the recording); the frame hook's way out."""
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
@@ -382,7 +403,10 @@ class BusLink:
         if name == self.command_message:
             echo = self.echo(signals)
             self.latency.answered(self.encoder_counter if echo is None else echo, t_ns)
-        return Received(name, signals, t_ns)
+        rx = Received(name, signals, t_ns)
+        if self.observer is not None:
+            self.observer(rx)
+        return rx
 
     def command(self, rx: Received) -> tuple[bool, float]:
         """(enable, u in V) of a received command frame (enabled when the map has no enable signal)."""
@@ -591,20 +615,27 @@ class Emulator:
     exactly ValveCommand and ControllerStatus, and shut down at the end.
     ``recorder``: a :class:`hil.trace.recorder.TraceRecorder` that gets every
     frame sent and received (the caller closes it after :meth:`run`).
+    ``faults``: a scenario to inject (:mod:`plant_emulator.faults`); its
+    injections and the controller's answer go into the summary's ``faults``.
     """
 
     def __init__(self, cfg: EmulatorConfig, *, disturbance: Disturbance | None = None,
                  bus: can.BusABC | None = None, codec: Codec | None = None,
-                 stop: threading.Event | None = None, recorder: Any = None) -> None:
+                 stop: threading.Event | None = None, recorder: Any = None, faults: Scenario | None = None) -> None:
         self.cfg = cfg
         self.mode = "lockstep" if cfg.lockstep else "realtime"
         self.stop = stop or threading.Event()
         self.codec = codec or cfg.make_codec()
         check_signal_map(cfg, self.codec)
         self.core = PlantCore(cfg, disturbance)
+        self.injector = None if faults is None else FaultInjector(
+            faults, codec=self.codec, signals=cfg.signals, period_s=self.core.period_s, seed=cfg.seed,
+            full_scale_Pa=cfg.sensors.pressure_full_scale_Pa)
         self._own_bus = bus is None
         self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec, cfg.signals)) if bus is None else bus
         self.link = BusLink(self.codec, self.bus, cfg.signals, stop=self.stop, recorder=recorder)
+        if self.injector is not None:
+            self.injector.attach(self.core, self.link)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
         self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary
@@ -664,4 +695,5 @@ class Emulator:
             "e2e_latency_us": self.link.latency.summary(),
             "final_state": final_state,
             "realtime": self.realtime,
+            "faults": self.injector.summary() if self.injector is not None else None,
         }

@@ -36,6 +36,7 @@ Inside the stroke and with pressures in [0, p_s] neither effect is active and
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from hil.config import Disturbance, PlantParams
@@ -111,6 +112,31 @@ class Plant:
         return self.params.theta
 
     # ------------------------------------------------------------- dynamics
+    @property
+    def supply_pressure_Pa(self) -> float:
+        """p_s now (the configured one unless a fault changed it)."""
+        return float(self.parameters[kernel.C_PS])
+
+    def set_supply_pressure(self, p_Pa: float) -> None:
+        """A new supply pressure p_s from the next sub-step on (a fault of the power unit)."""
+        if not p_Pa > 0.0:
+            raise ValueError(f"supply pressure must be positive, got {p_Pa!r} Pa")
+        self.parameters[kernel.C_PS] = float(p_Pa)
+
+    @property
+    def load_offset_N(self) -> float:
+        """The constant part of f(t) of eq (5) now (the configured offset unless a fault added a load step)."""
+        return float(self.parameters[kernel.C_OFFSET])
+
+    def set_load_offset(self, offset_N: float) -> None:
+        """A new constant part of f(t) of eq (5) in N from the next sub-step on, e.g. a load step."""
+        self.parameters[kernel.C_OFFSET] = float(offset_N)
+
+    def disturbance_N(self, t_s: float) -> float:
+        """f(t) of eq (5) in N as the integration uses it now."""
+        c = self.parameters
+        return float(c[kernel.C_AMPLITUDE] * math.sin(c[kernel.C_OMEGA] * t_s + c[kernel.C_PHASE]) + c[kernel.C_OFFSET])
+
     def derivatives(self, t_s: float, state: State, u_V: float) -> State:
         """(x', v', p1', p2') at ``state`` and time ``t_s`` under input ``u_V`` (pure; no clamping)."""
         x, v, p1, p2 = state

@@ -31,7 +31,7 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
     """
     cfg = replace(cfg, lockstep=True)
     emu, daemon_codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
-    core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s)
+    core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s, keep_steps=True)
     core.configure()
     plant = Plant(plant_cfg.plant, disturbance=disturbance_for_case(case, plant_cfg.disturbance))
     sensors = SensorModel(SensorModelConfig(pressure_noise_std_Pa=noise_Pa, seed=seed))
@@ -55,7 +55,11 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
                 commands.append(bytes(cmd.data))
                 _, sig = emu.decode(cmd)
                 u = sig["SpoolCommand"] if sig["Enable"] else 0.0
-        core.on_tick(now)
+        tick = core.on_tick(now)  # the runner sends what on_tick returns, too
+        if tick is not None:
+            commands.append(bytes(tick.data))
+            _, sig = emu.decode(tick)
+            u = sig["SpoolCommand"] if sig["Enable"] else 0.0
         plant.step(u)
         now += cfg.controller.period_s
         k += 1

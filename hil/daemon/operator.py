@@ -170,7 +170,8 @@ class Operator:
     def _stale_reason(self, now_s: float) -> str | None:
         """Why the sensors are not fresh enough to start on, or None."""
         core = self.core
-        for name, t in (("EncoderPosition", core.encoder_time_s), ("CylinderPressures", core.pressure_time_s)):
+        pressures = "/".join(core.signals.pressure_messages)
+        for name, t in ((core.encoder_message, core.encoder_time_s), (pressures, core.pressure_time_s)):
             if t is None:
                 return f"no {name} frame received yet"
             if now_s - t > core.stale_s:

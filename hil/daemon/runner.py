@@ -15,12 +15,16 @@ Operator commands (hil.daemon.control, hil.daemon.operator) arrive in a deque
 filled by the control socket's thread; the loop tests it once per iteration
 and applies a request between two frames.  A command that leaves the valve
 disabled (estop) sends the zero command at once, not at the next sample.
+
+Memory: nothing grows per frame (latency and jitter in preallocated histograms,
+the core's metrics streaming); the summary's ``rss_kB`` shows it.
 """
 from __future__ import annotations
 
 import errno
 import hashlib
 import logging
+import resource
 import signal
 import time
 from collections import Counter, deque
@@ -28,10 +32,10 @@ from collections import Counter, deque
 import can
 
 from hil.daemon.control import ControlServer, Request
+from hil.metrics import DurationHistogram
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.daemon.operator import Operator
-from hil.histogram import HistogramUs
 from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 
@@ -41,34 +45,46 @@ log = logging.getLogger("hil.runner")
 LINK_GONE = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO}
 
 
+def rss_kB() -> int:
+    """Resident set size of this process in kB (VmRSS; the peak from getrusage where /proc is missing)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def _link_gone(exc: BaseException) -> bool:
     code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
     cause = exc.__cause__
     return code in LINK_GONE or (isinstance(cause, OSError) and cause.errno in LINK_GONE)
 
 
-class LoopTiming:
-    """Timer trigger: how late each control step started after its absolute deadline (period jitter)."""
+class LoopTiming(DurationHistogram):
+    """Timer trigger: how late each control step started after its absolute deadline (period jitter).
 
-    __slots__ = ("period_s", "late")
+    A :class:`~hil.metrics.DurationHistogram` of 1 us bins up to ``max_us``.
+    """
+
+    __slots__ = ("period_s",)
 
     def __init__(self, period_s: float, max_us: int = 20_000) -> None:
+        super().__init__(max_us)
         self.period_s = period_s
-        self.late = HistogramUs(max_us)
-
-    def record(self, late_s: float) -> None:
-        """A control step that started ``late_s`` after its deadline (>= 0)."""
-        self.late.record_us(late_s * 1e6)
 
     def summary(self, deadline_misses: int) -> dict:
         """Jitter percentiles and the deadline-miss ratio (periods that passed without a control step)."""
-        late = self.late.summary()
-        n = late.pop("n")
-        deadlines = n + deadline_misses
+        deadlines = self.n + deadline_misses
         return {
             "period_us": round(self.period_s * 1e6, 3),
-            "wakeups": n,
-            "jitter_us": late,
+            "wakeups": self.n,
+            "jitter_us": {"p50": self.percentile_us(50), "p99": self.percentile_us(99),
+                          "p99.9": self.percentile_us(99.9),
+                          "max": round(self.max_us, 1) if self.n else float("nan"),
+                          "mean": round(self.sum_us / self.n, 2) if self.n else float("nan")},
             "deadlines": deadlines,
             "deadline_misses": deadline_misses,
             "deadline_miss_pct": 100.0 * deadline_misses / deadlines if deadlines else float("nan"),
@@ -88,7 +104,8 @@ class BusRunner:
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
-        self.latency = HistogramUs()  # encoder frame received -> its command handed to the bus
+        #: receive -> command sent, 0.1 us bins (constant memory: a rig daemon runs for hours)
+        self.latency = DurationHistogram(max_us=20_000, resolution_us=0.1)
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
         self.deadline_misses = 0
         self.loop_timing = LoopTiming(core.period_s) if trigger == "timer" else None
@@ -116,6 +133,7 @@ class BusRunner:
         next_deadline = start + period
         cpu0 = time.process_time()
         requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
+        self.rss_start_kB = rss_kB()
         try:
             while self._stop_signal is None and not core.finished:
                 now = clock()
@@ -160,6 +178,7 @@ class BusRunner:
         finally:
             self.wall_s = clock() - start
             self.cpu_s = time.process_time() - cpu0
+            self.rss_end_kB = rss_kB()
             restore_scheduler()
             ended_in_fault = core.state is State.FAULT
             self._shutdown()
@@ -205,7 +224,7 @@ class BusRunner:
             self.commands.update(msg.data)
             if t_rx is not None:
                 dt = time.perf_counter() - t_rx
-                self.latency.record_us(dt * 1e6)
+                self.latency.record(dt)
                 if dt > self.core.period_s:
                     self.core.overruns += 1
 
@@ -220,6 +239,7 @@ class BusRunner:
     def _shutdown(self) -> None:
         """Zero and disable the valve, say so in the status frame, then close the bus."""
         core = self.core
+        core.state_at_stop = core.state
         if core.state is State.ACTIVE:
             core.lifecycle.deactivate()
         if core.last_command_enabled or core.last_command_time_s is None:
@@ -237,9 +257,12 @@ class BusRunner:
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
         core = self.core
+        lat = self.latency
         out = core.summary()
         out.update({
-            "latency_us": self.latency.summary(),
+            "latency_us": {"p50": lat.percentile_us(50), "p99": lat.percentile_us(99),
+                           "p99.9": lat.percentile_us(99.9), "max": lat.max_us if lat.n else float("nan"),
+                           "n": lat.n},
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
@@ -253,6 +276,9 @@ class BusRunner:
             "rx_errors": self.rx_errors,
             "wall_s": self.wall_s,
             "cpu_pct": 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else float("nan"),
+            # memory: at the start of the loop and at its end (a long run must not grow)
+            "rss_kB": {"start": self.rss_start_kB, "end": self.rss_end_kB,
+                       "growth": self.rss_end_kB - self.rss_start_kB},
             "realtime": self.realtime,
             "trigger": self.trigger,
             "commands_sha256": self.commands.hexdigest(),
