@@ -2,14 +2,12 @@
 from __future__ import annotations
 
 import itertools
-import math
 import time
 from pathlib import Path
 
 import can
 import pytest
 
-from hil.codec import Codec
 from hil.schema import ConfigError
 from plant_emulator.config import load_emulator_config
 from plant_emulator.emulator import BusLink, PlantCore, Received
