@@ -85,21 +85,10 @@ class Plant:
         y = self._y
         return float(y[0]), float(y[1]), float(y[2]), float(y[3])
 
-    @property
-    def x_m(self) -> float:
-        return float(self._y[0])
-
-    @property
-    def v_m_s(self) -> float:
-        return float(self._y[1])
-
-    @property
-    def p1_Pa(self) -> float:
-        return float(self._y[2])
-
-    @property
-    def p2_Pa(self) -> float:
-        return float(self._y[3])
+    x_m = property(lambda self: float(self._y[0]), doc="Piston position in m (0 at mid-stroke).")
+    v_m_s = property(lambda self: float(self._y[1]), doc="Piston velocity in m/s.")
+    p1_Pa = property(lambda self: float(self._y[2]), doc="Cap-side chamber pressure in Pa.")
+    p2_Pa = property(lambda self: float(self._y[3]), doc="Rod-side chamber pressure in Pa.")
 
     @property
     def load_force_N(self) -> float:
