@@ -132,6 +132,8 @@ class DaemonCore:
         self.samples_active = 0
         self.reference: Reference | None = None
         self.last_error_m = 0.0
+        self.last_reference_m = 0.0  # x_d of the last active step, m
+        self.last_command_V = 0.0    # u of the last active step, V
         self.last_command_time_s: float | None = None
         self.last_command_enabled = False
         self._x_m: float | None = None  # the newest encoder position
@@ -278,6 +280,7 @@ class DaemonCore:
             xd, dxd = self.reference.sample(t)
             u = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
             e = self.last_error_m = x - xd
+            self.last_reference_m, self.last_command_V = xd, u
             (self._steady if t >= STEADY_FROM_S else self._transient).add(e, u)
             if self.keep_steps:
                 self.t_s.append(t)
