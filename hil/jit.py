@@ -20,8 +20,6 @@ import os
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
-import numpy as np
-
 F = TypeVar("F", bound=Callable[..., Any])
 
 #: Whether kernels are compiled (environment ``VCCS_HIL_JIT``, default on).
@@ -39,4 +37,7 @@ def kernel(fn: F) -> F:
 def array(values: Iterable[float]) -> Any:
     """The container kernels index: a float64 array when compiled, a list of floats when not."""
     values = [float(v) for v in values]
-    return np.array(values) if ENABLED else values
+    if not ENABLED:
+        return values
+    import numpy as np  # only with numba: the plain-Python path imports neither (the VM's start-up time)
+    return np.array(values)

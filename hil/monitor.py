@@ -18,7 +18,6 @@ from enum import IntEnum
 from typing import Any
 
 import can
-import numpy as np
 
 from hil.codec import Codec
 from hil.daemon.lifecycle import FaultCode, State
@@ -113,6 +112,7 @@ class BusWatch:
         times = self.arrivals[name]
         out: dict[str, Any] = {"count": self.codec.accepted.get(name, 0), "rate_hz": None, "gap_ms": None}
         if len(times) >= 2:
+            import numpy as np  # here, not at import: `hil` loads every subcommand, and the daemon needs no numpy
             gaps_ms = np.diff(np.fromiter(times, float, len(times))) * 1e3
             span_s = times[-1] - times[0]
             out["rate_hz"] = round((len(times) - 1) / span_s, 1) if span_s > 0 else None
