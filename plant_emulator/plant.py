@@ -65,7 +65,6 @@ class Plant:
         self._n_sub = params.substeps
         self._y = array([0.0] * 4)
         self._inputs = array([0.0] * params.substeps)  # the held input of each sub-step of one step()
-        self._one = array([0.0])
         self.reset()
         self.derivatives(0.0, self.state, 0.0)  # compile (or load the cached code) now, not in the first period
 
@@ -77,7 +76,6 @@ class Plant:
         y[0], y[1], y[2], y[3] = p.initial_position_m, 0.0, p.initial_p1_Pa, p.initial_p2_Pa
         self.t_s = 0.0
         self._n_steps = 0
-        self._k_sub = 0                  # sub-steps done in the current step (substep())
 
     @property
     def state(self) -> State:
@@ -137,50 +135,22 @@ class Plant:
         After each sub-step the pressures are clamped into [0, p_s] and the end
         stops are enforced (see the module docstring).
         """
-        if self._k_sub:
-            raise RuntimeError(f"step() in the middle of a step ({self._k_sub} of {self._n_sub} sub-steps done)")
         inputs = self._inputs
         for k in range(self._n_sub):
             inputs[k] = u_V
-        kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s, self._h, self._inputs,
-                        self._n_sub)
-        self._n_steps += 1
-        self.t_s = self._n_steps * self.params.step_s
+        self.step_with_inputs(inputs)
 
     @property
     def substep_s(self) -> float:
         """The length of one sub-step: ``params.step_s / params.substeps``."""
         return self._h
 
-    def substep(self, u_V: float) -> None:
-        """Advance by one sub-step (``substep_s``) with ``u_V`` held.
-
-        ``substeps`` calls of ``substep(u)`` with the same u give bit for bit the
-        state of one ``step(u)`` (same stage times, same arithmetic, same clamps);
-        the input may change from one sub-step to the next, which is how the
-        emulator applies a command from the first sub-step after it arrived.
-        ``t_s`` is the time at the end of the sub-step.
-        """
-        self._one[0] = u_V
-        k = self._k_sub
-        kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s + k * self._h, self._h,
-                        self._one, 1)
-        k += 1
-        if k == self._n_sub:
-            self._n_steps += 1
-            self._k_sub = 0
-            self.t_s = self._n_steps * self.params.step_s
-        else:
-            self._k_sub = k
-            self.t_s = self._n_steps * self.params.step_s + k * self._h
-
     def step_with_inputs(self, inputs: Any) -> None:
-        """Advance by one step, sub-step k with ``inputs[k]`` held (the emulator's commands within a step).
+        """Advance by one step, sub-step k with ``inputs[k]`` held (``substeps`` entries, a hil.jit array).
 
-        Bit for bit ``substep(inputs[k])`` for k in order, in one compiled call.
+        The input may change from one sub-step to the next: that is how the
+        emulator applies a command from the first sub-step after it arrived.
         """
-        if self._k_sub:
-            raise RuntimeError(f"step_with_inputs() in the middle of a step ({self._k_sub} sub-steps done)")
         kernel.substeps(self._y, self.parameters, self._n_steps * self.params.step_s, self._h, inputs, self._n_sub)
         self._n_steps += 1
         self.t_s = self._n_steps * self.params.step_s

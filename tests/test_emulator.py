@@ -26,8 +26,10 @@ import yaml
 
 from hil.codec import Codec
 from hil.config import Disturbance
+from hil.jit import array
 from hil.schema import ConfigError, load_yaml
 from plant_emulator.cli import main as cli_main
+from plant_emulator.ode3 import ode3_step
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, load_emulator_config
 from hil.bus import open_bus
 from plant_emulator.emulator import BusLink, Emulator, LatencyTracker, PlantCore, RealtimeLoop, StartupTimeout
@@ -197,18 +199,17 @@ def test_cli_lockstep_without_controller_exits_4(tmp_path, capsys):
 
 # ------------------------------------------------------------- physics/time
 
-def test_substeps_of_plant_are_bit_identical_to_step():
-    a = Plant(CFG.plant, disturbance=CFG.disturbance)
-    b = Plant(CFG.plant, disturbance=CFG.disturbance)
+def test_inputs_changing_within_a_step_are_the_reference_ode3_sub_steps():
+    """step_with_inputs: sub-step k under inputs[k], bit for bit the pure-Python ode3 over the derivatives."""
+    plant = Plant(CFG.plant, disturbance=CFG.disturbance)
+    h = plant.substep_s
     for k in range(300):
-        u = 4.0 * math.sin(k / 17.0)
-        a.step(u)
-        for _ in range(CFG.plant.substeps):
-            b.substep(u)
-        assert a.state == b.state and a.t_s == b.t_s
-    b.substep(1.0)
-    with pytest.raises(RuntimeError):
-        b.step(1.0)
+        inputs = [4.0 * math.sin((k * CFG.plant.substeps + j) / 17.0) for j in range(CFG.plant.substeps)]
+        y, t0 = plant.state, plant.t_s
+        for j, u in enumerate(inputs):
+            y = ode3_step(lambda t, z, u=u: plant.derivatives(t, z, u), t0 + j * h, y, h)
+        plant.step_with_inputs(array(inputs))
+        assert plant.state == y and plant.t_s == pytest.approx((k + 1) * CFG.plant.step_s, rel=1e-12)
 
 
 def test_command_applies_from_the_first_substep_after_its_arrival():
@@ -218,12 +219,10 @@ def test_command_applies_from_the_first_substep_after_its_arrival():
     core.command(3.5 * h, True, -1.0)         # after the last sub-step started: next period
     core.advance()
     ref = Plant(CFG.plant, disturbance=CFG.disturbance)
-    for u in (0.0, 0.0, 2.0, 2.0):
-        ref.substep(u)
+    ref.step_with_inputs(array([0.0, 0.0, 2.0, 2.0]))
     assert core.plant.state == ref.state
     core.advance()
-    for u in (-1.0, -1.0, -1.0, -1.0):
-        ref.substep(u)
+    ref.step(-1.0)
     assert core.plant.state == ref.state and core.steps == 2 and core.t_s == 2 * PERIOD
 
 
