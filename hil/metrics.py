@@ -132,3 +132,10 @@ class DurationHistogram:
             if seen >= rank:
                 return i / self._per_us if i < self._last else self.max_us
         return self.max_us
+
+    def summary(self) -> dict[str, float]:
+        """p50, p99, p99.9, max and mean in us (nan without samples), and the count n."""
+        n = self.n
+        return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "p99.9": self.percentile_us(99.9),
+                "max": round(self.max_us, 1) if n else math.nan, "mean": round(self.sum_us / n, 2) if n else math.nan,
+                "n": n}

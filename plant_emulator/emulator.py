@@ -43,6 +43,7 @@ from hil.codec import Codec
 from hil.config import Disturbance
 from hil.e2e import AliveCounter
 from hil.jit import array
+from hil.metrics import DurationHistogram
 from hil.rt import restore_scheduler
 from hil.signals import SignalMap, dbc_range
 from plant_emulator.config import EmulatorConfig, check_signal_map
@@ -155,18 +156,19 @@ class LatencyTracker:
 
     :meth:`sent` stores the send time of the EncoderPosition frame with alive
     counter c (one slot per counter value); :meth:`answered` records
-    ``now - sent[c]`` for the first valid command echoing c.  Latencies go into
-    a 1 us histogram up to ``histogram_us`` (beyond: kept exactly), so a long
-    run costs constant memory; percentiles are nearest-rank at 1 us resolution.
+    ``now - sent[c]`` for the first valid command echoing c, in a
+    :class:`~hil.metrics.DurationHistogram` of 1 us bins up to ``histogram_us``
+    (constant memory however long the run).
     """
 
     def __init__(self, slots: int = 16, histogram_us: int = 100_000) -> None:
         self._sent_ns: list[int | None] = [None] * slots
         self._answered = [True] * slots
-        self._hist = [0] * histogram_us
-        self._overflow: list[int] = []
-        self.n = 0
-        self.max_ns = 0
+        self._latency = DurationHistogram(max_us=histogram_us)
+
+    @property
+    def n(self) -> int:
+        return self._latency.n
 
     def sent(self, counter: int, t_ns: int) -> None:
         self._sent_ns[counter] = t_ns
@@ -180,32 +182,13 @@ class LatencyTracker:
         if sent is None:
             return False
         self._answered[echo] = True
-        dt = t_ns - sent
-        self.n += 1
-        if dt > self.max_ns:
-            self.max_ns = dt
-        us = dt // 1000
-        if us < len(self._hist):
-            self._hist[max(us, 0)] += 1
-        else:
-            self._overflow.append(us)
+        self._latency.record(max(t_ns - sent, 0) * 1e-9)
         return True
 
-    def percentile_us(self, q: float) -> int | None:
-        """Nearest-rank percentile ``q`` (0..100) in whole microseconds; None without samples."""
-        if self.n == 0:
-            return None
-        rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
-        seen = 0
-        for us, count in enumerate(self._hist):
-            seen += count
-            if seen >= rank:
-                return us
-        return sorted(self._overflow)[rank - seen - 1]
-
     def summary(self) -> dict[str, Any]:
-        return {"p50": self.percentile_us(50), "p99": self.percentile_us(99), "p99.9": self.percentile_us(99.9),
-                "max": round(self.max_ns / 1000.0, 1) if self.n else None, "n": self.n}
+        """p50, p99, p99.9, max, mean in us and n; the figures are null (JSON) without samples."""
+        s = self._latency.summary()
+        return s if s["n"] else {**dict.fromkeys(s, None), "n": 0}
 
 
 # -------------------------------------------------------------------------- bus

@@ -81,10 +81,7 @@ class LoopTiming(DurationHistogram):
         return {
             "period_us": round(self.period_s * 1e6, 3),
             "wakeups": self.n,
-            "jitter_us": {"p50": self.percentile_us(50), "p99": self.percentile_us(99),
-                          "p99.9": self.percentile_us(99.9),
-                          "max": round(self.max_us, 1) if self.n else float("nan"),
-                          "mean": round(self.sum_us / self.n, 2) if self.n else float("nan")},
+            "jitter_us": {k: v for k, v in super().summary().items() if k != "n"},
             "deadlines": deadlines,
             "deadline_misses": deadline_misses,
             "deadline_miss_pct": 100.0 * deadline_misses / deadlines if deadlines else float("nan"),
@@ -257,12 +254,9 @@ class BusRunner:
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
         core = self.core
-        lat = self.latency
         out = core.summary()
         out.update({
-            "latency_us": {"p50": lat.percentile_us(50), "p99": lat.percentile_us(99),
-                           "p99.9": lat.percentile_us(99.9), "max": lat.max_us if lat.n else float("nan"),
-                           "n": lat.n},
+            "latency_us": self.latency.summary(),
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
