@@ -41,9 +41,9 @@ _JEQ, _JGE, _JA = 0x15, 0x35, 0x05             # BPF_JMP | BPF_{JEQ,JGE,JA} | BP
 _RET = 0x06                                    # BPF_RET | BPF_K
 _ACCEPT, _DROP = 0xFFFFFFFF, 0
 
-# msgpack: how the ID is encoded -> (type byte or None for a positive fixint, load opcode, ID offset,
-# offset of the is_extended_id value); the key "is_extended_id" takes 15 bytes after the ID.
-_ENCODINGS = ((None, _LD_B, 35, 51), (0xCC, _LD_B, 36, 52), (0xCD, _LD_H, 36, 53), (0xCE, _LD_W, 36, 55))
+# msgpack: how the ID is encoded -> (type byte or None for a positive fixint, load opcode, ID offset, ID width
+# in bytes, offset of the is_extended_id value); the key "is_extended_id" takes 15 bytes after the ID.
+_ENCODINGS = ((None, _LD_B, 35, 1, 51), (0xCC, _LD_B, 36, 1, 52), (0xCD, _LD_H, 36, 2, 53), (0xCE, _LD_W, 36, 4, 55))
 _FALSE, _TRUE = 0xC2, 0xC3
 
 
@@ -77,7 +77,7 @@ def filter_program(receive: Iterable[tuple[int, bool]], base: int = _UDP_HEADER)
     wanted = {False: sorted({i for i, ext in receive if not ext}), True: sorted({i for i, ext in receive if ext})}
     p = _Program()
     p.op(_LD_B, base + _ID_AT)
-    for n, (type_byte, load, id_at, flag_at) in enumerate(_ENCODINGS):
+    for n, (type_byte, load, id_at, _, flag_at) in enumerate(_ENCODINGS):
         nxt = f"enc{n + 1}"
         if type_byte is None:
             p.op(_JGE, 0x80, nxt, 0)                     # < 0x80: a positive fixint is the ID itself
@@ -109,8 +109,7 @@ def layout_matches() -> bool:
     from can.interfaces.udp_multicast.utils import pack_message
     for frame_id, ext in ((0x5A, False), (0xA5, False), (0x7A5, False), (0x1ABCDEF, True)):
         data = pack_message(can.Message(arbitration_id=frame_id, is_extended_id=ext, data=bytes(8)))
-        for type_byte, _, id_at, flag_at in _ENCODINGS:
-            width = {None: 1, 0xCC: 1, 0xCD: 2, 0xCE: 4}[type_byte]
+        for type_byte, _, id_at, width, flag_at in _ENCODINGS:
             if (type_byte is None and data[_ID_AT] < 0x80) or data[_ID_AT] == type_byte:
                 break
         else:
