@@ -105,23 +105,28 @@ def _wait_active(listener: Listener, timeout_s: float = 20.0) -> None:
     pytest.fail("the daemon did not go active")
 
 
+def _kill_then_stop(listener, *, killed, survivor, after_s: float) -> int:
+    """Once the loop is active: after_s later SIGKILL ``killed``, 0.3 s on SIGTERM ``survivor``; its exit status."""
+    try:
+        _wait_active(listener)
+        time.sleep(after_s)
+        killed.send_signal(signal.SIGKILL)
+        killed.wait(5)
+        time.sleep(0.3)
+        survivor.send_signal(signal.SIGTERM)
+        return survivor.wait(10)
+    finally:
+        for p in (killed, survivor):
+            if p.poll() is None:
+                p.kill()
+        listener.close()
+
+
 def test_emulator_killed_daemon_faults_within_stale_timeout_and_commands_zero(tmp_path):
     listener = Listener()
     emu = start("plant_emulator.cli", "--config", "config/emulator.yaml")
     dae = start("hil.cli.main", "run", "--summary", str(tmp_path / "daemon.json"))
-    try:
-        _wait_active(listener)
-        time.sleep(0.5)
-        emu.send_signal(signal.SIGKILL)
-        emu.wait(5)
-        time.sleep(0.3)
-        dae.send_signal(signal.SIGTERM)
-        assert dae.wait(10) == 1  # ended in a latched fault
-    finally:
-        for p in (emu, dae):
-            if p.poll() is None:
-                p.kill()
-        listener.close()
+    assert _kill_then_stop(listener, killed=emu, survivor=dae, after_s=0.5) == 1  # ended in a latched fault
     summary = json.loads((tmp_path / "daemon.json").read_text())
     assert [f["code"] for f in summary["faults"]] == ["stale_encoder"], summary["faults"]
     assert "limit 5 ms" in summary["faults"][0]["reason"]
@@ -138,19 +143,7 @@ def test_daemon_killed_emulator_spool_to_zero_within_command_timeout(tmp_path):
     listener = Listener()
     emu = start("plant_emulator.cli", "--config", "config/emulator.yaml", "--summary", str(tmp_path / "emu.json"))
     dae = start("hil.cli.main", "run")
-    try:
-        _wait_active(listener)
-        time.sleep(1.0)
-        dae.send_signal(signal.SIGKILL)
-        dae.wait(5)
-        time.sleep(0.3)
-        emu.send_signal(signal.SIGTERM)
-        assert emu.wait(10) == 0
-    finally:
-        for p in (emu, dae):
-            if p.poll() is None:
-                p.kill()
-        listener.close()
+    assert _kill_then_stop(listener, killed=dae, survivor=emu, after_s=1.0) == 0
     last_command = listener.of("ValveCommand")[-1][0]
     status_after = [(t, sig) for t, sig in listener.of("ValveStatus") if t > last_command]
     timed_out = next(t for t, sig in status_after if sig["CommandTimeout"] and sig["SpoolFeedback"] == 0)
