@@ -96,28 +96,47 @@ class FakeController:
                 return got
 
 
-def start(emu: Emulator, duration_s: float | None = None):
-    """Run the emulator in a thread; returns (thread, box) with box['summary'] or box['error'] at the end."""
-    box: dict = {}
+class EmulatorRun:
+    """The emulator in a thread with a fake controller on its virtual bus; ``summary`` once the block ends.
 
-    def target() -> None:
+    ``with EmulatorRun(emu) as run:`` ... ``run.fake`` talks to it; leaving the block stops the
+    emulator, re-raises what its loop raised and closes the fake controller.
+    """
+
+    def __init__(self, emu: Emulator, duration_s: float | None = None) -> None:
+        self.emu, self.duration_s = emu, duration_s
+        self.fake = FakeController(emu.cfg.bus["channel"])
+        self.summary: dict = {}
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
         try:
-            box["summary"] = emu.run(duration_s=duration_s)
+            self.summary = self.emu.run(duration_s=self.duration_s)
         except BaseException as exc:  # noqa: BLE001 - handed to the test
-            box["error"] = exc
+            self._error = exc
 
-    th = threading.Thread(target=target, daemon=True)
-    th.start()
-    return th, box
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
 
+    def wait(self, timeout_s: float) -> None:
+        """Give a run with a duration the time to end by itself."""
+        self._thread.join(timeout_s)
 
-def finish(emu: Emulator, th: threading.Thread, box: dict) -> dict:
-    emu.stop.set()
-    th.join(5.0)
-    assert not th.is_alive(), "the emulator loop did not stop"
-    if "error" in box:
-        raise box["error"]
-    return box["summary"]
+    def __enter__(self) -> EmulatorRun:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        try:
+            self.emu.stop.set()
+            self._thread.join(5.0)
+            assert not self._thread.is_alive(), "the emulator loop did not stop"
+            if self._error is not None:
+                raise self._error
+        finally:
+            self.fake.close()
 
 
 def counter(signals: dict) -> int:
@@ -254,9 +273,8 @@ def test_latency_percentiles():
 def test_lockstep_protocol_on_a_virtual_bus():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 30.0})
     emu = Emulator(cfg)
-    fake = FakeController(cfg.bus["channel"])
-    th, box = start(emu)
-    try:
+    with EmulatorRun(emu) as run:
+        fake = run.fake
         assert fake.recv(0.3) is None, "published before a controller was seen"
         assert sum(emu.link.sent.values()) == 0
         fake.command(5.0, 0)                          # a command before the controller status: ignored
@@ -284,9 +302,7 @@ def test_lockstep_protocol_on_a_virtual_bus():
         fake.command(-2.0, echo)
         fake.instant()
         assert emu.core.steps == 61
-    finally:
-        summary = finish(emu, th, box)
-        fake.close()
+    summary = run.summary
     assert summary["mode"] == "lockstep" and summary["steps"] == 61
     assert summary["stale_commands"] == 1 and summary["resends"] == 0
     assert summary["frames"]["sent"]["EncoderPosition"] == 62
@@ -299,9 +315,8 @@ def test_lockstep_protocol_on_a_virtual_bus():
 def test_lockstep_resends_the_instant_when_no_command_comes():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 0.05})
     emu = Emulator(cfg)
-    fake = FakeController(cfg.bus["channel"])
-    th, box = start(emu)
-    try:
+    with EmulatorRun(emu) as run:
+        fake = run.fake
         fake.status()
         first = fake.instant()["EncoderPosition"]
         again = fake.instant(timeout=1.0)["EncoderPosition"]
@@ -310,18 +325,15 @@ def test_lockstep_resends_the_instant_when_no_command_comes():
         fake.command(1.0, counter(again[0]))
         fake.instant()
         assert emu.core.steps == 1
-    finally:
-        summary = finish(emu, th, box)
-        fake.close()
+    summary = run.summary
     assert summary["resends"] >= 1
 
 
 def test_rejected_command_sets_command_invalid_until_the_next_status():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 30.0})
     emu = Emulator(cfg)
-    fake = FakeController(cfg.bus["channel"])
-    th, box = start(emu)
-    try:
+    with EmulatorRun(emu) as run:
+        fake = run.fake
         fake.status()
         inst = fake.instant()
         bad = Codec(DBC).encode("ValveCommand", {"SpoolCommand": 1.0, "Enable": 1,
@@ -334,9 +346,7 @@ def test_rejected_command_sets_command_invalid_until_the_next_status():
             inst = fake.instant()
             if "ValveStatus" in inst:
                 seen.append(inst["ValveStatus"][0])
-    finally:
-        summary = finish(emu, th, box)
-        fake.close()
+    summary = run.summary
     assert [(s["CommandInvalid"], s["CommandsRejected"]) for s in seen] == [(1, 1), (0, 1)]
     assert summary["frames"]["rejected"] == {"ValveCommand/crc": 1} and summary["steps"] == 20
 
@@ -352,10 +362,9 @@ def _lockstep_payloads(seed: int, noise_Pa: float, steps: int = 120) -> list[byt
     cfg = virtual_cfg(lockstep=True, seed=seed, sensors={"pressure_noise_std_Pa": noise_Pa},
                       emulator={"lockstep_resend_s": 30.0})
     emu = Emulator(cfg)
-    fake = FakeController(cfg.bus["channel"])
-    th, box = start(emu, duration_s=steps * PERIOD)
     payloads = []
-    try:
+    with EmulatorRun(emu, steps * PERIOD) as run:
+        fake = run.fake
         fake.status()
         for k in range(steps + 1):
             inst = fake.instant()
@@ -363,10 +372,8 @@ def _lockstep_payloads(seed: int, noise_Pa: float, steps: int = 120) -> list[byt
             if k < steps:
                 enable = 0 if 40 <= k < 50 else 1
                 fake.command(6.0 * math.sin(k / 9.0), counter(inst["EncoderPosition"][0]), enable)
-        th.join(5.0)
-    finally:
-        summary = finish(emu, th, box)
-        fake.close()
+        run.wait(5.0)
+    summary = run.summary
     assert summary["steps"] == steps
     return payloads
 
@@ -387,14 +394,13 @@ def test_lockstep_is_reproducible_and_seeded():
 def test_realtime_rate_timeout_and_recovery():
     cfg = virtual_cfg()
     emu = Emulator(cfg, disturbance=Disturbance(0.0, 0.0))
-    fake = FakeController(cfg.bus["channel"])
-    th, box = start(emu, duration_s=0.45)
     statuses = []                                     # (wall time, signals) of each ValveStatus
-    try:
+    with EmulatorRun(emu, 0.45) as run:
+        fake = run.fake
         t0 = time.monotonic()
         phase_end = {"answer": t0 + 0.15, "silent": t0 + 0.25}
         recovered_at = None
-        while th.is_alive() and time.monotonic() < t0 + 2.0:
+        while run.running and time.monotonic() < t0 + 2.0:
             frame = fake.recv(0.05)
             if frame is None:
                 continue
@@ -409,10 +415,8 @@ def test_realtime_rate_timeout_and_recovery():
                     if recovered_at is None:
                         recovered_at = now
                     fake.command(1.5, counter(sig))
-    finally:
-        th.join(3.0)
-        summary = finish(emu, th, box)
-        fake.close()
+        run.wait(3.0)
+    summary = run.summary
     assert summary["mode"] == "realtime"
     expected = summary["wall_s"] / PERIOD
     sent = summary["frames"]["sent"]["EncoderPosition"]
