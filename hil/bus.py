@@ -4,9 +4,17 @@ A profile is a mapping of python-can ``Bus`` keyword arguments, shipped as
 ``config/bus/NAME.yaml``.  Where a profile leaves ``interface`` or ``channel``
 unset, python-can's own conventions (CAN_INTERFACE / CAN_CHANNEL, ~/.canrc)
 apply.  Each side installs receive filters for exactly the IDs it reads; on
-udp_multicast, which loops every datagram back to its sender, those filters
-also drop the side's own frames, and a kernel socket filter (hil.udp_filter)
-drops them before python-can unpacks them, as SocketCAN's CAN_RAW_FILTER does.
+IP multicast, which loops every datagram back to its sender, those filters
+also drop the side's own frames.
+
+Two interfaces speak IP multicast (the same datagrams, interoperable):
+python-can's ``udp_multicast`` and our ``hil_udp_multicast``
+(:mod:`hil.udp_bus`: a kernel socket filter drops unwanted datagrams before
+they are unpacked, as SocketCAN's CAN_RAW_FILTER does, and a lean per-frame
+path).  :func:`is_ip_multicast` is the one test for both: such a bus must run
+in a private network namespace with hop_limit 0.  :func:`open_bus` builds
+``hil_udp_multicast`` itself, so it works whether or not the package (and with
+it the python-can entry point) is installed.
 """
 from __future__ import annotations
 
@@ -17,17 +25,23 @@ from typing import Any
 
 import can
 
-from hil import udp_filter
+from hil import udp_bus
 from hil.config import CONFIG_DIR
-from hil.schema import ConfigError, load_yaml
+from hil.schema import ConfigError, Raw, load_yaml
+from hil.udp_filter import EXTENDED_MASK, STANDARD_MASK
 
 PROFILE_DIR = CONFIG_DIR / "bus"
-STANDARD_MASK = 0x7FF
-EXTENDED_MASK = 0x1FFFFFFF
+#: The interfaces whose bus is IP multicast on a UDP socket.
+IP_MULTICAST_INTERFACES = frozenset(("udp_multicast", udp_bus.INTERFACE))
 
 
 class BusError(RuntimeError):
     """The bus cannot be opened or used as configured."""
+
+
+def is_ip_multicast(profile: Mapping[str, Any]) -> bool:
+    """Whether a bus profile sends IP multicast (network rule: a private network namespace, hop_limit 0)."""
+    return profile.get("interface") in IP_MULTICAST_INTERFACES
 
 
 def profile_names() -> list[str]:
@@ -49,11 +63,15 @@ def resolve_profile(value: Any, file: str | Path, key: str = "bus") -> dict[str,
     else:
         raise ConfigError(file, key, "a bus profile name or a mapping of can.Bus arguments", value)
     interface = profile.get("interface")
-    if interface is not None and interface not in can.interfaces.VALID_INTERFACES:
-        raise ConfigError(source, f"{key}.interface", "a python-can interface (" +
-                          ", ".join(sorted(can.interfaces.VALID_INTERFACES)) + ")", interface)
-    if interface == "udp_multicast" and profile.get("hop_limit") != 0:
-        raise ConfigError(source, f"{key}.hop_limit", "0 (udp_multicast datagrams must not leave this host)",
+    known = can.interfaces.VALID_INTERFACES | {udp_bus.INTERFACE}
+    if interface is not None and interface not in known:
+        raise ConfigError(source, f"{key}.interface", "a python-can interface (" + ", ".join(sorted(known)) + ")",
+                          interface)
+    if interface == udp_bus.INTERFACE and (unknown := sorted(set(profile) - {"interface", *udp_bus.PROFILE_KEYS})):
+        raise ConfigError(source, f"{key}.{unknown[0]}", "one of the known keys (interface, " +
+                          ", ".join(udp_bus.PROFILE_KEYS) + ")", Raw("an unknown key"))
+    if is_ip_multicast(profile) and profile.get("hop_limit") != 0:
+        raise ConfigError(source, f"{key}.hop_limit", f"0 ({interface} datagrams must not leave this host)",
                           profile.get("hop_limit"))
     return profile
 
@@ -72,16 +90,18 @@ def open_bus(profile: Mapping[str, Any], receive: Iterable[tuple[int, bool]]) ->
     filters = [{"can_id": can_id, "can_mask": EXTENDED_MASK if ext else STANDARD_MASK, "extended": ext}
                for can_id, ext in receive_list]
     kwargs = dict(profile)
-    if kwargs.get("interface") == "udp_multicast" and not only_loopback():
-        raise BusError("udp_multicast sends IP multicast: run it only inside a private network namespace with "
-                       "loopback alone (hil demo makes one; by hand: unshare -n, then ip link set lo up; "
+    if is_ip_multicast(kwargs) and not only_loopback():
+        raise BusError(f"{kwargs['interface']} sends IP multicast: run it only inside a private network namespace "
+                       "with loopback alone (hil demo makes one; by hand: unshare -n, then ip link set lo up; "
                        "ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo)")
     try:
-        bus = can.Bus(can_filters=filters, **kwargs)
+        if kwargs.get("interface") == udp_bus.INTERFACE:  # ours: no need for the installed entry point
+            del kwargs["interface"]
+            bus = udp_bus.UdpMulticastBus(can_filters=filters, **kwargs)
+        else:
+            bus = can.Bus(can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
-        raise BusError(f"cannot open the CAN bus {kwargs or '(python-can defaults)'}: {exc}") from exc
-    if kwargs.get("interface") == "udp_multicast":
-        udp_filter.attach(bus, receive_list)  # drop unwanted datagrams (own frames) in the kernel
+        raise BusError(f"cannot open the CAN bus {dict(profile) or '(python-can defaults)'}: {exc}") from exc
     _drain(bus)
     return bus
 

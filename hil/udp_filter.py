@@ -1,50 +1,72 @@
-"""A kernel receive filter for python-can's udp_multicast bus: the analogue of SocketCAN's CAN_RAW_FILTER.
+"""A kernel receive filter for the udp_multicast datagram: the analogue of SocketCAN's CAN_RAW_FILTER.
 
 udp_multicast loops every datagram back to every member socket, the sender's
 own included, and python-can filters by ID only after it has received the
-datagram, unpacked it (msgpack) and built a ``can.Message`` - 15-35 us a frame
-on this machine.  Per 1 ms period the emulator received three datagrams of
-which two were its own sensor frames, the daemon three of which one was its
-own command.  A classic BPF socket filter (``SO_ATTACH_FILTER``) drops them in
-the kernel instead: it reads the arbitration ID and the extended flag at their
-fixed places in python-can's msgpack layout (:func:`can.interfaces.udp_multicast.utils.pack_message`:
-a map whose first keys are ``timestamp`` (always a float64) and
-``arbitration_id``, then ``is_extended_id``) and accepts only the wanted
-(ID, extended) pairs.
+datagram, unpacked it and built a ``can.Message``.  Per 1 ms period the
+emulator received three datagrams of which two were its own sensor frames, the
+daemon three of which one was its own command.  A classic BPF socket filter
+(``SO_ATTACH_FILTER``) drops them in the kernel instead: it reads the
+arbitration ID and the extended flag at their fixed places in python-can's
+msgpack layout (:mod:`hil.udp_wire`: a map whose first keys are ``timestamp``,
+always a float64, ``arbitration_id``, then ``is_extended_id``) and accepts only
+the wanted (ID, extended) pairs.  :class:`hil.udp_bus.UdpMulticastBus` attaches
+it from python-can's ``_apply_filters`` hook.
 
-It is a pre-filter only: python-can's own filters stay installed, so a frame
-the program lets through by mistake is still dropped in Python.  It fails open:
-a datagram whose layout it does not recognise is accepted, and if python-can's
-layout ever changes (checked against ``pack_message`` when attaching) no filter
-is attached at all.
+The program fails open: a datagram that does not start like python-can's
+(shorter than the ID and flag, another first key, an ID encoding or flag it
+does not know) is accepted, so the receiver sees it and rejects or filters it
+itself.  For a datagram in the layout it reads the ID and flag exactly, so the
+receiver need not filter those again (:func:`exact_pairs` says for which
+python-can filter lists that holds).
 """
 from __future__ import annotations
 
 import ctypes
-import logging
+import errno
 import socket
 import struct
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
-import can
+from hil import udp_wire
 
-log = logging.getLogger("hil.bus")
-
-SO_ATTACH_FILTER = 26  # linux/asm-generic/socket.h
+SO_ATTACH_FILTER, SO_DETACH_FILTER = 26, 27  # linux/asm-generic/socket.h
+STANDARD_MASK, EXTENDED_MASK = 0x7FF, 0x1FFF_FFFF
 _UDP_HEADER = 8        # a UDP socket filter sees the datagram from its UDP header on
-_ID_AT = 35            # offset of the arbitration ID's msgpack type byte in the payload
 
 # classic BPF opcodes (linux/filter.h)
-_LD_W, _LD_H, _LD_B = 0x20, 0x28, 0x30         # BPF_LD | BPF_{W,H,B} | BPF_ABS
+_LD_W, _LD_H, _LD_B, _LD_LEN = 0x20, 0x28, 0x30, 0x80  # BPF_LD | BPF_{W,H,B} | BPF_ABS; BPF_LD | BPF_W | BPF_LEN
 _TAX, _TXA = 0x07, 0x87                        # X = A; A = X (the ID waits in X while A checks the flag)
 _JEQ, _JGE, _JA = 0x15, 0x35, 0x05             # BPF_JMP | BPF_{JEQ,JGE,JA} | BPF_K
 _RET = 0x06                                    # BPF_RET | BPF_K
-_ACCEPT, _DROP = 0xFFFFFFFF, 0
+_ACCEPT, _DROP = 0xFFFF_FFFF, 0
+_LOAD = {1: _LD_B, 2: _LD_H, 4: _LD_W}
+_FALSE, _TRUE = udp_wire.FLAG_STD[-1], udp_wire.FLAG_EXT[-1]
 
-# msgpack: how the ID is encoded -> (type byte or None for a positive fixint, load opcode, ID offset, ID width
-# in bytes, offset of the is_extended_id value); the key "is_extended_id" takes 15 bytes after the ID.
-_ENCODINGS = ((None, _LD_B, 35, 1, 51), (0xCC, _LD_B, 36, 1, 52), (0xCD, _LD_H, 36, 2, 53), (0xCE, _LD_W, 36, 4, 55))
-_FALSE, _TRUE = 0xC2, 0xC3
+
+def _encodings() -> list[tuple[int | None, int, int, int]]:
+    """Per msgpack ID encoding (hil.udp_wire.ENCODINGS): (type byte or None for a positive fixint, load opcode,
+    offset of the ID value, offset of the is_extended_id value), offsets in the datagram."""
+    out = []
+    for type_byte, code, _, _ in udp_wire.ENCODINGS:
+        width = struct.calcsize(code)
+        id_at = udp_wire.ID_AT + (type_byte is not None)
+        out.append((type_byte, _LOAD[width], id_at, id_at + width + len(udp_wire.FLAG_STD) - 1))
+    return out
+
+
+_ENCODINGS = _encodings()
+_MIN_LEN = max(flag_at for *_, flag_at in _ENCODINGS) + 1   # the last byte the program reads, plus one
+
+
+def _prefix_words() -> list[tuple[int, int]]:
+    """(offset, big-endian 32-bit value) covering the fixed bytes before the ID: the map header and the
+    "timestamp" key with its float64 type byte, then the "arbitration_id" key (the last word may overlap)."""
+    words = []
+    for at, fixed in ((0, udp_wire.HEAD), (len(udp_wire.HEAD) + 8, udp_wire.KEY_ID)):
+        for off in sorted({*range(0, len(fixed) - 3, 4), len(fixed) - 4}):
+            words.append((at + off, int.from_bytes(fixed[off:off + 4], "big")))
+    return words
 
 
 class _Program:
@@ -73,11 +95,18 @@ class _Program:
 
 
 def filter_program(receive: Iterable[tuple[int, bool]], base: int = _UDP_HEADER) -> bytes:
-    """The cBPF instructions (struct sock_filter[]) accepting exactly the (ID, extended) pairs of ``receive``."""
+    """The cBPF instructions (struct sock_filter[]) accepting exactly the (ID, extended) pairs of ``receive``
+    among the datagrams in python-can's layout, and every datagram not in it."""
+    receive = list(receive)
     wanted = {False: sorted({i for i, ext in receive if not ext}), True: sorted({i for i, ext in receive if ext})}
     p = _Program()
-    p.op(_LD_B, base + _ID_AT)
-    for n, (type_byte, load, id_at, _, flag_at) in enumerate(_ENCODINGS):
+    p.op(_LD_LEN)
+    p.op(_JGE, base + _MIN_LEN, 0, "open")               # too short to read: not ours to judge
+    for at, word in _prefix_words():
+        p.op(_LD_W, base + at)
+        p.op(_JEQ, word, 0, "open")                      # another first key or timestamp type: fail open
+    p.op(_LD_B, base + udp_wire.ID_AT)
+    for n, (type_byte, load, id_at, flag_at) in enumerate(_ENCODINGS):
         nxt = f"enc{n + 1}"
         if type_byte is None:
             p.op(_JGE, 0x80, nxt, 0)                     # < 0x80: a positive fixint is the ID itself
@@ -88,6 +117,7 @@ def filter_program(receive: Iterable[tuple[int, bool]], base: int = _UDP_HEADER)
         p.op(_LD_B, base + flag_at)
         p.op(_JA, 0, "flag")
         p.label(nxt)                                     # A still holds the type byte
+    p.label("open")
     p.op(_RET, _ACCEPT)                                  # an ID encoding we do not know: fail open
     p.label("flag")
     p.op(_JEQ, _FALSE, "std", 0)
@@ -104,41 +134,40 @@ def filter_program(receive: Iterable[tuple[int, bool]], base: int = _UDP_HEADER)
     return p.assemble()
 
 
-def layout_matches() -> bool:
-    """Whether python-can still packs frames the way :func:`filter_program` reads them."""
-    from can.interfaces.udp_multicast.utils import pack_message
-    for frame_id, ext in ((0x5A, False), (0xA5, False), (0x7A5, False), (0x1ABCDEF, True)):
-        data = pack_message(can.Message(arbitration_id=frame_id, is_extended_id=ext, data=bytes(8)))
-        for type_byte, _, id_at, width, flag_at in _ENCODINGS:
-            if (type_byte is None and data[_ID_AT] < 0x80) or data[_ID_AT] == type_byte:
-                break
-        else:
-            return False
-        if int.from_bytes(data[id_at:id_at + width], "big") != frame_id or data[flag_at] != (_TRUE if ext else _FALSE):
-            return False
-    return True
+def exact_pairs(filters: Sequence[Mapping[str, Any]]) -> list[tuple[int, bool]] | None:
+    """The (ID, extended) pairs that python-can's ``filters`` match among valid frames, or None where a
+    filter lets a range of IDs through (a mask narrower than the ID, no ``extended`` key): the program
+    matches whole IDs only."""
+    pairs = []
+    for f in filters:
+        ext, can_id, mask = f.get("extended"), f.get("can_id"), f.get("can_mask")
+        if ext not in (True, False) or type(can_id) is not int or type(mask) is not int:
+            return None
+        width = EXTENDED_MASK if ext else STANDARD_MASK
+        if mask & width != width:
+            return None
+        if not can_id & mask & ~width:                   # else: bits above the ID width, no valid frame matches
+            pairs.append((can_id & width, bool(ext)))
+    return pairs
 
 
-def attach(bus: can.BusABC, receive: Iterable[tuple[int, bool]]) -> bool:
-    """Attach the filter for ``receive`` to a udp_multicast bus's socket; False (logged) when it cannot."""
-    receive = list(receive)
-    if not receive:
-        return False            # python-can: no filters = every frame
+def attach(sock: socket.socket, receive: Iterable[tuple[int, bool]]) -> None:
+    """Attach (or replace) the filter for the pairs of ``receive`` on a udp_multicast socket.
+
+    :raises OSError: the kernel refused it
+    :raises ValueError: too many IDs for the program's jumps, or python-can's layout is not the expected one
+    """
+    if not udp_wire.CANONICAL:
+        raise ValueError("python-can's datagram layout is not the one the program reads")
+    code = filter_program(receive)
+    buf = ctypes.create_string_buffer(code, len(code))
+    sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HL", len(code) // 8, ctypes.addressof(buf)))
+
+
+def detach(sock: socket.socket) -> None:
+    """Remove the socket's filter, if any (then the socket receives every datagram again)."""
     try:
-        if not layout_matches():
-            log.warning("udp_multicast: python-can's datagram layout is not the one expected; "
-                        "no kernel receive filter (python-can still filters by ID)")
-            return False
-        code = filter_program(receive)
-        buf = ctypes.create_string_buffer(code, len(code))
-        fprog = struct.pack("HL", len(code) // 8, ctypes.addressof(buf))
-        sock = socket.fromfd(bus.fileno(), socket.AF_INET, socket.SOCK_DGRAM)  # a dup of the bus's socket
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
-        finally:
-            sock.close()
-    except (OSError, ValueError, AttributeError) as exc:
-        log.warning("udp_multicast: no kernel receive filter (%s); python-can still filters by ID", exc)
-        return False
-    log.debug("udp_multicast: kernel receive filter for %d IDs attached", len(receive))
-    return True
+        sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
+    except OSError as exc:
+        if exc.errno != errno.ENOENT:                    # ENOENT: none attached
+            raise
