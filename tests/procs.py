@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def require_private_netns() -> None:
-    """udp_multicast tests must run inside a private network namespace (network rule): fail loudly otherwise."""
+    """IP multicast (udp_multicast profiles) tests must run inside a private network namespace (network rule):
+    fail loudly otherwise."""
     if not only_loopback():
         pytest.fail("this test sends udp_multicast and must run inside a private network namespace with "
                     "loopback alone: run it through scripts/test (or unshare -n, see README)", pytrace=False)

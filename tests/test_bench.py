@@ -195,6 +195,7 @@ def test_bench_refuses_a_rig_bus(capsys):
     from hil.cli import bench_cmd
 
     assert bench_cmd.emulator_safe_bus({"interface": "udp_multicast", "channel": "239.74.163.2"})
+    assert bench_cmd.emulator_safe_bus({"interface": "hil_udp_multicast", "channel": "239.74.163.2"})
     assert bench_cmd.emulator_safe_bus({"interface": "socketcan", "channel": "vcan0"})
     assert not bench_cmd.emulator_safe_bus({"interface": "socketcan", "channel": "can0"})
     assert not bench_cmd.emulator_safe_bus({})

@@ -19,6 +19,7 @@ def test_shipped_profiles_resolve():
 @pytest.mark.parametrize("value, message", [
     ("nosuch", "x.yaml: bus: expected a bus profile name"),
     ({"interface": "udp_multicast", "hop_limit": 1}, "x.yaml: bus.hop_limit: expected 0"),
+    ({"interface": "hil_udp_multicast", "hop_limit": 1}, "x.yaml: bus.hop_limit: expected 0"),
     ({"interface": "carrier-pigeon"}, "x.yaml: bus.interface: expected a python-can interface"),
     (42, "x.yaml: bus: expected a bus profile name or a mapping"),
 ])

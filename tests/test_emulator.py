@@ -156,7 +156,7 @@ def _mutated(tmp_path: Path, mutate) -> Path:
 
 def test_shipped_config_loads_with_its_defaults():
     assert CFG.lockstep is False and CFG.seed == 1
-    assert CFG.bus["interface"] == "udp_multicast" and CFG.bus["hop_limit"] == 0
+    assert CFG.bus["interface"] == "hil_udp_multicast" and CFG.bus["hop_limit"] == 0
     assert CFG.dbc_path == DBC.resolve()
     assert CFG.sensors.pressure_noise_std_Pa == 0.0 and CFG.sensor_model_config().seed == 1
     assert CFG.valve.spool_time_constant_s == 0.0 and CFG.valve.command_timeout_s == 0.02

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from hil import bench, bench_bus, bench_busload, bench_codec, bench_report
-from hil.bus import only_loopback, resolve_profile
+from hil.bus import is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json
 from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_daemon_config, load_sim_config
 from hil.netns import reexec_in_private_netns
@@ -25,10 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "and CPU at 1 kHz against the emulator process; timer-loop jitter and deadline misses "
                     "with and without the real-time settings; lock-step steps/s over the bus and in-process; "
                     "bus load from the DBC. Percentiles over many samples; timings on shared machines are "
-                    "noisy. udp_multicast runs inside a private network namespace the command makes for "
-                    "itself. Full run about 2 minutes, --quick under a minute.",
+                    "noisy. The IP multicast buses (profiles udp_multicast, udp_multicast_stock) run inside a "
+                    "private network namespace the command makes for itself. Full run about 2 minutes, --quick under a minute.",
         epilog="examples:\n  hil bench\n  hil bench --quick --json --out bench.json\n"
-               "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0",
+               "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0\n"
+               "  hil bench --bus udp_multicast_stock   # python-can's own udp_multicast, for comparison",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="short runs (5 s instead of 30 s; CI smoke run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -36,19 +37,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="also write the JSON object to this file")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
-    p.add_argument("--bus", metavar="PROFILE", help="bus profile of the bus runs: udp_multicast (default) or vcan; "
+    p.add_argument("--bus", metavar="PROFILE", help="bus profile of the bus runs: udp_multicast (default), udp_multicast_stock or vcan; "
                                                     "never a rig's bus (the emulator runs on it)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep the derived configs, summaries and logs in DIR")
     p.set_defaults(run=run)
 
 
 def emulator_safe_bus(profile: dict) -> bool:
-    """Whether the bench may run the plant emulator on this bus: udp_multicast or a virtual CAN (vcan*).
+    """Whether the bench may run the plant emulator on this bus: IP multicast (udp_multicast profiles) or a
+    virtual CAN (vcan*).
 
     Never a rig's bus: the emulator would publish sensor frames beside the real sensors.
     """
     interface, channel = profile.get("interface"), str(profile.get("channel") or "")
-    return interface == "udp_multicast" or (interface == "socketcan" and channel.startswith("vcan"))
+    return is_ip_multicast(profile) or (interface == "socketcan" and channel.startswith("vcan"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil bench: refusing the bus {profile}: the bench runs the plant emulator on it; use udp_multicast "
               f"(default) or a vcan interface (--bus vcan), never a rig's bus", file=sys.stderr)
         return 2
-    if profile.get("interface") == "udp_multicast" and not only_loopback():
+    if is_ip_multicast(profile) and not only_loopback():
         reexec_in_private_netns()  # does not return
     emu_cfg = load_emulator_config(args.plant_config)
     sim, plant = load_sim_config(args.config, args.plant_config)

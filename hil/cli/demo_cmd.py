@@ -12,7 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hil.bus import only_loopback, resolve_profile
+from hil.bus import is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json, results_table
 from hil.cli.run_cmd import add_daemon_options
 from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
@@ -26,12 +26,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "demo", help="run the daemon against the plant emulator (separate processes) and report",
         description="Start plant-emulator as a separate process and the daemon (hil run) against it on the "
                     "bus, run one experiment of the paper, print the table of hil sim plus latency, overruns "
-                    "and frame counts, and stop both cleanly. udp_multicast runs inside a private network "
-                    "namespace that the command makes for itself.",
+                    "and frame counts, and stop both cleanly. The IP multicast buses (profiles udp_multicast, "
+                    "udp_multicast_stock) run inside a private network namespace that the command makes for itself.",
         epilog="examples:\n  hil demo\n  hil demo --controller ardsc --case 2 --gains tuned --lockstep --json\n"
                "  hil demo --config config/rig_example/daemon.yaml --plant-config config/rig_example/emulator.yaml"
                "   # another DBC\n"
                "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)\n"
+               "  hil demo --bus udp_multicast_stock --lockstep   # python-can's own udp_multicast interface\n"
                "  hil demo --faults config/faults/encoder_jump.yaml --lockstep --duration 4 --json\n"
                "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_daemon_config(args.config)  # refuse a bad config before starting anything
     scenario = load_scenario(args.faults) if args.faults else None
     profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
-    if profile.get("interface") == "udp_multicast" and not only_loopback():
+    if is_ip_multicast(profile) and not only_loopback():
         reexec_in_private_netns()  # does not return
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
