@@ -140,7 +140,17 @@ def _datagram(**change) -> bytes:
     return msgpack.packb({k: v for k, v in fields.items() if v is not ...}, use_bin_type=True)
 
 
+def _lengths_lie(n: int) -> bytes:
+    """A 3-byte data frame whose DLC and bin length both say ``n``: msgpack then reads the rest as garbage."""
+    datagram = bytearray(pack_message(frame(0x110, False, b"\x01\x02\x03")))
+    datagram[datagram.index(b"\xa3dlc") + 4] = n
+    datagram[datagram.index(b"\xa4data\xc4") + 6] = n
+    return bytes(datagram)
+
+
 @pytest.mark.parametrize("datagram, says", [
+    (_lengths_lie(2), "not msgpack"),
+    (_lengths_lie(4), "not msgpack"),
     (b"", "not msgpack"),
     (b"\xc1garbage", "not msgpack"),
     (pack_message(frame(0x110, False))[:-3], "not msgpack"),
@@ -266,6 +276,24 @@ def test_own_frames_never_come_back(buses):
     peer.send(frame(0x110, False))
     assert below(node) == [((0x110, False), True)]
     assert len(below(peer)) == 21      # the stock peer, unfiltered, got all of them
+
+
+def test_a_frame_in_another_key_order_is_not_judged_by_the_kernel(buses, group):
+    """A peer packing the same map in another order (valid for python-can): the program must not read its bytes
+    35 and 51 as ID and flag (here they would say ID 0, standard) but leave it to the receiver."""
+    rx = buses(can_filters=exact([(0x110, False)]))
+    fields = msgpack.unpackb(pack_message(frame(0x110, False)))
+    order = ["bitrate_switch", "timestamp", "is_extended_id", "channel", "error_state_indicator", "is_error_frame",
+             "arbitration_id", "is_remote_frame", "dlc", "data", "is_fd"]
+    datagram = msgpack.packb({k: fields[k] for k in order}, use_bin_type=True)
+    assert datagram[35] == 0 and datagram[51] == 0xC2
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    try:
+        raw.sendto(datagram, (group, 43113))
+    finally:
+        raw.close()
+    assert below(rx) == [((0x110, False), False)]      # python-can's decode, python-can's filter
 
 
 def test_a_filter_change_filters_what_was_queued_before_it_in_python(buses):
