@@ -411,3 +411,13 @@ def test_the_timestamp_is_the_kernels_receive_time(buses):
     tx.send(can.Message(timestamp=1.0, arbitration_id=0x100, is_extended_id=False, data=b"\x01"))
     msg = rx.recv(1.0)
     assert math.isfinite(msg.timestamp) and abs(msg.timestamp - time.time()) < 60.0   # wall clock, not the sender's
+
+
+def test_the_transport_benchmark_measures_both_interfaces():
+    require_private_netns()
+    from hil import bench_udp
+    figures = bench_udp.transport_us(calls=200)
+    assert set(figures) == {"udp_multicast", udp_bus.INTERFACE}
+    for per_call in figures.values():
+        assert set(per_call) == {"recv", "send", "unpack", "pack"}
+        assert all(0.0 < us < 10_000.0 and math.isfinite(us) for us in per_call.values())
