@@ -1,10 +1,11 @@
 """A private network namespace with loopback alone, for everything that uses IP multicast.
 
 The udp_multicast profiles (interfaces hil_udp_multicast and python-can's
-udp_multicast; :func:`hil.bus.is_ip_multicast`) send IP multicast.  The network rule of this project is that no
-datagram leaves the machine, so every run that uses it re-executes itself in a
-fresh namespace (``unshare -n`` as root, ``unshare -rn`` otherwise) where only
-``lo`` exists, with multicast on and a route for 224.0.0.0/4.
+udp_multicast; :func:`hil.bus.is_ip_multicast`) send IP multicast.  The
+network rule of this project is that no datagram leaves the machine, so every
+run that uses it re-executes itself in a fresh namespace (``unshare -n`` as
+root, ``unshare -rn`` otherwise) where only ``lo`` exists, with multicast on
+and a route for 224.0.0.0/4.
 """
 from __future__ import annotations
 
