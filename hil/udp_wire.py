@@ -14,8 +14,8 @@ The fast paths are exact, not approximate:
 
 * :func:`pack` returns ``pack_message(msg)`` byte for byte for every message
   (other messages go to ``pack_message`` itself);
-* :func:`unpack_canonical` accepts a datagram only if it is exactly what
-  ``pack_message`` makes of a valid classic data frame (every fixed byte
+* :func:`unpack_canonical` accepts a datagram only if it has the layout
+  ``pack_message`` gives a valid classic data frame (every fixed byte
   compared, the ID within its 11/29 bits, DLC = data length <= 8) and then
   builds the same ``can.Message`` as python-can's receiver (kernel timestamp,
   ``is_rx``), with no ``Message._check`` left to do;
