@@ -36,60 +36,107 @@ class StepStats:
     """Tracking error band and largest command of a run's control steps, one step at a time, in constant memory.
 
     Why: a rig daemon runs for hours; keeping every step (32 bytes each) grows
-    without bound.  The sum of squares is kept exactly (Shewchuk's partials, as
-    ``math.fsum``), so :meth:`band_mm` gives bit for bit what
-    :func:`error_band_mm` gives for the same errors, and two halves of a run
-    merge exactly (:meth:`merged`).
+    without bound.  A step costs two list appends (the control step is the hot
+    path); every ``BLOCK`` steps the block is folded in C: min, max, and the sum
+    of squares kept *exactly* as non-overlapping partials (repeated
+    ``math.fsum`` of the remainder, see :func:`_exact_partials`), so
+    :meth:`band_mm` gives bit for bit what :func:`error_band_mm` gives for the
+    same errors, and two halves of a run merge exactly (:meth:`merged`).
     """
 
-    __slots__ = ("n", "e_min_m", "e_max_m", "u_max_V", "_partials")
+    __slots__ = ("_n_folded", "_e_min_m", "_e_max_m", "_u_max_V", "_partials", "_e", "_u")
+
+    #: steps per fold: a fold takes ~10 us per 256 steps, and a block is 4 kB
+    BLOCK = 256
 
     def __init__(self) -> None:
-        self.n = 0
-        self.e_min_m = math.inf
-        self.e_max_m = -math.inf
-        self.u_max_V = 0.0
+        self._n_folded = 0
+        self._e_min_m = math.inf
+        self._e_max_m = -math.inf
+        self._u_max_V = 0.0
         self._partials: list[float] = []
+        self._e: list[float] = []  # tracking errors in m since the last fold
+        self._u: list[float] = []  # commands in V since the last fold
 
     def add(self, e_m: float, u_V: float) -> None:
         """One step: tracking error e = x - x_d in m, command u in V."""
-        self.n += 1
-        if e_m < self.e_min_m:
-            self.e_min_m = e_m
-        if e_m > self.e_max_m:
-            self.e_max_m = e_m
-        if abs(u_V) > self.u_max_V:
-            self.u_max_V = abs(u_V)
-        x = e_m * e_m
-        partials = self._partials
-        i = 0
-        for y in partials:
-            if abs(x) < abs(y):
-                x, y = y, x
-            hi = x + y
-            lo = y - (hi - x)
-            if lo:
-                partials[i] = lo
-                i += 1
-            x = hi
-        del partials[i:]
-        partials.append(x)
+        self._e.append(e_m)
+        self._u.append(u_V)
+        if len(self._e) >= self.BLOCK:
+            self._fold()
+
+    def _fold(self) -> None:
+        e, u = self._e, self._u
+        if not e:
+            return
+        self._n_folded += len(e)
+        self._e_min_m = min(self._e_min_m, min(e))
+        self._e_max_m = max(self._e_max_m, max(e))
+        self._u_max_V = max(self._u_max_V, max(map(abs, u)))
+        self._partials = _exact_partials(self._partials + [x * x for x in e])
+        e.clear()
+        u.clear()
+
+    @property
+    def n(self) -> int:
+        """Steps added."""
+        return self._n_folded + len(self._e)
+
+    @property
+    def e_min_m(self) -> float:
+        """Smallest tracking error in m (inf without steps)."""
+        self._fold()
+        return self._e_min_m
+
+    @property
+    def e_max_m(self) -> float:
+        """Largest tracking error in m (-inf without steps)."""
+        self._fold()
+        return self._e_max_m
+
+    @property
+    def u_max_V(self) -> float:
+        """Largest |u| in V (0 without steps)."""
+        self._fold()
+        return self._u_max_V
 
     def merged(self, other: StepStats) -> StepStats:
         """The statistics of both runs of steps together."""
+        self._fold()
+        other._fold()
         out = StepStats()
-        out.n = self.n + other.n
-        out.e_min_m, out.e_max_m = min(self.e_min_m, other.e_min_m), max(self.e_max_m, other.e_max_m)
-        out.u_max_V = max(self.u_max_V, other.u_max_V)
-        out._partials = [math.fsum(self._partials + other._partials)]
+        out._n_folded = self._n_folded + other._n_folded
+        out._e_min_m = min(self._e_min_m, other._e_min_m)
+        out._e_max_m = max(self._e_max_m, other._e_max_m)
+        out._u_max_V = max(self._u_max_V, other._u_max_V)
+        out._partials = _exact_partials(self._partials + other._partials)
         return out
 
     def band_mm(self) -> dict[str, float]:
         """As :func:`error_band_mm`: {"e_min_mm", "e_max_mm", "e_rms_mm"} (nan without steps)."""
+        self._fold()
         if not self.n:
             return {"e_min_mm": math.nan, "e_max_mm": math.nan, "e_rms_mm": math.nan}
         rms = math.sqrt(math.fsum(self._partials) / self.n)
         return {"e_min_mm": self.e_min_m * 1e3, "e_max_mm": self.e_max_m * 1e3, "e_rms_mm": rms * 1e3}
+
+
+def _exact_partials(values: list[float]) -> list[float]:
+    """Floats whose exact sum is the exact sum of ``values`` (few: each is the rounded rest of the ones before).
+
+    ``math.fsum`` rounds the exact sum correctly; the exact rest after
+    subtracting it is again a sum of floats, so repeating until the rest is 0
+    loses nothing (a sum of floats is a multiple of the smallest subnormal, so
+    a non-zero rest never rounds to 0).  Usually two or three rounds.
+    """
+    out: list[float] = []
+    rest = list(values)
+    while True:
+        s = math.fsum(rest)
+        if s == 0.0 or not math.isfinite(s):
+            return out if s == 0.0 else [s]
+        out.append(s)
+        rest.append(-s)
 
 
 class DurationHistogram:

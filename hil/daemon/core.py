@@ -35,6 +35,8 @@ from hil.trajectory import Reference, StopRamp
 log = logging.getLogger("hil.core")
 
 BAR_Pa = 1e5  # for messages to people only: the bus units come from the signal map
+#: the states in which the watchdogs and the sensor checks run (bus open, valve zero or closed loop)
+WATCHED = frozenset((State.INACTIVE, State.ACTIVE))
 #: consecutive valve status frames whose spool feedback is off before a valve_feedback fault (one is a glitch)
 SPOOL_FEEDBACK_FRAMES = 2
 
@@ -255,7 +257,7 @@ class DaemonCore:
         self._pending_steps += steps
         key, scale, offset = self._position
         self._x_m = x = sig[key] * scale + offset
-        if self.lifecycle.state in (State.INACTIVE, State.ACTIVE):
+        if self.lifecycle.state in WATCHED:
             self._check_sensors(sig, x, now_s)
         self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
         return self.control(now_s) if self.step_on_encoder else None
@@ -350,7 +352,7 @@ class DaemonCore:
         """Watchdogs between frames; a zero command at once on a fault latched outside a control step,
         then every period while the encoder is silent."""
         state = self.lifecycle.state
-        if state in (State.INACTIVE, State.ACTIVE):
+        if state in WATCHED:
             if self.encoder_time_s is None:
                 if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
                     self.fault(now_s, FaultCode.STALE_ENCODER,

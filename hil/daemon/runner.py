@@ -33,7 +33,7 @@ import can
 
 from hil.daemon.control import ControlServer, Request
 from hil.metrics import DurationHistogram
-from hil.daemon.core import DaemonCore
+from hil.daemon.core import WATCHED, DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.daemon.operator import Operator
 from hil.rt import restore_scheduler
@@ -201,6 +201,7 @@ class BusRunner:
             return
         try:
             self.bus.send(msg)
+            t_sent = time.perf_counter()  # "handed to the bus": before any bookkeeping
         except (can.CanError, OSError, ValueError) as exc:
             self.tx_errors += 1
             now = time.perf_counter()
@@ -220,7 +221,7 @@ class BusRunner:
         if name == self.core.command_message:
             self.commands.update(msg.data)
             if t_rx is not None:
-                dt = time.perf_counter() - t_rx
+                dt = t_sent - t_rx
                 self.latency.record(dt)
                 if dt > self.core.period_s:
                     self.core.overruns += 1
@@ -230,7 +231,7 @@ class BusRunner:
         self._fault_bus(now, reason)
 
     def _fault_bus(self, now: float, reason: str) -> None:
-        if self.core.state in (State.INACTIVE, State.ACTIVE):
+        if self.core.state in WATCHED:
             self.core.fault(now, FaultCode.BUS_ERROR, reason)
 
     def _shutdown(self) -> None:
