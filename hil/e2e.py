@@ -8,7 +8,10 @@ Frame layout (the same placement as AUTOSAR E2E Profile 1)::
 
 CRC
     CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, final XOR 0xFF, not
-    reflected.  Check value: ``crc8(b"123456789") == 0x4B``.
+    reflected.  Check value: ``crc8(b"123456789") == 0x4B``.  The CRC is
+    affine over GF(2) (:func:`crc8_weights`), so :func:`frame_crc_chunks` gives
+    a frame's CRC in three table look-ups on the frame's integer, the way the
+    codec computes it per frame.
 
 What the CRC covers
     The 11-bit arbitration ID as two bytes, little endian (low byte first),
@@ -48,6 +51,7 @@ Alive counter
 
 from __future__ import annotations
 
+import functools
 from enum import StrEnum
 
 __all__ = [
@@ -56,10 +60,13 @@ __all__ = [
     "CRC8_XOR_OUT",
     "COUNTER_MODULUS",
     "crc8",
+    "crc8_weights",
     "frame_crc",
+    "frame_crc_chunks",
     "data_id_bytes",
     "CounterStatus",
     "classify_counter",
+    "check_counter_params",
     "AliveCounter",
     "CounterMonitor",
 ]
@@ -102,6 +109,28 @@ def crc8(data: bytes | bytearray | memoryview, start: int = CRC8_INIT) -> int:
     return crc ^ CRC8_XOR_OUT
 
 
+@functools.cache
+def crc8_weights(length: int) -> tuple[bytes, ...]:
+    """What each byte of a ``length``-byte message adds to its CRC-8, one 256-byte table per position.
+
+    CRC-8 without reflection is affine over GF(2): the register after a byte
+    is ``_TABLE[register ^ byte]`` and ``_TABLE`` is linear (``_TABLE[a ^ b] ==
+    _TABLE[a] ^ _TABLE[b]``), so byte ``i`` of the message reaches the result
+    through ``length - i`` table steps, whatever the other bytes are::
+
+        crc8(data, start) == crc8(bytes(length), start) ^ w[0][data[0]] ^ ... ^ w[-1][data[-1]]
+
+    :func:`frame_crc_chunks` builds on this to look the CRC of a frame up in a
+    few tables instead of looping over its bytes.  Cached per length.
+    """
+    if length < 0:
+        raise ValueError(f"length must be >= 0, got {length}")
+    steps = [bytes(range(256))]  # steps[k][b]: byte b after k table steps
+    for _ in range(length):
+        steps.append(bytes(_TABLE[b] for b in steps[-1]))
+    return tuple(steps[length - i] for i in range(length))
+
+
 def data_id_bytes(arbitration_id: int, *, extended: bool = False) -> bytes:
     """The bytes that stand for the arbitration ID in the CRC (little endian).
 
@@ -132,6 +161,45 @@ def frame_crc(
         raise ValueError("payload must have at least one byte (byte 0 holds the CRC)")
     state = crc8(data_id_bytes(arbitration_id, extended=extended)) ^ CRC8_XOR_OUT
     return crc8(payload[1:], start=state)
+
+
+@functools.cache
+def frame_crc_chunks(dlc: int, byteorder: str) -> tuple[tuple[int, int, bytes], ...]:
+    """The E2E CRC of a frame from its integer in three table look-ups (no loop over its bytes).
+
+    With ``v = int.from_bytes(payload, byteorder)`` for a payload of ``dlc``
+    bytes and ``((s0, m0, t0), (s1, m1, t1), (s2, m2, t2))`` what this returns::
+
+        frame_crc(id, payload) == (frame_crc(id, bytes(dlc))
+                                   ^ t0[(v >> s0) & m0] ^ t1[(v >> s1) & m1] ^ t2[(v >> s2) & m2])
+
+    whatever byte 0 holds.  The three chunks split the bits of payload bytes
+    1..dlc-1 in the integer (from bit 8 for "little", from bit 0 for "big");
+    an entry of a table is the XOR of what the chunk's set bits add to the CRC
+    (:func:`crc8_weights`).  A chunk of ``w`` bits has a table of ``2**w``
+    bytes (DLC 8: 19, 19 and 18 bits, 1.25 MB together), built by doubling,
+    bit by bit, with ``bytes.translate``: a few ms, once per DLC and byte order.
+    """
+    if not 1 <= dlc <= 8 or byteorder not in ("little", "big"):
+        raise ValueError(f"frame_crc_chunks: DLC 1..8 and byte order 'little' or 'big', got {dlc}, {byteorder!r}")
+    weights = crc8_weights(dlc - 1)  # weights[i]: payload byte i + 1
+
+    def weight_of_bit(p: int) -> int:
+        byte = p // 8 if byteorder == "little" else dlc - 1 - p // 8
+        return weights[byte - 1][1 << (p % 8)]
+
+    n_bits = 8 * (dlc - 1)
+    chunks = []
+    pos = 8 if byteorder == "little" else 0
+    for k in range(3):
+        width = (n_bits + 2 - k) // 3  # the wider chunks first, together n_bits
+        table = b"\0"
+        for p in range(pos, pos + width):
+            w = weight_of_bit(p)
+            table += table.translate(bytes(x ^ w for x in range(256)))
+        chunks.append((pos, (1 << width) - 1, table))
+        pos += width
+    return tuple(chunks)
 
 
 class CounterStatus(StrEnum):
@@ -165,7 +233,8 @@ def classify_counter(
     return CounterStatus.SKIPPED
 
 
-def _check_counter_params(max_delta: int, modulus: int) -> None:
+def check_counter_params(max_delta: int, modulus: int) -> None:
+    """Raise ``ValueError`` unless ``modulus >= 2`` and ``1 <= max_delta < modulus`` (what a counter check needs)."""
     if modulus < 2:
         raise ValueError(f"counter modulus must be >= 2, got {modulus}")
     if not 1 <= max_delta < modulus:
@@ -226,7 +295,7 @@ class CounterMonitor:
     __slots__ = ("_last", "_max_delta", "_modulus")
 
     def __init__(self, max_delta: int = 1, modulus: int = COUNTER_MODULUS) -> None:
-        _check_counter_params(max_delta, modulus)
+        check_counter_params(max_delta, modulus)
         self._last: int | None = None
         self._max_delta = max_delta
         self._modulus = modulus

@@ -15,8 +15,10 @@ from hil.e2e import (
     CounterStatus,
     classify_counter,
     crc8,
+    crc8_weights,
     data_id_bytes,
     frame_crc,
+    frame_crc_chunks,
 )
 
 DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
@@ -60,6 +62,24 @@ def test_crc8_chaining(a, b):
     assert crc8(b, start=crc8(a) ^ 0xFF) == crc8(a + b)
 
 
+@given(st.binary(max_size=12), st.integers(0, 255))
+def test_crc8_is_the_crc_of_zeros_plus_one_weight_per_byte(data, start):
+    """The affine decomposition the codec's table look-ups rely on."""
+    weights = crc8_weights(len(data))
+    crc = crc8(bytes(len(data)), start)
+    for w, byte in zip(weights, data, strict=True):
+        crc ^= w[byte]
+    assert crc == crc8(data, start)
+
+
+def test_crc8_weights_shape():
+    assert crc8_weights(0) == ()
+    assert [len(w) for w in crc8_weights(7)] == [256] * 7
+    assert crc8_weights(7) is crc8_weights(7)  # cached
+    with pytest.raises(ValueError, match="length"):
+        crc8_weights(-1)
+
+
 # -------------------------------------------------------------- frame CRC
 
 
@@ -82,6 +102,26 @@ def test_frame_crc_definition(arb_id, payload):
     # Byte 0 (where the CRC goes) is not covered.
     other = bytes([payload[0] ^ 0xA5]) + payload[1:]
     assert frame_crc(arb_id, other) == expected
+
+
+@settings(max_examples=500)
+@given(st.integers(1, 8).flatmap(lambda n: st.binary(min_size=n, max_size=n)), st.sampled_from(["little", "big"]),
+       st.integers(0, 0x1FFFFFFF), st.booleans())
+def test_frame_crc_chunks_look_up_the_frame_crc(payload, byteorder, arb_id, extended):
+    arb_id = arb_id if extended else arb_id & 0x7FF
+    v = int.from_bytes(payload, byteorder)
+    crc = frame_crc(arb_id, bytes(len(payload)), extended=extended)
+    for shift, mask, table in frame_crc_chunks(len(payload), byteorder):
+        crc ^= table[(v >> shift) & mask]
+    assert crc == frame_crc(arb_id, payload, extended=extended)
+
+
+def test_frame_crc_chunks_limits():
+    assert [len(t) for _, _, t in frame_crc_chunks(8, "little")] == [2**19, 2**19, 2**18]
+    assert [(s, m) for s, m, _ in frame_crc_chunks(8, "big")] == [(0, 2**19 - 1), (19, 2**19 - 1), (38, 2**18 - 1)]
+    for dlc, order in ((0, "little"), (9, "big"), (8, "middle")):
+        with pytest.raises(ValueError, match="DLC 1..8"):
+            frame_crc_chunks(dlc, order)
 
 
 def test_frame_crc_empty_payload_rejected():
