@@ -2,12 +2,33 @@
 
 One :class:`Codec` serves both sides of the bus (controller and plant
 emulator).  It loads the DBC with cantools once, checks it, and compiles every
-message into a flat table of integer shifts, masks and raw limits.  The hot
-path (:meth:`Codec.encode`, :meth:`Codec.decode`) then works on one Python
-integer per frame: a dict look-up by name or by ID, a loop over precompiled
-tuples, no cantools call and no allocation beyond the result itself (the
-``can.Message`` / the returned dict) and a few small temporaries.  The
-tests cross-check this path against plain cantools.
+message: each signal into a :class:`~hil.framecode.Layout` (shift, mask,
+scale, raw and physical limits), the message into two functions generated as
+Python source (:mod:`hil.framecode`: ``encode`` and ``unpack``, straight-line
+code with the layout's numbers as constants) and, with E2E, the CRC look-up
+tables of its DLC and byte order (:func:`hil.e2e.frame_crc_chunks`).  No
+cantools call on the hot path, and no allocation beyond the result itself
+and a few small ints.  The tests cross-check this path against plain
+cantools, the generated code against the plain loops it stands for, and the
+E2E checks against :mod:`hil.e2e`.
+
+What :meth:`Codec.encode` does per frame: look the message up by name and
+call its generated ``encode``: the physical values into the frame's integer
+(or, for anything unusual - an unknown or E2E signal name, None, a value out
+of range or not a number - :func:`~hil.framecode.pack_checked`, the loop over
+the caller's dict, which does the same arithmetic and raises the error that
+names the signal); with E2E the alive counter and the CRC ORed in (three
+table look-ups on the integer: no byte loop, no slice); ``to_bytes`` into a
+``bytearray``; a new ``can.Message`` filled slot by slot, the object
+``can.Message(...)`` would build, at half the cost.
+
+What :meth:`Codec.decode` does per frame: the frame type and DLC checks
+below, ``int.from_bytes``, the CRC by the same look-ups compared with byte
+0, the generated ``unpack`` (sign extension and range check only where a
+signal needs them), and the counter check inline on per-message state: a
+step of 1..``max_counter_delta`` modulo the counter's modulus is OK;
+anything else is named by :func:`~hil.e2e.classify_counter`, so the verdicts
+are :class:`~hil.e2e.CounterMonitor`'s.
 
 Supported DBC subset (anything else is refused at construction with a
 ``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
@@ -27,13 +48,13 @@ Bit positions
 
 E2E (see :mod:`hil.e2e`)
     Switchable per message (the ``e2e`` argument).  For a message with E2E on,
-    the sender fills the alive counter signal from a per-message
-    :class:`~hil.e2e.AliveCounter` and the CRC signal (byte 0) from
-    :func:`~hil.e2e.frame_crc`; values for those two signals passed to
-    :meth:`Codec.encode` are ignored.  The receiver checks the CRC and then
-    the counter with a per-message :class:`~hil.e2e.CounterMonitor`.  The two
-    signals' names are per message (default ``Crc`` and ``Counter``); a
-    message with E2E off needs neither and is decoded as it comes.
+    the sender fills the alive counter signal from a per-message counter and
+    the CRC signal (byte 0) with :func:`~hil.e2e.frame_crc`'s value; values
+    for those two signals passed to :meth:`Codec.encode` are ignored.  The
+    receiver checks the CRC and then the counter, with the semantics of a
+    per-message :class:`~hil.e2e.CounterMonitor`.  The two signals' names are
+    per message (default ``Crc`` and ``Counter``); a message with E2E off
+    needs neither and is decoded as it comes.
 
 Decode checks, in this order (first failure wins; the reason is counted in
 ``Codec.rejected[(message name, reason)]``):
@@ -76,7 +97,8 @@ from collections.abc import Mapping
 import can
 import cantools
 
-from hil.e2e import CRC8_XOR_OUT, AliveCounter, CounterMonitor, CounterStatus, crc8, data_id_bytes
+from hil.e2e import CounterStatus, check_counter_params, classify_counter, frame_crc, frame_crc_chunks
+from hil.framecode import Frame, Layout, Seal, bit_limits, make_encoder, make_unpacker
 
 __all__ = ["Codec", "REJECT_REASONS"]
 
@@ -96,8 +118,9 @@ REJECT_REASONS: tuple[str, ...] = (
 )
 
 _UNKNOWN = "unknown"
-_OK = CounterStatus.OK
-_REPEATED = CounterStatus.REPEATED
+_COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
+
+_from_bytes = int.from_bytes  # bound once: ``int.from_bytes`` looks the classmethod up on every call
 
 # Relative tolerance (in raw steps) when turning DBC physical limits into raw
 # limits, so that e.g. 0.5 / 1e-6 = 500000.00000000006 still gives 500000.
@@ -113,14 +136,16 @@ class _Msg:
         "extended",
         "dlc",
         "e2e",
-        "crc_state",
         "byteorder",
+        "crc_zero",
+        "crc_chunks",
         "counter_shift",
         "counter_mask",
+        "max_delta",
         "tx_signals",
-        "rx_signals",
-        "tx_counter",
-        "monitor",
+        "encode",
+        "unpack",
+        "rx_last",
         "cantools_message",
         "cycle_time_s",
     )
@@ -220,13 +245,15 @@ class Codec:
         m.e2e = e2e_on
         m.cantools_message = cm
         m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
-        m.crc_state = 0
+        m.crc_zero = 0
+        m.crc_chunks = ()
         m.counter_shift = 0
         m.counter_mask = 0
-        m.tx_counter = None
-        m.monitor = None
+        m.max_delta = self._max_counter_delta
+        m.rx_last = None
 
         skip_tx: set[str] = set()
+        seal = None
         if e2e_on:
             if not has_e2e_signals:
                 raise self._fail(cm, f"E2E requested but signals {crc_name!r}/{counter_name!r} missing "
@@ -244,21 +271,18 @@ class Codec:
                     cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits outside byte 0"
                 )
             modulus = 1 << cnt.length
-            m.crc_state = crc8(data_id_bytes(cm.frame_id, extended=m.extended)) ^ CRC8_XOR_OUT
+            check_counter_params(self._max_counter_delta, modulus)
+            seal = Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
+                        frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
+            m.crc_zero = seal.crc_zero
+            m.crc_chunks = tuple(x for chunk in seal.crc_chunks for x in chunk)
             m.counter_shift = cnt_shift
             m.counter_mask = modulus - 1
-            m.tx_counter = AliveCounter(modulus=modulus)
-            m.monitor = CounterMonitor(max_delta=self._max_counter_delta, modulus=modulus)
             skip_tx = {crc.name, cnt.name}
 
-        tx: dict[str, tuple | None] = {}
-        rx = []
+        layouts = []
         for s in cm.signals:
-            bits = s.length
-            if s.is_signed:
-                bit_lo, bit_hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
-            else:
-                bit_lo, bit_hi = 0, (1 << bits) - 1
+            bit_lo, bit_hi = bit_limits(s.length, s.is_signed)
             if s.scale == 0:
                 raise self._fail(cm, f"signal {s.name!r}: scale 0")
             scale, offset = _linear(s.scale, s.offset)
@@ -273,15 +297,12 @@ class Codec:
             raw_hi = min(bit_hi, math.floor(rb + _RAW_EPS))
             if raw_lo > raw_hi:
                 raise self._fail(cm, f"signal {s.name!r}: no raw value lies in [{phys_lo}, {phys_hi}]")
-            mask = (1 << bits) - 1
-            signbit = 1 << (bits - 1) if s.is_signed else 0
-            shift = self._shift(s, m.dlc)
-            rx.append((s.name, shift, mask, signbit, 1 << bits, scale, offset, raw_lo, raw_hi))
-            tx[s.name] = (
-                None if s.name in skip_tx else (shift, mask, phys_lo, phys_hi, scale, offset, raw_lo, raw_hi)
-            )
-        m.rx_signals = tuple(rx)
-        m.tx_signals = tx
+            layouts.append(Layout(s.name, self._shift(s, m.dlc), s.length, bool(s.is_signed), scale, offset,
+                                  phys_lo, phys_hi, raw_lo, raw_hi))
+        m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
+        frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
+        m.encode = make_encoder(m.name, m.tx_signals, frame, self.dbc_path)
+        m.unpack = make_unpacker(m.name, layouts, 8 * m.dlc)
         return m
 
     @staticmethod
@@ -338,7 +359,7 @@ class Codec:
         m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
         if not m.e2e:
             raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
-        return (int.from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
+        return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
 
     # ------------------------------------------------------------ statistics
 
@@ -352,8 +373,7 @@ class Codec:
         after a reconnect).  Statistics and sender counters are untouched.
         """
         for m in self._by_name.values():
-            if m.monitor is not None:
-                m.monitor.reset()
+            m.rx_last = None
 
     # --------------------------------------------------------------- encode
 
@@ -365,42 +385,11 @@ class Codec:
         ``ValueError`` for an unknown signal or a value outside the DBC
         min/max (NaN included) - saturate before calling.
         """
-        m = self._by_name.get(name)
-        if m is None:
-            m = self._msg(name)  # raises KeyError naming the DBC file
-        value = 0
-        tx = m.tx_signals
-        for sname, v in signals.items():
-            try:
-                spec = tx[sname]
-            except KeyError:
-                raise ValueError(f"{m.name}: unknown signal {sname!r} (not in {self.dbc_path})") from None
-            if spec is None or v is None:  # CRC/counter under E2E; None = not given
-                continue
-            start, mask, lo, hi, scale, offset, raw_lo, raw_hi = spec
-            if not lo <= v <= hi:
-                raise ValueError(f"{m.name}.{sname} = {v!r} is outside [{lo}, {hi}]")
-            raw = round((v - offset) / scale)
-            # Only reachable when a DBC limit is not on the scale grid.
-            if raw < raw_lo:
-                raw = raw_lo
-            elif raw > raw_hi:
-                raw = raw_hi
-            value |= (raw & mask) << start
-        if m.e2e:
-            value |= m.tx_counter.next() << m.counter_shift
-            data = bytearray(value.to_bytes(m.dlc, m.byteorder))
-            data[0] = crc8(data[1:], m.crc_state)
-        else:
-            data = bytearray(value.to_bytes(m.dlc, m.byteorder))
-        return can.Message(
-            arbitration_id=m.frame_id,
-            is_extended_id=m.extended,
-            dlc=m.dlc,
-            data=data,
-            is_fd=False,
-            is_rx=False,
-        )
+        try:
+            m = self._by_name[name]
+        except KeyError:
+            m = self._msg(name)  # raises the KeyError that names the DBC file
+        return m.encode(signals)
 
     # --------------------------------------------------------------- decode
 
@@ -421,21 +410,22 @@ class Codec:
             dlc = m.dlc
             if msg.dlc != dlc or len(data) != dlc:
                 return self._reject(name, "dlc")
-            if m.e2e and data[0] != crc8(data[1:], m.crc_state):
-                return self._reject(name, "crc")
-            value = int.from_bytes(data, m.byteorder)
-            out = {}
-            for sname, start, mask, signbit, full, scale, offset, raw_lo, raw_hi in m.rx_signals:
-                raw = (value >> start) & mask
-                if raw & signbit:
-                    raw -= full
-                if raw < raw_lo or raw > raw_hi:
-                    return self._reject(name, "range")
-                out[sname] = raw * scale + offset
+            value = _from_bytes(data, m.byteorder)
             if m.e2e:
-                status = m.monitor.check((value >> m.counter_shift) & m.counter_mask)
-                if status is not _OK:
-                    return self._reject(name, "counter_repeat" if status is _REPEATED else "counter_skip")
+                s0, m0, t0, s1, m1, t1, s2, m2, t2 = m.crc_chunks
+                if data[0] != m.crc_zero ^ t0[(value >> s0) & m0] ^ t1[(value >> s1) & m1] ^ t2[(value >> s2) & m2]:
+                    return self._reject(name, "crc")
+            out = m.unpack(value)
+            if out is None:
+                return self._reject(name, "range")
+            if m.e2e:
+                counter = (value >> m.counter_shift) & m.counter_mask
+                last = m.rx_last
+                m.rx_last = counter  # also after a repeat or a skip: resynchronise
+                # OK is a step of 1..max_delta (mod the counter modulus); classify_counter names the failure.
+                if last is not None and not 0 < (counter - last) & m.counter_mask <= m.max_delta:
+                    status = classify_counter(counter, last, m.max_delta, m.counter_mask + 1)
+                    return self._reject(name, _COUNTER_REASON[status])
             accepted = self.accepted
             accepted[name] = accepted.get(name, 0) + 1
             return name, out

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import random
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -13,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil.codec import REJECT_REASONS, Codec
-from hil.e2e import frame_crc
+from hil.e2e import CounterMonitor, CounterStatus, frame_crc
+from tests.dbcs import E2E_INTEL, E2E_MOTOROLA, PREAMBLE
 
 DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
 DB = cantools.database.load_file(DBC, strict=True)
@@ -115,8 +118,10 @@ def test_encode_frame_properties(codec):
 def test_encode_counter_per_message_and_wrap(codec):
     counters = [DB.decode_message(0x110, codec.encode("EncoderPosition", {}).data)["Counter"] for _ in range(18)]
     assert counters == [i % 16 for i in range(18)]
-    # Another message has its own counter.
+    # Another message has its own counter, and so has another codec of the same DBC.
     assert DB.decode_message(0x111, codec.encode("CylinderPressures", {}).data)["Counter"] == 0
+    assert DB.decode_message(0x110, Codec(DBC).encode("EncoderPosition", {}).data)["Counter"] == 0
+    assert DB.decode_message(0x110, codec.encode("EncoderPosition", {}).data)["Counter"] == 2
 
 
 def test_encode_ignores_given_crc_and_counter_under_e2e(codec):
@@ -166,6 +171,21 @@ def test_encode_unknown_signal_and_message(codec):
         codec.encode("ValveCommand", {"SpoolComand": 1.0})
     with pytest.raises(KeyError, match="NoSuchMessage"):
         codec.encode("NoSuchMessage", {})
+
+
+def test_encode_builds_what_the_message_constructor_builds(codec):
+    """Every slot of the frame as ``can.Message(...)`` sets it, and a new object (and buffer) per call."""
+    a = codec.encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1})
+    b = codec.encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1})
+    ref = can.Message(arbitration_id=0x100, is_extended_id=False, dlc=8, data=bytearray(a.data), is_fd=False,
+                      is_rx=False)
+    slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    assert {s: getattr(a, s) for s in slots} == {s: getattr(ref, s) for s in slots}
+    assert {s: type(getattr(a, s)) for s in slots} == {s: type(getattr(ref, s)) for s in slots}
+    assert a.equals(ref) and type(a) is can.Message
+    assert a is not b and a.data is not b.data
+    b.data[3] ^= 0xFF  # a caller changing one frame (the fault injector) leaves the others alone
+    assert a.data[3] != b.data[3]
 
 
 # ------------------------------------------------ cross-check with cantools
@@ -367,6 +387,74 @@ def test_counter_resync_after_skip_and_repeat(codec):
     assert codec.rejected == {("ValveCommand", "counter_skip"): 1, ("ValveCommand", "counter_repeat"): 1}
 
 
+_POSITION_ZERO = {"Position": 0.0, "PositionValid": 0, "Referenced": 0, "SensorError": 0}
+_COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
+
+
+@functools.cache
+def _codec_with_delta(max_delta: int) -> Codec:
+    return Codec(DBC, max_counter_delta=max_delta)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 15), st.lists(st.one_of(st.integers(0, 15), st.just("reset")), min_size=1, max_size=40))
+def test_counter_check_is_the_counter_monitor(max_delta, feed):
+    """The codec's inline counter check gives CounterMonitor's verdicts, resets included."""
+    rx, monitor = _codec_with_delta(max_delta), CounterMonitor(max_delta=max_delta)
+    rx.reset_counters()
+    for item in feed:
+        if item == "reset":
+            rx.reset_counters()
+            monitor.reset()
+            continue
+        before = dict(rx.rejected)
+        result = rx.decode(cantools_frame("EncoderPosition", _POSITION_ZERO, counter=item))
+        status = monitor.check(item)
+        if status is CounterStatus.OK:
+            assert result is not None and rx.rejected == before
+        else:
+            assert result is None
+            key = ("EncoderPosition", _COUNTER_REASON[status])
+            assert rx.rejected == {**before, key: before.get(key, 0) + 1}
+
+
+def _all_dlcs_dbc(tmp_path: Path) -> Path:
+    """E2E messages of every DLC 2..8 in both byte orders, with 11- and 29-bit IDs."""
+    text = PREAMBLE
+    for dlc in range(2, 9):
+        for motorola, ext in ((False, False), (True, True), (False, True), (True, False)):
+            frame_id = 0x100 + 16 * dlc + 2 * motorola + ext + (0x80000000 | 0x18FF0000 if ext else 0)
+            name = f"M{dlc}{'m' if motorola else 'i'}{'x' if ext else 's'}"
+            x_bits = 8 * dlc - 12
+            x = f"{11 if motorola else 12}|{x_bits}@{0 if motorola else 1}+ (1,0) [0|{(1 << x_bits) - 1}]"
+            text += f"BO_ {frame_id} {name}: {dlc} A\n" + (E2E_MOTOROLA if motorola else E2E_INTEL)
+            text += f' SG_ X : {x} "-" B\n'
+    path = tmp_path / "dlcs.dbc"
+    path.write_text(text)
+    return path
+
+
+def test_crc_of_every_dlc_and_byte_order(tmp_path):
+    """The table look-ups on the frame's integer give frame_crc for any payload, on encode and decode."""
+    path = _all_dlcs_dbc(tmp_path)
+    db = cantools.database.load_file(path, strict=True)
+    tx, rx = Codec(path), Codec(path)
+    rng = random.Random(7)
+    for cm in db.messages:
+        ext = bool(cm.is_extended_frame)
+        x_max = (1 << (8 * cm.length - 12)) - 1
+        for _ in range(50):
+            msg = tx.encode(cm.name, {"X": rng.randint(0, x_max)})
+            assert msg.data[0] == frame_crc(cm.frame_id, msg.data, extended=ext), cm.name
+            data = bytearray(rng.randbytes(cm.length))
+            data[0] = frame_crc(cm.frame_id, data, extended=ext)
+            rx.reset_counters()
+            assert rx.decode(can.Message(arbitration_id=cm.frame_id, is_extended_id=ext, data=data)) is not None
+            data[0] ^= 1 << rng.randrange(8)
+            assert rx.decode(can.Message(arbitration_id=cm.frame_id, is_extended_id=ext, data=data)) is None
+        assert rx.rejected[(cm.name, "crc")] == 50 and rx.accepted[cm.name] == 50
+
+
 def test_counter_wrap_accepted(codec):
     tx = Codec(DBC)
     for _ in range(40):
@@ -449,14 +537,7 @@ def test_mixed_sequence_counts_add_up():
 # ------------------------------------------------------------- unsupported
 
 
-_TEMPLATE = """VERSION ""
-NS_ :
-BS_:
-BU_: A B
-BO_ 256 M1: 8 A
- SG_ Crc : 0|8@1+ (1,0) [0|255] "-" B
- SG_ Counter : 8|4@1+ (1,0) [0|15] "-" B
-{extra}
+_TEMPLATE = PREAMBLE + "BO_ 256 M1: 8 A\n" + E2E_INTEL + """{extra}
 BO_ 257 Plain: 2 A
  SG_ X : 0|16@1+ (1,0) [0|65535] "-" B
 """
