@@ -4,7 +4,7 @@ One :class:`Codec` serves both sides of the bus (controller and plant
 emulator).  It loads the DBC with cantools once, checks it, and compiles every
 message: each signal into a :class:`~hil.framecode.Layout` (shift, mask,
 scale, raw and physical limits), the message into two functions generated as
-Python source (:mod:`hil.framecode`: ``encode`` and ``unpack``, straight-line
+Python source (:mod:`hil.framecode`: ``encode`` and ``decode``, straight-line
 code with the layout's numbers as constants) and, with E2E, the CRC look-up
 tables of its DLC and byte order (:func:`hil.e2e.frame_crc_chunks`).  No
 cantools call on the hot path, and no allocation beyond the result itself
@@ -23,12 +23,14 @@ table look-ups on the integer: no byte loop, no slice); ``to_bytes`` into a
 ``can.Message(...)`` would build, at half the cost.
 
 What :meth:`Codec.decode` does per frame: the frame type and DLC checks
-below, ``int.from_bytes``, the CRC by the same look-ups compared with byte
-0, the generated ``unpack`` (sign extension and range check only where a
-signal needs them), and the counter check inline on per-message state: a
-step of 1..``max_counter_delta`` modulo the counter's modulus is OK;
-anything else is named by :func:`~hil.e2e.classify_counter`, so the verdicts
-are :class:`~hil.e2e.CounterMonitor`'s.
+below (a dict look-up by ID), then the message's generated ``decode``:
+``int.from_bytes``, the CRC by the same look-ups compared with byte 0, the
+signals (sign extension and range check only where a signal needs them), and
+the counter check on the decoder's own state: a step of
+1..``max_counter_delta`` modulo the counter's modulus is OK, anything else is
+named by :func:`~hil.e2e.classify_counter`, so the verdicts are
+:class:`~hil.e2e.CounterMonitor`'s.  It returns the values or the reason,
+which the codec counts.
 
 Supported DBC subset (anything else is refused at construction with a
 ``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
@@ -97,8 +99,8 @@ from collections.abc import Mapping
 import can
 import cantools
 
-from hil.e2e import CounterStatus, check_counter_params, classify_counter, frame_crc, frame_crc_chunks
-from hil.framecode import Frame, Layout, Seal, bit_limits, make_encoder, make_unpacker
+from hil.e2e import check_counter_params, frame_crc, frame_crc_chunks
+from hil.framecode import Frame, Layout, Seal, bit_limits, make_decoder, make_encoder
 
 __all__ = ["Codec", "REJECT_REASONS"]
 
@@ -118,8 +120,6 @@ REJECT_REASONS: tuple[str, ...] = (
 )
 
 _UNKNOWN = "unknown"
-_COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
-
 _from_bytes = int.from_bytes  # bound once: ``int.from_bytes`` looks the classmethod up on every call
 
 # Relative tolerance (in raw steps) when turning DBC physical limits into raw
@@ -137,15 +137,12 @@ class _Msg:
         "dlc",
         "e2e",
         "byteorder",
-        "crc_zero",
-        "crc_chunks",
         "counter_shift",
         "counter_mask",
-        "max_delta",
         "tx_signals",
         "encode",
-        "unpack",
-        "rx_last",
+        "decode",
+        "reset_rx",
         "cantools_message",
         "cycle_time_s",
     )
@@ -245,12 +242,8 @@ class Codec:
         m.e2e = e2e_on
         m.cantools_message = cm
         m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
-        m.crc_zero = 0
-        m.crc_chunks = ()
         m.counter_shift = 0
         m.counter_mask = 0
-        m.max_delta = self._max_counter_delta
-        m.rx_last = None
 
         skip_tx: set[str] = set()
         seal = None
@@ -274,8 +267,6 @@ class Codec:
             check_counter_params(self._max_counter_delta, modulus)
             seal = Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
                         frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
-            m.crc_zero = seal.crc_zero
-            m.crc_chunks = tuple(x for chunk in seal.crc_chunks for x in chunk)
             m.counter_shift = cnt_shift
             m.counter_mask = modulus - 1
             skip_tx = {crc.name, cnt.name}
@@ -302,7 +293,7 @@ class Codec:
         m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
         frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
         m.encode = make_encoder(m.name, m.tx_signals, frame, self.dbc_path)
-        m.unpack = make_unpacker(m.name, layouts, 8 * m.dlc)
+        m.decode, m.reset_rx = make_decoder(m.name, layouts, frame, self._max_counter_delta)
         return m
 
     @staticmethod
@@ -373,7 +364,7 @@ class Codec:
         after a reconnect).  Statistics and sender counters are untouched.
         """
         for m in self._by_name.values():
-            m.rx_last = None
+            m.reset_rx()
 
     # --------------------------------------------------------------- encode
 
@@ -410,22 +401,9 @@ class Codec:
             dlc = m.dlc
             if msg.dlc != dlc or len(data) != dlc:
                 return self._reject(name, "dlc")
-            value = _from_bytes(data, m.byteorder)
-            if m.e2e:
-                s0, m0, t0, s1, m1, t1, s2, m2, t2 = m.crc_chunks
-                if data[0] != m.crc_zero ^ t0[(value >> s0) & m0] ^ t1[(value >> s1) & m1] ^ t2[(value >> s2) & m2]:
-                    return self._reject(name, "crc")
-            out = m.unpack(value)
-            if out is None:
-                return self._reject(name, "range")
-            if m.e2e:
-                counter = (value >> m.counter_shift) & m.counter_mask
-                last = m.rx_last
-                m.rx_last = counter  # also after a repeat or a skip: resynchronise
-                # OK is a step of 1..max_delta (mod the counter modulus); classify_counter names the failure.
-                if last is not None and not 0 < (counter - last) & m.counter_mask <= m.max_delta:
-                    status = classify_counter(counter, last, m.max_delta, m.counter_mask + 1)
-                    return self._reject(name, _COUNTER_REASON[status])
+            out = m.decode(data)  # CRC, range and counter checks (hil/framecode.py)
+            if type(out) is str:
+                return self._reject(name, out)
             accepted = self.accepted
             accepted[name] = accepted.get(name, 0) + 1
             return name, out

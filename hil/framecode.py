@@ -13,10 +13,10 @@ them into two plain Python functions per message, once, at construction:
   :func:`pack_checked`, the plain loop, which does the same arithmetic and
   raises the error that names the signal.  So the generated code has no
   error path of its own.
-* ``unpack(value) -> dict | None``: ``{signal: physical value}`` in DBC
-  order from the frame's integer, or None when a raw value lies outside its
-  DBC limits (the CRC and counter checks stay in the codec, which counts the
-  rejections).
+* ``decode(data) -> dict | str``: the checks of a payload and its values:
+  ``{signal: physical value}`` in DBC order, or the reason the payload is
+  rejected - "crc", "range", "counter_repeat", "counter_skip" - which the
+  codec counts (it has checked the frame type and DLC before).
 
 Why generate code: with the layout's numbers as constants in straight-line
 code, a signal costs a few operations, against a loop iteration, a tuple
@@ -60,8 +60,9 @@ python-can at import) - half the cost of that keyword call, the same object,
 a new one per call (callers keep frames: the fault injector delays and
 reorders them, the recorder writes them).  The alive counter of an E2E
 message counts 0, 1, ..., wrapping at its modulus (as
-:class:`hil.e2e.AliveCounter`), in the encoder's closure; the CRC is three
-table look-ups on the frame's integer (:func:`hil.e2e.frame_crc_chunks`).
+:class:`hil.e2e.AliveCounter`), in the encoder's closure; the receiver's last
+counter in the decoder's; the CRC is three table look-ups on the frame's
+integer (:func:`hil.e2e.frame_crc_chunks`) on both sides.
 
 Names are written with ``repr``; ints and finite floats as literals (``repr``
 of a float reads back the same float); any other constant is bound by name.
@@ -75,10 +76,15 @@ from typing import Any, NamedTuple
 
 import can
 
-__all__ = ["Layout", "Frame", "Seal", "bit_limits", "make_encoder", "make_unpacker", "pack_checked"]
+from hil.e2e import CounterStatus, classify_counter
+
+__all__ = ["Layout", "Frame", "Seal", "bit_limits", "make_encoder", "make_decoder", "pack_checked"]
 
 #: Integers up to this magnitude are exact as floats.
 _EXACT_FLOAT = 2**53
+
+#: The decode rejection reasons (hil.codec.REJECT_REASONS) of a counter that is not OK.
+_COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
 
 #: The slots of ``can.Message`` and the value ``encode`` stores in each, in the order of ``can.Message.__init__``
 #: (``{...}``: a field of the frame).  A python-can with other slots is refused here, at import, rather than
@@ -327,42 +333,74 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
         src.add(2, "c = counter")
         src.add(2, f"counter = (c + 1) & {seal.counter_mask}")
         src.add(2, f"value |= c << {seal.counter_shift}")
-        bits = 8 * frame.dlc
-        crc = " ^ ".join([str(seal.crc_zero)] + [f"t{k}[{_field(shift, mask.bit_length(), bits)}]"
-                                                 for k, (shift, mask, _) in enumerate(seal.crc_chunks)])
+        crc = _crc(seal, 8 * frame.dlc)
         src.add(2, f"value |= ({crc}) << {seal.crc_shift}" if seal.crc_shift else f"value |= {crc}")
     src.add(2, "msg = new(Message)")
     for slot, expr in _MESSAGE_SLOTS.items():
         src.add(2, f"msg.{slot} = {expr.format(**frame._asdict())}")
     src.add(2, "return msg")
     src.add(1, "return encode")
-    tables = [t for _, _, t in seal.crc_chunks] if seal is not None else [None] * 3
     checked = functools.partial(pack_checked, layouts, message=name, dbc=dbc)
-    encode = src.build("make", f"encode {name}")(checked, _Defer, can.Message.__new__, can.Message, *tables)
+    encode = src.build("make", f"encode {name}")(checked, _Defer, can.Message.__new__, can.Message, *_tables(seal))
     encode.__qualname__ = f"Codec.encode.{name}"
     return encode
 
 
-def make_unpacker(name: str, signals: Sequence[Layout], frame_bits: int) -> Callable[[int], dict[str, float] | None]:
-    """``unpack(value)``: ``{signal: physical value}`` in DBC order from the frame's integer, or None if out of range.
+def _crc(seal: Seal, frame_bits: int) -> str:
+    """The expression of the frame's CRC from ``value`` (whatever byte 0 holds)."""
+    look_ups = [f"t{k}[{_field(shift, mask.bit_length(), frame_bits)}]"
+                for k, (shift, mask, _) in enumerate(seal.crc_chunks)]
+    return " ^ ".join([str(seal.crc_zero), *look_ups])
 
-    ``frame_bits`` is 8 x DLC: the integer has no bit above it.
+
+def _tables(seal: Seal | None) -> list[bytes | None]:
+    return [t for _, _, t in seal.crc_chunks] if seal is not None else [None] * 3
+
+
+def _no_state() -> None:
+    """The receive state of a message without E2E: none to forget."""
+
+
+def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
+                 max_delta: int) -> tuple[Callable[[bytes | bytearray], dict[str, float] | str], Callable[[], None]]:
+    """``(decode, reset)`` of message ``name``: checks and values of a payload, and a reset of its counter state.
+
+    ``decode(data)`` takes a payload of the DBC length (the codec has checked
+    the frame type and DLC) and returns ``{signal: physical value}`` in DBC
+    order, or the reason it rejects the payload, in this order: "crc" (E2E
+    CRC), "range" (a raw value outside its DBC limits), "counter_repeat" /
+    "counter_skip" (E2E alive counter: a step of 1..``max_delta`` modulo the
+    counter's modulus is OK, any other is named by
+    :func:`hil.e2e.classify_counter`, so the verdicts are those of
+    :class:`hil.e2e.CounterMonitor`; the state follows every counter that
+    gets that far, so the next good frame after a repeat or a skip is OK).
+    ``reset()``: the next counter is OK whatever it is.
     """
-    src = _Source("def unpack(value):")
+    seal, bits = frame.seal, 8 * frame.dlc
+    src = _Source("def make(t0, t1, t2, from_bytes, classify, reasons):")
+    if seal is not None:
+        src.add(1, "last = None")
+    src.add(1, "def decode(data):")
+    if seal is not None:
+        src.add(2, "nonlocal last")
+    src.add(2, f"value = from_bytes(data, {frame.byteorder!r})")
+    if seal is not None:
+        src.add(2, f"if data[0] != {_crc(seal, bits)}:")
+        src.add(3, "return 'crc'")
     items = []
     for i, s in enumerate(signals):
-        raw = _field(s.shift, s.bits, frame_bits)
+        raw = _field(s.shift, s.bits, bits)
         bit_lo, bit_hi = s.bit_limits
         checks = [f"r{i} < {s.raw_lo}"] if s.raw_lo > bit_lo else []
         checks += [f"r{i} > {s.raw_hi}"] if s.raw_hi < bit_hi else []
         if s.signed or checks:
-            src.add(1, f"r{i} = {raw}")
+            src.add(2, f"r{i} = {raw}")
             if s.signed:
-                src.add(1, f"if r{i} & {1 << (s.bits - 1)}:")
-                src.add(2, f"r{i} -= {1 << s.bits}")
+                src.add(2, f"if r{i} & {1 << (s.bits - 1)}:")
+                src.add(3, f"r{i} -= {1 << s.bits}")
             if checks:
-                src.add(1, f"if {' or '.join(checks)}:")
-                src.add(2, "return None")
+                src.add(2, f"if {' or '.join(checks)}:")
+                src.add(3, "return 'range'")
             raw = f"r{i}"
         if _unscaled(s):
             phys = raw
@@ -371,7 +409,21 @@ def make_unpacker(name: str, signals: Sequence[Layout], frame_bits: int) -> Call
             if not _adds_nothing(s):
                 phys = f"{phys} + {src.const(s.offset)}"
         items.append(f"{s.name!r}: {phys}")
-    src.add(1, "return {" + ", ".join(items) + "}")
-    unpack = src.build("unpack", f"unpack {name}")
-    unpack.__qualname__ = f"Codec.unpack.{name}"
-    return unpack
+    src.add(2, "out = {" + ", ".join(items) + "}")
+    if seal is not None:
+        mask = seal.counter_mask
+        src.add(2, f"counter = {_field(seal.counter_shift, mask.bit_length(), bits)}")
+        src.add(2, "prev = last")
+        src.add(2, "last = counter")
+        src.add(2, f"if prev is not None and not 0 < (counter - prev) & {mask} <= {max_delta}:")
+        src.add(3, f"return reasons[classify(counter, prev, {max_delta}, {mask + 1})]")
+    src.add(2, "return out")
+    if seal is not None:
+        src.add(1, "def reset():")
+        src.add(2, "nonlocal last")
+        src.add(2, "last = None")
+    src.add(1, "return decode, reset" if seal is not None else "return decode, None")
+    decode, reset = src.build("make", f"decode {name}")(*_tables(seal), int.from_bytes, classify_counter,
+                                                       _COUNTER_REASON)
+    decode.__qualname__ = f"Codec.decode.{name}"
+    return decode, reset if reset is not None else _no_state

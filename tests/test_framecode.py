@@ -1,6 +1,6 @@
-"""hil.framecode: the generated per-message encode/unpack functions against the plain loops they stand for.
+"""hil.framecode: the generated per-message encode/decode functions against the plain loops they stand for.
 
-The reference for unpack is the loop the codec ran before the generated code
+The reference for decode's values is the loop the codec ran before the generated code
 (shift, mask, sign extension, range check, ``raw * scale + offset`` per
 signal), for encode's signal part :func:`hil.framecode.pack_checked` (the loop
 that also names the errors).  Both sides get the same layouts - those the codec compiles
@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.codec import Codec
-from hil.framecode import Frame, Layout, bit_limits, make_encoder, make_unpacker, pack_checked
+from hil.framecode import Frame, Layout, bit_limits, make_decoder, make_encoder, pack_checked
 from tests.dbcs import E2E_INTEL, PREAMBLE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,8 +57,8 @@ def codecs(tmp_path_factory) -> list[Codec]:
 # ---------------------------------------------------------------- references
 
 
-def reference_unpack(layouts: list[Layout], value: int) -> dict | None:
-    """The codec's decode loop before the generated code."""
+def reference_decode(layouts: list[Layout], value: int) -> dict | None:
+    """The codec's decode loop before the generated code; None: out of range."""
     out = {}
     for s in layouts:
         raw = (value >> s.shift) & s.mask
@@ -77,11 +77,12 @@ def same_number(a: object, b: object) -> bool:
     return not isinstance(a, float) or math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
-def assert_same_unpack(got: dict | None, want: dict | None) -> None:
+def assert_same_values(got: dict | str, want: dict | None) -> None:
+    """decode's result is the reference's: the same values (type, sign of zero), or "range" where it had none."""
     if want is None:
-        assert got is None
+        assert got == "range"
         return
-    assert got is not None and list(got) == list(want)
+    assert type(got) is dict and list(got) == list(want)
     for k in want:
         assert same_number(got[k], want[k]), (k, got[k], want[k])
 
@@ -156,12 +157,12 @@ def assert_encode_agrees(encode, layouts: dict[str, Layout | None], byteorder: s
 _PLAIN: dict[str, Codec] = {}
 
 
-def _unpack_layouts(codec: Codec, name: str) -> list[Layout]:
-    """The message's layouts in DBC order, E2E signals included: from a codec of the same DBC with E2E off."""
+def _plain(codec: Codec) -> Codec:
+    """A codec of the same DBC with E2E off: decode returns every signal's value, CRC and counter unchecked."""
     plain = _PLAIN.get(codec.dbc_path)
     if plain is None:
         plain = _PLAIN[codec.dbc_path] = Codec(codec.dbc_path, e2e=dict.fromkeys(codec.names, False))
-    return list(plain._msg(name).tx_signals.values())
+    return plain
 
 
 def _draw_message(data: st.DataObject, codecs: list[Codec]) -> tuple[Codec, str, object]:
@@ -173,15 +174,17 @@ def _draw_message(data: st.DataObject, codecs: list[Codec]) -> tuple[Codec, str,
 
 @settings(max_examples=400, deadline=None)
 @given(data=st.data())
-def test_unpack_matches_the_reference_loop(codecs, data):
-    codec, name, m = _draw_message(data, codecs)
+def test_decode_values_match_the_reference_loop(codecs, data):
+    codec, name, _ = _draw_message(data, codecs)
+    m = _plain(codec)._msg(name)
     value = data.draw(st.integers(0, (1 << (8 * m.dlc)) - 1))
-    assert_same_unpack(m.unpack(value), reference_unpack(_unpack_layouts(codec, name), value))
+    got = m.decode(value.to_bytes(m.dlc, m.byteorder))
+    assert_same_values(got, reference_decode(list(m.tx_signals.values()), value))
 
 
-def test_unpack_keeps_plus_zero_of_a_negative_scale(tmp_path_factory):
+def test_decode_keeps_plus_zero_of_a_negative_scale(codecs):
     """raw 0 of a negative scale: 0 * -0.5 = -0.0, + 0 = 0.0 - the generated code keeps the + 0."""
-    out = Codec(_odd_dbc(tmp_path_factory))._msg("Odd").unpack(0)
+    out = _plain(codecs[2])._msg("Odd").decode(bytes(8))
     assert out["Neg"] == 0 and math.copysign(1.0, out["Neg"]) == 1.0
 
 
@@ -247,12 +250,12 @@ def messages(draw) -> list[Layout]:
 
 @settings(max_examples=300, deadline=None)
 @given(messages(), st.sampled_from(["little", "big"]), st.data())
-def test_random_layouts_encode_and_unpack_as_the_loops(sigs, byteorder, data):
-    by_name = {s.name: s for s in sigs}
-    unpack = make_unpacker("T", sigs, 64)
-    encode = make_encoder("T", by_name, Frame(0x100, False, 8, byteorder, None), "x.dbc")
+def test_random_layouts_encode_and_decode_as_the_loops(sigs, byteorder, data):
+    by_name, frame = {s.name: s for s in sigs}, Frame(0x100, False, 8, byteorder, None)
+    decode, _ = make_decoder("T", sigs, frame, max_delta=1)
+    encode = make_encoder("T", by_name, frame, "x.dbc")
     for _ in range(5):
         value = data.draw(st.integers(0, 2**64 - 1))
-        assert_same_unpack(unpack(value), reference_unpack(sigs, value))
+        assert_same_values(decode(value.to_bytes(8, byteorder)), reference_decode(sigs, value))
     for _ in range(5):
         assert_encode_agrees(encode, by_name, byteorder, data.draw(signal_dicts(by_name)), ("T", "x.dbc"))
