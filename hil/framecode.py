@@ -211,6 +211,22 @@ def _compiled(source: str, filename: str) -> Any:
     return compile(source, filename, "exec")
 
 
+def _factory(args: str, signature: str, state: tuple[str, str] | None) -> _Source:
+    """Source of ``make(args)`` that defines the function ``signature`` over a closure variable ``state``.
+
+    ``state``: (name, initial value) of the per-message state the function
+    keeps between calls (an alive counter), or None.  ``make`` is called once
+    per Codec, so each Codec has its own state.
+    """
+    src = _Source(f"def make({args}):")
+    if state is not None:
+        src.add(1, f"{state[0]} = {state[1]}")
+    src.add(1, f"def {signature}:")
+    if state is not None:
+        src.add(2, f"nonlocal {state[0]}")
+    return src
+
+
 def _field(shift: int, bits: int, frame_bits: int) -> str:
     """``(value >> shift) & mask``, without the parts that change nothing."""
     expr = f"(value >> {shift})" if shift else "value"
@@ -313,12 +329,7 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     """
     given = [s for s in layouts.values() if s is not None]
     seal = frame.seal
-    src = _Source("def make(checked, Defer, new, Message, t0, t1, t2):")
-    if seal is not None:
-        src.add(1, "counter = 0")
-    src.add(1, "def encode(signals):")
-    if seal is not None:
-        src.add(2, "nonlocal counter")
+    src = _factory("checked, Defer, new, Message, t0, t1, t2", "encode(signals)", ("counter", "0") if seal else None)
     src.add(2, "try:")
     src.add(3, "value = 0")
     src.add(3, f"n = {len(given)}  # signals given")
@@ -377,12 +388,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
     ``reset()``: the next counter is OK whatever it is.
     """
     seal, bits = frame.seal, 8 * frame.dlc
-    src = _Source("def make(t0, t1, t2, from_bytes, classify, reasons):")
-    if seal is not None:
-        src.add(1, "last = None")
-    src.add(1, "def decode(data):")
-    if seal is not None:
-        src.add(2, "nonlocal last")
+    src = _factory("t0, t1, t2, from_bytes, classify, reasons", "decode(data)", ("last", "None") if seal else None)
     src.add(2, f"value = from_bytes(data, {frame.byteorder!r})")
     if seal is not None:
         src.add(2, f"if data[0] != {_crc(seal, bits)}:")
