@@ -23,8 +23,9 @@ code, a signal costs a few operations, against a loop iteration, a tuple
 unpacking of nine numbers and the operations the signal does not need (a
 sign extension of an unsigned signal, a range check that cannot fail, a
 multiplication by 1); the frame part saves a dozen attribute look-ups and
-a call.  Encode and decode take about 55-60 % of the time of the loops over
-precompiled tuples (docs/performance.md).
+a call.  With the CRC look-ups and the Message built slot by slot, encode
+takes about half the time it took with the loops and decode 55 %
+(docs/performance.md, "codec").
 
 Exactly the arithmetic of the plain loops - :func:`pack_checked`:
 ``round((v - offset) / scale)`` (Python's round-half-even), the clamp to the
