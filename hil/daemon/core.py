@@ -311,7 +311,7 @@ class DaemonCore:
         lim = self.cfg.limits
         e = self.last_error_m
         previous, self._u_previous = self._u_previous, u
-        slew = abs(u - previous) / (max(steps, 1) * self.period_s) if previous is not None else 0.0
+        slew = abs(u - previous) / ((steps if steps > 1 else 1) * self.period_s) if previous is not None else 0.0
         if abs(e) > lim.tracking_error_max_m:
             self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
                        f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
@@ -342,7 +342,7 @@ class DaemonCore:
             self.fault(now_s, FaultCode.POSITION_LIMIT,
                        f"position {x * 1e3:.3f} mm outside the soft limits [{lim.position_min_m * 1e3:g}, "
                        f"{lim.position_max_m * 1e3:g}] mm")
-        elif max(self.p1_Pa, self.p2_Pa) > lim.pressure_max_Pa:
+        elif self.p1_Pa > lim.pressure_max_Pa or self.p2_Pa > lim.pressure_max_Pa:
             self.fault(now_s, FaultCode.PRESSURE_LIMIT,
                        f"pressure p1 {self.p1_Pa / BAR_Pa:.2f} bar / p2 {self.p2_Pa / BAR_Pa:.2f} bar above "
                        f"{lim.pressure_max_Pa / BAR_Pa:g} bar")
@@ -385,7 +385,7 @@ class DaemonCore:
     # ------------------------------------------------------------ frames out
     def command(self, u_V: float, now_s: float) -> can.Message:
         """The valve command frame: u while active, else zero with the amplifier disabled."""
-        active = self.lifecycle.commanding
+        active = self.lifecycle.state is State.ACTIVE  # Lifecycle.commanding, without the property call
         self.last_command_time_s = now_s
         self.last_command_enabled = active
         values = self._command_values

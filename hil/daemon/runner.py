@@ -130,28 +130,33 @@ class BusRunner:
         next_deadline = start + period
         cpu0 = time.process_time()
         requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
+        # the per-frame calls, bound once (the loop runs a few thousand times a second)
+        recv, on_frame, on_tick, next_tick_s, send = self.bus.recv, core.on_frame, core.on_tick, core.next_tick_s, self._send
+        timer = self.trigger == "timer"
         self.rss_start_kB = rss_kB()
         try:
             while self._stop_signal is None and not core.finished:
                 now = clock()
-                due = min(next_status, core.next_tick_s(now))
-                if self.trigger == "timer":
-                    due = min(due, next_deadline)
+                due = next_tick_s(now)
+                if next_status < due:
+                    due = next_status
+                if timer and next_deadline < due:
+                    due = next_deadline
                 try:
-                    msg = self.bus.recv(timeout=max(0.0, due - now))
+                    msg = recv(timeout=due - now if due > now else 0.0)
                 except (can.CanError, OSError, ValueError) as exc:
                     self._bus_failure(clock(), f"receive failed: {exc}")
                     time.sleep(period)
                     msg = None
                 if msg is not None:
                     t_rx = clock()
-                    cmd = core.on_frame(msg, t_rx)
+                    cmd = on_frame(msg, t_rx)
                     if cmd is not None:
-                        self._send(cmd, t_rx)
+                        send(cmd, t_rx)
                     if self.recorder is not None:
                         self.recorder.rx(msg)
                 now = clock()
-                if self.trigger == "timer" and now >= next_deadline:
+                if timer and now >= next_deadline:
                     self.loop_timing.record(now - next_deadline)
                     late_periods = int((now - next_deadline) / period)
                     if late_periods:
@@ -160,10 +165,10 @@ class BusRunner:
                     next_deadline += (late_periods + 1) * period
                     cmd = core.control(now)
                     if cmd is not None:
-                        self._send(cmd, now)
-                cmd = core.on_tick(now)
+                        send(cmd, now)
+                cmd = on_tick(now)
                 if cmd is not None:
-                    self._send(cmd, now)
+                    send(cmd, now)
                 if requests:
                     self._serve(requests.popleft(), now)
                 if now >= next_status:
