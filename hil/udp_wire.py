@@ -38,6 +38,8 @@ import can
 import msgpack
 from can.interfaces.udp_multicast.utils import pack_message
 
+from hil.bus_errors import MalformedFrame
+
 log = logging.getLogger("hil.bus")
 
 # the fixed bytes of pack_message's map for a classic data frame (msgpack: 0x8b map of 11, 0xa0|n fixstr,
@@ -126,25 +128,25 @@ def _unpack_lean(datagram: bytes, timestamp: float) -> can.Message | None:
 def unpack_any(datagram: bytes, timestamp: float) -> can.Message:
     """python-can's decode (msgpack, ``Message(check=True)``) with the eleven keys required.
 
-    :raises can.CanOperationError: naming what is wrong with the datagram
+    :raises MalformedFrame: (a ``can.CanOperationError``) naming what is wrong with the datagram
     """
     try:
         fields = msgpack.unpackb(datagram, raw=False)
     except Exception as exc:  # msgpack raises ValueError subclasses, TypeError, and more on garbage
-        raise can.CanOperationError(f"could not unpack a received datagram of {len(datagram)} bytes: "
+        raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: "
                                     f"not msgpack ({type(exc).__name__}: {exc})") from exc
     if type(fields) is not dict:
-        raise can.CanOperationError(f"could not unpack a received datagram of {len(datagram)} bytes: expected a "
+        raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: expected a "
                                     f"map (python-can's pack_message), got {type(fields).__name__}")
     if fields.keys() != KEYS:
-        raise can.CanOperationError(f"could not unpack a received datagram of {len(datagram)} bytes: keys missing "
+        raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: keys missing "
                                     f"{sorted(KEYS - fields.keys())}, unknown keys {sorted(fields.keys() - KEYS)} "
                                     f"(python-can's pack_message sends exactly {sorted(KEYS)})")
     fields["timestamp"] = timestamp
     try:
         return can.Message(check=True, **fields)
     except (TypeError, ValueError) as exc:
-        raise can.CanOperationError(f"could not unpack a received datagram of {len(datagram)} bytes: "
+        raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: "
                                     f"not a valid CAN frame ({exc})") from exc
 
 

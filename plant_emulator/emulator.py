@@ -39,6 +39,7 @@ from typing import Any
 import can
 
 from hil.bus import BusError, open_bus
+from hil.bus_errors import MalformedFrame, log_malformed
 from hil.codec import Codec
 from hil.config import Disturbance
 from hil.e2e import AliveCounter
@@ -235,6 +236,7 @@ class BusLink:
         tx = [*signals.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
         self.sent: dict[str, int] = dict.fromkeys(tx, 0)
         self.commands_rejected = 0
+        self.malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
         self.encoder_counter: int | None = None
@@ -367,6 +369,10 @@ class BusLink:
             msg = self.bus.recv(timeout=timeout_s if timeout_s > 0.0 else 0.0)
         except InterruptedError:
             return None
+        except MalformedFrame as exc:  # garbage on an IP transport: counted and dropped, the bus works
+            self.malformed += 1
+            log_malformed(log, self.malformed, exc)
+            return None
         except (can.CanError, OSError) as exc:
             if self.stop is not None and self.stop.is_set():
                 return None  # a signal ended the wait
@@ -408,7 +414,8 @@ class BusLink:
         received = {n: self.codec.accepted.get(n, 0) for n in rx if n is not None}
         received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
         return {"sent": dict(self.sent), "received": received,
-                "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}}
+                "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}
+                | ({"unknown/malformed": self.malformed} if self.malformed else {})}
 
 
 # ------------------------------------------------------------------------ loops

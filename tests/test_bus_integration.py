@@ -163,3 +163,38 @@ def test_bad_config_refuses_to_start(tmp_path, module, args):
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 2
     assert f"{bad}: " in err and "refusing to start" in err and "Traceback" not in err
+
+
+def test_garbage_datagrams_on_the_group_are_counted_and_change_nothing():
+    """Anyone on an IP multicast group can send bytes that are no CAN frame: both processes count and drop
+    them (frames.rejected "unknown/malformed"), no fault, and the lock-step commands are those of a clean run."""
+    import socket
+
+    clean = demo_json("--lockstep", "--duration", "3")
+    stop = threading.Event()
+    sent = []
+
+    def spray() -> None:
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        try:
+            while not stop.is_set():
+                raw.sendto(b"\x8b\xa9timestamp not a frame", ("239.74.163.2", 43113))
+                sent.append(1)
+                time.sleep(0.005)
+        finally:
+            raw.close()
+
+    thread = threading.Thread(target=spray, daemon=True)
+    thread.start()
+    try:
+        run = demo_json("--lockstep", "--duration", "3")
+    finally:
+        stop.set()
+        thread.join(2)
+    assert run["exit_status"] == {"daemon": 0, "emulator": 0} and run["faults"] == []
+    assert run["frames"]["rejected"].get("unknown/malformed", 0) > 0, run["frames"]["rejected"]
+    assert run["emulator"]["frames"]["rejected"].get("unknown/malformed", 0) > 0, run["emulator"]["frames"]
+    assert {k for k in run["frames"]["rejected"]} == {"unknown/malformed"}
+    assert run["commands_sha256"] == clean["commands_sha256"] and run["steady"] == clean["steady"]
+    assert sent

@@ -31,6 +31,7 @@ from collections import Counter, deque
 
 import can
 
+from hil.bus_errors import MalformedFrame, log_malformed
 from hil.daemon.control import ControlServer, Request
 from hil.metrics import DurationHistogram
 from hil.daemon.core import WATCHED, DaemonCore
@@ -101,6 +102,7 @@ class BusRunner:
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
+        self.rx_malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
         #: receive -> command sent, 0.1 us bins (constant memory: a rig daemon runs for hours)
         self.latency = DurationHistogram(max_us=20_000, resolution_us=0.1)
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
@@ -144,6 +146,9 @@ class BusRunner:
                     due = next_deadline
                 try:
                     msg = recv(timeout=due - now if due > now else 0.0)
+                except MalformedFrame as exc:  # garbage on an IP transport: counted and dropped, the bus works
+                    self._malformed(exc)
+                    msg = None
                 except (can.CanError, OSError, ValueError) as exc:
                     self._bus_failure(clock(), f"receive failed: {exc}")
                     time.sleep(period)
@@ -231,6 +236,10 @@ class BusRunner:
                 if dt > self.core.period_s:
                     self.core.overruns += 1
 
+    def _malformed(self, exc: MalformedFrame) -> None:
+        self.rx_malformed += 1
+        log_malformed(log, self.rx_malformed, exc)
+
     def _bus_failure(self, now: float, reason: str) -> None:
         self.rx_errors += 1
         self._fault_bus(now, reason)
@@ -270,7 +279,8 @@ class BusRunner:
             "frames": {
                 "sent": dict(self.sent),
                 "received": dict(core.codec.accepted),
-                "rejected": {f"{m}/{r}": n for (m, r), n in sorted(core.codec.rejected.items())},
+                "rejected": {f"{m}/{r}": n for (m, r), n in sorted(core.codec.rejected.items())}
+                | ({"unknown/malformed": self.rx_malformed} if self.rx_malformed else {}),
             },
             "tx_errors": self.tx_errors,
             "rx_errors": self.rx_errors,
