@@ -21,6 +21,7 @@ from hil.config import PlantSection, SimSection
 from hil.controllers import LAWS, make_controller
 from hil.metrics import percentile
 from hil.sim import run_offline
+from hil.units import BAR_Pa
 
 
 def sched_fifo_allowed() -> bool:
@@ -150,7 +151,7 @@ def daemon_core_step_us(cfg, plant: PlantSection, *, steps: int = 5_000) -> dict
     now, u = 0.0, 0.0
     while len(samples) < steps:
         x, p1, p2 = sensors.sample(p.state)
-        fp = emu.encode("CylinderPressures", {"P1": p1 / 1e5, "P2": p2 / 1e5, "P1Valid": 1, "P2Valid": 1})
+        fp = emu.encode("CylinderPressures", {"P1": p1 / BAR_Pa, "P2": p2 / BAR_Pa, "P1Valid": 1, "P2Valid": 1})
         fe = emu.encode("EncoderPosition", {"Position": x, "PositionValid": 1, "Referenced": 1})
         active = core.state is State.ACTIVE
         t0 = clock()

@@ -22,8 +22,8 @@ import can
 from hil.codec import Codec
 from hil.daemon.lifecycle import FaultCode, State
 from hil.signals import SignalMap, SignalRef, StatusSignals, ValveSignals
+from hil.units import BAR_Pa
 
-BAR_Pa = 1e5
 
 class BusWatch:
     """The newest decoded signals of each DBC message, their arrival statistics and the decoder's rejects.

@@ -9,6 +9,7 @@ matplotlib.use("Agg")  # files only; no display on a rig computer or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 
 from hil.sim import RunRecord  # noqa: E402
+from hil.units import BAR_Pa  # noqa: E402
 
 THETA_LABELS = ("1/m", "b/m", "βA1", "βCi", "βkq", "βA2")
 
@@ -35,8 +36,8 @@ def plot_run(rec: RunRecord, path: str | Path) -> Path:
         axes[1].text(0.01, 0.95, "start-up (outside the steady band)", transform=axes[1].transAxes, fontsize=7, va="top")
     axes[2].plot(t, rec.u_V, "C2", lw=0.8)
     axes[2].set_ylabel("command u [V]")
-    axes[3].plot(t, [p / 1e5 for p in rec.p1_Pa], "C1", lw=0.8, label="$p_1$ (cap)")
-    axes[3].plot(t, [p / 1e5 for p in rec.p2_Pa], "C4", lw=0.8, label="$p_2$ (rod)")
+    axes[3].plot(t, [p / BAR_Pa for p in rec.p1_Pa], "C1", lw=0.8, label="$p_1$ (cap)")
+    axes[3].plot(t, [p / BAR_Pa for p in rec.p2_Pa], "C4", lw=0.8, label="$p_2$ (rod)")
     axes[3].set_ylabel("pressure [bar]")
     axes[3].legend(loc="upper right", fontsize=8)
     if with_estimates:

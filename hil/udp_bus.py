@@ -12,7 +12,8 @@ this machine:
   kernel receive timestamp, wall clock, becomes ``Message.timestamp``, as in
   python-can), then :func:`hil.udp_wire.unpack_canonical`; a datagram outside
   that lean layout takes :func:`hil.udp_wire.unpack_any` (python-can's decode),
-  and a malformed one raises ``can.CanOperationError`` naming what is wrong;
+  and a malformed one raises :class:`hil.bus_errors.MalformedFrame` (a
+  ``can.CanOperationError``) naming what is wrong, which the loops count and drop;
 * filters: python-can's ``_apply_filters`` hook attaches the kernel filter of
   :mod:`hil.udp_filter` (own looped-back frames and unwanted IDs never leave
   the kernel); where that filter is exact for the filters set,

@@ -134,20 +134,20 @@ def unpack_any(datagram: bytes, timestamp: float) -> can.Message:
         fields = msgpack.unpackb(datagram, raw=False)
     except Exception as exc:  # msgpack raises ValueError subclasses, TypeError, and more on garbage
         raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: "
-                                    f"not msgpack ({type(exc).__name__}: {exc})") from exc
+                             f"not msgpack ({type(exc).__name__}: {exc})") from exc
     if type(fields) is not dict:
         raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: expected a "
-                                    f"map (python-can's pack_message), got {type(fields).__name__}")
+                             f"map (python-can's pack_message), got {type(fields).__name__}")
     if fields.keys() != KEYS:
         raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: keys missing "
-                                    f"{sorted(KEYS - fields.keys())}, unknown keys {sorted(fields.keys() - KEYS)} "
-                                    f"(python-can's pack_message sends exactly {sorted(KEYS)})")
+                             f"{sorted(KEYS - fields.keys())}, unknown keys {sorted(fields.keys() - KEYS)} "
+                             f"(python-can's pack_message sends exactly {sorted(KEYS)})")
     fields["timestamp"] = timestamp
     try:
         return can.Message(check=True, **fields)
     except (TypeError, ValueError) as exc:
         raise MalformedFrame(f"could not unpack a received datagram of {len(datagram)} bytes: "
-                                    f"not a valid CAN frame ({exc})") from exc
+                             f"not a valid CAN frame ({exc})") from exc
 
 
 def layout_matches() -> bool:

@@ -31,10 +31,10 @@ from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.metrics import STEADY_FROM_S, StepStats
 from hil.signals import SignalMap, SignalRef
 from hil.trajectory import Reference, StopRamp
+from hil.units import BAR_Pa
 
 log = logging.getLogger("hil.core")
 
-BAR_Pa = 1e5  # for messages to people only: the bus units come from the signal map
 #: the states in which the watchdogs and the sensor checks run (bus open, valve zero or closed loop)
 WATCHED = frozenset((State.INACTIVE, State.ACTIVE))
 #: consecutive valve status frames whose spool feedback is off before a valve_feedback fault (one is a glitch)
@@ -389,9 +389,10 @@ class DaemonCore:
         self.last_command_time_s = now_s
         self.last_command_enabled = active
         values = self._command_values
-        self._u_sent_before_V, self._u_sent_V = self._u_sent_V, u_V if active else 0.0
+        u_sent = u_V if active else 0.0
+        self._u_sent_before_V, self._u_sent_V = self._u_sent_V, u_sent
         key, scale, offset = self._command
-        values[key] = ((u_V if active else 0.0) - offset) / scale
+        values[key] = (u_sent - offset) / scale
         if self._enable is not None:
             values[self._enable] = 1 if active else 0
         if self._echo is not None:

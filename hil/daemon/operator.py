@@ -23,12 +23,12 @@ import math
 from typing import TYPE_CHECKING, Any
 
 from hil.daemon.lifecycle import FaultCode, State
+from hil.units import BAR_Pa
 
 if TYPE_CHECKING:
     from hil.daemon.runner import BusRunner
 
 COMMANDS = ("status", "arm", "start", "stop", "estop", "reset")
-BAR_Pa = 1e5
 
 
 class Refused(Exception):

@@ -31,6 +31,7 @@ from hil.metrics import percentile  # noqa: E402
 from hil.daemon.lifecycle import State  # noqa: E402
 from hil.signals import SignalRef  # noqa: E402
 from hil.trace.replay import ReplayRun  # noqa: E402
+from hil.units import BAR_Pa  # noqa: E402
 
 STATE_NAMES = [s.name.lower() for s in State]
 STATE_COLOURS = {"unconfigured": "0.6", "inactive": "C0", "active": "C2", "fault": "C3", "finalized": "0.3"}
@@ -123,7 +124,7 @@ def series(run: ReplayRun) -> dict[str, Any]:
             for c, ref in chambers.items():
                 if sig and ref.message == k:
                     p_ts[c].append(msg.timestamp)
-                    p[c].append(_si(sig, ref, math.nan) / 1e5)  # bar on the plot
+                    p[c].append(_si(sig, ref, math.nan) / BAR_Pa)  # bar on the plot
         elif k == smap.command_message and not received[i]:
             sig = dec_c(msg.data)
             if sig:
