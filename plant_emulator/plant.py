@@ -66,7 +66,10 @@ class Plant:
         self._y = array([0.0] * 4)
         self._inputs = array([0.0] * params.substeps)  # the held input of each sub-step of one step()
         self.reset()
-        self.derivatives(0.0, self.state, 0.0)  # compile (or load the cached code) now, not in the first period
+        # compile (or load the cached code) both kernels now, not in the first period of a loop: the sub-step
+        # kernel on a scratch copy of the state, so the plant stays at its initial state
+        self.derivatives(0.0, self.state, 0.0)
+        kernel.substeps(array(list(self._y)), self.parameters, 0.0, self._h, self._inputs, self._n_sub)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
