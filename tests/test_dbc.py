@@ -61,6 +61,8 @@ FAULT_CODES = {
     9: "command_slew",
     10: "operator_estop",
     11: "sensor_status",
+    13: "command_limit",
+    14: "scheduling_stall",
     255: "internal",
 }
 

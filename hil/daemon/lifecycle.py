@@ -34,10 +34,12 @@ class FaultCode(IntEnum):
     TRACKING_ERROR = 6
     BUS_ERROR = 7
     ESTIMATOR_DISAGREEMENT = 8
-    COMMAND_SLEW = 9
+    COMMAND_SLEW = 9        # the command rate limiter engaged limits.command_slew_fault_steps steps running
     OPERATOR_ESTOP = 10
     SENSOR_STATUS = 11
     VALVE_FEEDBACK = 12
+    COMMAND_LIMIT = 13      # the law computed a command beyond limits.command_max_V (or not a number)
+    SCHEDULING_STALL = 14   # the daemon itself was not scheduled for longer than daemon.stall_timeout_s
     INTERNAL = 255
 
 
