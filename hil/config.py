@@ -240,7 +240,10 @@ class LimitsConfig:
     position_max_m: float = check()
     pressure_max_Pa: float = check(POSITIVE)
     command_max_V: float = check(POSITIVE, default=10.0)
+    #: a rate limiter, as a valve amplifier's ramp: the command moves at most this fast (limited steps counted)
     command_slew_V_per_s: float = check(POSITIVE, default=5000.0)
+    #: the limiter engaged this many control steps running: the law is fighting the plant -> command_slew fault
+    command_slew_fault_steps: int = check(between(1, 100000), default=20)
     tracking_error_max_m: float = check(POSITIVE, default=0.02)
     estimator_disagreement_max_m: float = check(POSITIVE, default=0.001)
     spool_feedback_error_max_V: float = check(POSITIVE, default=1.0)
@@ -253,7 +256,16 @@ class LimitsConfig:
 @dataclass(frozen=True)
 class DaemonSettings:
     trigger: Literal["sensor", "timer"] = "sensor"
+    #: no sensor frame *arrived* (kernel receive time) for this long -> stale fault
     stale_timeout_s: float = check(POSITIVE, default=0.005)
+    #: a frame that waited this long in the socket means the daemon itself was not scheduled: a stall,
+    #: drained and counted (not a sensor fault)
+    stall_detect_s: float = check(POSITIVE, default=0.002)
+    #: the daemon itself not scheduled for longer than this (the valve held its last command) -> fault
+    stall_timeout_s: float = check(POSITIVE, default=0.005)
+    #: AUTOSAR E2E MaxDeltaCounter of received frames: an alive counter step of up to this is accepted
+    #: (the frames between counted lost), beyond it the frame is rejected (counter_skip)
+    e2e_max_counter_delta: int = check(between(1, 255), default=1)
     lockstep_stale_timeout_s: float = check(POSITIVE, default=30.0)
     startup_timeout_s: float = check(POSITIVE, default=10.0)
     status_period_s: float = check(POSITIVE, default=0.01)
@@ -285,6 +297,9 @@ class ProcessFiles:
         """The DBC file, relative to the directory of the config file."""
         return (Path(self.source).parent / self.dbc).resolve()
 
+    #: AUTOSAR E2E MaxDeltaCounter of the frames this process receives (the daemon's is configurable)
+    max_counter_delta = 1
+
     def make_codec(self) -> Codec:
         """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`).
 
@@ -292,7 +307,7 @@ class ProcessFiles:
         map that does not fit the DBC one on the map's key.
         """
         try:
-            return self.signals.make_codec(self.dbc_path)
+            return self.signals.make_codec(self.dbc_path, max_counter_delta=self.max_counter_delta)
         except ConfigError:
             raise
         except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
@@ -314,6 +329,9 @@ class DaemonConfig(ProcessFiles):
     trajectory: Trajectory
     source: str = ""
 
+    @property
+    def max_counter_delta(self) -> int:  # type: ignore[override]
+        return self.daemon.e2e_max_counter_delta
 
 
 def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
