@@ -79,7 +79,7 @@ def test_one_lost_encoder_frame_rides_through(daemon_cfg, sim_config):
 
 
 def test_stale_encoder_faults_on_tick_and_commands_zero(daemon_cfg, sim_config):
-    cfg = replace(daemon_cfg, lockstep=False)
+    cfg = replace(daemon_cfg, lockstep=False, daemon=replace(daemon_cfg.daemon, stale_timeout_s=0.005))
     from hil.codec import Codec
     from hil.controllers import make_controller
     from hil.daemon.core import DaemonCore
@@ -89,12 +89,22 @@ def test_stale_encoder_faults_on_tick_and_commands_zero(daemon_cfg, sim_config):
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
     assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is not None
     assert core.on_tick(0.004) is None and core.state is State.INACTIVE
-    cmd = core.on_tick(0.0061)
+    assert not core.watchdog_due(0.005) and core.watchdog_due(0.0050004)
+    cmd = core.on_tick(0.0050004)
     assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.STALE_ENCODER
     assert cmd is not None
     sig = _command(cfg, bytes(cmd.data))
     assert sig["SpoolCommand"] == 0 and sig["Enable"] == 0
-    assert "limit 5 ms" in core.lifecycle.faults[0].reason
+    # what happened, in one line, and a reading never shown as if it were the limit
+    assert "no valid EncoderPosition frame arrived for 5.0004 ms (limit 5 ms, daemon.stale_timeout_s)" \
+        in core.lifecycle.faults[0].reason
+
+
+def test_ms_beyond_shows_enough_decimals_to_exceed_the_limit():
+    from hil.units import ms_beyond
+    assert ms_beyond(0.0071, 0.005) == "7.1 ms"
+    assert ms_beyond(0.0050004, 0.005) == "5.0004 ms"
+    assert ms_beyond(0.00501, 0.005) == "5.01 ms"
 
 
 @pytest.mark.parametrize("signals, code", [
@@ -156,8 +166,7 @@ def _feed(core, emu, t, x):
     ({"tracking_error_max_m": 0.002}, 0.003, FaultCode.TRACKING_ERROR, "limits.tracking_error_max_m"),
     ({"estimator_disagreement_max_m": 1e-4}, 0.0015, FaultCode.ESTIMATOR_DISAGREEMENT,
      "limits.estimator_disagreement_max_m"),
-    ({"command_slew_V_per_s": 100.0}, 0.0008, FaultCode.COMMAND_SLEW, "limits.command_slew_V_per_s"),
-    ({"command_max_V": 0.5}, 0.0008, FaultCode.COMMAND_SLEW, "limits.command_max_V"),
+    ({"command_max_V": 0.5}, 0.0008, FaultCode.COMMAND_LIMIT, "limits.command_max_V"),
 ])
 def test_safety_limits_trip_name_the_limit_and_zero_the_valve(daemon_cfg, limits, x, code, names):
     core, emu, t = _active_core(daemon_cfg, **limits)
@@ -166,6 +175,24 @@ def test_safety_limits_trip_name_the_limit_and_zero_the_valve(daemon_cfg, limits
     assert names in core.lifecycle.faults[0].reason
     sig = _command(daemon_cfg, bytes(cmd.data))
     assert sig["SpoolCommand"] == 0 and sig["Enable"] == 0
+
+
+def test_slew_limit_ramps_the_command_and_faults_only_when_it_holds_on(daemon_cfg):
+    """A rate limiter, as an amplifier's ramp: an encoder jump makes the law ask for a step; the command moves
+    0.1 V a period (100 V/s) towards it, and only a limiter engaged 3 steps running latches command_slew."""
+    core, emu, t = _active_core(daemon_cfg, command_slew_V_per_s=100.0, command_slew_fault_steps=3)
+    before = core.last_command_V
+    sent = []
+    for k in range(3):
+        cmd = _feed(core, emu, t + 0.001 * k, 0.0008)
+        sent.append(_command(daemon_cfg, bytes(cmd.data)))
+        if k < 2:
+            assert core.state is State.ACTIVE and sent[-1]["Enable"] == 1
+            assert abs(sent[-1]["SpoolCommand"] - before) <= 0.1 * (k + 1) + 1e-3  # 0.001 V steps on the wire
+    assert core.slew_limited_steps == 3
+    assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.COMMAND_SLEW
+    assert "engaged 3 steps running" in core.lifecycle.faults[0].reason
+    assert sent[-1]["SpoolCommand"] == 0 and sent[-1]["Enable"] == 0
 
 
 def test_shipped_limits_hold_in_a_clean_run(daemon_cfg, sim_config):

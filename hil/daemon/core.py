@@ -9,7 +9,13 @@ Time base of the reference: the count of encoder sample periods since
 activation, advanced by the alive counter's step (a lost frame still advances
 time; without a counter in the signal map, one period per encoder frame), so
 a lock-step run is deterministic and a real-time run follows the emulator's
-sample clock.
+sample clock.  In real time a gap of a whole counter modulus or more (a 4-bit
+counter wraps after 16 ms) is unwrapped with the frames' arrival times.
+
+Time: ``now_s`` of :meth:`on_frame` is when the frame *arrived* (the kernel's
+receive time on the caller's monotonic clock), so a frame that waited in the
+socket while this process was not scheduled is still fresh; the watchdogs
+measure how long no frame arrived, never how long this process slept.
 
 Which frames and signals carry what, and in which units, is the signal map of
 the config (:mod:`hil.signals`); the core reads it once, here, into plain
@@ -31,7 +37,7 @@ from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.metrics import STEADY_FROM_S, StepStats
 from hil.signals import SignalMap, SignalRef
 from hil.trajectory import Reference, StopRamp
-from hil.units import BAR_Pa
+from hil.units import BAR_Pa, ms_beyond
 
 log = logging.getLogger("hil.core")
 
@@ -57,6 +63,13 @@ class DaemonCore:
         self.step_on_encoder = step_on_encoder
         d = cfg.daemon
         self.stale_s = d.lockstep_stale_timeout_s if cfg.lockstep else d.stale_timeout_s
+        self._stale_key = "daemon.lockstep_stale_timeout_s" if cfg.lockstep else "daemon.stale_timeout_s"
+        #: real time: unwrap the encoder counter with arrival times (lock-step time is the counter alone)
+        self._unwrap_by_time = not cfg.lockstep
+        self._slew_V_per_period = cfg.limits.command_slew_V_per_s * self.period_s
+        self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
+        self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
+        self._slew_run = 0           # ... running, now
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
         th = cfg.controller.adaptation.theta_initial
@@ -141,7 +154,7 @@ class DaemonCore:
         self._x_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
-        self._u_previous: float | None = None
+        self._u_previous = 0.0  # the last active command, V: where the rate limiter starts from
         self.active_since_s: float | None = None
 
     # ------------------------------------------------------------------ life
@@ -152,7 +165,7 @@ class DaemonCore:
         """Go active: the reference ramps from where the cylinder stands onto eq (35)."""
         self.lifecycle.activate()
         self.controller.reset()
-        self._u_previous = None
+        self._u_previous, self._slew_run = 0.0, 0  # the valve was at zero: the first command ramps from there
         self.reference = Reference(self.cfg.trajectory, start_m=x_start_m)
         self.samples_active = 0
         self.stop_at_s = math.inf
@@ -182,8 +195,11 @@ class DaemonCore:
         self.lifecycle.fault(now_s - self.start_s, code, reason)
 
     # ------------------------------------------------------------- frames in
-    def on_frame(self, msg: can.Message, now_s: float) -> can.Message | None:
-        """A received frame; returns the command frame to send when it triggered a control step."""
+    def on_frame(self, msg: can.Message, now_s: float, transmit: bool = True) -> can.Message | None:
+        """A received frame that arrived at ``now_s``; returns the command frame to send when it triggered a
+        control step.  ``transmit=False``: the step runs (the law's state follows every sample), but no
+        frame is built - the caller is draining a queue and sends, with :meth:`command_now`, only the
+        command of the newest sample (a frame built and dropped would advance the E2E counter)."""
         decoded = self.codec.decode(msg)
         if decoded is None:
             if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
@@ -195,7 +211,7 @@ class DaemonCore:
             self._pressures(name, chambers, sig, now_s)
             return None
         if name == self.encoder_message:
-            return self._step(sig, now_s)
+            return self._step(sig, now_s, transmit)
         fb = self._feedback
         if fb is not None and name == fb[0]:
             self.spool_feedback_V = sig[fb[1]] * fb[2] + fb[3]
@@ -244,13 +260,22 @@ class DaemonCore:
     def _reject_summary(self) -> str:
         return ", ".join(f"{m}/{r}: {n}" for (m, r), n in sorted(self.codec.rejected.items())) or "none"
 
-    def _step(self, sig: dict[str, float], now_s: float) -> can.Message | None:
+    def _step(self, sig: dict[str, float], now_s: float, transmit: bool) -> can.Message | None:
         """An accepted encoder sample: checks; then, when stepping on the sensor, the control step."""
         if self._counter is None:
             steps = 1
         else:
             counter = int(sig[self._counter])
-            steps = 1 if self.last_counter is None else (counter - self.last_counter) % self._counter_modulus or 1
+            if self.last_counter is None:
+                steps = 1
+            else:
+                modulus = self._counter_modulus
+                steps = (counter - self.last_counter) % modulus or 1
+                if self._unwrap_by_time and self.encoder_time_s is not None:
+                    # whole counter turns the gap held, from the arrival times (1 ms jitter cannot add one)
+                    turns = round(((now_s - self.encoder_time_s) / self.period_s - steps) / modulus)
+                    if turns > 0:
+                        steps += turns * modulus
             self.last_counter = counter
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
@@ -260,10 +285,11 @@ class DaemonCore:
         if self.lifecycle.state in WATCHED:
             self._check_sensors(sig, x, now_s)
         self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
-        return self.control(now_s) if self.step_on_encoder else None
+        return self.control(now_s, transmit) if self.step_on_encoder else None
 
-    def control(self, now_s: float) -> can.Message | None:
-        """One control step on the newest encoder sample (the timer trigger calls this on its deadlines)."""
+    def control(self, now_s: float, transmit: bool = True) -> can.Message | None:
+        """One control step on the newest encoder sample (the timer trigger calls this on its deadlines); its
+        command frame, unless ``transmit`` is False."""
         x = self._x_m
         if x is None:
             return None
@@ -280,7 +306,8 @@ class DaemonCore:
             self.samples_active += steps
             t = self.last_t_s = self.samples_active * self.period_s
             xd, dxd = self.reference.sample(t)
-            u = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
+            u_law = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
+            u = self._rate_limited(u_law, steps)
             e = self.last_error_m = x - xd
             self.last_reference_m, self.last_command_V = xd, u
             (self._steady if t >= STEADY_FROM_S else self._transient).add(e, u)
@@ -289,7 +316,7 @@ class DaemonCore:
                 self.x_m.append(x)
                 self.xd_m.append(xd)
                 self.u_V.append(u)
-            self._check_step(x, u, steps, now_s)
+            self._check_step(x, u_law, now_s)
             if t >= self.stop_at_s and self.lifecycle.state is State.ACTIVE:
                 self.lifecycle.deactivate()  # at rest: this step's command is already zero and disabled
                 log.info("operator stop: at rest at %.3f mm, valve zeroed", xd * 1e3)
@@ -298,7 +325,16 @@ class DaemonCore:
         elif state is State.FAULT and self.reference is not None:
             self.samples_active += steps  # a latched run keeps its clock: it still ends at duration_s
             self._run_over(self.samples_active * self.period_s)
+        if not transmit:
+            self.superseded_commands += 1
+            return None
         return self.command(u, now_s)
+
+    def command_now(self, now_s: float) -> can.Message:
+        """The command of the last control step (after steps run with ``transmit=False``): u of that step
+        while active, else zero and disabled."""
+        self.superseded_commands -= 1  # the last of them is sent after all
+        return self.command(self.last_command_V, now_s)
 
     def _run_over(self, t_s: float) -> bool:
         """True (and finished) once ``t_s`` of closed loop reached ``duration_s``."""
@@ -306,12 +342,28 @@ class DaemonCore:
             self.finished = True
         return self.finished
 
-    def _check_step(self, x: float, u: float, steps: int, now_s: float) -> None:
+    def _rate_limited(self, u: float, steps: int) -> float:
+        """The command moved at most ``limits.command_slew_V_per_s`` from the last one over the periods elapsed
+        (a valve amplifier's ramp): a start, or the first step after a gap, ramps instead of jumping."""
+        previous = self._u_previous
+        most = self._slew_V_per_period * (steps if steps > 1 else 1)
+        if u > previous + most:
+            u = previous + most
+        elif u < previous - most:
+            u = previous - most
+        else:
+            self._slew_run = 0
+            self._u_previous = u
+            return u
+        self.slew_limited_steps += 1
+        self._slew_run += 1
+        self._u_previous = u
+        return u
+
+    def _check_step(self, x: float, u_law: float, now_s: float) -> None:
         """The safety limits of an active step; a trip latches a fault and this step commands zero."""
         lim = self.cfg.limits
         e = self.last_error_m
-        previous, self._u_previous = self._u_previous, u
-        slew = abs(u - previous) / ((steps if steps > 1 else 1) * self.period_s) if previous is not None else 0.0
         if abs(e) > lim.tracking_error_max_m:
             self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
                        f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
@@ -322,12 +374,13 @@ class DaemonCore:
                        f"encoder sample {x * 1e3:.3f} mm is {self.estimator.innovation_m * 1e3:+.3f} mm from the "
                        f"estimator's prediction, beyond {lim.estimator_disagreement_max_m * 1e3:g} mm "
                        f"(limits.estimator_disagreement_max_m)")
-        elif abs(u) > lim.command_max_V:
-            self.fault(now_s, FaultCode.COMMAND_SLEW, f"command {u:.3f} V beyond the limit {lim.command_max_V:g} V "
-                       f"(limits.command_max_V)")
-        elif slew > lim.command_slew_V_per_s:
-            self.fault(now_s, FaultCode.COMMAND_SLEW, f"command slew {slew:.0f} V/s beyond the limit "
-                       f"{lim.command_slew_V_per_s:g} V/s (limits.command_slew_V_per_s)")
+        elif not abs(u_law) <= lim.command_max_V:  # also NaN
+            self.fault(now_s, FaultCode.COMMAND_LIMIT, f"the law computed {u_law:.3f} V, beyond the limit "
+                       f"{lim.command_max_V:g} V (limits.command_max_V)")
+        elif self._slew_run >= lim.command_slew_fault_steps:
+            self.fault(now_s, FaultCode.COMMAND_SLEW, f"the command rate limiter ({lim.command_slew_V_per_s:g} V/s, "
+                       f"limits.command_slew_V_per_s) engaged {self._slew_run} steps running (limit "
+                       f"{lim.command_slew_fault_steps}, limits.command_slew_fault_steps): the law is fighting the plant")
 
     def _check_sensors(self, sig: dict[str, float], x: float, now_s: float) -> None:
         lim = self.cfg.limits
@@ -335,9 +388,10 @@ class DaemonCore:
         if (valid is not None and not sig[valid]) or (error is not None and sig[error]):
             self.fault(now_s, FaultCode.SENSOR_STATUS, self._encoder_status_text)
         elif self.pressure_time_s is None or now_s - self.pressure_time_s > self.stale_s:
-            age = "never received" if self.pressure_time_s is None else f"{(now_s - self.pressure_time_s) * 1e3:.1f} ms old"
-            self.fault(now_s, FaultCode.STALE_PRESSURE,
-                       f"{self._pressure_names} {age} at an encoder sample (limit {self.stale_s * 1e3:g} ms)")
+            age = ("never received" if self.pressure_time_s is None
+                   else f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} old")
+            self.fault(now_s, FaultCode.STALE_PRESSURE, f"{self._pressure_names} {age} at an encoder sample "
+                       f"(limit {self.stale_s * 1e3:g} ms, {self._stale_key})")
         elif not lim.position_min_m <= x <= lim.position_max_m:
             self.fault(now_s, FaultCode.POSITION_LIMIT,
                        f"position {x * 1e3:.3f} mm outside the soft limits [{lim.position_min_m * 1e3:g}, "
@@ -348,6 +402,16 @@ class DaemonCore:
                        f"{lim.pressure_max_Pa / BAR_Pa:g} bar")
 
     # ------------------------------------------------------------ time passes
+    def watchdog_due(self, now_s: float) -> bool:
+        """Whether :meth:`on_tick` at ``now_s`` would latch a stale fault (the caller first makes sure that no
+        frame is waiting in its socket: a frame that arrived is not a silent sensor)."""
+        if self.lifecycle.state not in WATCHED:
+            return False
+        if self.encoder_time_s is None:
+            return now_s - self.start_s > self.cfg.daemon.startup_timeout_s
+        return now_s - self.encoder_time_s > self.stale_s or (
+            self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s)
+
     def on_tick(self, now_s: float) -> can.Message | None:
         """Watchdogs between frames; a zero command at once on a fault latched outside a control step,
         then every period while the encoder is silent."""
@@ -360,12 +424,14 @@ class DaemonCore:
                                f"of start-up")
             elif now_s - self.encoder_time_s > self.stale_s:
                 self.fault(now_s, FaultCode.STALE_ENCODER,
-                           f"no valid {self.encoder_message} frame for {(now_s - self.encoder_time_s) * 1e3:.1f} ms "
-                           f"(limit {self.stale_s * 1e3:g} ms)")
+                           f"no valid {self.encoder_message} frame arrived for "
+                           f"{ms_beyond(now_s - self.encoder_time_s, self.stale_s)} (limit {self.stale_s * 1e3:g} ms, "
+                           f"{self._stale_key})")
             elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
                 self.fault(now_s, FaultCode.STALE_PRESSURE,
-                           f"no valid {self._pressure_names} frame for {(now_s - self.pressure_time_s) * 1e3:.1f} ms "
-                           f"(limit {self.stale_s * 1e3:g} ms)")
+                           f"no valid {self._pressure_names} frame arrived for "
+                           f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} (limit {self.stale_s * 1e3:g} ms, "
+                           f"{self._stale_key})")
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
         if self.lifecycle.state is State.FAULT:
             if self.duration_s is not None and (encoder_silent or self.reference is None):
@@ -439,4 +505,6 @@ class DaemonCore:
             "state_at_stop": (self.lifecycle.state if self.state_at_stop is None else self.state_at_stop).name.lower(),
             "faults": [f.as_dict() for f in self.lifecycle.faults],
             "missed_samples": self.missed_samples,
+            "slew_limited_steps": self.slew_limited_steps,
+            "superseded_commands": self.superseded_commands,
         }

@@ -16,6 +16,17 @@ filled by the control socket's thread; the loop tests it once per iteration
 and applies a request between two frames.  A command that leaves the valve
 disabled (estop) sends the zero command at once, not at the next sample.
 
+Time on an ordinary machine (the host may not run this process for a few ms):
+each frame's arrival is its kernel receive timestamp (``Message.timestamp``,
+wall clock) carried onto the loop's monotonic clock, and that is the time the
+core sees.  A frame that waited longer than ``daemon.stall_detect_s`` in the
+socket means this process was not scheduled: the loop drains the socket, feeds
+every queued frame to the core, steps the law once on the newest sample and
+counts the stall (count, longest, histogram; beyond ``daemon.stall_timeout_s`` a
+``scheduling_stall`` fault).  Before a stale watchdog may fire, the socket is
+polled once more: a frame waiting there is a late daemon, not a silent sensor.
+docs/reliability.md says how each kind of gap is told apart.
+
 Memory: nothing grows per frame (latency and jitter in preallocated histograms,
 the core's metrics streaming); the summary's ``rss_kB`` shows it.
 """
@@ -24,6 +35,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import logging
+import math
 import resource
 import signal
 import time
@@ -39,11 +51,17 @@ from hil.daemon.lifecycle import FaultCode, State
 from hil.daemon.operator import Operator
 from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
+from hil.units import ms_beyond
 
 log = logging.getLogger("hil.runner")
 
 #: errno values that mean the interface itself is gone (down, removed), not a full queue
 LINK_GONE = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO}
+#: a receive timestamp older than this, or in the future, is not trusted (an interface without one): the frame
+#: counts as arrived when it was read
+MAX_FRAME_AGE_S = 10.0
+#: frames fed to the core in one drain at most, before the loop looks at its clock again
+DRAIN_MAX = 1000
 
 
 def rss_kB() -> int:
@@ -115,6 +133,14 @@ class BusRunner:
         self.suppressed = 0  # frames not sent because of listen-only
         self.control = control
         self.operator = Operator(self)
+        #: how long the oldest queued frame had waited when this process got the CPU back, once per stall
+        self.stalls = DurationHistogram(max_us=1_000_000, resolution_us=10.0)
+        # lock-step: the emulator waits for each command, so frames never queue beyond one instant and a slow
+        # daemon is no stall (the lock-step stale timeout is the bound); every frame is stepped and commanded
+        d = core.cfg.daemon
+        self._stall_detect_s = math.inf if core.cfg.lockstep else d.stall_detect_s
+        self._stall_timeout_s = d.lockstep_stale_timeout_s if core.cfg.lockstep else d.stall_timeout_s
+        self._held: can.Message | None = None  # a frame already read, handled by the next iteration
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._stop_signal = signum
@@ -134,6 +160,8 @@ class BusRunner:
         requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
         # the per-frame calls, bound once (the loop runs a few thousand times a second)
         recv, on_frame, on_tick, next_tick_s, send = self.bus.recv, core.on_frame, core.on_tick, core.next_tick_s, self._send
+        watchdog_due, wall, recorder = core.watchdog_due, time.time, self.recorder
+        stall_detect = self._stall_detect_s
         timer = self.trigger == "timer"
         self.rss_start_kB = rss_kB()
         try:
@@ -144,22 +172,31 @@ class BusRunner:
                     due = next_status
                 if timer and next_deadline < due:
                     due = next_deadline
-                try:
-                    msg = recv(timeout=due - now if due > now else 0.0)
-                except MalformedFrame as exc:  # garbage on an IP transport: counted and dropped, the bus works
-                    self._malformed(exc)
-                    msg = None
-                except (can.CanError, OSError, ValueError) as exc:
-                    self._bus_failure(clock(), f"receive failed: {exc}")
-                    time.sleep(period)
-                    msg = None
+                if self._held is not None:
+                    msg, self._held = self._held, None
+                else:
+                    try:
+                        msg = recv(timeout=due - now if due > now else 0.0)
+                    except MalformedFrame as exc:  # garbage on an IP transport: counted and dropped, the bus works
+                        self._malformed(exc)
+                        msg = None
+                    except (can.CanError, OSError, ValueError) as exc:
+                        self._bus_failure(clock(), f"receive failed: {exc}")
+                        time.sleep(period)
+                        msg = None
                 if msg is not None:
                     t_rx = clock()
-                    cmd = on_frame(msg, t_rx)
+                    age = wall() - msg.timestamp  # how long the frame waited since the kernel received it
+                    if not 0.0 <= age < MAX_FRAME_AGE_S:
+                        age = 0.0
+                    if age > stall_detect:
+                        cmd = self._drain(msg, t_rx, age)
+                    else:
+                        if recorder is not None:
+                            recorder.rx(msg)
+                        cmd = on_frame(msg, t_rx - age)
                     if cmd is not None:
                         send(cmd, t_rx)
-                    if self.recorder is not None:
-                        self.recorder.rx(msg)
                 now = clock()
                 if timer and now >= next_deadline:
                     self.loop_timing.record(now - next_deadline)
@@ -171,6 +208,10 @@ class BusRunner:
                     cmd = core.control(now)
                     if cmd is not None:
                         send(cmd, now)
+                if watchdog_due(now):
+                    self._held = self._poll()  # a frame waiting in the socket: this process was late, not the sensor
+                    if self._held is not None:
+                        continue
                 cmd = on_tick(now)
                 if cmd is not None:
                     send(cmd, now)
@@ -194,6 +235,48 @@ class BusRunner:
         if self._stop_signal is not None:
             log.info("stopped by %s", signal.Signals(self._stop_signal).name)
         return 1 if ended_in_fault else 0
+
+    def _poll(self) -> can.Message | None:
+        """A frame already waiting in the socket, or None (never blocks; a receive error is left to the loop)."""
+        try:
+            return self.bus.recv(timeout=0.0)
+        except MalformedFrame as exc:
+            self._malformed(exc)
+        except (can.CanError, OSError, ValueError):
+            pass
+        return None
+
+    def _drain(self, first: can.Message, t_rx: float, age_s: float) -> can.Message | None:
+        """This process was not scheduled for ``age_s`` (the first frame waited that long): the stall counted
+        (and latched as a fault beyond ``daemon.stall_timeout_s``), then every queued frame to the core, in
+        order and with its arrival time, the law stepping on each sample; only the newest sample's command
+        is returned to be sent, the older ones are superseded (counted by the core)."""
+        core, clock, wall, recorder = self.core, time.perf_counter, time.time, self.recorder
+        self.stalls.record(age_s)
+        if age_s > self._stall_timeout_s and core.state in WATCHED:
+            core.fault(t_rx, FaultCode.SCHEDULING_STALL,
+                       f"daemon not scheduled for {ms_beyond(age_s, self._stall_timeout_s)} (limit "
+                       f"{self._stall_timeout_s * 1e3:g} ms, daemon.stall_timeout_s): the sensor frames waited in "
+                       f"its socket while the valve held its last command")
+        stepped_before = core.superseded_commands
+        msg: can.Message | None = first
+        arrival = t_rx - age_s
+        for _ in range(DRAIN_MAX):  # the rest, if any, waits for the next iteration, in order
+            if recorder is not None:
+                recorder.rx(msg)
+            core.on_frame(msg, arrival, False)
+            msg = self._poll()
+            if msg is None:
+                break
+            age = wall() - msg.timestamp
+            now = clock()
+            arrival = now - age if 0.0 <= age < MAX_FRAME_AGE_S else now
+        else:
+            if msg is not None:
+                self._held = msg
+        if core.superseded_commands > stepped_before:
+            return core.command_now(core.encoder_time_s)
+        return None
 
     def _serve(self, request: Request, now: float) -> None:
         """Apply one operator command; a valve it disabled gets its zero command now."""
@@ -266,6 +349,16 @@ class BusRunner:
         if self.recorder is not None:
             self.recorder.close()
 
+    def stalls_summary(self) -> dict:
+        """Count, longest and percentiles (ms) of the stalls, with the bounds that classify them."""
+        h = self.stalls
+        return {"count": h.n, "longest_ms": round(h.max_us * 1e-3, 3) if h.n else None,
+                "p50_ms": round(h.percentile_us(50) * 1e-3, 3) if h.n else None,
+                "p99_ms": round(h.percentile_us(99) * 1e-3, 3) if h.n else None,
+                "total_ms": round(h.sum_us * 1e-3, 3),
+                "detect_ms": self._stall_detect_s * 1e3 if math.isfinite(self._stall_detect_s) else None,
+                "timeout_ms": self._stall_timeout_s * 1e3}
+
     def summary(self) -> dict:
         """The run's figures: tracking, latency, timing and frame counts."""
         core = self.core
@@ -274,6 +367,8 @@ class BusRunner:
             "latency_us": self.latency.summary(),
             "overruns": core.overruns,
             "deadline_misses": self.deadline_misses,
+            # times this process was not scheduled while sensor frames waited in its socket (ride-through)
+            "stalls": self.stalls_summary(),
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
             "loop": self.loop_timing.summary(self.deadline_misses) if self.loop_timing is not None else None,
             "frames": {
