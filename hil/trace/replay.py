@@ -13,6 +13,10 @@ EncoderCounterEcho still equal).
 The core's reference time base is the encoder alive-counter count, not the
 clock, so a lock-step run of this project replays bit-exactly; a real-time
 run does too unless a watchdog or a timer-trigger deadline fell differently.
+Where the live daemon was not scheduled and drained its socket (hil.daemon.runner),
+it stepped on every queued sample but sent only the newest one's command: in
+a trace with directions that shows as received encoder frames with no sent
+command between them, and the replayed core supersedes the same commands.
 
 Which frames the daemon received (the trace's *view*):
 
@@ -239,6 +243,7 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
     deadlines = sorted(frames[i].timestamp for i in recorded) if timer else []
     next_deadline = 0
     after_finish = 0
+    drained = drained_samples(frames, received, codec.key(core.encoder_message), cmd_key) if view == "daemon" else set()
 
     def emit(cmd: can.Message | None, now: float, index: int | None, source: str, grew: bool) -> None:
         if cmd is not None:
@@ -265,7 +270,7 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
             n = len(core.t_s)
             emit(core.control(d), d, None, "deadline", len(core.t_s) > n)
         n_enc, n_steps = accepted.get(core.encoder_message, 0), len(core.t_s)
-        cmd = core.on_frame(msg, now)
+        cmd = core.on_frame(msg, now, i not in drained)
         grew = len(core.t_s) > n_steps
         emit(cmd, now, i, "frame", grew)
         if accepted.get(core.encoder_message, 0) > n_enc:
@@ -279,6 +284,28 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
         emit(core.command(0.0, last), last, None, "shutdown", False)
     core.lifecycle.finalize()
     return ReplayRun(trace, settings, core, view, received, computed, recorded, samples, after_finish, t0)
+
+
+def drained_samples(frames: list[can.Message], received: list[bool], encoder_key: tuple[int, bool],
+                    command_key: tuple[int, bool]) -> set[int]:
+    """Trace indices of received encoder frames whose command the live daemon superseded: the next received
+    encoder frame came before any sent command (it drained them from its socket after a stall).  Empty for a
+    trace without sent commands (listen-only, or no directions)."""
+    drained: set[int] = set()
+    pending: int | None = None
+    sent_any = False
+    for i, msg in enumerate(frames):
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:  # no data frame of the DBC's (the codec's view)
+            continue
+        key = (msg.arbitration_id, bool(msg.is_extended_id))
+        if not received[i]:
+            if key == command_key:
+                pending, sent_any = None, True
+        elif key == encoder_key:
+            if pending is not None:
+                drained.add(pending)
+            pending = i
+    return drained if sent_any else set()
 
 
 # --------------------------------------------------------------- comparison
