@@ -236,6 +236,10 @@ class BusLink:
         tx = [*signals.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
         self.sent: dict[str, int] = dict.fromkeys(tx, 0)
         self.commands_rejected = 0
+        #: False while a late real-time loop catches up: the instants it passes are built (counters advance)
+        #: but not sent, as frames lost on the wire; counted by message in :attr:`unpublished`
+        self.publishing = True
+        self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
         self.malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
@@ -298,6 +302,14 @@ class BusLink:
                 signals[key] = hi
         return signals
 
+    def _out(self, name: str, msg: can.Message) -> None:
+        """Send frame ``msg`` of message ``name`` and count it, or count it unpublished (catching up)."""
+        if not self.publishing:
+            self.unpublished[name] += 1
+            return
+        self._send(msg)
+        self.sent[name] += 1
+
     def _send(self, msg: can.Message) -> None:
         hook = self.frame_hook
         if hook is None:
@@ -321,8 +333,7 @@ class BusLink:
         for name, values, chambers in self._pressure_plans:
             for key, i, scale, offset in chambers:
                 values[key] = ((p2_Pa if i else p1_Pa) - offset) / scale
-            self._send(self.codec.encode(name, self._clamped(name, values)))
-            self.sent[name] += 1
+            self._out(name, self.codec.encode(name, self._clamped(name, values)))
 
     def send_encoder(self, x_m: float) -> int:
         """Send the encoder frame; returns its sequence number (what a command answering it echoes)."""
@@ -337,8 +348,7 @@ class BusLink:
         if self._codec_counter:
             counter = self.codec.sent_counter(msg)
         self.latency.sent(counter, self.clock())
-        self._send(msg)
-        self.sent[name] += 1
+        self._out(name, msg)
         self.encoder_counter = counter
         return counter
 
@@ -357,8 +367,7 @@ class BusLink:
                 values[key] = int(flag)
         if self._rejected is not None:
             values[self._rejected] = self.commands_rejected % self._rejected_modulus
-        self._send(self.codec.encode(name, self._clamped(name, values)))
-        self.sent[name] += 1
+        self._out(name, self.codec.encode(name, self._clamped(name, values)))
         self.command_invalid = False
 
     # --------------------------------------------------------------- receive
@@ -414,6 +423,7 @@ class BusLink:
         received = {n: self.codec.accepted.get(n, 0) for n in rx if n is not None}
         received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
         return {"sent": dict(self.sent), "received": received,
+                "unpublished": {n: c for n, c in self.unpublished.items() if c},
                 "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}
                 | ({"unknown/malformed": self.malformed} if self.malformed else {})}
 
@@ -428,6 +438,7 @@ class RunStats:
     resends: int = 0
     late_periods: int = 0
     max_lateness_ns: int = 0
+    stalls: int = 0  # wake-ups a period or more late (real time), each caught up
 
 
 class RealtimeLoop:
@@ -437,9 +448,13 @@ class RealtimeLoop:
     commands that arrived in it, then the new instant is published
     (CylinderPressures, EncoderPosition, ValveStatus when due).  Between
     deadlines ``bus.recv(timeout=remaining)`` waits for commands; that is the
-    only sleep.  If the loop wakes more than a period late, every missed period
-    is integrated (plant time keeps up with wall time), only the newest
-    instant is published, and the unpublished instants count as late_periods.
+    only sleep.  If the loop wakes more than a period late (its host did not
+    run it: a stall), every missed period is integrated (a real plant does not
+    stop), the frames of the instants it passed are built but not sent (their
+    alive counters advance, as for frames lost on the wire: the daemon sees a
+    counter step of the periods skipped, what a rig shows after lost frames),
+    only the newest instant is published, and the unpublished instants count
+    as late_periods.
     """
 
     def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
@@ -479,11 +494,18 @@ class RealtimeLoop:
                 continue
             late = now - deadline
             behind = late // period_ns           # further deadlines that passed meanwhile
-            for _ in range(behind + 1):
-                core.advance()
             if behind:
+                link.publishing = False
+                try:
+                    for _ in range(behind):
+                        core.advance()
+                        self._publish()
+                finally:
+                    link.publishing = True
                 stats.late_periods += behind
+                stats.stalls += 1
                 log.debug("%d period(s) late at t = %.3f s", behind, core.t_s)
+            core.advance()
             if late > stats.max_lateness_ns:
                 stats.max_lateness_ns = late
             self._publish()
@@ -680,6 +702,7 @@ class Emulator:
             "stale_commands": stats.stale_commands,
             "resends": stats.resends,
             "late_periods": stats.late_periods,
+            "stalls": {"count": stats.stalls, "longest_ms": round(stats.max_lateness_ns * 1e-6, 3) if stats.stalls else None},
             "max_lateness_us": round(stats.max_lateness_ns / 1000.0, 1),
             "valve_timeouts": self.core.valve_timeouts,
             "e2e_latency_us": self.link.latency.summary(),
