@@ -7,7 +7,14 @@ lockstep: false                      # true: the emulator advances one period pe
 
 daemon:
   trigger: sensor                    # sensor: step on each encoder frame (latest pressures); timer: absolute deadlines
-  stale_timeout_s: 0.005             # encoder or pressure data older than this -> fault
+  # Timing bounds of this profile: the daemon against the emulator on an ordinary computer (a desktop,
+  # a laptop, a CI runner, a cloud VM: no PREEMPT_RT, a hypervisor that takes the CPU away for a few ms a
+  # few times a minute; `hil doctor` measures it). A rig keeps strict bounds: config/rig_example/daemon.yaml,
+  # both side by side with the figures behind them in docs/reliability.md ("Timing profiles").
+  stale_timeout_s: 0.05              # no encoder or pressure frame *arrived* for this long -> fault (rig: 0.005)
+  stall_detect_s: 0.002              # a frame that waited this long in the socket: the daemon was not scheduled
+  stall_timeout_s: 0.1               # the daemon itself not scheduled this long -> scheduling_stall fault (rig: 0.005)
+  e2e_max_counter_delta: 7           # alive counter steps up to 7 accepted (frames lost in an emulator stall; rig: 1)
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz
@@ -34,8 +41,9 @@ limits:
   position_min_m: -0.31              # soft stroke limits inside the +-0.32 m end stops
   position_max_m: 0.31
   pressure_max_Pa: 2.0e7             # 200 bar: above the 90 bar supply means a sensor fault
-  command_max_V: 10.0                # a computed command beyond this -> fault (the law saturates at u_max_V)
-  command_slew_V_per_s: 5000.0       # 5 V per 1 ms period; beyond -> fault
+  command_max_V: 10.0                # the law computed a command beyond this (or NaN) -> command_limit fault
+  command_slew_V_per_s: 5000.0       # rate limiter, 5 V per 1 ms period: a start or a gap ramps (as an amplifier)
+  command_slew_fault_steps: 20       # the limiter engaged this many steps running -> command_slew fault
   tracking_error_max_m: 0.02         # |x - x_d| beyond 20 mm while active -> fault (PID runs at about 7 mm)
   estimator_disagreement_max_m: 0.001  # encoder sample beyond 1 mm from the estimator's prediction: a jump
   spool_feedback_error_max_V: 1.0    # ValveStatus.SpoolFeedback this far from the command, 2 frames running: valve fault

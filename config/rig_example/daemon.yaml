@@ -9,7 +9,12 @@ lockstep: false                      # true: the emulator advances one period pe
 
 daemon:
   trigger: sensor                    # sensor: step on each encoder frame (latest pressures); timer: absolute deadlines
-  stale_timeout_s: 0.005             # encoder or pressure data older than this -> fault
+  # Strict rig bounds (docs/reliability.md, "Timing profiles"): an RT kernel, an isolated CPU; `hil doctor
+  # --config config/rig_example/daemon.yaml` on the rig's computer says whether it holds them.
+  stale_timeout_s: 0.005             # no encoder or pressure frame arrived for this long -> fault
+  stall_detect_s: 0.002              # a frame that waited this long in the socket: the daemon was not scheduled
+  stall_timeout_s: 0.005             # the daemon itself not scheduled this long -> scheduling_stall fault
+  e2e_max_counter_delta: 1           # any lost frame is a counter_skip rejection
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # RIG_CTRL_STAT at 100 Hz
@@ -34,8 +39,9 @@ limits:
   position_min_m: -0.31              # soft stroke limits inside the +-0.32 m end stops
   position_max_m: 0.31
   pressure_max_Pa: 2.0e7             # 200 bar: above the 90 bar supply means a sensor fault
-  command_max_V: 10.0                # a computed command beyond this -> fault (the law saturates at u_max_V)
-  command_slew_V_per_s: 5000.0       # 5 V per 1 ms period; beyond -> fault
+  command_max_V: 10.0                # the law computed a command beyond this (or NaN) -> command_limit fault
+  command_slew_V_per_s: 5000.0       # rate limiter, 5 V per 1 ms period: a start or a gap ramps (as an amplifier)
+  command_slew_fault_steps: 20       # the limiter engaged this many steps running -> command_slew fault
   tracking_error_max_m: 0.02         # |x - x_d| beyond 20 mm while active -> fault (PID runs at about 7 mm)
   estimator_disagreement_max_m: 0.001  # |x_hat - x_measured| beyond 1 mm: the estimate lost the encoder
 
