@@ -10,6 +10,8 @@ import ctypes.util
 import gc
 import logging
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from hil.config import RealtimeConfig
 
@@ -30,7 +32,7 @@ def apply_realtime(cfg: RealtimeConfig) -> dict[str, object]:
             log.warning("real-time: SCHED_FIFO refused (%s); running with the default scheduler", exc)
     if cfg.lock_memory:
         try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc = _libc()
             if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
                 raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
             granted["mlockall"] = True
@@ -64,3 +66,30 @@ def restore_scheduler() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
+
+
+@contextmanager
+def realtime_applied(cfg: RealtimeConfig) -> Iterator[dict[str, object]]:
+    """The daemon's real-time settings (:func:`apply_realtime`, :func:`freeze_gc`) for a measurement in this
+    process, and the process as it was afterwards (`hil doctor`: a measuring command must not leave itself
+    SCHED_FIFO, locked or with the collector off).  Yields what was granted, with ``gc_frozen``."""
+    policy, param, affinity = os.sched_getscheduler(0), os.sched_getparam(0), os.sched_getaffinity(0)
+    gc_was_enabled = gc.isenabled()
+    granted = apply_realtime(cfg)
+    granted["gc_frozen"] = freeze_gc(cfg)
+    try:
+        yield granted
+    finally:
+        if granted["gc_frozen"]:
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
+        if granted["mlockall"]:
+            _libc().munlockall()
+        if granted["cpu_affinity"] is not None:
+            os.sched_setaffinity(0, affinity)
+        os.sched_setscheduler(0, policy, param)  # the policy this process started with
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
