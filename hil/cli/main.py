@@ -5,10 +5,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from hil.cli import bench_cmd, ctl_cmd, demo_cmd, monitor_cmd, replay_cmd, report_cmd, run_cmd, sim_cmd
+from hil.cli import bench_cmd, ctl_cmd, demo_cmd, doctor_cmd, monitor_cmd, replay_cmd, report_cmd, run_cmd, sim_cmd
 from hil.schema import ConfigError
 
-SUBCOMMANDS = (demo_cmd, sim_cmd, run_cmd, ctl_cmd, monitor_cmd, bench_cmd, replay_cmd, report_cmd)
+SUBCOMMANDS = (demo_cmd, sim_cmd, run_cmd, ctl_cmd, monitor_cmd, bench_cmd, doctor_cmd, replay_cmd, report_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
