@@ -448,16 +448,17 @@ def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str
     ``machine`` :func:`machine_facts`, ``realtime`` what :func:`hil.rt.apply_realtime`
     granted, ``rt_cfg`` what the config asked for, ``round_trip`` :func:`ping`'s figures.
     """
+    if not lateness["wakeups"]:
+        return {"can_hold": False, "reasons": ["no wake-up was measured (a duration shorter than one period)"],
+                "needs": [], "notes": [], "suggested_stale_timeout_s": None}
     measured_s = lateness["measured_s"]
-    worst_s = (lateness["lateness_us"]["max"] or 0.0) * 1e-6 if lateness["wakeups"] else 0.0
+    worst_s = lateness["lateness_us"]["max"] * 1e-6
     reasons, needs, notes = [], [], []
     for b in lateness["late_beyond"]:
         if b["count"]:
             reasons.append(f"{b['count']} wake-up{'s' if b['count'] != 1 else ''} late beyond {b['name']} "
                            f"({b['bound_s'] * 1e3:g} ms) in {measured_s:g} s, {b['per_min']:g} per minute; "
                            f"the worst {worst_s * 1e3:.2f} ms")
-    if not lateness["wakeups"]:
-        reasons.append("no wake-up was measured (duration shorter than one period)")
     can_hold = not reasons
     suggested = None
     if can_hold:
@@ -481,7 +482,8 @@ def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str
                          else "SCHED_FIFO (refused here): CAP_SYS_NICE or an rtprio limit, as the systemd unit of "
                               "deploy/ grants")
         if rt_cfg.lock_memory and not realtime.get("mlockall"):
-            needs.append("locked memory (mlockall refused here): LimitMEMLOCK=infinity, as the systemd unit of deploy/ sets")
+            needs.append("locked memory (mlockall refused here): LimitMEMLOCK=infinity, as the systemd unit of "
+                         "deploy/ sets")
         if machine["virtualised"]:
             needs.append("a machine that is not a VM, or a VM with dedicated vCPUs: the hypervisor can stall the guest")
         suggested = suggested_timeout_s(worst_s)
@@ -500,10 +502,10 @@ def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str
             notes.append(f"{round_trip['lost']} of {round_trip['pings_sent']} pings lost on the bus: the daemon "
                          f"counts such losses as missed samples")
         rtt_max_us = round_trip["round_trip_us"]["max"]
-        stale_s = lateness["late_beyond"][0]["bound_s"]
-        if rtt_max_us is not None and not math.isnan(rtt_max_us) and rtt_max_us * 1e-6 > stale_s:
-            notes.append(f"the worst round trip ({rtt_max_us / 1e3:.2f} ms) exceeds {lateness['late_beyond'][0]['name']}"
-                         f" ({stale_s * 1e3:g} ms): samples can reach the daemon older than the bound")
+        stale = lateness["late_beyond"][0]
+        if rtt_max_us is not None and not math.isnan(rtt_max_us) and rtt_max_us * 1e-6 > stale["bound_s"]:
+            notes.append(f"the worst round trip ({rtt_max_us / 1e3:.2f} ms) exceeds {stale['name']} "
+                         f"({stale['bound_s'] * 1e3:g} ms): samples can reach the daemon older than the bound")
     return {"can_hold": can_hold, "reasons": reasons, "needs": needs, "notes": notes,
             "suggested_stale_timeout_s": suggested}
 

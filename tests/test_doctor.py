@@ -119,6 +119,11 @@ def test_the_stall_bound_counts_where_the_config_has_it():
     assert "daemon.stale_timeout_s: 0.024, daemon.stall_timeout_s: 0.024" in "\n".join(verdict["needs"])
 
 
+def test_no_wake_up_measured_is_no_verdict():
+    verdict = doctor.assess(lateness([]), PLAIN, GRANTED, RealtimeConfig())
+    assert not verdict["can_hold"] and verdict["needs"] == [] and "no wake-up" in verdict["reasons"][0]
+
+
 def test_late_periods_are_missed_and_skipped():
     recorder = doctor.LatenessRecorder([STALE], PERIOD_S)
     assert recorder.record(0.0035, 0.0) == 3

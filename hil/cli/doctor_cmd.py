@@ -70,8 +70,9 @@ def run(args: argparse.Namespace) -> int:
         reexec_in_private_netns()  # does not return
     taken = {m.frame_id for m in cantools.database.load_file(cfg.dbc_path).messages} & {doctor.PING_ID, doctor.ECHO_ID}
     if taken:
-        print(f"hil doctor: the DBC {cfg.dbc_path} uses the round trip's IDs " + ", ".join(f"0x{i:X}" for i in sorted(taken))
-              + "; cannot ping on this bus without disturbing it", file=sys.stderr)
+        ids = ", ".join(f"0x{i:X}" for i in sorted(taken))
+        print(f"hil doctor: the DBC {cfg.dbc_path} uses the round trip's IDs {ids}; cannot ping on this bus "
+              f"without disturbing it", file=sys.stderr)
         return 2
     period_s = cfg.controller.period_s
     machine = doctor.machine_facts()
@@ -129,7 +130,8 @@ def text_report(r: dict[str, Any]) -> str:
         f"{m['kernel_version']}), {m['cpus']} CPUs ({m['cpus_usable']} usable), isolcpus {m['isolcpus'] or 'none'}, "
         f"nohz_full {m['nohz_full'] or 'none'}, {vm}, sched_rt_runtime_us {m['sched_rt_runtime_us']}",
         f"real time   SCHED_FIFO {'priority ' + str(g['sched_fifo']) if g['sched_fifo'] else 'not granted'}, "
-        f"mlockall {'granted' if g['mlockall'] else 'not granted'}, CPU affinity {g['cpu_affinity'] or 'as inherited'}, "
+        f"mlockall {'granted' if g['mlockall'] else 'not granted'}, "
+        f"CPU affinity {g['cpu_affinity'] or 'as inherited'}, "
         f"gc {'frozen' if g['gc_frozen'] else 'not frozen'}",
         f"wake-up lateness [us]  p50 {_us(lat['p50'])}  p99 {_us(lat['p99'])}  p99.9 {_us(lat['p99.9'])}  "
         f"max {_us(lat['max'])}   (wake-ups {r['wakeups']}, periods missed {r['periods_missed']})",
@@ -139,7 +141,8 @@ def text_report(r: dict[str, Any]) -> str:
         label = f"{b['name']} {b['bound_s'] * 1e3:g} ms"
         lines.append(f"  {label:<44}{b['count']:>7}{b['per_min']:>12.3g}{b['per_min_upper_95']:>12.3g}")
     if r["late_events"]:
-        lines.append("late events  " + ", ".join(f"t={e['t_s']:.3f} s: {e['late_ms']:.2f} ms" for e in r["late_events"]))
+        events = (f"t={e['t_s']:.3f} s: {e['late_ms']:.2f} ms" for e in r["late_events"])
+        lines.append("late events  " + ", ".join(events))
     if rt["measured"]:
         rtt = rt["round_trip_us"]
         echo = rt["echo_process"]
