@@ -33,7 +33,7 @@ from typing import Any
 
 import can
 
-from hil.bus import open_bus
+from hil.bus import BusError, open_bus
 from hil.config import DaemonSettings, RealtimeConfig
 from hil.metrics import DurationHistogram
 from hil.rt import apply_realtime, freeze_gc
@@ -226,8 +226,9 @@ class EchoProcess:
         if line.strip() != "ready":
             self.child.kill()
             _, err = self.child.communicate()
+            last = (err or line).strip().splitlines()
             raise RoundTripError(f"the echo process did not open the bus (exit {self.child.returncode}): "
-                                 f"{(err or line).strip()[-2000:] or 'no output'}")
+                                 f"{last[-1] if last else 'no output'}")
 
     def stop(self) -> dict[str, Any]:
         """SIGTERM to the echo process (this one's child, by its PID); what it counted.  Again: the same."""
@@ -525,4 +526,7 @@ if __name__ == "__main__":  # the echo process of measure_round_trip: python -m 
     if len(sys.argv) != 4 or sys.argv[1] != "echo":
         sys.exit("usage: python -m hil.doctor echo PROFILE_JSON REALTIME_JSON (the far end of hil doctor's round trip)")
     rt = json.loads(sys.argv[3])
-    sys.exit(echo(json.loads(sys.argv[2]), RealtimeConfig(**{**rt, "cpu_affinity": tuple(rt["cpu_affinity"])})))
+    try:
+        sys.exit(echo(json.loads(sys.argv[2]), RealtimeConfig(**{**rt, "cpu_affinity": tuple(rt["cpu_affinity"])})))
+    except BusError as exc:
+        sys.exit(str(exc))  # one line on stderr: the parent's reason
