@@ -20,6 +20,9 @@ from hil.experiment import PairSpec, run_pair
 from hil.netns import reexec_in_private_netns
 from plant_emulator.faults import load_scenario
 
+#: Fault codes that say the machine did not keep the loop's timing (not the plant or the bus content).
+TIMING_FAULTS = ("stale_encoder", "stale_pressure", "scheduling_stall")
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -84,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
     for name, text in logs.items():
         if "ERROR" in text or "Traceback" in text:
             sys.stderr.write(f"--- {name} log ---\n{text}")
+    hint = None if scenario is not None else timing_fault_hint(summary, args.config)  # a scenario asks for its fault
+    if hint:
+        print(hint, file=sys.stderr)
     if scenario is not None:  # a latched fault (daemon exit 1) is the expected end of a fault scenario
         return 0 if dae_status in (0, 1) and emu_status == 0 else 1
     return 0 if dae_status == 0 and emu_status == 0 else 1
@@ -124,6 +130,9 @@ def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_statu
     lost = {name: None if "exited" in emulator else count - received.get(name, 0) for name, count in sent.items()}
     lost[encoder_message] = daemon["missed_samples"]
     return {**daemon, "case": case, "e2e_latency_us": emulator.get("e2e_latency_us"),
+            "stalls": daemon.get("stalls"),
+            "emulator_late": {"late_periods": emulator.get("late_periods"),
+                              "max_lateness_us": emulator.get("max_lateness_us")},
             "frames_lost": lost, "emulator": emulator,
             "exit_status": {"daemon": dae_status, "emulator": emu_status}}
 
@@ -143,4 +152,27 @@ def demo_table(s: dict) -> str:
         f"overruns {s['overruns']}  frames lost {sum(n or 0 for n in s['frames_lost'].values())}  rejected {rejected}  "
         f"cpu daemon {s['cpu_pct']:.1f} %  emulator {s['emulator'].get('cpu_pct', float('nan')):.1f} %  "
         f"RSS daemon {s['rss_kB']['start']} -> {s['rss_kB']['end']} kB",
+        f"stalls of the daemon {_stalls_text(s.get('stalls'))}  "
+        f"emulator late periods {_or_dash(s['emulator'].get('late_periods'), 'd')}  "
+        f"max lateness {_or_dash(s['emulator'].get('max_lateness_us'), '.0f', ' us')}",
     ])
+
+
+def _or_dash(value, fmt: str, unit: str = "") -> str:
+    return "-" if value is None else f"{value:{fmt}}{unit}"
+
+
+def _stalls_text(stalls: dict | None) -> str:
+    """The daemon's scheduling stalls: count and longest, "-" where the summary has none."""
+    if not stalls:
+        return "-"
+    return (f"{_or_dash(stalls.get('count'), 'd')} (longest {_or_dash(stalls.get('longest_ms'), '.1f', ' ms')})")
+
+
+def timing_fault_hint(summary: dict, config: Path) -> str | None:
+    """One line for stderr when the run ended in a timing fault: the machine may be the cause, not the law."""
+    faults = summary.get("faults") or []
+    if not faults or faults[0].get("code") not in TIMING_FAULTS:
+        return None
+    return (f"hil demo: the run ended in the timing fault {faults[0]['code']}: this machine may not hold the "
+            f"configured bounds: run `hil doctor --config {config}`")
