@@ -82,6 +82,18 @@ def _problems(pair: PairResult) -> list[str]:
     return out
 
 
+def _faulted(pair: PairResult) -> list[str]:
+    """Why a run counts as faulted (its figures cannot meet a target): a non-zero exit, a fault, no summary."""
+    out = []
+    if pair.dae_status != 0 or pair.emu_status != 0:
+        out.append(f"exit status daemon {pair.dae_status}, emulator {pair.emu_status}")
+    if pair.daemon is None:
+        out.append("no daemon summary")
+    else:
+        out += [f"fault {f['code']}: {f['reason']}" for f in pair.daemon.get("faults") or []]
+    return out
+
+
 def _pct(summary: dict | None, key: str) -> float | None:
     return None if summary is None else summary.get(key)
 
@@ -144,7 +156,7 @@ def bus_figures(config: Path, plant_config: Path, workdir: Path, *, durations: D
                         case=2, lockstep=lockstep, bus=bus,
                         wall_limit_s=None if lockstep else 5.0 + 1.1 * duration)
         pair = run_pair(spec, cfg_path.parent, progress(f"{labels[name]} ({duration:g} s)"))
-        out[name] = {"pair": pair, "problems": _problems(pair), "duration_s": duration}
+        out[name] = {"pair": pair, "problems": _problems(pair), "faulted": _faulted(pair), "duration_s": duration}
     period_s = load_daemon_config(config).controller.period_s
     return {
         "latency": latency_figures(out["latency"]["pair"]),
@@ -153,4 +165,5 @@ def bus_figures(config: Path, plant_config: Path, workdir: Path, *, durations: D
         "lockstep": lockstep_figures(out["lockstep"]["pair"], period_s),
         "durations_s": {name: run["duration_s"] for name, run in out.items()},
         "problems": {name: run["problems"] for name, run in out.items() if run["problems"]},
+        "faulted": {name: run["faulted"] for name, run in out.items() if run["faulted"]},
     }

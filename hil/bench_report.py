@@ -5,7 +5,9 @@
 into the object that ``hil bench --json`` prints; :func:`rows` sets each
 figure beside its target (the targets of this 2-core shared machine, Python
 3.11; a target is a yardstick printed in the table, never an assertion);
-:func:`table` renders them.
+:func:`table` renders them.  A figure measured in a bus run that faulted (a
+fault in the daemon's summary, a non-zero exit or no summary) does not meet its
+target, whatever its value: ``faulted_runs`` in the JSON says why.
 """
 from __future__ import annotations
 
@@ -77,6 +79,7 @@ def assemble(*, machine: dict, quick: bool, controller_step_us: dict, codec_us: 
                                  "bus_run": bus.get("lockstep"), "in_process_run": offline},
         "bus_load_pct": bus_load_pct,
         "problems": bus.get("problems", {}),
+        "faulted_runs": bus.get("faulted", {}),
         "wall_s": wall_s,
     }
     result["targets"] = [asdict(r) for r in rows(result)]
@@ -90,8 +93,9 @@ class Row:
     figure: str
     measured: str           # as printed
     target: str             # "-" when the figure has none
-    met: bool | None        # None: no target, or not measured
+    met: bool | None        # None: no target, or not measured; False too when the run behind it faulted
     value: float | None = None
+    run: str | None = None  # the bus run the figure comes from (hil.bench_bus), None: in-process
 
 
 def _num(v: float | None, digits: int = 1) -> str:
@@ -107,14 +111,31 @@ def _check(value: float | None, op: str, limit: float) -> bool | None:
 
 
 def _row(figure: str, measured: str, value: float | None, op: str | None = None, limit: float | None = None,
-         unit: str = "") -> Row:
+         unit: str = "", run: str | None = None) -> Row:
     if op is None:
-        return Row(figure, measured, "-", None, value)
-    return Row(figure, measured, f"{op} {limit:g}{unit}", _check(value, op, limit), value)
+        return Row(figure, measured, "-", None, value, run)
+    return Row(figure, measured, f"{op} {limit:g}{unit}", _check(value, op, limit), value, run)
+
+
+def _faulted(row: Row, faulted: dict[str, list[str]]) -> Row:
+    """A row whose bus run faulted: said so beside the figure, and its target not met."""
+    if row.run is None or row.run not in faulted:
+        return row
+    return Row(row.figure, f"{row.measured} (run {row.run} faulted)", row.target,
+               None if row.target == "-" else False, row.value, row.run)
+
+
+def targets_met(r: dict) -> bool:
+    """Every target met (or without a figure) and no bus run faulted: the exit status of `hil bench`."""
+    return not r.get("faulted_runs") and all(row["met"] is not False for row in r.get("targets") or [])
 
 
 def rows(r: dict) -> list[Row]:
-    """Every figure of the result beside its target."""
+    """Every figure of the result beside its target (not met where the run behind it faulted)."""
+    return [_faulted(row, r.get("faulted_runs") or {}) for row in _rows(r)]
+
+
+def _rows(r: dict) -> list[Row]:
     t = TARGETS
     out: list[Row] = []
     for law, fig in (r.get("controller_step_us") or {}).items():
@@ -134,35 +155,36 @@ def rows(r: dict) -> list[Row]:
     for key, label, target in (("latency_us", "daemon latency", "latency"), ("e2e_latency_us", "sample -> command", "e2e")):
         lat = r.get(key) or {}
         for q in ("p50", "p99"):
-            out.append(_row(f"{label} {q}", f"{_num(lat.get(q))} us", lat.get(q), "<=", t[f"{target}_{q}_us"], " us"))
+            out.append(_row(f"{label} {q}", f"{_num(lat.get(q))} us", lat.get(q), "<=", t[f"{target}_{q}_us"], " us",
+                            run="latency"))
         out.append(_row(f"{label} p99.9 / max", f"{_num(lat.get('p99.9'))} / {_num(lat.get('max'))} us",
-                        lat.get("p99.9")))
+                        lat.get("p99.9"), run="latency"))
     loop = r.get("loop") or {}
-    for key, label in (("realtime", "real-time on"), ("no_realtime", "real-time off")):
+    for key, label, run in (("realtime", "real-time on", "loop_rt"), ("no_realtime", "real-time off", "loop_no_rt")):
         fig = loop.get(key)
         jit = (fig or {}).get("jitter_us") or {}
         out.append(_row(f"timer jitter p99 / max, {label}",
-                        f"{_num(jit.get('p99'))} / {_num(jit.get('max'))} us", jit.get("p99")))
+                        f"{_num(jit.get('p99'))} / {_num(jit.get('max'))} us", jit.get("p99"), run=run))
         miss = (fig or {}).get("deadline_miss_pct")
         text = f"{_num(miss, 3)} % ({(fig or {}).get('deadline_misses', 'n/a')} of {(fig or {}).get('deadlines', 'n/a')})"
         faults = (fig or {}).get("faults") or []
         if faults:
             text += f", fault {faults[0]['code']} at {faults[0]['t_s']:.1f} s"
         if key == "realtime":
-            out.append(_row(f"deadline misses, {label}", text, miss, "<=", t["deadline_miss_rt_pct"], " %"))
+            out.append(_row(f"deadline misses, {label}", text, miss, "<=", t["deadline_miss_rt_pct"], " %", run=run))
         else:
-            out.append(_row(f"deadline misses, {label}", text, miss))
+            out.append(_row(f"deadline misses, {label}", text, miss, run=run))
     cpu = r.get("cpu_pct") or {}
     out.append(_row("cpu daemon at 1 kHz", f"{_num(cpu.get('daemon'))} % of a core", cpu.get("daemon"), "<=",
-                    t["cpu_daemon_pct"], " %"))
+                    t["cpu_daemon_pct"], " %", run="latency"))
     out.append(_row("cpu emulator at 1 kHz", f"{_num(cpu.get('emulator'))} % of a core", cpu.get("emulator"), "<=",
-                    t["cpu_emulator_pct"], " %"))
+                    t["cpu_emulator_pct"], " %", run="latency"))
     free = cpu.get("emulator_free_running") or {}
     out.append(_row("emulator plant free-running", f"{_num(free.get('real_time_factor'))}x real time",
                     free.get("real_time_factor")))
     lock = r.get("lockstep_steps_per_s") or {}
     out.append(_row("lock-step over the bus", f"{_num(lock.get('bus'), 0)} steps/s", lock.get("bus"), ">=",
-                    t["lockstep_bus_steps_per_s"], " steps/s"))
+                    t["lockstep_bus_steps_per_s"], " steps/s", run="lockstep"))
     out.append(_row("lock-step in-process (hil sim)",
                     f"{_num(lock.get('in_process'), 0)} steps/s = {_num(lock.get('in_process_over_bus'))}x the bus",
                     lock.get("in_process")))
@@ -202,6 +224,8 @@ def table(r: dict) -> str:
     for run, problems in (r.get("problems") or {}).items():
         for p in problems:
             lines.append(f"note: run {run}: {p}")
+    for run, why in (r.get("faulted_runs") or {}).items():
+        lines.append(f"faulted: run {run}: {'; '.join(why)} (its targets are not met)")
     return "\n".join(lines)
 
 

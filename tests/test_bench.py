@@ -153,8 +153,11 @@ def test_bench_json_shape_with_the_bus_stubbed(monkeypatch, capsys, tmp_path):
         "steps": 1000, "wall_s": 0.1, "steps_per_s": 10_000.0})
     out = tmp_path / "bench.json"
     args = build_parser().parse_args(["bench", "--quick", "--json", "--out", str(out), "--keep", str(tmp_path / "k")])
-    assert args.run(args) == 0
-    printed = json.loads(capsys.readouterr().out)
+    assert args.run(args) == 1   # the stubbed daemon's 25 % CPU misses its 15 % target
+    captured = capsys.readouterr()
+    assert "target(s) not met (" in captured.err and "cpu daemon at 1 kHz" in captured.err
+    assert "runs faulted: none" in captured.err
+    printed = json.loads(captured.out)
     assert printed == json.loads(out.read_text())
     assert set(bench_report.FIGURES) | {"machine", "targets"} <= set(printed)
     assert printed["lockstep_steps_per_s"]["bus"] == pytest.approx(1020 / 0.4)
@@ -165,7 +168,7 @@ def test_bench_json_shape_with_the_bus_stubbed(monkeypatch, capsys, tmp_path):
     assert printed["cpu_pct"]["daemon"] == 25.0 and printed["cpu_pct"]["emulator"] == 28.0
     assert printed["machine"]["sched_fifo_granted"]["daemon"] == 80
     assert printed["bus_load_pct"]["500000"]["load_pct"] == pytest.approx(86.4)
-    assert printed["problems"] == {}
+    assert printed["problems"] == {} and printed["faulted_runs"] == {}
     rows = {r["figure"]: r for r in printed["targets"]}
     assert rows["cpu daemon at 1 kHz"]["met"] is False and rows["daemon latency p99"]["met"] is True
     assert rows["deadline misses, real-time off"]["target"] == "-"
@@ -176,6 +179,70 @@ def test_bench_json_shape_with_the_bus_stubbed(monkeypatch, capsys, tmp_path):
     assert "figure" in table and "met" in table and "controller step ardsc, median" in table
     md = bench_report.markdown(printed)
     assert "| figure | measured | target | met |" in md and md.count("\n|") == len(printed["targets"]) + 2
+
+
+def _stub_bench(monkeypatch, pair):
+    from hil.cli import bench_cmd
+
+    monkeypatch.setattr(bench_bus, "run_pair", pair)
+    monkeypatch.setattr(bench_cmd, "only_loopback", lambda: True)
+    monkeypatch.setattr(bench, "controller_step_us", lambda *a, **k: {"ardsc": {"median": 1.0, "p99": 2.0, "n": 10}})
+    monkeypatch.setattr(bench_codec, "codec_us", lambda *a, **k: {"EncoderPosition": {
+        op: {"hil": 1.0, "cantools": 4.0, "ratio": 0.25} for op in ("encode", "decode")}})
+    monkeypatch.setattr(bench, "plant_real_time_factor", lambda cfg, **k: {
+        "simulated_s": 1.0, "wall_s": 0.1, "real_time_factor": 10.0})
+    monkeypatch.setattr(bench, "daemon_core_step_us", lambda *a, **k: {
+        "encoder_to_command": {"median": 30.0, "p99": 50.0}, "pressures": {"median": 8.0, "p99": 12.0}, "n": 10})
+    monkeypatch.setattr(bench, "offline_steps_per_s", lambda *a, **k: {"steps": 1000, "wall_s": 0.1,
+                                                                       "steps_per_s": 10_000.0})
+
+
+def _lean_pair(fault_in: str | None = None, status: int = 0):
+    """_fake_pair with every target met; the run whose derived config sits in ``fault_in`` faults."""
+    def pair(spec: PairSpec, workdir: Path, progress) -> PairResult:
+        out = _fake_pair(spec, workdir, progress)
+        out.daemon["cpu_pct"], out.emulator["cpu_pct"] = 10.0, 10.0
+        out.daemon["latency_us"]["p50"], out.emulator["e2e_latency_us"]["p50"] = 50.0, 120.0
+        out.daemon["wall_s"] = 0.1 if spec.lockstep else 1.02
+        if workdir.name == fault_in:
+            out.dae_status = status
+            if status == 0:
+                out.daemon["faults"] = [{"t_s": 0.5, "code": "scheduling_stall", "reason": "not scheduled 30 ms"}]
+        return out
+    return pair
+
+
+def test_bench_exits_0_when_every_target_is_met(monkeypatch, capsys):
+    _stub_bench(monkeypatch, _lean_pair())
+    args = build_parser().parse_args(["bench", "--quick", "--json"])
+    assert args.run(args) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["faulted_runs"] == {} and all(r["met"] is not False for r in printed["targets"])
+    assert bench_report.targets_met(printed)
+
+
+@pytest.mark.parametrize("run, status", [("loop_rt", 0), ("latency", 0), ("lockstep", 1), ("loop_no_rt", 0)])
+def test_a_faulted_run_fails_its_targets_and_the_bench(monkeypatch, capsys, run, status):
+    _stub_bench(monkeypatch, _lean_pair(run, status))
+    args = build_parser().parse_args(["bench", "--quick", "--json"])
+    assert args.run(args) == 1
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)
+    assert list(printed["faulted_runs"]) == [run]
+    why = printed["faulted_runs"][run]
+    assert (why == ["fault scheduling_stall: not scheduled 30 ms"] if status == 0
+            else why == ["exit status daemon 1, emulator 0"])
+    assert f"runs faulted: {run}" in captured.err
+    behind = [r for r in printed["targets"] if r["run"] == run]
+    assert behind and all("faulted" in r["measured"] for r in behind)
+    assert all(r["met"] is False for r in behind if r["target"] != "-")
+    assert all(r["met"] is not False for r in printed["targets"] if r["run"] != run)
+    if run == "loop_rt":
+        assert {r["figure"] for r in behind if r["met"] is False} == {"deadline misses, real-time on"}
+    if run == "latency":
+        assert {"daemon latency p99", "sample -> command p50", "cpu daemon at 1 kHz"} <= {
+            r["figure"] for r in behind if r["met"] is False}
+    assert f"faulted: run {run}" in bench_report.table(printed)
 
 
 def test_table_survives_a_failed_bus_run():

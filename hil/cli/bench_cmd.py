@@ -26,7 +26,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "with and without the real-time settings; lock-step steps/s over the bus and in-process; "
                     "bus load from the DBC. Percentiles over many samples; timings on shared machines are "
                     "noisy. The IP multicast buses (profiles udp_multicast, udp_multicast_stock) run inside a "
-                    "private network namespace the command makes for itself. Full run about 2 minutes, --quick under a minute.",
+                    "private network namespace the command makes for itself. Full run about 2 minutes, --quick under a minute. "
+                    "Exit status 1 when a target is not met or a bus run faulted (a fault, a non-zero exit: its "
+                    "targets count as not met).",
         epilog="examples:\n  hil bench\n  hil bench --quick --json --out bench.json\n"
                "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0\n"
                "  hil bench --bus udp_multicast_stock   # python-can's own udp_multicast, for comparison",
@@ -95,4 +97,9 @@ def run(args: argparse.Namespace) -> int:
     if result["problems"]:
         print("hil bench: not every run was clean (notes below the table, `problems` in the JSON); "
               "their figures may not stand", file=sys.stderr)
+    if not bench_report.targets_met(result):
+        missed = [row["figure"] for row in result["targets"] if row["met"] is False]
+        print(f"hil bench: {len(missed)} target(s) not met ({', '.join(missed) or 'none'}); runs faulted: "
+              f"{', '.join(result['faulted_runs']) or 'none'}", file=sys.stderr)
+        return 1
     return 0
