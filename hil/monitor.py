@@ -3,9 +3,13 @@
 Receive-only by construction: a :class:`BusWatch` gets frames handed in and has
 no bus to send on, so it works beside a running daemon and changes nothing.
 It decodes with its own :class:`~hil.codec.Codec`, so the E2E counter checks
-count the gaps as this node sees them.  Frame timing uses each frame's
+count the gaps as this node sees them.  Inter-arrival times use each frame's
 receive timestamp (kernel time on socketcan and udp_multicast) over a sliding
-window of the newest ``window`` frames per message.
+window of the newest ``window`` frames per message.  Rate and age use this
+node's own clock (``clock``, monotonic): the rate counts the frames of the last
+``RATE_WINDOW_S`` and so falls to 0 within that time once frames stop; the
+age is the time since a message's last frame, and a message not seen for
+``STALE_S`` is stale (rate 0), so a dead bus never looks alive.
 
 Reference = position - the status frame's tracking error (the daemon sends
 measured minus reference); both are the newest values, so the reference shown
@@ -13,7 +17,9 @@ is as old as the older of the two frames.
 """
 from __future__ import annotations
 
+import time
 from collections import deque
+from collections.abc import Callable
 from enum import IntEnum
 from typing import Any
 
@@ -24,6 +30,9 @@ from hil.daemon.lifecycle import FaultCode, State
 from hil.signals import SignalMap, SignalRef, StatusSignals, ValveSignals
 from hil.units import BAR_Pa
 
+RATE_WINDOW_S = 1.0   # the rate counts the frames received in this recent window
+STALE_S = 1.0         # a message whose last frame is older than this is stale: rate 0
+
 
 class BusWatch:
     """The newest decoded signals of each DBC message, their arrival statistics and the decoder's rejects.
@@ -32,10 +41,15 @@ class BusWatch:
     (``signals:`` of the config, hil.signals), as for the daemon: a rig's DBC needs no other code.
     """
 
-    def __init__(self, codec: Codec, signals: SignalMap, *, window: int = 2000) -> None:
+    def __init__(self, codec: Codec, signals: SignalMap, *, window: int = 2000,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.codec, self.signals = codec, signals
+        self.clock = clock
         self.latest: dict[str, dict[str, float]] = {}
         self.arrivals: dict[str, deque[float]] = {name: deque(maxlen=window) for name in codec.names}
+        self.received: dict[str, deque[float]] = {name: deque(maxlen=window) for name in codec.names}  # our clock
+        self.first_received: dict[str, float] = {}
+        self.frames_fed = 0                # every frame handed in, rejected ones too
         self.states_seen: list[str] = []   # lifecycle states in the order first seen
         self.faults_seen: list[str] = []   # fault codes in the order first seen
         st = signals.status
@@ -44,12 +58,16 @@ class BusWatch:
 
     def feed(self, msg: can.Message) -> None:
         """One received frame: decoded (or counted as rejected by the codec) and timed."""
+        self.frames_fed += 1
         decoded = self.codec.decode(msg)
         if decoded is None:
             return
         name, sig = decoded
+        now = self.clock()
         self.latest[name] = sig
         self.arrivals[name].append(msg.timestamp)
+        self.received[name].append(now)
+        self.first_received.setdefault(name, now)
         state, fault = self._state_ref, self._fault_ref
         if state is not None and name == state.message:
             _note(self.states_seen, _enum_name(State, sig[state.signal]))
@@ -103,23 +121,47 @@ class BusWatch:
                 "command_invalid": flag(vs.command_invalid), "saturated": flag(vs.saturated),
                 "disabled": flag(vs.disabled),
                 "commands_rejected": None if vs.commands_rejected is None else int(si(vs.commands_rejected))},
-            "frames": {name: self._timing(name) for name in self.codec.names},
+            "frames_received": self.frames_fed,
+            "frames": {name: self._timing(name, self.clock()) for name in self.codec.names},
             "rejected": {f"{m}/{r}": n for (m, r), n in sorted(self.codec.rejected.items())},
         }
 
-    def _timing(self, name: str) -> dict[str, Any]:
-        """Count, rate and inter-arrival percentiles over the window (None where too few frames)."""
-        times = self.arrivals[name]
-        out: dict[str, Any] = {"count": self.codec.accepted.get(name, 0), "rate_hz": None, "gap_ms": None}
+    def _timing(self, name: str, now: float) -> dict[str, Any]:
+        """Count, recent rate, age of the last frame and inter-arrival percentiles (None where too few frames).
+
+        ``rate_hz``: frames of the last RATE_WINDOW_S per second (over the time since the first frame when
+        the message began less than that ago); 0 and ``stale`` once the last frame is older than STALE_S.
+        """
+        times, local = self.arrivals[name], self.received[name]
+        out: dict[str, Any] = {"count": self.codec.accepted.get(name, 0), "rate_hz": None, "age_ms": None,
+                               "stale": None, "gap_ms": None}
+        if local:
+            age_s = max(0.0, now - local[-1])
+            out["age_ms"] = round(age_s * 1e3, 1)
+            out["stale"] = age_s > STALE_S
+            out["rate_hz"] = 0.0 if out["stale"] else self._rate(name, now)
         if len(times) >= 2:
             import numpy as np  # here, not at import: `hil` loads every subcommand, and the daemon needs no numpy
             gaps_ms = np.diff(np.fromiter(times, float, len(times))) * 1e3
-            span_s = times[-1] - times[0]
-            out["rate_hz"] = round((len(times) - 1) / span_s, 1) if span_s > 0 else None
             p50, p99 = np.percentile(gaps_ms, (50, 99))
             out["gap_ms"] = {"p50": round(float(p50), 3), "p99": round(float(p99), 3),
                              "max": round(float(gaps_ms.max()), 3)}
         return out
+
+    def _rate(self, name: str, now: float) -> float | None:
+        local = self.received[name]
+        since = now - RATE_WINDOW_S
+        recent = 0
+        for t in reversed(local):
+            if t <= since:
+                break
+            recent += 1
+        oldest = local[-recent] if recent else None
+        if recent == len(local) and (self.first_received[name] > since or len(local) == local.maxlen):
+            # the message began (or the window holds every frame seen) less than RATE_WINDOW_S ago
+            span = now - oldest
+            return round((recent - 1) / span, 1) if recent >= 2 and span > 0 else None
+        return round(recent / RATE_WINDOW_S, 1)
 
 
 def _note(seen: list[str], value: str) -> None:

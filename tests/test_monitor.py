@@ -138,3 +138,80 @@ def test_monitor_reads_a_rig_dbc_through_its_signal_map():
     assert snap["controller"] == {"state": "active", "fault": "none", "tracking_error_mm": None, "overruns": None}
     assert snap["reference_mm"] is None   # this status frame carries no tracking error
     assert "active" in _text(render({"bus": "virtual", "elapsed_s": 0.0, **snap}))
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _encoder_frames(codec: Codec, n: int, clock: _Clock, watch, period_s: float = 0.001) -> None:
+    for _ in range(n):
+        clock.t += period_s
+        msg = codec.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})
+        msg.timestamp = clock.t
+        watch.feed(msg)
+
+
+def test_rate_and_age_follow_the_clock_and_decay_when_frames_stop():
+    """1 kHz for 3 s, then silence: the rate falls within the window and the message turns stale."""
+    from hil.monitor import RATE_WINDOW_S, STALE_S, BusWatch
+    cfg = load_daemon_config()
+    clock = _Clock()
+    watch = BusWatch(cfg.make_codec(), cfg.signals, clock=clock)
+    sender = Codec(cfg.dbc_path)
+    snap = watch.snapshot()["frames"]["EncoderPosition"]
+    assert snap == {"count": 0, "rate_hz": None, "age_ms": None, "stale": None, "gap_ms": None}
+    _encoder_frames(sender, 300, clock, watch)                          # 0.3 s: less than the window
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["rate_hz"] == pytest.approx(1000.0, rel=0.01) and f["age_ms"] == 0.0 and f["stale"] is False
+    _encoder_frames(sender, 2700, clock, watch)                         # 3 s in all
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["count"] == 3000 and f["rate_hz"] == pytest.approx(1000.0, rel=0.01)
+    assert f["gap_ms"]["p50"] == pytest.approx(1.0) and f["gap_ms"]["max"] == pytest.approx(1.0)
+    clock.t += 0.5 * RATE_WINDOW_S                                      # silence: half the window
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["age_ms"] == pytest.approx(500.0) and f["stale"] is False
+    assert f["rate_hz"] == pytest.approx(500.0, rel=0.01)               # half the window still holds frames
+    clock.t += STALE_S                                                  # 1.5 s after the last frame
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["stale"] is True and f["rate_hz"] == 0.0 and f["age_ms"] == pytest.approx(1500.0)
+    assert f["count"] == 3000                                           # the count stays, the rate does not
+    clock.t += 10.0
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["rate_hz"] == 0.0 and f["age_ms"] == pytest.approx(11500.0)
+    text = _text(render({"bus": "virtual", "elapsed_s": 14.0, **watch.snapshot()}))
+    assert "stale" in text and "age [ms]" in text and "gap p99 [ms]" in text
+    _encoder_frames(sender, 1, clock, watch)                            # back: fresh, no longer stale
+    f = watch.snapshot()["frames"]["EncoderPosition"]
+    assert f["stale"] is False and f["age_ms"] == 0.0 and f["rate_hz"] == pytest.approx(1.0)
+
+
+def test_rate_of_a_message_that_began_and_stopped_inside_the_window():
+    from hil.monitor import BusWatch
+    cfg = load_daemon_config()
+    clock = _Clock()
+    watch = BusWatch(cfg.make_codec(), cfg.signals, clock=clock)
+    _encoder_frames(Codec(cfg.dbc_path), 101, clock, watch)   # 100 gaps of 1 ms
+    assert watch.snapshot()["frames"]["EncoderPosition"]["rate_hz"] == pytest.approx(1000.0)
+    clock.t += 0.1                                            # silent for as long again: half the rate
+    assert watch.snapshot()["frames"]["EncoderPosition"]["rate_hz"] == pytest.approx(500.0, rel=0.01)
+
+
+def test_monitor_warns_and_fails_when_no_frame_arrives(bus_profile, capsys):
+    assert main(["monitor", "--bus", str(bus_profile), "--duration", "0.3", "--json"]) == 1
+    out = capsys.readouterr()
+    snap = json.loads(out.out.splitlines()[-1])
+    assert snap["frames_received"] == 0
+    assert "warning: no frame received in 0.3 s" in out.err and "hil demo --monitor" in out.err
+
+
+def test_monitor_refuses_ip_multicast_outside_a_namespace_and_names_hil_demo_monitor(capsys, monkeypatch):
+    from hil.cli import monitor_cmd
+    monkeypatch.setattr(monitor_cmd, "only_loopback", lambda: False)
+    assert main(["monitor", "--bus", "udp_multicast", "--once", "--json"]) == 3
+    err = capsys.readouterr().err
+    assert "hil demo --monitor" in err and "unshare" in err

@@ -7,7 +7,9 @@ datagram can leave the machine; `--bus vcan` runs on SocketCAN vcan0.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -37,6 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)\n"
                "  hil demo --bus udp_multicast_stock --lockstep   # python-can's own udp_multicast interface\n"
                "  hil demo --faults config/faults/encoder_jump.yaml --lockstep --duration 4 --json\n"
+               "  hil demo --monitor                 # the live view of hil monitor while it runs, then the table\n"
                "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
@@ -45,6 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG,
                    help="emulator YAML, with the same DBC and signal map as --config (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--monitor", action="store_true",
+                   help="while the demo runs, show the live view of `hil monitor` (instead of the progress bar) in "
+                        "the demo's own network namespace, the only place its udp_multicast traffic can be seen; "
+                        "with --json the view goes to stderr")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep both processes' summaries and logs in DIR")
     p.add_argument("--faults", type=Path, metavar="FILE",
                    help="fault scenario for the emulator (docs/reliability.md); a run ending in the expected "
@@ -62,7 +69,13 @@ def run(args: argparse.Namespace) -> int:
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
                     controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
                     bus=args.bus, record=args.record, faults=args.faults)
-    pair = run_pair(spec, workdir, Progress(f"hil demo ({args.controller}, case {args.case})"))
+    monitor = start_monitor(args) if args.monitor else None
+    try:
+        progress = (lambda _f: None) if monitor else Progress(f"hil demo ({args.controller}, case {args.case})")
+        pair = run_pair(spec, workdir, progress)
+    finally:
+        if monitor is not None:
+            stop_monitor(monitor)
     dae_status, emu_status, logs = pair.dae_status, pair.emu_status, pair.logs
     emulator_exits = scenario is not None and any(e.fault == "exit" for e in scenario.entries)
     if emulator_exits and pair.daemon is not None and pair.emulator is None and emu_status == -signal.SIGKILL:
@@ -93,6 +106,28 @@ def run(args: argparse.Namespace) -> int:
     if scenario is not None:  # a latched fault (daemon exit 1) is the expected end of a fault scenario
         return 0 if dae_status in (0, 1) and emu_status == 0 else 1
     return 0 if dae_status == 0 and emu_status == 0 else 1
+
+
+def start_monitor(args: argparse.Namespace) -> subprocess.Popen:
+    """`hil monitor` as a child of the demo: in the same network namespace, on the same config and bus.
+
+    It draws on the terminal (stdout; stderr with --json, so the JSON on stdout stays one object), at
+    nice 10: an observer that yields the cores to the loop (on 2 cores it still costs the loop some margin).
+    """
+    cmd = [sys.executable, "-m", "hil.cli.main", "monitor", "--config", str(args.config),
+           *(["--bus", args.bus] if args.bus else [])]
+    return subprocess.Popen(cmd, stdout=sys.stderr if args.json else None, preexec_fn=lambda: os.nice(10))
+
+
+def stop_monitor(monitor: subprocess.Popen) -> None:
+    """End the monitor as Ctrl-C would (it draws its last view), by its PID; killed if it does not end."""
+    if monitor.poll() is None:
+        monitor.send_signal(signal.SIGINT)
+    try:
+        monitor.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        monitor.kill()
+        monitor.wait()
 
 
 def fault_outcome(daemon: dict, emulator: dict) -> dict:

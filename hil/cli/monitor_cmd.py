@@ -16,26 +16,34 @@ from typing import Any
 
 from rich.console import Console, Group
 from rich.live import Live
+from rich.markup import escape
 from rich.table import Table
 
-from hil.bus import BusError, open_bus, profile_names, resolve_profile
+from hil.bus import BusError, is_ip_multicast, only_loopback, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json
 from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
-from hil.monitor import BusWatch
+from hil.monitor import RATE_WINDOW_S, STALE_S, BusWatch
 from hil.schema import ConfigError
 
 REFRESH_S = 0.25      # the terminal view
 JSON_EVERY_S = 1.0    # one snapshot a second when not a terminal
 ONCE_S = 1.0          # --once: listen this long, then one snapshot
 
-EPILOG = """\
+EPILOG = f"""\
 examples:
-  hil monitor                          # the daemon config's bus (udp_multicast: inside the daemon's namespace)
+  hil demo --monitor                   # watch a demo: this view, in the demo's own network namespace
   hil monitor --bus can0               # a rig, beside the running daemon
+  hil monitor --bus vcan               # SocketCAN vcan0
   hil monitor --duration 2 --json      # listen 2 s, print one JSON snapshot
   hil monitor --once --json | jq .controller
 
 Not a terminal, or --json: one JSON snapshot a second (one at the end with --once or --duration).
+Rates count the frames of the last {RATE_WINDOW_S:g} s; a message silent for more than {STALE_S:g} s is stale
+(rate 0); age is the time since a message's last frame. No frame at all while listening: a warning
+on stderr, and exit status 1 with --once or --duration.
+
+On udp_multicast (the default bus) the traffic lives in the private, anonymous network namespace
+of the `hil demo` that makes it: no other process can join that namespace, so run `hil demo --monitor`.
 """
 
 
@@ -61,6 +69,12 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("command line", "--duration", "a positive number of seconds", args.duration)
     duration_s = ONCE_S if args.once else args.duration
+    if is_ip_multicast(profile) and not only_loopback():
+        print(f"hil monitor: the bus {_bus_label(profile)} is IP multicast, which runs only inside a private "
+              "network namespace; a running `hil demo` has its own, private and anonymous one that no other "
+              "process can join (a new namespace, e.g. unshare -n, holds no traffic at all): watch a demo with "
+              "`hil demo --monitor`; a rig or vcan with `hil monitor --bus can0` / `--bus vcan`", file=sys.stderr)
+        return 3
     codec = cfg.make_codec()
     watch = BusWatch(codec, cfg.signals)
     try:
@@ -89,6 +103,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
         stop.restore()
+    if watch.frames_fed == 0:
+        print(f"hil monitor: warning: no frame received in {time.monotonic() - start:.1f} s on "
+              f"{_bus_label(profile)}: nothing is sending on this bus here (is the daemon running, on this bus and "
+              "in this network namespace? a demo: `hil demo --monitor`)", file=sys.stderr)
+        return 1 if duration_s is not None else 0
     return 0
 
 
@@ -152,12 +171,16 @@ def render(snap: dict[str, Any]) -> Group:
                  f"   rejected commands {_v(v['commands_rejected'], '', 'd')}")
     head.add_row("overruns", _v(ctl and ctl["overruns"], "", "d"))
     head.add_row("rejected", ", ".join(f"{k} {n}" for k, n in snap["rejected"].items()) or "none")
-    frames = Table(title="frames (sliding window)", title_justify="left")
-    for col in ("message", "count", "rate [Hz]", "gap p50 [ms]", "gap p99 [ms]", "gap max [ms]"):
-        frames.add_column(col, justify="left" if col == "message" else "right")
+    if snap.get("frames_received") == 0:
+        head.add_row("frames", "[red]none received yet[/red]")
+    frames = Table(title=f"frames (rate: last {RATE_WINDOW_S:g} s; inter-arrival gaps: newest frames)",
+                   title_justify="left")
+    for col in ("message", "count", "rate [Hz]", "age [ms]", "gap p50 [ms]", "gap p99 [ms]", "gap max [ms]"):
+        frames.add_column(escape(col), justify="left" if col == "message" else "right")  # "[ms]" is no markup tag
     for name, f in snap["frames"].items():
         gap = f["gap_ms"] or {}
-        frames.add_row(name, str(f["count"]), _v(f["rate_hz"], "", ".1f"),
+        rate = "[red]stale[/red]" if f.get("stale") else _v(f["rate_hz"], "", ".1f")
+        frames.add_row(name, str(f["count"]), rate, _v(f.get("age_ms"), "", ".0f"),
                        *(_v(gap.get(k), "", ".3f") for k in ("p50", "p99", "max")))
     return Group(head, frames)
 
