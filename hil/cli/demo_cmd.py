@@ -7,7 +7,9 @@ datagram can leave the machine; `--bus vcan` runs on SocketCAN vcan0.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -19,6 +21,9 @@ from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
 from hil.experiment import PairSpec, run_pair
 from hil.netns import reexec_in_private_netns
 from plant_emulator.faults import load_scenario
+
+#: Fault codes that say the machine did not keep the loop's timing (not the plant or the bus content).
+TIMING_FAULTS = ("stale_encoder", "stale_pressure", "scheduling_stall")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil demo --bus vcan --lockstep      # SocketCAN vcan0 (scripts/with-vcan where there is none)\n"
                "  hil demo --bus udp_multicast_stock --lockstep   # python-can's own udp_multicast interface\n"
                "  hil demo --faults config/faults/encoder_jump.yaml --lockstep --duration 4 --json\n"
+               "  hil demo --monitor                 # the live view of hil monitor while it runs, then the table\n"
                "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
@@ -42,6 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG,
                    help="emulator YAML, with the same DBC and signal map as --config (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--monitor", action="store_true",
+                   help="while the demo runs, show the live view of `hil monitor` (instead of the progress bar) in "
+                        "the demo's own network namespace, the only place its udp_multicast traffic can be seen; "
+                        "with --json the view goes to stderr")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep both processes' summaries and logs in DIR")
     p.add_argument("--faults", type=Path, metavar="FILE",
                    help="fault scenario for the emulator (docs/reliability.md); a run ending in the expected "
@@ -59,7 +69,13 @@ def run(args: argparse.Namespace) -> int:
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
                     controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
                     bus=args.bus, record=args.record, faults=args.faults)
-    pair = run_pair(spec, workdir, Progress(f"hil demo ({args.controller}, case {args.case})"))
+    monitor = start_monitor(args) if args.monitor else None
+    try:
+        progress = (lambda _f: None) if monitor else Progress(f"hil demo ({args.controller}, case {args.case})")
+        pair = run_pair(spec, workdir, progress)
+    finally:
+        if monitor is not None:
+            stop_monitor(monitor)
     dae_status, emu_status, logs = pair.dae_status, pair.emu_status, pair.logs
     emulator_exits = scenario is not None and any(e.fault == "exit" for e in scenario.entries)
     if emulator_exits and pair.daemon is not None and pair.emulator is None and emu_status == -signal.SIGKILL:
@@ -84,9 +100,34 @@ def run(args: argparse.Namespace) -> int:
     for name, text in logs.items():
         if "ERROR" in text or "Traceback" in text:
             sys.stderr.write(f"--- {name} log ---\n{text}")
+    hint = None if scenario is not None else timing_fault_hint(summary, args.config)  # a scenario asks for its fault
+    if hint:
+        print(hint, file=sys.stderr)
     if scenario is not None:  # a latched fault (daemon exit 1) is the expected end of a fault scenario
         return 0 if dae_status in (0, 1) and emu_status == 0 else 1
     return 0 if dae_status == 0 and emu_status == 0 else 1
+
+
+def start_monitor(args: argparse.Namespace) -> subprocess.Popen:
+    """`hil monitor` as a child of the demo: in the same network namespace, on the same config and bus.
+
+    It draws on the terminal (stdout; stderr with --json, so the JSON on stdout stays one object), at
+    nice 10: an observer that yields the cores to the loop (on 2 cores it still costs the loop some margin).
+    """
+    cmd = [sys.executable, "-m", "hil.cli.main", "monitor", "--config", str(args.config),
+           *(["--bus", args.bus] if args.bus else [])]
+    return subprocess.Popen(cmd, stdout=sys.stderr if args.json else None, preexec_fn=lambda: os.nice(10))
+
+
+def stop_monitor(monitor: subprocess.Popen) -> None:
+    """End the monitor as Ctrl-C would (it draws its last view), by its PID; killed if it does not end."""
+    if monitor.poll() is None:
+        monitor.send_signal(signal.SIGINT)
+    try:
+        monitor.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        monitor.kill()
+        monitor.wait()
 
 
 def fault_outcome(daemon: dict, emulator: dict) -> dict:
@@ -124,6 +165,9 @@ def merge(daemon: dict, emulator: dict, *, case: int, dae_status: int, emu_statu
     lost = {name: None if "exited" in emulator else count - received.get(name, 0) for name, count in sent.items()}
     lost[encoder_message] = daemon["missed_samples"]
     return {**daemon, "case": case, "e2e_latency_us": emulator.get("e2e_latency_us"),
+            "stalls": daemon.get("stalls"),
+            "emulator_late": {"late_periods": emulator.get("late_periods"),
+                              "max_lateness_us": emulator.get("max_lateness_us")},
             "frames_lost": lost, "emulator": emulator,
             "exit_status": {"daemon": dae_status, "emulator": emu_status}}
 
@@ -143,4 +187,27 @@ def demo_table(s: dict) -> str:
         f"overruns {s['overruns']}  frames lost {sum(n or 0 for n in s['frames_lost'].values())}  rejected {rejected}  "
         f"cpu daemon {s['cpu_pct']:.1f} %  emulator {s['emulator'].get('cpu_pct', float('nan')):.1f} %  "
         f"RSS daemon {s['rss_kB']['start']} -> {s['rss_kB']['end']} kB",
+        f"stalls of the daemon {_stalls_text(s.get('stalls'))}  "
+        f"emulator late periods {_or_dash(s['emulator'].get('late_periods'), 'd')}  "
+        f"max lateness {_or_dash(s['emulator'].get('max_lateness_us'), '.0f', ' us')}",
     ])
+
+
+def _or_dash(value, fmt: str, unit: str = "") -> str:
+    return "-" if value is None else f"{value:{fmt}}{unit}"
+
+
+def _stalls_text(stalls: dict | None) -> str:
+    """The daemon's scheduling stalls: count and longest, "-" where the summary has none."""
+    if not stalls:
+        return "-"
+    return (f"{_or_dash(stalls.get('count'), 'd')} (longest {_or_dash(stalls.get('longest_ms'), '.1f', ' ms')})")
+
+
+def timing_fault_hint(summary: dict, config: Path) -> str | None:
+    """One line for stderr when the run ended in a timing fault: the machine may be the cause, not the law."""
+    faults = summary.get("faults") or []
+    if not faults or faults[0].get("code") not in TIMING_FAULTS:
+        return None
+    return (f"hil demo: the run ended in the timing fault {faults[0]['code']}: this machine may not hold the "
+            f"configured bounds: run `hil doctor --config {config}`")
