@@ -263,6 +263,9 @@ class DaemonSettings:
     stall_detect_s: float = check(POSITIVE, default=0.002)
     #: the daemon itself not scheduled for longer than this (the valve held its last command) -> fault
     stall_timeout_s: float = check(POSITIVE, default=0.005)
+    #: AUTOSAR E2E MaxDeltaCounter of received frames: an alive counter step of up to this is accepted
+    #: (the frames between counted lost), beyond it the frame is rejected (counter_skip)
+    e2e_max_counter_delta: int = check(between(1, 255), default=1)
     lockstep_stale_timeout_s: float = check(POSITIVE, default=30.0)
     startup_timeout_s: float = check(POSITIVE, default=10.0)
     status_period_s: float = check(POSITIVE, default=0.01)
@@ -294,6 +297,9 @@ class ProcessFiles:
         """The DBC file, relative to the directory of the config file."""
         return (Path(self.source).parent / self.dbc).resolve()
 
+    #: AUTOSAR E2E MaxDeltaCounter of the frames this process receives (the daemon's is configurable)
+    max_counter_delta = 1
+
     def make_codec(self) -> Codec:
         """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`).
 
@@ -301,7 +307,7 @@ class ProcessFiles:
         map that does not fit the DBC one on the map's key.
         """
         try:
-            return self.signals.make_codec(self.dbc_path)
+            return self.signals.make_codec(self.dbc_path, max_counter_delta=self.max_counter_delta)
         except ConfigError:
             raise
         except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
@@ -322,6 +328,10 @@ class DaemonConfig(ProcessFiles):
     controller: ControllerConfig
     trajectory: Trajectory
     source: str = ""
+
+    @property
+    def max_counter_delta(self) -> int:  # type: ignore[override]
+        return self.daemon.e2e_max_counter_delta
 
 
 def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:

@@ -196,13 +196,14 @@ class SignalMap:
         out.update({name: (e.crc, e.counter) for name, e in self.e2e.items()})
         return out
 
-    def make_codec(self, dbc_path: str | Path) -> Codec:
-        """The codec of ``dbc_path`` with this map's E2E settings (the map checked against the DBC first)."""
+    def make_codec(self, dbc_path: str | Path, *, max_counter_delta: int = 1) -> Codec:
+        """The codec of ``dbc_path`` with this map's E2E settings (the map checked against the DBC first);
+        ``max_counter_delta``: the receiver's AUTOSAR MaxDeltaCounter."""
         db = cantools.database.load_file(str(dbc_path), database_format="dbc", strict=True)
         self.check(db, dbc_path)
         names = [m.name for m in db.messages]
         try:
-            return Codec(dbc_path, e2e=self.codec_e2e(names))
+            return Codec(dbc_path, e2e=self.codec_e2e(names), max_counter_delta=max_counter_delta)
         except ValueError as exc:
             Codec(dbc_path, e2e=dict.fromkeys(names, False))  # raises if the DBC itself is the trouble
             raise ConfigError(self.source, self._key("e2e"), "CRC and alive counter signals the codec can use",

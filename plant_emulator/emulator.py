@@ -236,6 +236,10 @@ class BusLink:
         tx = [*signals.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
         self.sent: dict[str, int] = dict.fromkeys(tx, 0)
         self.commands_rejected = 0
+        #: False while a late real-time loop catches up: the instants it passes are built (counters advance)
+        #: but not sent, as frames lost on the wire; counted by message in :attr:`unpublished`
+        self.publishing = True
+        self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
         self.malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
@@ -299,7 +303,10 @@ class BusLink:
         return signals
 
     def _out(self, name: str, msg: can.Message) -> None:
-        """Send frame ``msg`` of message ``name`` and count it."""
+        """Send frame ``msg`` of message ``name`` and count it, or count it unpublished (catching up)."""
+        if not self.publishing:
+            self.unpublished[name] += 1
+            return
         self._send(msg)
         self.sent[name] += 1
 
@@ -416,6 +423,7 @@ class BusLink:
         received = {n: self.codec.accepted.get(n, 0) for n in rx if n is not None}
         received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
         return {"sent": dict(self.sent), "received": received,
+                "unpublished": {n: c for n, c in self.unpublished.items() if c},
                 "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}
                 | ({"unknown/malformed": self.malformed} if self.malformed else {})}
 
@@ -442,10 +450,11 @@ class RealtimeLoop:
     deadlines ``bus.recv(timeout=remaining)`` waits for commands; that is the
     only sleep.  If the loop wakes more than a period late (its host did not
     run it: a stall), every missed period is integrated (a real plant does not
-    stop), only the newest instant is published and the unpublished instants
-    count as late_periods: the daemon sees what a rig shows when a sensor node
-    sends late - a longer gap, the alive counter one step on (AUTOSAR alive
-    counters count frames sent), the sample of the current instant.
+    stop), the frames of the instants it passed are built but not sent (their
+    alive counters advance, as for frames lost on the wire: the daemon sees a
+    counter step of the periods skipped, what a rig shows after lost frames),
+    only the newest instant is published, and the unpublished instants count
+    as late_periods.
     """
 
     def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
@@ -486,8 +495,13 @@ class RealtimeLoop:
             late = now - deadline
             behind = late // period_ns           # further deadlines that passed meanwhile
             if behind:
-                for _ in range(behind):
-                    core.advance()
+                link.publishing = False
+                try:
+                    for _ in range(behind):
+                        core.advance()
+                        self._publish()
+                finally:
+                    link.publishing = True
                 stats.late_periods += behind
                 stats.stalls += 1
                 log.debug("%d period(s) late at t = %.3f s", behind, core.t_s)

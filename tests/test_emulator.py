@@ -60,7 +60,9 @@ class FakeController:
     """The controller's side of the bus: its own Codec and Bus object on the emulator's virtual channel."""
 
     def __init__(self, channel: str) -> None:
-        self.codec = Codec(DBC)
+        # the widest counter step accepted: a real-time emulator that was not scheduled for a few periods
+        # catches up and its frames of those instants are lost (their counters skipped), by design
+        self.codec = Codec(DBC, max_counter_delta=15)
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.order: list[str] = []
 

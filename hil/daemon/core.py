@@ -9,10 +9,8 @@ Time base of the reference: the count of encoder sample periods since
 activation, advanced by the alive counter's step (a lost frame still advances
 time; without a counter in the signal map, one period per encoder frame), so
 a lock-step run is deterministic and a real-time run follows the emulator's
-sample clock.  In real time, when the arrival gap exceeds what the counter
-step accounts for by more than ``daemon.stall_detect_s`` (a sensor node that
-sent late: its counter counts frames sent; or a counter that wrapped, a 4-bit
-one after 16 ms), the periods elapsed are those of the arrival gap.
+sample clock.  In real time a gap of a whole counter modulus or more (a 4-bit
+counter wraps after 16 ms) is unwrapped with the frames' arrival times.
 
 Time: ``now_s`` of :meth:`on_frame` is when the frame *arrived* (the kernel's
 receive time on the caller's monotonic clock), so a frame that waited in the
@@ -66,9 +64,8 @@ class DaemonCore:
         d = cfg.daemon
         self.stale_s = d.lockstep_stale_timeout_s if cfg.lockstep else d.stale_timeout_s
         self._stale_key = "daemon.lockstep_stale_timeout_s" if cfg.lockstep else "daemon.stale_timeout_s"
-        #: real time: a gap the counter step does not account for, beyond this, counts by arrival time (s);
-        #: lock-step time is the counter alone
-        self._late_sample_s = math.inf if cfg.lockstep else d.stall_detect_s
+        #: real time: unwrap the encoder counter with arrival times (lock-step time is the counter alone)
+        self._unwrap_by_time = not cfg.lockstep
         self._slew_V_per_period = cfg.limits.command_slew_V_per_s * self.period_s
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
@@ -272,12 +269,14 @@ class DaemonCore:
             if self.last_counter is None:
                 steps = 1
             else:
-                steps = (counter - self.last_counter) % self._counter_modulus or 1
+                modulus = self._counter_modulus
+                steps = (counter - self.last_counter) % modulus or 1
+                if self._unwrap_by_time and self.encoder_time_s is not None:
+                    # whole counter turns the gap held, from the arrival times (1 ms jitter cannot add one)
+                    turns = round(((now_s - self.encoder_time_s) / self.period_s - steps) / modulus)
+                    if turns > 0:
+                        steps += turns * modulus
             self.last_counter = counter
-        if self.encoder_time_s is not None:
-            gap = now_s - self.encoder_time_s
-            if gap > steps * self.period_s + self._late_sample_s:  # a late sender, or a wrapped counter
-                steps = round(gap / self.period_s)
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
         self._pending_steps += steps
