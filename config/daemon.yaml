@@ -14,7 +14,8 @@ daemon:
   stale_timeout_s: 0.05              # no encoder or pressure frame *arrived* for this long -> fault (rig: 0.005)
   stall_detect_s: 0.002              # a frame that waited this long in the socket: the daemon was not scheduled
   stall_timeout_s: 0.1               # the daemon itself not scheduled this long -> scheduling_stall fault (rig: 0.005)
-  e2e_max_counter_delta: 7           # alive counter steps up to 7 accepted (frames lost in an emulator stall; rig: 1)
+  e2e_max_counter_delta: 14          # alive counter steps up to 14 accepted: frames lost in an emulator stall
+                                     # (it catches up), a swapped frame (a step of 15) still rejected (rig: 1)
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault
   status_period_s: 0.01              # ControllerStatus at 100 Hz

@@ -210,6 +210,8 @@ class Codec:
         self.accepted: dict[str, int] = dict.fromkeys(self.names, 0)
         #: rejected frames per (message name or "unknown", reason)
         self.rejected: dict[tuple[str, str], int] = {}
+        #: (message name, reason) of the newest rejection (None before the first)
+        self.last_rejection: tuple[str, str] | None = None
 
     # ------------------------------------------------------------------ setup
 
@@ -411,7 +413,7 @@ class Codec:
             return self._reject(self._name_or_unknown(msg), "internal")
 
     def _reject(self, name: str, reason: str) -> None:
-        key = (name, reason)
+        key = self.last_rejection = (name, reason)
         rejected = self.rejected
         rejected[key] = rejected.get(key, 0) + 1
         return None

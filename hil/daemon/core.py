@@ -45,6 +45,13 @@ log = logging.getLogger("hil.core")
 WATCHED = frozenset((State.INACTIVE, State.ACTIVE))
 #: consecutive valve status frames whose spool feedback is off before a valve_feedback fault (one is a glitch)
 SPOOL_FEEDBACK_FRAMES = 2
+#: the counter rejections that a gap in arrivals can explain (frames lost while nothing arrived)
+COUNTER_REASONS = frozenset(("counter_skip", "counter_repeat"))
+#: unmodelled acceleration, in units of estimator.accel_noise_m_s2, that the disagreement bound allows for over
+#: a gap of several periods (the prediction's error grows with the square of the gap)
+GAP_ACCEL_SIGMAS = 3.0
+#: periods of a gap the law steps through (the last ones), at most, before the newest sample
+MAX_CATCH_UP_PERIODS = 100
 
 
 def _key(ref: SignalRef | None) -> str | None:
@@ -67,6 +74,12 @@ class DaemonCore:
         #: real time: unwrap the encoder counter with arrival times (lock-step time is the counter alone)
         self._unwrap_by_time = not cfg.lockstep
         self._slew_V_per_period = cfg.limits.command_slew_V_per_s * self.period_s
+        #: real time: a counter rejection after at least this long without a frame of that message is explained
+        #: by the gap (frames lost while nothing arrived: counted, not an E2E error); lock-step: never
+        self._explained_gap_s = math.inf if cfg.lockstep else (d.e2e_max_counter_delta + 0.5) * self.period_s
+        self.gap_rejections = 0
+        self._gap_accel_m_s2 = GAP_ACCEL_SIGMAS * cfg.estimator.accel_noise_m_s2
+        self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
         self._slew_run = 0           # ... running, now
@@ -123,6 +136,9 @@ class DaemonCore:
         self._pressure_names = "/".join(self._pressure_frames)
         fb = smap.valve.spool_feedback_V if smap.valve else None
         self._feedback = (fb.message, fb.signal, fb.scale, fb.offset) if fb else None
+        timeout = smap.valve.command_timeout if smap.valve else None
+        self._valve_timeout = timeout.signal if timeout is not None and fb is not None and timeout.message == fb.message \
+            else None
         sensors = [self.encoder_message, *self._pressure_frames]
         self.sensor_keys = {codec.key(n) for n in sensors}
         received = sensors + ([smap.valve_message] if smap.valve_message else [])
@@ -154,6 +170,7 @@ class DaemonCore:
         self._x_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
         self._x_hat = self._v_hat = 0.0
+        self._x_law_m = self._v_law_m_s = 0.0  # the estimate the law last stepped on
         self._u_previous = 0.0  # the last active command, V: where the rate limiter starts from
         self.active_since_s: float | None = None
 
@@ -166,6 +183,7 @@ class DaemonCore:
         self.lifecycle.activate()
         self.controller.reset()
         self._u_previous, self._slew_run = 0.0, 0  # the valve was at zero: the first command ramps from there
+        self._x_law_m, self._v_law_m_s = self._x_hat, self._v_hat  # where the law's catch-up starts from
         self.reference = Reference(self.cfg.trajectory, start_m=x_start_m)
         self.samples_active = 0
         self.stop_at_s = math.inf
@@ -215,7 +233,12 @@ class DaemonCore:
         fb = self._feedback
         if fb is not None and name == fb[0]:
             self.spool_feedback_V = sig[fb[1]] * fb[2] + fb[3]
-            if self.lifecycle.state is State.ACTIVE:
+            if self._valve_timeout is not None and sig[self._valve_timeout]:
+                # the amplifier zeroed the spool itself (no command for its timeout): not a stuck valve; the
+                # daemon's own bounds (stale, stall) say whether the gap was a fault
+                self.valve_timeouts_seen += 1
+                self._spool_off_frames = 0
+            elif self.lifecycle.state is State.ACTIVE:
                 self._check_valve(name, self.spool_feedback_V, now_s)
         return None
 
@@ -247,7 +270,23 @@ class DaemonCore:
                        f"running, beyond {limit:g} V (limits.spool_feedback_error_max_V)")
 
 
+    def _gap_explains(self, now_s: float) -> bool:
+        """Whether the newest rejection is a counter step that the time since that message's last frame
+        explains: more frames lost than e2e_max_counter_delta accepts, while nothing of it arrived."""
+        name, reason = self.codec.last_rejection
+        if reason not in COUNTER_REASONS:
+            return False
+        if name == self.encoder_message:
+            last = self.encoder_time_s
+        else:
+            chambers = self._pressure_frames.get(name)
+            last = self._chamber_time_s[chambers[0][0]] if chambers else None
+        return last is not None and now_s - last >= self._explained_gap_s
+
     def _count_e2e_reject(self, now_s: float) -> None:
+        if self._gap_explains(now_s):
+            self.gap_rejections += 1
+            return
         window = self._e2e_rejects
         window.append(now_s)
         while window and window[0] < now_s - self.cfg.daemon.e2e_fault_window_s:
@@ -270,12 +309,16 @@ class DaemonCore:
                 steps = 1
             else:
                 modulus = self._counter_modulus
-                steps = (counter - self.last_counter) % modulus or 1
+                # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
+                steps = (counter - self.last_counter) % modulus
                 if self._unwrap_by_time and self.encoder_time_s is not None:
-                    # whole counter turns the gap held, from the arrival times (1 ms jitter cannot add one)
-                    turns = round(((now_s - self.encoder_time_s) / self.period_s - steps) / modulus)
+                    # whole counter turns the gap held, from the arrival times: a turn needs all but a quarter
+                    # of it in the gap beyond the counter step, so jitter cannot add one and a frame that was
+                    # only sent late (its counter one on) up to 3/4 of a turn is taken at its counter
+                    turns = int(((now_s - self.encoder_time_s) / self.period_s - steps) / modulus + 0.25)
                     if turns > 0:
                         steps += turns * modulus
+                steps = steps or 1
             self.last_counter = counter
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
@@ -303,10 +346,13 @@ class DaemonCore:
                 self.active_since_s = now_s
                 steps, state = 0, State.ACTIVE
         if state is State.ACTIVE:
+            if steps > 1:
+                self._catch_up(steps)
             self.samples_active += steps
             t = self.last_t_s = self.samples_active * self.period_s
             xd, dxd = self.reference.sample(t)
             u_law = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
+            self._x_law_m, self._v_law_m_s = self._x_hat, self._v_hat
             u = self._rate_limited(u_law, steps)
             e = self.last_error_m = x - xd
             self.last_reference_m, self.last_command_V = xd, u
@@ -316,7 +362,7 @@ class DaemonCore:
                 self.x_m.append(x)
                 self.xd_m.append(xd)
                 self.u_V.append(u)
-            self._check_step(x, u_law, now_s)
+            self._check_step(x, u_law, steps, now_s)
             if t >= self.stop_at_s and self.lifecycle.state is State.ACTIVE:
                 self.lifecycle.deactivate()  # at rest: this step's command is already zero and disabled
                 log.info("operator stop: at rest at %.3f mm, valve zeroed", xd * 1e3)
@@ -329,6 +375,21 @@ class DaemonCore:
             self.superseded_commands += 1
             return None
         return self.command(u, now_s)
+
+    def _catch_up(self, steps: int) -> None:
+        """Periods elapsed without a sample (lost frames, a late sender): the law runs once per period, as it
+        was designed (its filters and adaptation assume one period a call), on the estimate interpolated
+        between the last step's and the newest, with the reference of each period; their commands are not
+        sent.  So the first step after a gap does not kick the command."""
+        x0, v0 = self._x_law_m, self._v_law_m_s
+        dx, dv = self._x_hat - x0, self._v_hat - v0
+        law, ref, p1, p2, period = self.controller.step, self.reference.sample, self.p1_Pa, self.p2_Pa, self.period_s
+        k0 = self.samples_active
+        skipped = min(steps, MAX_CATCH_UP_PERIODS) - 1
+        for k in range(steps - skipped, steps):
+            f = k / steps
+            xd, dxd = ref((k0 + k) * period)
+            law(x0 + f * dx, v0 + f * dv, p1, p2, xd, dxd)
 
     def command_now(self, now_s: float) -> can.Message:
         """The command of the last control step (after steps run with ``transmit=False``): u of that step
@@ -360,20 +421,27 @@ class DaemonCore:
         self._u_previous = u
         return u
 
-    def _check_step(self, x: float, u_law: float, now_s: float) -> None:
+    def _disagreement_bound_m(self, steps: int) -> float:
+        """limits.estimator_disagreement_max_m, plus what an unmodelled acceleration of GAP_ACCEL_SIGMAS
+        times estimator.accel_noise_m_s2 moves the cylinder over a gap of ``steps`` periods."""
+        gap_s = steps * self.period_s if steps > 1 else 0.0
+        return self.cfg.limits.estimator_disagreement_max_m + 0.5 * self._gap_accel_m_s2 * gap_s * gap_s
+
+    def _check_step(self, x: float, u_law: float, steps: int, now_s: float) -> None:
         """The safety limits of an active step; a trip latches a fault and this step commands zero."""
         lim = self.cfg.limits
         e = self.last_error_m
         if abs(e) > lim.tracking_error_max_m:
             self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
                        f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
-        elif abs(self.estimator.innovation_m) > lim.estimator_disagreement_max_m:
+        elif abs(self.estimator.innovation_m) > self._disagreement_bound_m(steps):
             # the sample against the estimator's prediction over the elapsed periods (an encoder jump
             # shows here; |x_hat - x| after the update is only (1 - gain) of it)
             self.fault(now_s, FaultCode.ESTIMATOR_DISAGREEMENT,
                        f"encoder sample {x * 1e3:.3f} mm is {self.estimator.innovation_m * 1e3:+.3f} mm from the "
-                       f"estimator's prediction, beyond {lim.estimator_disagreement_max_m * 1e3:g} mm "
-                       f"(limits.estimator_disagreement_max_m)")
+                       f"estimator's prediction over {steps} period(s), beyond "
+                       f"{self._disagreement_bound_m(steps) * 1e3:.4g} mm (limits.estimator_disagreement_max_m"
+                       f"{' and the gap' if steps > 1 else ''})")
         elif not abs(u_law) <= lim.command_max_V:  # also NaN
             self.fault(now_s, FaultCode.COMMAND_LIMIT, f"the law computed {u_law:.3f} V, beyond the limit "
                        f"{lim.command_max_V:g} V (limits.command_max_V)")
@@ -507,4 +575,6 @@ class DaemonCore:
             "missed_samples": self.missed_samples,
             "slew_limited_steps": self.slew_limited_steps,
             "superseded_commands": self.superseded_commands,
+            "gap_rejections": self.gap_rejections,
+            "valve_timeouts_seen": self.valve_timeouts_seen,
         }
