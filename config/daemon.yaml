@@ -44,7 +44,7 @@ limits:
   pressure_max_Pa: 2.0e7             # 200 bar: above the 90 bar supply means a sensor fault
   command_max_V: 10.0                # the law computed a command beyond this (or NaN) -> command_limit fault
   command_slew_V_per_s: 5000.0       # rate limiter, 5 V per 1 ms period: a start or a gap ramps (as an amplifier)
-  command_slew_fault_steps: 20       # the limiter engaged this many steps running -> command_slew fault
+  command_slew_fault_steps: 3        # the limiter engaged this many steady steps running -> command_slew fault
   tracking_error_max_m: 0.02         # |x - x_d| beyond 20 mm while active -> fault (PID runs at about 7 mm)
   estimator_disagreement_max_m: 0.001  # encoder sample beyond 1 mm from the estimator's prediction: a jump
   spool_feedback_error_max_V: 1.0    # ValveStatus.SpoolFeedback this far from the command, 2 frames running: valve fault

@@ -412,6 +412,11 @@ class Codec:
         except Exception:  # noqa: BLE001 - decode must never raise
             return self._reject(self._name_or_unknown(msg), "internal")
 
+    def reject(self, name: str, reason: str) -> None:
+        """Count a frame of ``name`` that a receiver rejected after decoding, for ``reason`` (its own check,
+        e.g. the daemon's counter-against-clock check): with the codec's own reasons, in :attr:`rejected`."""
+        self._reject(name, reason)
+
     def _reject(self, name: str, reason: str) -> None:
         key = self.last_rejection = (name, reason)
         rejected = self.rejected

@@ -242,8 +242,9 @@ class LimitsConfig:
     command_max_V: float = check(POSITIVE, default=10.0)
     #: a rate limiter, as a valve amplifier's ramp: the command moves at most this fast (limited steps counted)
     command_slew_V_per_s: float = check(POSITIVE, default=5000.0)
-    #: the limiter engaged this many control steps running: the law is fighting the plant -> command_slew fault
-    command_slew_fault_steps: int = check(between(1, 100000), default=20)
+    #: the limiter engaged this many steady control steps running (one period each, not the first after going
+    #: active or after a gap): the law is fighting the plant -> command_slew fault
+    command_slew_fault_steps: int = check(between(1, 100000), default=3)
     tracking_error_max_m: float = check(POSITIVE, default=0.02)
     estimator_disagreement_max_m: float = check(POSITIVE, default=0.001)
     spool_feedback_error_max_V: float = check(POSITIVE, default=1.0)

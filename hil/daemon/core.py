@@ -52,6 +52,10 @@ COUNTER_REASONS = frozenset(("counter_skip", "counter_repeat"))
 GAP_ACCEL_SIGMAS = 3.0
 #: periods of a gap the law steps through (the last ones), at most, before the newest sample
 MAX_CATCH_UP_PERIODS = 100
+#: counter against clock: encoder frames whose arrival sets the transport baseline before it is checked
+CLOCK_LEARN_FRAMES = 50
+#: ... then the baseline follows the arrivals at most this fast (s per s: 0.1 %, ten times a crystal's drift)
+CLOCK_FOLLOW_RATE = 0.001
 
 
 def _key(ref: SignalRef | None) -> str | None:
@@ -80,6 +84,8 @@ class DaemonCore:
         self.gap_rejections = 0
         self._gap_accel_m_s2 = GAP_ACCEL_SIGMAS * cfg.estimator.accel_noise_m_s2
         self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
+        #: real time: an encoder counter that runs ahead of the arrival clock by more than this is implausible
+        self._ahead_s = math.inf if cfg.lockstep else d.stall_detect_s
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
         self._slew_run = 0           # ... running, now
@@ -159,6 +165,9 @@ class DaemonCore:
         self._chamber_time_s: list[float | None] = [None, None]
         self.encoder_time_s: float | None = None
         self.last_counter: int | None = None
+        self._sample_periods = 0            # encoder periods by the counter since the first frame
+        self._offset_base_s: float | None = None  # arrival minus counter time of the fastest frames: the baseline
+        self._offset_frames = 0
         self.fresh_frames = 0
         self.samples_active = 0
         self.reference: Reference | None = None
@@ -319,6 +328,11 @@ class DaemonCore:
                     if turns > 0:
                         steps += turns * modulus
                 steps = steps or 1
+                if not self._counter_plausible(steps, now_s):
+                    self.last_counter = counter
+                    self.codec.reject(self.encoder_message, "counter_ahead")
+                    self._count_e2e_reject(now_s)
+                    return None
             self.last_counter = counter
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
@@ -329,6 +343,29 @@ class DaemonCore:
             self._check_sensors(sig, x, now_s)
         self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
         return self.control(now_s, transmit) if self.step_on_encoder else None
+
+    def _counter_plausible(self, steps: int, now_s: float) -> bool:
+        """The counter against the clock (real time): the periods the counter claims, against the arrival
+        time, may fall behind (a frame sent late) but not run ahead of the transport baseline by more than
+        ``daemon.stall_detect_s`` (a counter skipping on its own: frames arrive 1 ms apart and claim 2).  The
+        baseline is the arrival minus the counter time of the first frames' fastest, then follows at most
+        CLOCK_FOLLOW_RATE (a sensor clock's drift).  An implausible frame advances the sample count by the
+        clock, not by its claim."""
+        gap = now_s - self.encoder_time_s
+        claimed = self._sample_periods + steps
+        offset = now_s - claimed * self.period_s
+        base = self._offset_base_s
+        if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
+            self._offset_base_s = offset if base is None or offset < base else base
+            self._offset_frames += 1
+        elif offset < base - self._ahead_s:
+            self._sample_periods += round(gap / self.period_s) or 1
+            return False
+        else:
+            most = CLOCK_FOLLOW_RATE * gap
+            self._offset_base_s = base + max(-most, min(most, offset - base))
+        self._sample_periods = claimed
+        return True
 
     def control(self, now_s: float, transmit: bool = True) -> can.Message | None:
         """One control step on the newest encoder sample (the timer trigger calls this on its deadlines); its
@@ -417,7 +454,9 @@ class DaemonCore:
             self._u_previous = u
             return u
         self.slew_limited_steps += 1
-        self._slew_run += 1
+        # a steady step (one period since the last) counts towards the fault; the first step after going
+        # active (0) or after a gap (several) is the limiter's own job: it ramps
+        self._slew_run = self._slew_run + 1 if steps == 1 else 0
         self._u_previous = u
         return u
 
