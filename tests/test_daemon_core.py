@@ -238,3 +238,122 @@ def test_listen_only_decodes_and_sends_nothing(daemon_cfg):
     assert seen == [None, None, None] and s["frames"]["sent"] == {} and s["suppressed"] > 0
     assert s["frames"]["received"]["EncoderPosition"] >= 250 and s["faults"] == []
     assert "x 10.000 mm" in core.sensor_line() and core.state is State.FINALIZED and core.t_s == []
+
+
+# ------------------------------------------------------------ time on an ordinary machine
+
+def _real_time_core(daemon_cfg):
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    cfg = replace(daemon_cfg, lockstep=False)
+    core = DaemonCore(cfg, cfg.make_codec(), make_controller(cfg.controller))
+    core.configure()
+    return core, Codec(cfg.dbc_path)
+
+
+def _sample(core, emu, t, *, send=True):
+    """One instant of the emulator at ``t``: pressures and encoder frames built; fed to the core when sent
+    (a frame built and not sent is lost on the wire: its alive counter advanced)."""
+    frames = [emu.encode("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}),
+              emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})]
+    if send:
+        for f in frames:
+            core.on_frame(f, t)
+
+
+def test_a_gap_of_more_than_a_counter_turn_is_unwrapped_by_the_arrival_times(daemon_cfg):
+    """A 4-bit counter turns in 16 ms: 20 instants lost (an emulator that caught up) step the time base 21
+    periods, not (21 mod 16) = 5."""
+    core, emu = _real_time_core(daemon_cfg)
+    for k in range(100):
+        _sample(core, emu, k * 1e-3)
+    before = core.missed_samples
+    for k in range(100, 120):
+        _sample(core, emu, k * 1e-3, send=False)
+    _sample(core, emu, 0.120)
+    assert core.missed_samples - before == 20 and core.codec.rejected == {}
+
+
+def test_a_counter_running_ahead_of_the_clock_is_rejected(daemon_cfg):
+    """Frames 1 ms apart whose counter claims 2 periods each (every other frame built and dropped before it is
+    sent would be lost frames, but these arrive 1 ms apart): counter_ahead rejections, an E2E error each."""
+    core, emu = _real_time_core(daemon_cfg)
+    for k in range(100):
+        _sample(core, emu, k * 1e-3)
+    assert core.codec.rejected == {}
+    for k in range(100, 120):
+        emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})  # a counter value skipped
+        _sample(core, emu, k * 1e-3)
+    ahead = core.codec.rejected.get(("EncoderPosition", "counter_ahead"), 0)
+    assert ahead >= 5 and core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.E2E_ERRORS
+
+
+def test_a_frame_sent_late_is_taken_at_its_counter(daemon_cfg):
+    """The sender stalled between sampling and sending: one frame 9 ms late with its counter one on, then
+    the next on time: one period each by the counter, nothing rejected, nothing missed."""
+    core, emu = _real_time_core(daemon_cfg)
+    for k in range(100):
+        _sample(core, emu, k * 1e-3)
+    _sample(core, emu, 0.109)
+    _sample(core, emu, 0.1091)
+    assert core.missed_samples == 0 and core.codec.rejected == {}
+
+
+@pytest.mark.parametrize("stall_timeout_s", [0.05, 0.004])
+def test_frames_that_waited_in_the_socket_are_a_stall_drained_and_counted(daemon_cfg, stall_timeout_s):
+    """A runner on a virtual bus; the frames of 6 instants "arrive" on their 1 ms grid while the daemon does
+    not read them for 12 ms (they keep the kernel times stamped here): a stall counted (the oldest waited
+    over 5 ms), the law stepped on each sample, only the newest one's command sent (5 superseded), nothing
+    missed; no fault within daemon.stall_timeout_s, a scheduling_stall fault beyond it."""
+    import signal
+    import threading
+    import time
+
+    from hil.bus import open_bus
+    from hil.controllers import make_controller
+    from hil.daemon.core import DaemonCore
+    from hil.daemon.runner import BusRunner
+    cfg = replace(daemon_cfg, lockstep=False, daemon=replace(daemon_cfg.daemon, stale_timeout_s=1.0,
+                                                             stall_timeout_s=stall_timeout_s))
+    channel = {"interface": "virtual", "channel": f"stall-test-{id(cfg)}"}
+    core = DaemonCore(cfg, cfg.make_codec(), make_controller(cfg.controller))
+    runner = BusRunner(core, open_bus(channel, core.receive_ids))
+    sensors = can.Bus(**channel, preserve_timestamps=True)  # the frames keep the "kernel" times set here
+    emu = Codec(cfg.dbc_path)
+    done = threading.Event()
+
+    def instant(t: float) -> None:
+        for name, values in (("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}),
+                             ("EncoderPosition", {"Position": 0.0, "PositionValid": 1})):
+            msg = emu.encode(name, values)
+            msg.timestamp = t
+            sensors.send(msg)
+
+    def play():
+        t = time.time()
+        for _ in range(60):  # active after 20; then steady, stamped on a 1 ms grid
+            t += 0.001
+            instant(t)
+            time.sleep(max(0.0, t - time.time()))
+        time.sleep(0.012)    # the next 6 instants "arrive" on the grid while the daemon "sleeps"; read late
+        for _ in range(6):
+            t += 0.001
+            instant(t)
+        time.sleep(0.05)     # the runner drains them; then the run stops
+        done.set()
+        runner._stop_signal = signal.SIGTERM
+
+    player = threading.Thread(target=play)
+    player.start()
+    status = runner.run()
+    player.join()
+    sensors.shutdown()
+    s = runner.summary()
+    assert done.is_set() and s["stalls"]["count"] >= 1 and s["stalls"]["longest_ms"] >= 5.0, s["stalls"]
+    if s["stalls"]["longest_ms"] < stall_timeout_s * 1e3:
+        assert status == 0 and s["faults"] == [], s["faults"]
+        assert s["superseded_commands"] >= 5 and s["missed_samples"] == 0
+    else:
+        assert status == 1 and [f["code"] for f in s["faults"]] == ["scheduling_stall"], s["faults"]
+        assert "daemon not scheduled for" in s["faults"][0]["reason"]
+        assert "daemon.stall_timeout_s" in s["faults"][0]["reason"]

@@ -75,8 +75,9 @@ class DaemonCore:
         d = cfg.daemon
         self.stale_s = d.lockstep_stale_timeout_s if cfg.lockstep else d.stale_timeout_s
         self._stale_key = "daemon.lockstep_stale_timeout_s" if cfg.lockstep else "daemon.stale_timeout_s"
-        #: real time: unwrap the encoder counter with arrival times (lock-step time is the counter alone)
-        self._unwrap_by_time = not cfg.lockstep
+        #: real time: the encoder counter unwrapped and checked against arrival times (lock-step time is the
+        #: counter alone)
+        self._real_time = not cfg.lockstep
         self._slew_V_per_period = cfg.limits.command_slew_V_per_s * self.period_s
         #: real time: a counter rejection after at least this long without a frame of that message is explained
         #: by the gap (frames lost while nothing arrived: counted, not an E2E error); lock-step: never
@@ -84,8 +85,8 @@ class DaemonCore:
         self.gap_rejections = 0
         self._gap_accel_m_s2 = GAP_ACCEL_SIGMAS * cfg.estimator.accel_noise_m_s2
         self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
-        #: real time: an encoder counter that runs ahead of the arrival clock by more than this is implausible
-        self._ahead_s = math.inf if cfg.lockstep else d.stall_detect_s
+        #: an encoder counter that runs ahead of the arrival clock by more than this is implausible
+        self._ahead_s = d.stall_detect_s
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
         self._slew_run = 0           # ... running, now
@@ -320,7 +321,7 @@ class DaemonCore:
                 modulus = self._counter_modulus
                 # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
                 steps = (counter - self.last_counter) % modulus
-                if self._unwrap_by_time and self.encoder_time_s is not None:
+                if self._real_time and self.encoder_time_s is not None:
                     # whole counter turns the gap held, from the arrival times: a turn needs all but a quarter
                     # of it in the gap beyond the counter step, so jitter cannot add one and a frame that was
                     # only sent late (its counter one on) up to 3/4 of a turn is taken at its counter
@@ -328,7 +329,7 @@ class DaemonCore:
                     if turns > 0:
                         steps += turns * modulus
                 steps = steps or 1
-                if not self._counter_plausible(steps, now_s):
+                if self._real_time and not self._counter_plausible(steps, now_s):
                     self.last_counter = counter
                     self.codec.reject(self.encoder_message, "counter_ahead")
                     self._count_e2e_reject(now_s)

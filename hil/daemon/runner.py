@@ -21,9 +21,9 @@ each frame's arrival is its kernel receive timestamp (``Message.timestamp``,
 wall clock) carried onto the loop's monotonic clock, and that is the time the
 core sees.  A frame that waited longer than ``daemon.stall_detect_s`` in the
 socket means this process was not scheduled: the loop drains the socket, feeds
-every queued frame to the core, steps the law once on the newest sample and
-counts the stall (count, longest, histogram; beyond ``daemon.stall_timeout_s`` a
-``scheduling_stall`` fault).  Before a stale watchdog may fire, the socket is
+every queued frame to the core (the law steps on each sample), sends only the
+newest sample's command and counts the stall (count, longest, histogram; beyond
+``daemon.stall_timeout_s`` a ``scheduling_stall`` fault).  Before a stale watchdog may fire, the socket is
 polled once more: a frame waiting there is a late daemon, not a silent sensor.
 docs/reliability.md says how each kind of gap is told apart.
 
