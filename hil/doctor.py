@@ -73,13 +73,10 @@ class Bound:
 
 
 def bounds_of(daemon: DaemonSettings) -> list[Bound]:
-    """The bounds of a daemon config: stale_timeout_s, stall_timeout_s where the config has it, the valve's."""
-    bounds = [Bound("daemon.stale_timeout_s", daemon.stale_timeout_s)]
-    stall_s = getattr(daemon, "stall_timeout_s", None)  # a key added to DaemonSettings in parallel
-    if stall_s is not None:
-        bounds.append(Bound("daemon.stall_timeout_s", stall_s))
-    bounds.append(Bound(VALVE_BOUND_NAME, VALVE_COMMAND_TIMEOUT_S))
-    return bounds
+    """The bounds of a daemon config: stale_timeout_s, stall_timeout_s and the valve's."""
+    return [Bound("daemon.stale_timeout_s", daemon.stale_timeout_s),
+            Bound("daemon.stall_timeout_s", daemon.stall_timeout_s),
+            Bound(VALVE_BOUND_NAME, VALVE_COMMAND_TIMEOUT_S)]
 
 
 class LatenessRecorder:

@@ -77,7 +77,8 @@ def test_real_time_paper_gains():
     run = demo_json("--duration", "15")
     _clean(run)
     assert _inside(run["steady"], -0.5, 0.5), run["steady"]
-    assert run["latency_us"]["n"] >= 15_000
+    # every period stepped: a command sent, or superseded in a stall, or a sample the emulator skipped
+    assert run["latency_us"]["n"] + run["superseded_commands"] + run["missed_samples"] >= 15_000
 
 
 class Listener:

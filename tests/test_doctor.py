@@ -16,7 +16,7 @@ import pytest
 
 from hil import doctor
 from hil.bus import open_bus, resolve_profile
-from hil.config import RealtimeConfig
+from hil.config import DEFAULT_DAEMON_CONFIG, RealtimeConfig, load_daemon_config
 from tests.procs import hil, require_private_netns
 
 pytestmark = pytest.mark.netns
@@ -103,9 +103,7 @@ def test_refused_real_time_settings_are_needs():
     assert "SCHED_FIFO (refused here)" in needs and "LimitMEMLOCK" in needs
 
 
-def test_the_stall_bound_counts_where_the_config_has_it():
-    plain = SimpleNamespace(stale_timeout_s=0.005)
-    assert [b.name for b in doctor.bounds_of(plain)] == ["daemon.stale_timeout_s", doctor.VALVE_BOUND_NAME]
+def test_the_stale_and_stall_bounds_and_the_valve_timeout_count():
     with_stall = SimpleNamespace(stale_timeout_s=0.005, stall_timeout_s=0.01)
     bounds = doctor.bounds_of(with_stall)
     assert [(b.name, b.bound_s) for b in bounds] == [("daemon.stale_timeout_s", 0.005),
@@ -226,7 +224,8 @@ def test_on_the_virtual_profile_the_text_report_says_why_there_is_no_round_trip(
     assert proc.returncode in (0, 1), proc.stderr[-3000:]
     out = proc.stdout
     assert "round trip  skipped: the virtual profile" in out and "cannot cross processes" in out
-    assert "wake-up lateness [us]" in out and "daemon.stale_timeout_s 5 ms" in out
+    stale_ms = load_daemon_config(DEFAULT_DAEMON_CONFIG).daemon.stale_timeout_s * 1e3
+    assert "wake-up lateness [us]" in out and f"daemon.stale_timeout_s {stale_ms:g} ms" in out
     assert ("CAN hold" in out) == (proc.returncode == 0) and "verdict" in out
     assert (tmp_path / "lateness.png").stat().st_size > 0
 

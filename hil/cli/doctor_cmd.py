@@ -39,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="In the spirit of cyclictest, with the daemon config's own real-time settings applied "
                     "(SCHED_FIFO, mlockall, CPU affinity, gc freeze; restored afterwards): measure how late a loop "
                     "sleeping to absolute deadlines at controller.period_s wakes up (p50, p99, p99.9, max; counts "
-                    "and rates beyond daemon.stale_timeout_s, daemon.stall_timeout_s where the config has it, and "
+                    "and rates beyond daemon.stale_timeout_s, daemon.stall_timeout_s, and "
                     "the valve amplifier's 20 ms command timeout), then the bus round trip to a second process "
                     f"(pings on 0x{doctor.PING_ID:X}, echoes on 0x{doctor.ECHO_ID:X}; on a rig's bus they go on the "
                     "wire), and the machine facts (PREEMPT_RT, isolcpus, nohz_full, SCHED_FIFO and mlockall granted, "
