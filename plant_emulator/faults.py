@@ -5,9 +5,13 @@ the emulator is the one place that can make a sensor lie, a frame go missing or
 the plant change under the controller's feet.
 
 A scenario is a YAML mapping with one key ``faults``: a list of entries
-``{at_s, fault, duration_s?, ...params}`` on emulator time (``steps *
-encoder_period_s``: simulated time in lock-step, so a lock-step fault run is
-deterministic).  ``at_s`` is rounded up to the next encoder instant; an entry
+``{at_s, fault, duration_s?, ...params}`` on the closed loop's clock: emulator
+periods (``steps * encoder_period_s``, simulated time in lock-step, so a
+lock-step fault run is deterministic) counted from the instant the controller's
+first enabled command answered.  So "3 s into the experiment" means that on a
+loaded machine too, where the daemon may come up seconds after the emulator
+(``FaultInjector(closed_loop_clock=False)`` counts from instant 0 instead, for
+tests that drive the emulator by hand).  ``at_s`` is rounded up to the next encoder instant; an entry
 lasts ``duration_s`` (rounded to whole periods), or for frame faults ``count``
 affected frames, or, with neither, until the end of the run.  The catalogue
 (parameters in SI units, docs/reliability.md has an example of each):
@@ -248,7 +252,7 @@ class FaultInjector:
     """
 
     def __init__(self, scenario: Scenario, *, codec: Any, signals: Any, period_s: float, seed: int,
-                 full_scale_Pa: float) -> None:
+                 full_scale_Pa: float, closed_loop_clock: bool = True) -> None:
         for i, entry in enumerate(scenario.entries):
             if isinstance(entry, UnknownIdFlood) and codec.name_of(entry.arbitration_id) != "unknown":
                 raise ConfigError(scenario.source, f"faults[{i}].arbitration_id",
@@ -271,10 +275,15 @@ class FaultInjector:
         self._rng = random.Random(seed)
         order = sorted(range(len(scenario.entries)), key=lambda i: scenario.entries[i].at_s)
         self._pending = deque((self._step_of(scenario.entries[i].at_s), i) for i in order)
+        #: the emulator instant from which ``at_s`` counts: the one the first enabled command answered (None:
+        #: not yet; nothing is scheduled before), or 0 without the closed-loop clock
+        self.origin_step: int | None = None
         self._active: list[_Active] = []
         self._frame: list[_Active] = []    # active frame faults (the link's hook runs while there are any)
         self._instant: list[_Active] = []  # active sensor faults and floods (run once per instant)
-        self._next_step = self._pending[0][0] if self._pending else math.inf
+        self._next_step = math.inf
+        if not closed_loop_clock:
+            self._start_clock(0)
         self.injected: list[dict[str, Any]] = []
         self.first_injection_ns: int | None = None
         self.first_injection_step: int | None = None
@@ -286,6 +295,15 @@ class FaultInjector:
 
     def _step_of(self, t_s: float) -> int:
         return max(0, math.ceil(t_s / self.period_s - 1e-9))
+
+    def _start_clock(self, k: int) -> None:
+        """The schedule's t = 0 is emulator instant k: every pending entry moves there."""
+        self.origin_step = k
+        self._pending = deque((step + k, i) for step, i in self._pending)
+        self._next_step = self._pending[0][0] if self._pending else math.inf
+        if self.scenario.entries:
+            log.info("fault schedule starts at t = %.3f s (emulator time): the controller's first enabled command",
+                     k * self.period_s)
 
     def attach(self, core: Any, link: Any) -> None:
         """Hook into a PlantCore and a BusLink (plant_emulator.emulator)."""
@@ -339,7 +357,8 @@ class FaultInjector:
         if self.first_injection_ns is None:
             self.first_injection_ns, self.first_injection_step = t_ns, k
         record = {"fault": e.fault, **e.params(), "at_s": e.at_s, "duration_s": e.duration_s,
-                  "t_emulator_s": round(k * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9, "ended_t_emulator_s": None}
+                  "t_emulator_s": round(k * self.period_s, 9),
+                  "t_closed_loop_s": round((k - self.origin_step) * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9, "ended_t_emulator_s": None}
         self.injected.append(record)
         log.warning("fault injected at t = %.3f s: %s %s", k * self.period_s, e.fault, e.params() or "")
         if isinstance(e, Exit):
@@ -447,9 +466,13 @@ class FaultInjector:
     def observe(self, rx: Any) -> None:
         """An accepted frame from the controller (a plant_emulator.emulator.Received): note the first zero
         or disabled command and the first fault code, through the signal map."""
+        link, t_ns = self.link, rx.t_ns
+        if self.origin_step is None:
+            if rx.name == link.command_message and link.command(rx)[0]:
+                self._start_clock(self.core.steps)
+            return
         if self.first_injection_ns is None:
             return
-        link, t_ns = self.link, rx.t_ns
         if rx.name == link.command_message:
             enabled, u_V = link.command(rx)
             if self.first_zero_command_ns is None and (not enabled or u_V == 0.0):
@@ -464,6 +487,9 @@ class FaultInjector:
         """The injections in order, and the controller's answer as the emulator saw it."""
         zero, step = self.first_zero_command_ns, self.first_zero_command_step
         return {"scenario": self.scenario.source, "injected": self.injected,
+                # emulator time of the schedule's t = 0 (None: no enabled command came, nothing was injected)
+                "clock_origin_t_emulator_s": None if self.origin_step is None
+                else round(self.origin_step * self.period_s, 9),
                 # monotonic (wall) time, and emulator time (periods: deterministic in lock-step)
                 "zero_command_after_ms": None if zero is None else round((zero - self.first_injection_ns) * 1e-6, 3),
                 "zero_command_after_sim_ms": None if step is None

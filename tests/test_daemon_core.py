@@ -299,6 +299,55 @@ def test_a_frame_sent_late_is_taken_at_its_counter(daemon_cfg):
     assert core.missed_samples == 0 and core.codec.rejected == {}
 
 
+def _moving(core, emu, t, x, *, send=True):
+    """As _sample, the cylinder at ``x`` m."""
+    frames = [emu.encode("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}),
+              emu.encode("EncoderPosition", {"Position": x, "PositionValid": 1})]
+    if send:
+        for f in frames:
+            core.on_frame(f, t)
+
+
+def test_a_late_frame_just_before_a_turn_is_told_apart_by_the_motion(daemon_cfg):
+    """The sender stalled 16 ms between building frame k and sending it, then caught up: frame k arrives
+    16 ms late and frame k + 17 (counter one on, mod 16) right after it.  The arrival gap between them says
+    nothing; the cylinder moving at 0.15 m/s does (16 periods are 2.4 mm): frame k is one period, frame k + 17
+    seventeen, and the estimator agrees with both samples (before: one period each, +2.4 mm disagreement)."""
+    core, emu = _real_time_core(daemon_cfg)
+    x = lambda k: 0.1 + 0.15 * k * 1e-3  # noqa: E731 - the ramp's position at instant k, m
+    for k in range(100):
+        _moving(core, emu, k * 1e-3, x(k))
+    innovations = []
+    _moving(core, emu, 0.116, x(100))              # frame 100, sent 16 ms late
+    innovations.append(core.estimator.innovation_m)
+    for k in range(101, 117):
+        _moving(core, emu, k * 1e-3, x(k), send=False)  # built while catching up, never sent
+    _moving(core, emu, 0.11605, x(117))            # the current instant, at once
+    innovations.append(core.estimator.innovation_m)
+    assert core.missed_samples == 16 and core.codec.rejected == {}
+    assert max(abs(i) for i in innovations) < 5e-4, innovations  # the wrong turn: 2.4 mm
+
+
+def test_a_gap_longer_than_the_stale_timeout_restarts_the_estimate(daemon_cfg):
+    """Inactive, frames stopped for 0.4 s while the pressures push: the held-force prediction over 400
+    periods is metres off; the estimate starts again from the next sample, which activates the loop, without
+    an estimator_disagreement fault (the check takes the periods of the update it judges)."""
+    core, emu = _real_time_core(daemon_cfg)
+    pressures = {"P1": 90.0, "P2": 10.0, "P1Valid": 1, "P2Valid": 1}
+    t = 0.0
+    for _ in range(core.cfg.daemon.activate_after_frames - 1):  # the first frame after the gap activates
+        core.on_frame(emu.encode("CylinderPressures", pressures), t)
+        core.on_frame(emu.encode("EncoderPosition", {"Position": 0.1, "PositionValid": 1}), t)
+        t += 1e-3
+    t += 0.4
+    for _ in range(30):
+        core.on_frame(emu.encode("CylinderPressures", pressures), t)
+        core.on_frame(emu.encode("EncoderPosition", {"Position": 0.1, "PositionValid": 1}), t)
+        t += 1e-3
+    assert core.state is State.ACTIVE, core.lifecycle.faults
+    assert abs(core.estimator.x_m - 0.1) < 1e-4
+
+
 @pytest.mark.parametrize("stall_timeout_s", [0.05, 0.004])
 def test_frames_that_waited_in_the_socket_are_a_stall_drained_and_counted(daemon_cfg, stall_timeout_s):
     """A runner on a virtual bus; the frames of 6 instants "arrive" on their 1 ms grid while the daemon does

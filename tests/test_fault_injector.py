@@ -90,7 +90,8 @@ class Rig:
         self.link = BusLink(self.codec, self.tx, CFG.signals)
         self.injector = FaultInjector(parse_scenario(entries, "test.yaml"), codec=self.codec, signals=CFG.signals,
                                       period_s=PERIOD,
-                                      seed=3, full_scale_Pa=CFG.sensors.pressure_full_scale_Pa)
+                                      seed=3, full_scale_Pa=CFG.sensors.pressure_full_scale_Pa,
+                                      closed_loop_clock=False)
         self.injector.attach(self.core, self.link)
 
     def publish(self, n: int, u_V: float = 0.0) -> list[list[can.Message]]:
@@ -244,19 +245,21 @@ def test_observe_notes_the_first_zero_command_and_status_fault_after_the_injecti
     assert [e["fault"] for e in s["injected"]] == ["valve_stuck"]
 
 
-def test_injector_costs_next_to_nothing_while_no_fault_is_active():
-    """Per-period cost (sample + advance) with a scenario whose entry is far ahead vs none.
-
-    The idle hook is one call and one integer comparison, about 0.3 us of a 45-100 us period (< 1 %);
-    the 15 % bound leaves room for the load of a shared machine and catches a hook that does work per period.
-    """
+def test_injector_does_nothing_per_period_while_no_fault_is_due():
+    """An entry far ahead: the per-period hook returns after its one comparison (the schedule is never
+    advanced, no frame hook is installed), so its cost is the call alone.  The time is printed, not asserted
+    (a shared machine's load would make any bound flaky): about 0.3 us of a 45-100 us period."""
     plain, hooked = PlantCore(CFG), PlantCore(CFG)
     channel = {"interface": "virtual", "channel": f"fault-cost-{next(_channels)}"}
     bus = can.Bus(**channel)
     try:
         inj = FaultInjector(parse_scenario([{"at_s": 1e6, "fault": "silence"}], "t.yaml"), codec=CODEC,
-                            signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5)
-        inj.attach(hooked, BusLink(CFG.make_codec(), bus, CFG.signals))
+                            signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5,
+                            closed_loop_clock=False)
+        link = BusLink(CFG.make_codec(), bus, CFG.signals)
+        inj.attach(hooked, link)
+        advanced = []
+        inj._advance = advanced.append  # the only work the hook does: counted instead of done
 
         def once(core: PlantCore) -> float:
             t = time.perf_counter()
@@ -264,9 +267,37 @@ def test_injector_costs_next_to_nothing_while_no_fault_is_active():
                 core.sample()
                 core.advance()
             return (time.perf_counter() - t) / 1000
-        rounds = [(once(plain), once(hooked)) for _ in range(7)]  # interleaved: the machine's load hits both
+        rounds = [(once(plain), once(hooked)) for _ in range(3)]
         base, with_hook = min(r[0] for r in rounds), min(r[1] for r in rounds)
     finally:
         bus.shutdown()
     print(f"per period: {base * 1e6:.2f} us without a scenario, {with_hook * 1e6:.2f} us with one idle")
-    assert with_hook < 1.15 * base
+    assert advanced == [] and link.frame_hook is None and inj.injected == []
+    assert hooked.steps == plain.steps == 3000
+
+
+def test_schedule_counts_from_the_first_enabled_command():
+    """at_s is closed-loop time: nothing happens before the controller's first enabled command, then the
+    entry starts at_s after the instant that command answered (a daemon that came up late moves nothing)."""
+    core = PlantCore(CFG)
+    channel = {"interface": "virtual", "channel": f"fault-origin-{next(_channels)}"}
+    bus = can.Bus(**channel)
+    try:
+        inj = FaultInjector(parse_scenario([{"at_s": 0.002, "fault": "encoder_jump", "offset_m": 0.01}], "t.yaml"),
+                            codec=CODEC, signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+        inj.attach(core, BusLink(CFG.make_codec(), bus, CFG.signals))
+        readings = []
+        for k in range(12):
+            if k == 5:
+                inj.observe(Received("ValveCommand", {"Enable": 0.0, "SpoolCommand": 0.0}, 1))  # disabled: no
+            if k == 7:
+                inj.observe(Received("ValveCommand", {"Enable": 1.0, "SpoolCommand": 0.0}, 2))
+            readings.append(core.sample()[0])
+            core.advance()
+    finally:
+        bus.shutdown()
+    jumped = [k for k in range(12) if readings[k] - readings[0] > 0.005]
+    assert inj.origin_step == 7 and jumped == [9, 10, 11], (inj.origin_step, jumped)
+    assert inj.injected[0]["t_emulator_s"] == pytest.approx(9 * PERIOD)
+    assert inj.injected[0]["t_closed_loop_s"] == pytest.approx(2 * PERIOD)
+    assert inj.summary()["clock_origin_t_emulator_s"] == pytest.approx(7 * PERIOD)

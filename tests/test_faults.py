@@ -174,7 +174,10 @@ def test_realtime_frame_fault_rides_through_and_is_counted(name, rejects, missed
 
 def test_realtime_emulator_exit_faults_stale_and_the_demo_still_reports(tmp_path, plant_config):
     run = _run("exit", tmp_path, plant_config, lockstep=False)
-    assert [f["code"] for f in run["faults"]] == ["stale_encoder"] and run["state_at_stop"] == "fault"
+    # both frames vanish at once; the pressure frame of an instant goes out 10 us before the encoder's, so a
+    # watchdog tick can fall between their deadlines (about 1 run in 100): either is the right answer
+    codes = [f["code"] for f in run["faults"]]
+    assert codes in (["stale_encoder"], ["stale_pressure"]) and run["state_at_stop"] == "fault", run["faults"]
     age_ms = float(run["faults"][0]["reason"].split(" for ")[1].split(" ms")[0])
     assert age_ms <= STALE_BOUND_MS + _stalled_ms(run), run["faults"][0]["reason"]
     assert run["valve_zero_after_fault_ms"] is None and "SIGKILL" in run["valve_zero_reason"]

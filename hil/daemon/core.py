@@ -87,6 +87,11 @@ class DaemonCore:
         self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
         #: an encoder counter that runs ahead of the arrival clock by more than this is implausible
         self._ahead_s = d.stall_detect_s
+        #: predictions closer than this to each other cannot tell counter turns apart (about the encoder's
+        #: resolution): the clock decides
+        self._tie_m = 3.0 * cfg.estimator.position_noise_m
+        #: a gap longer than the stale timeout: the estimator starts again from the sample
+        self._reacquire_periods = max(1, int(self.stale_s / self.period_s))
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
         self._slew_run = 0           # ... running, now
@@ -107,7 +112,9 @@ class DaemonCore:
         self.missed_samples = 0
         self.spool_feedback_V = 0.0
         self._spool_off_frames = 0
-        self._u_sent_V = self._u_sent_before_V = 0.0  # the last two commands, what the spool may show
+        self._u_sent_V = 0.0  # the last command sent, V
+        #: [lowest, highest] command sent since the previous valve status frame (and the last one before), V
+        self._u_window_V = [0.0, 0.0]
         self._reset_inputs()
         self._e2e_rejects: deque[float] = deque()
         #: the state the run ended in, before the shutdown finalised it (the runner sets it)
@@ -179,6 +186,7 @@ class DaemonCore:
         self.last_command_enabled = False
         self._x_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
+        self._update_periods = 1  # the periods the estimator's last update predicted over
         self._x_hat = self._v_hat = 0.0
         self._x_law_m = self._v_law_m_s = 0.0  # the estimate the law last stepped on
         self._u_previous = 0.0  # the last active command, V: where the rate limiter starts from
@@ -268,17 +276,20 @@ class DaemonCore:
             self.pressure_time_s = t1 if t1 < t2 else t2
 
     def _check_valve(self, name: str, feedback_V: float, now_s: float) -> None:
-        """The spool must follow the command: one of the last two (the status may precede or follow this
-        period's command); off by more than the limit in SPOOL_FEEDBACK_FRAMES frames running: a stuck valve."""
+        """The spool must follow the command: lie within the commands sent since the previous status frame
+        and the one before them (the spool moves from the older towards the newer; after a gap or a drain
+        several periods' commands went out at once); off by more than the limit in SPOOL_FEEDBACK_FRAMES
+        frames running: a stuck valve."""
         limit = self.cfg.limits.spool_feedback_error_max_V
-        off = min(abs(feedback_V - self._u_sent_V), abs(feedback_V - self._u_sent_before_V))
+        lo, hi = self._u_window_V
+        off = lo - feedback_V if feedback_V < lo else feedback_V - hi if feedback_V > hi else 0.0
         self._spool_off_frames = self._spool_off_frames + 1 if off > limit else 0
+        self._u_window_V = [self._u_sent_V, self._u_sent_V]  # the next window starts where the spool heads
         if self._spool_off_frames >= SPOOL_FEEDBACK_FRAMES:
             self.fault(now_s, FaultCode.VALVE_FEEDBACK,
-                       f"{name}: spool feedback {feedback_V:.3f} V is {off:.3f} V from the last commands "
-                       f"({self._u_sent_before_V:.3f}, {self._u_sent_V:.3f} V) in {self._spool_off_frames} frames "
+                       f"{name}: spool feedback {feedback_V:.3f} V is {off:.3f} V outside the commands since the "
+                       f"previous status frame ({lo:.3f} .. {hi:.3f} V) in {self._spool_off_frames} frames "
                        f"running, beyond {limit:g} V (limits.spool_feedback_error_max_V)")
-
 
     def _gap_explains(self, now_s: float) -> bool:
         """Whether the newest rejection is a counter step that the time since that message's last frame
@@ -311,59 +322,80 @@ class DaemonCore:
 
     def _step(self, sig: dict[str, float], now_s: float, transmit: bool) -> can.Message | None:
         """An accepted encoder sample: checks; then, when stepping on the sensor, the control step."""
-        if self._counter is None:
+        key, scale, offset = self._position
+        x = sig[key] * scale + offset
+        counter = None if self._counter is None else int(sig[self._counter])
+        if counter is None or self.last_counter is None:
             steps = 1
         else:
-            counter = int(sig[self._counter])
-            if self.last_counter is None:
-                steps = 1
-            else:
-                modulus = self._counter_modulus
-                # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
-                steps = (counter - self.last_counter) % modulus
-                if self._real_time and self.encoder_time_s is not None:
-                    # whole counter turns the gap held, from the arrival times: a turn needs all but a quarter
-                    # of it in the gap beyond the counter step, so jitter cannot add one and a frame that was
-                    # only sent late (its counter one on) up to 3/4 of a turn is taken at its counter
-                    turns = int(((now_s - self.encoder_time_s) / self.period_s - steps) / modulus + 0.25)
-                    if turns > 0:
-                        steps += turns * modulus
-                steps = steps or 1
-                if self._real_time and not self._counter_plausible(steps, now_s):
-                    self.last_counter = counter
+            # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
+            steps = (counter - self.last_counter) % self._counter_modulus
+            if self._real_time and self.encoder_time_s is not None:
+                steps = self._unwrapped(steps, x, now_s)
+                if not self._counter_plausible(steps, now_s):
+                    # ignored as if lost: the next frame's counter step counts from the last accepted one
                     self.codec.reject(self.encoder_message, "counter_ahead")
                     self._count_e2e_reject(now_s)
                     return None
+            steps = steps or 1
+        if counter is not None:
             self.last_counter = counter
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
         self._pending_steps += steps
-        key, scale, offset = self._position
-        self._x_m = x = sig[key] * scale + offset
+        self._x_m = x
         if self.lifecycle.state in WATCHED:
             self._check_sensors(sig, x, now_s)
+        if steps > self._reacquire_periods:
+            # longer than the stale timeout without a sample (possible only while inactive, or latched): the
+            # held-force prediction means nothing that far; the estimate starts again from this sample
+            self.estimator.reset()
+        self._update_periods = steps
         self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
         return self.control(now_s, transmit) if self.step_on_encoder else None
+
+    def _unwrapped(self, steps: int, x_m: float, now_s: float) -> int:
+        """The periods since the last accepted sample, from a counter step of ``steps`` modulo the counter's
+        range (real time): which whole turns the step hides.  Before the transport baseline is learnt, the
+        arrival gap counts them (a turn needs all but a quarter of it in the gap beyond the step, so jitter
+        cannot add one).  Then the candidates are every step the arrival clock allows (its instant no later
+        than the baseline says, within ``daemon.stall_detect_s``), and the one whose position the estimator
+        predicts best wins (ties: the one nearest the clock): a frame that its sender sent late, just before
+        the frames of a turn later, arrives with a gap that says nothing (the emulator's host stalled between
+        building and sending it), but the cylinder moved 16 periods' worth."""
+        modulus, period = self._counter_modulus, self.period_s
+        base = self._offset_base_s
+        if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
+            turns = int(((now_s - self.encoder_time_s) / period - steps) / modulus + 0.25)
+            return steps + turns * modulus if turns > 0 else steps
+        most = int((now_s + self._ahead_s - base) / period) - self._sample_periods
+        first = steps or modulus
+        if first + modulus > most:
+            return steps
+        predicted = self.estimator.predicted_m
+        best, best_error = first, abs(x_m - predicted(first))
+        for candidate in range(first + modulus, most + 1, modulus):
+            error = abs(x_m - predicted(candidate))
+            if error <= best_error + self._tie_m:
+                best, best_error = candidate, min(error, best_error)
+        return best
 
     def _counter_plausible(self, steps: int, now_s: float) -> bool:
         """The counter against the clock (real time): the periods the counter claims, against the arrival
         time, may fall behind (a frame sent late) but not run ahead of the transport baseline by more than
         ``daemon.stall_detect_s`` (a counter skipping on its own: frames arrive 1 ms apart and claim 2).  The
         baseline is the arrival minus the counter time of the first frames' fastest, then follows at most
-        CLOCK_FOLLOW_RATE (a sensor clock's drift).  An implausible frame advances the sample count by the
-        clock, not by its claim."""
-        gap = now_s - self.encoder_time_s
-        claimed = self._sample_periods + steps
+        CLOCK_FOLLOW_RATE (a sensor clock's drift)."""
+        claimed = self._sample_periods + (steps or 1)
         offset = now_s - claimed * self.period_s
         base = self._offset_base_s
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
             self._offset_base_s = offset if base is None or offset < base else base
             self._offset_frames += 1
         elif offset < base - self._ahead_s:
-            self._sample_periods += round(gap / self.period_s) or 1
             return False
         else:
-            most = CLOCK_FOLLOW_RATE * gap
+            most = CLOCK_FOLLOW_RATE * (now_s - self.encoder_time_s)
             self._offset_base_s = base + max(-most, min(most, offset - base))
         self._sample_periods = claimed
         return True
@@ -400,7 +432,7 @@ class DaemonCore:
                 self.x_m.append(x)
                 self.xd_m.append(xd)
                 self.u_V.append(u)
-            self._check_step(x, u_law, steps, now_s)
+            self._check_step(x, u_law, now_s)
             if t >= self.stop_at_s and self.lifecycle.state is State.ACTIVE:
                 self.lifecycle.deactivate()  # at rest: this step's command is already zero and disabled
                 log.info("operator stop: at rest at %.3f mm, valve zeroed", xd * 1e3)
@@ -467,21 +499,21 @@ class DaemonCore:
         gap_s = steps * self.period_s if steps > 1 else 0.0
         return self.cfg.limits.estimator_disagreement_max_m + 0.5 * self._gap_accel_m_s2 * gap_s * gap_s
 
-    def _check_step(self, x: float, u_law: float, steps: int, now_s: float) -> None:
+    def _check_step(self, x: float, u_law: float, now_s: float) -> None:
         """The safety limits of an active step; a trip latches a fault and this step commands zero."""
         lim = self.cfg.limits
         e = self.last_error_m
         if abs(e) > lim.tracking_error_max_m:
             self.fault(now_s, FaultCode.TRACKING_ERROR, f"tracking error {e * 1e3:.3f} mm beyond the limit "
                        f"{lim.tracking_error_max_m * 1e3:g} mm (limits.tracking_error_max_m)")
-        elif abs(self.estimator.innovation_m) > self._disagreement_bound_m(steps):
+        elif abs(self.estimator.innovation_m) > self._disagreement_bound_m(self._update_periods):
             # the sample against the estimator's prediction over the elapsed periods (an encoder jump
             # shows here; |x_hat - x| after the update is only (1 - gain) of it)
             self.fault(now_s, FaultCode.ESTIMATOR_DISAGREEMENT,
                        f"encoder sample {x * 1e3:.3f} mm is {self.estimator.innovation_m * 1e3:+.3f} mm from the "
-                       f"estimator's prediction over {steps} period(s), beyond "
-                       f"{self._disagreement_bound_m(steps) * 1e3:.4g} mm (limits.estimator_disagreement_max_m"
-                       f"{' and the gap' if steps > 1 else ''})")
+                       f"estimator's prediction over {self._update_periods} period(s), beyond "
+                       f"{self._disagreement_bound_m(self._update_periods) * 1e3:.4g} mm "
+                       f"(limits.estimator_disagreement_max_m{' and the gap' if self._update_periods > 1 else ''})")
         elif not abs(u_law) <= lim.command_max_V:  # also NaN
             self.fault(now_s, FaultCode.COMMAND_LIMIT, f"the law computed {u_law:.3f} V, beyond the limit "
                        f"{lim.command_max_V:g} V (limits.command_max_V)")
@@ -564,7 +596,12 @@ class DaemonCore:
         self.last_command_enabled = active
         values = self._command_values
         u_sent = u_V if active else 0.0
-        self._u_sent_before_V, self._u_sent_V = self._u_sent_V, u_sent
+        self._u_sent_V = u_sent
+        window = self._u_window_V
+        if u_sent < window[0]:
+            window[0] = u_sent
+        elif u_sent > window[1]:
+            window[1] = u_sent
         key, scale, offset = self._command
         values[key] = (u_sent - offset) / scale
         if self._enable is not None:

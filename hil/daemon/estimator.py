@@ -61,7 +61,21 @@ class VelocityEstimator:
         return n0, n1
 
     def reset(self) -> None:
+        """Forget the state: the next sample starts it again (at rest, no innovation)."""
         self._started = False
+        self.innovation_m = 0.0
+
+    def _predicted(self, periods: int) -> tuple[float, float]:
+        xp, vp, force = self.x_m, self.v_m_s, self._force_N
+        a01, a11, bx, bv = self._a01, self._a11, self._bx, self._bv
+        for _ in range(periods):
+            xp, vp = xp + a01 * vp + bx * force, a11 * vp + bv * force
+        return xp, vp
+
+    def predicted_m(self, periods: int) -> float:
+        """Where the cylinder is predicted ``periods`` after the last sample (force held), m; the state is
+        not changed.  Before the first sample: 0."""
+        return self._predicted(periods)[0] if self._started else 0.0
 
     def update(self, x_meas_m: float, force_N: float, periods: int = 1) -> tuple[float, float]:
         """One sample, ``periods`` after the previous one (more than 1: samples were lost on the way):
@@ -73,9 +87,7 @@ class VelocityEstimator:
         if not self._started:
             self.x_m, self.v_m_s, self._started = x_meas_m, 0.0, True
         else:
-            xp, vp = self.x_m, self.v_m_s
-            for _ in range(periods):
-                xp, vp = xp + self._a01 * vp + self._bx * self._force_N, self._a11 * vp + self._bv * self._force_N
+            xp, vp = self._predicted(periods)
             innovation = self.innovation_m = x_meas_m - xp
             self.x_m = xp + self.gain_x * innovation
             self.v_m_s = vp + self.gain_v * innovation
