@@ -89,7 +89,10 @@ def test_stale_encoder_faults_on_tick_and_commands_zero(daemon_cfg, sim_config):
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
     assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is not None
     assert core.on_tick(0.004) is None and core.state is State.INACTIVE
-    assert not core.watchdog_due(0.005) and core.watchdog_due(0.0050004)
+    asked = []
+    core.frame_waiting = lambda: asked.append(True) or len(asked) == 1  # a frame waits, the first time only
+    assert core.on_tick(0.005) is None and asked == []                    # at the limit: nothing to ask
+    assert core.on_tick(0.0050004) is None and core.state is State.INACTIVE  # the waiting frame: no fault
     cmd = core.on_tick(0.0050004)
     assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.STALE_ENCODER
     assert cmd is not None

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 
 import can
 
@@ -72,6 +73,9 @@ class DaemonCore:
         self.period_s = cfg.controller.period_s
         self.duration_s = duration_s
         self.step_on_encoder = step_on_encoder
+        #: set by a runner on a live socket: True when a frame already waits there (the runner keeps it for
+        #: its next iteration), asked before a stale watchdog fires; None (replay): no socket to ask
+        self.frame_waiting: Callable[[], bool] | None = None
         d = cfg.daemon
         self.stale_s = d.lockstep_stale_timeout_s if cfg.lockstep else d.stale_timeout_s
         self._stale_key = "daemon.lockstep_stale_timeout_s" if cfg.lockstep else "daemon.stale_timeout_s"
@@ -542,36 +546,16 @@ class DaemonCore:
                        f"{lim.pressure_max_Pa / BAR_Pa:g} bar")
 
     # ------------------------------------------------------------ time passes
-    def watchdog_due(self, now_s: float) -> bool:
-        """Whether :meth:`on_tick` at ``now_s`` would latch a stale fault (the caller first makes sure that no
-        frame is waiting in its socket: a frame that arrived is not a silent sensor)."""
-        if self.lifecycle.state not in WATCHED:
-            return False
-        if self.encoder_time_s is None:
-            return now_s - self.start_s > self.cfg.daemon.startup_timeout_s
-        return now_s - self.encoder_time_s > self.stale_s or (
-            self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s)
-
     def on_tick(self, now_s: float) -> can.Message | None:
         """Watchdogs between frames; a zero command at once on a fault latched outside a control step,
-        then every period while the encoder is silent."""
-        state = self.lifecycle.state
-        if state in WATCHED:
-            if self.encoder_time_s is None:
-                if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
-                    self.fault(now_s, FaultCode.STALE_ENCODER,
-                               f"no {self.encoder_message} frame within {self.cfg.daemon.startup_timeout_s:g} s "
-                               f"of start-up")
-            elif now_s - self.encoder_time_s > self.stale_s:
-                self.fault(now_s, FaultCode.STALE_ENCODER,
-                           f"no valid {self.encoder_message} frame arrived for "
-                           f"{ms_beyond(now_s - self.encoder_time_s, self.stale_s)} (limit {self.stale_s * 1e3:g} ms, "
-                           f"{self._stale_key})")
-            elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
-                self.fault(now_s, FaultCode.STALE_PRESSURE,
-                           f"no valid {self._pressure_names} frame arrived for "
-                           f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} (limit {self.stale_s * 1e3:g} ms, "
-                           f"{self._stale_key})")
+        then every period while the encoder is silent.  A watchdog that would fire first asks
+        :attr:`frame_waiting`: a frame already waiting in the socket is a late daemon, not a silent sensor."""
+        if self.lifecycle.state in WATCHED:
+            reason = self._stale_reason(now_s)
+            if reason is not None:
+                if self.frame_waiting is not None and self.frame_waiting():
+                    return None
+                self.fault(now_s, *reason)
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
         if self.lifecycle.state is State.FAULT:
             if self.duration_s is not None and (encoder_silent or self.reference is None):
@@ -582,6 +566,22 @@ class DaemonCore:
             if encoder_silent and (self.last_command_time_s is None
                                    or now_s - self.last_command_time_s >= self.period_s):
                 return self.command(0.0, now_s)
+        return None
+
+    def _stale_reason(self, now_s: float) -> tuple[FaultCode, str] | None:
+        """The stale watchdog's fault at ``now_s`` (code, reason), or None while the sensors are fresh."""
+        if self.encoder_time_s is None:
+            if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
+                return FaultCode.STALE_ENCODER, (f"no {self.encoder_message} frame within "
+                                                 f"{self.cfg.daemon.startup_timeout_s:g} s of start-up")
+        elif now_s - self.encoder_time_s > self.stale_s:
+            return FaultCode.STALE_ENCODER, (f"no valid {self.encoder_message} frame arrived for "
+                                             f"{ms_beyond(now_s - self.encoder_time_s, self.stale_s)} (limit "
+                                             f"{self.stale_s * 1e3:g} ms, {self._stale_key})")
+        elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
+            return FaultCode.STALE_PRESSURE, (f"no valid {self._pressure_names} frame arrived for "
+                                              f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} (limit "
+                                              f"{self.stale_s * 1e3:g} ms, {self._stale_key})")
         return None
 
     def next_tick_s(self, now_s: float) -> float:

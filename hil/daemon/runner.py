@@ -160,7 +160,8 @@ class BusRunner:
         requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
         # the per-frame calls, bound once (the loop runs a few thousand times a second)
         recv, on_frame, on_tick, next_tick_s, send = self.bus.recv, core.on_frame, core.on_tick, core.next_tick_s, self._send
-        watchdog_due, wall, recorder = core.watchdog_due, time.time, self.recorder
+        wall, recorder = time.time, self.recorder
+        core.frame_waiting = self._frame_waiting
         stall_detect = self._stall_detect_s
         timer = self.trigger == "timer"
         self.rss_start_kB = rss_kB()
@@ -208,10 +209,6 @@ class BusRunner:
                     cmd = core.control(now)
                     if cmd is not None:
                         send(cmd, now)
-                if watchdog_due(now):
-                    self._held = self._poll()  # a frame waiting in the socket: this process was late, not the sensor
-                    if self._held is not None:
-                        continue
                 cmd = on_tick(now)
                 if cmd is not None:
                     send(cmd, now)
@@ -235,6 +232,12 @@ class BusRunner:
         if self._stop_signal is not None:
             log.info("stopped by %s", signal.Signals(self._stop_signal).name)
         return 1 if ended_in_fault else 0
+
+    def _frame_waiting(self) -> bool:
+        """Asked by the core before a stale watchdog fires: a frame already waiting in the socket (kept for
+        the next iteration) means this process was late, not that the sensor fell silent."""
+        self._held = self._poll()
+        return self._held is not None
 
     def _poll(self) -> can.Message | None:
         """A frame already waiting in the socket, or None (never blocks; a receive error is left to the loop)."""
