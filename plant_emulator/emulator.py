@@ -347,7 +347,8 @@ class BusLink:
         msg = self.codec.encode(name, self._clamped(name, values))
         if self._codec_counter:
             counter = self.codec.sent_counter(msg)
-        self.latency.sent(counter, self.clock())
+        if self.publishing:  # a frame built while catching up is never answered: no latency slot for it
+            self.latency.sent(counter, self.clock())
         self._out(name, msg)
         self.encoder_counter = counter
         return counter
