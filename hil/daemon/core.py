@@ -91,9 +91,6 @@ class DaemonCore:
         self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
         #: an encoder counter that runs ahead of the arrival clock by more than this is implausible
         self._ahead_s = d.stall_detect_s
-        #: predictions closer than this to each other cannot tell counter turns apart (about the encoder's
-        #: resolution): the clock decides
-        self._tie_m = 3.0 * cfg.estimator.position_noise_m
         #: a gap longer than the stale timeout: the estimator starts again from the sample
         self._reacquire_periods = max(1, int(self.stale_s / self.period_s))
         self.slew_limited_steps = 0  # control steps whose command the rate limiter held back
@@ -360,28 +357,31 @@ class DaemonCore:
 
     def _unwrapped(self, steps: int, x_m: float, now_s: float) -> int:
         """The periods since the last accepted sample, from a counter step of ``steps`` modulo the counter's
-        range (real time): which whole turns the step hides.  Before the transport baseline is learnt, the
-        arrival gap counts them (a turn needs all but a quarter of it in the gap beyond the step, so jitter
-        cannot add one).  Then the candidates are every step the arrival clock allows (its instant no later
-        than the baseline says, within ``daemon.stall_detect_s``), and the one whose position the estimator
-        predicts best wins (ties: the one nearest the clock): a frame that its sender sent late, just before
-        the frames of a turn later, arrives with a gap that says nothing (the emulator's host stalled between
-        building and sending it), but the cylinder moved 16 periods' worth."""
+        range (real time): which whole turns the step hides.  The arrival gap counts them (a turn needs all
+        but a quarter of it in the gap beyond the step, so jitter cannot add one): right whenever the frames
+        left their sender on time, as after an emulator that caught up.  When the sample then disagrees with
+        the estimator beyond the fault bound and the transport baseline is known, every step the arrival clock
+        allows (the frame's instant no later than the baseline says, within ``daemon.stall_detect_s``) is
+        tried and the one the estimator predicts best is taken if it agrees better: a frame that its sender
+        sent late, just before the frames of a turn later (the emulator's host stalled between building and
+        sending it), arrives with a gap that says nothing, but the cylinder moved 16 periods' worth."""
         modulus, period = self._counter_modulus, self.period_s
+        turns = int(((now_s - self.encoder_time_s) / period - steps) / modulus + 0.25)
+        if turns > 0:
+            steps += turns * modulus
         base = self._offset_base_s
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
-            turns = int(((now_s - self.encoder_time_s) / period - steps) / modulus + 0.25)
-            return steps + turns * modulus if turns > 0 else steps
-        most = int((now_s + self._ahead_s - base) / period) - self._sample_periods
-        first = steps or modulus
-        if first + modulus > most:
             return steps
         predicted = self.estimator.predicted_m
-        best, best_error = first, abs(x_m - predicted(first))
-        for candidate in range(first + modulus, most + 1, modulus):
-            error = abs(x_m - predicted(candidate))
-            if error <= best_error + self._tie_m:
-                best, best_error = candidate, min(error, best_error)
+        error = abs(x_m - predicted(steps or 1))
+        if error <= self._disagreement_bound_m(steps or 1):
+            return steps
+        most = int((now_s + self._ahead_s - base) / period) - self._sample_periods
+        best = steps
+        for candidate in range(steps % modulus or modulus, most + 1, modulus):
+            e = abs(x_m - predicted(candidate))
+            if e < error:
+                best, error = candidate, e
         return best
 
     def _counter_plausible(self, steps: int, now_s: float) -> bool:
