@@ -409,3 +409,19 @@ def test_frames_that_waited_in_the_socket_are_a_stall_drained_and_counted(daemon
         assert status == 1 and [f["code"] for f in s["faults"]] == ["scheduling_stall"], s["faults"]
         assert "daemon not scheduled for" in s["faults"][0]["reason"]
         assert "daemon.stall_timeout_s" in s["faults"][0]["reason"]
+
+
+def test_kernel_timestamps_map_onto_the_monotonic_clock_without_a_read_per_frame():
+    """Message.timestamp (wall) minus the measured offset is the arrival on perf_counter; a timestamp in
+    the future or older than MAX_FRAME_AGE_S is not trusted (the frame arrived when read)."""
+    import time
+
+    import can
+
+    from hil.daemon.runner import MAX_FRAME_AGE_S, WallToMonotonic
+    clocks = WallToMonotonic()
+    now_wall, now = time.time(), time.perf_counter()
+    waited = can.Message(timestamp=now_wall - 0.007)
+    assert abs((now - clocks.arrival_s(waited, now)) - 0.007) < 0.001
+    assert clocks.arrival_s(can.Message(timestamp=now_wall + 1.0), now) == now
+    assert clocks.arrival_s(can.Message(timestamp=now_wall - MAX_FRAME_AGE_S - 1), now) == now

@@ -357,32 +357,37 @@ class DaemonCore:
 
     def _unwrapped(self, steps: int, x_m: float, now_s: float) -> int:
         """The periods since the last accepted sample, from a counter step of ``steps`` modulo the counter's
-        range (real time): which whole turns the step hides.  The arrival gap counts them (a turn needs all
-        but a quarter of it in the gap beyond the step, so jitter cannot add one): right whenever the frames
-        left their sender on time, as after an emulator that caught up.  When the sample then disagrees with
-        the estimator beyond the fault bound and the transport baseline is known, every step the arrival clock
-        allows (the frame's instant no later than the baseline says, within ``daemon.stall_detect_s``) is
-        tried and the one the estimator predicts best is taken if it agrees better: a frame that its sender
-        sent late, just before the frames of a turn later (the emulator's host stalled between building and
-        sending it), arrives with a gap that says nothing, but the cylinder moved 16 periods' worth."""
+        range (real time): which whole turns the step hides.
+
+        Once the transport baseline is known: the most the arrival clock allows (the frame's instant no later
+        than the baseline says, within ``daemon.stall_detect_s``), anchored, so a frame sent up to 14 ms late
+        costs nothing and an error never carries over to the next frame.  Before (the first frames), the
+        arrival gap since the last frame: a turn needs all but a quarter of it in the gap beyond the step.
+        Either way, when the sample then disagrees with the estimator beyond the fault bound, every step the
+        clock allows is tried and the one the estimator predicts best is taken if it agrees better: a frame
+        its sender sent 16 ms late (its host stalled between building and sending it) looks a turn later
+        than it is, but the cylinder did not move 16 periods' worth."""
         modulus, period = self._counter_modulus, self.period_s
-        turns = int(((now_s - self.encoder_time_s) / period - steps) / modulus + 0.25)
-        if turns > 0:
-            steps += turns * modulus
         base = self._offset_base_s
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
-            return steps
-        predicted = self.estimator.predicted_m
-        error = abs(x_m - predicted(steps or 1))
-        if error <= self._disagreement_bound_m(steps or 1):
-            return steps
+            turns = int(((now_s - self.encoder_time_s) / period - steps) / modulus + 0.25)
+            return steps + turns * modulus if turns > 0 else steps
         most = int((now_s + self._ahead_s - base) / period) - self._sample_periods
-        best = steps
-        for candidate in range(steps % modulus or modulus, most + 1, modulus):
+        first = steps or modulus
+        if first > most:
+            return steps  # ahead of the clock: _counter_plausible judges it
+        chosen = first + (most - first) // modulus * modulus
+        if chosen == first:
+            return chosen
+        predicted = self.estimator.predicted_m
+        error = abs(x_m - predicted(chosen))
+        if error <= self._disagreement_bound_m(chosen):
+            return chosen
+        for candidate in range(first, chosen, modulus):
             e = abs(x_m - predicted(candidate))
             if e < error:
-                best, error = candidate, e
-        return best
+                chosen, error = candidate, e
+        return chosen
 
     def _counter_plausible(self, steps: int, now_s: float) -> bool:
         """The counter against the clock (real time): the periods the counter claims, against the arrival

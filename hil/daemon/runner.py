@@ -64,6 +64,41 @@ MAX_FRAME_AGE_S = 10.0
 DRAIN_MAX = 1000
 
 
+class WallToMonotonic:
+    """Kernel receive timestamps (wall clock, ``Message.timestamp``) onto the loop's monotonic clock.
+
+    The offset wall - monotonic is measured from a pair of wall-clock reads around one monotonic read, the
+    narrowest of a few (a preemption between the reads would shift every arrival by its length), and
+    measured again every ``refresh_s`` (an NTP slew moves the wall clock up to 0.5 ms/s).  A frame then
+    costs one subtraction, not a clock read.
+    """
+
+    __slots__ = ("offset_s", "next_refresh_s", "refresh_s")
+
+    def __init__(self, refresh_s: float = 1.0) -> None:
+        self.refresh_s = refresh_s
+        self.offset_s = 0.0
+        self.next_refresh_s = -math.inf
+        self.refresh(time.perf_counter())
+
+    def refresh(self, now_s: float) -> None:
+        wall, clock = time.time, time.perf_counter
+        width = math.inf
+        for _ in range(5):
+            w1 = wall()
+            m = clock()
+            w2 = wall()
+            if w2 - w1 < width:
+                width, self.offset_s = w2 - w1, 0.5 * (w1 + w2) - m
+        self.next_refresh_s = now_s + self.refresh_s
+
+    def arrival_s(self, msg: can.Message, now_s: float) -> float:
+        """When ``msg`` reached the host, on the monotonic clock; ``now_s`` where its timestamp is not
+        trusted (older than MAX_FRAME_AGE_S or in the future: an interface without kernel timestamps)."""
+        arrival = msg.timestamp - self.offset_s
+        return arrival if 0.0 <= now_s - arrival < MAX_FRAME_AGE_S else now_s
+
+
 def rss_kB() -> int:
     """Resident set size of this process in kB (VmRSS; the peak from getrusage where /proc is missing)."""
     try:
@@ -141,6 +176,7 @@ class BusRunner:
         self._stall_detect_s = math.inf if core.cfg.lockstep else d.stall_detect_s
         self._stall_timeout_s = d.lockstep_stale_timeout_s if core.cfg.lockstep else d.stall_timeout_s
         self._held: can.Message | None = None  # a frame already read, handled by the next iteration
+        self.clocks = WallToMonotonic()  # kernel receive timestamps onto the loop's clock
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._stop_signal = signum
@@ -160,7 +196,10 @@ class BusRunner:
         requests = self.control.requests if self.control is not None else deque()  # stays empty without a socket
         # the per-frame calls, bound once (the loop runs a few thousand times a second)
         recv, on_frame, on_tick, next_tick_s, send = self.bus.recv, core.on_frame, core.on_tick, core.next_tick_s, self._send
-        wall, recorder = time.time, self.recorder
+        recorder = self.recorder
+        clocks = self.clocks
+        clocks.refresh(start)
+        arrival_s = clocks.arrival_s
         core.frame_waiting = self._frame_waiting
         stall_detect = self._stall_detect_s
         timer = self.trigger == "timer"
@@ -187,15 +226,13 @@ class BusRunner:
                         msg = None
                 if msg is not None:
                     t_rx = clock()
-                    age = wall() - msg.timestamp  # how long the frame waited since the kernel received it
-                    if not 0.0 <= age < MAX_FRAME_AGE_S:
-                        age = 0.0
-                    if age > stall_detect:
-                        cmd = self._drain(msg, t_rx, age)
+                    arrival = arrival_s(msg, t_rx)
+                    if t_rx - arrival > stall_detect:  # it waited in the socket: this process was not scheduled
+                        cmd = self._drain(msg, t_rx, arrival)
                     else:
                         if recorder is not None:
                             recorder.rx(msg)
-                        cmd = on_frame(msg, t_rx - age)
+                        cmd = on_frame(msg, arrival)
                     if cmd is not None:
                         send(cmd, t_rx)
                 now = clock()
@@ -214,6 +251,8 @@ class BusRunner:
                     send(cmd, now)
                 if requests:
                     self._serve(requests.popleft(), now)
+                if now >= clocks.next_refresh_s:
+                    clocks.refresh(now)
                 if now >= next_status:
                     self._send(core.status_message(), None)
                     next_status += status_period * (1 + int((now - next_status) / status_period))
@@ -249,12 +288,13 @@ class BusRunner:
             pass
         return None
 
-    def _drain(self, first: can.Message, t_rx: float, age_s: float) -> can.Message | None:
-        """This process was not scheduled for ``age_s`` (the first frame waited that long): the stall counted
-        (and latched as a fault beyond ``daemon.stall_timeout_s``), then every queued frame to the core, in
-        order and with its arrival time, the law stepping on each sample; only the newest sample's command
-        is returned to be sent, the older ones are superseded (counted by the core)."""
-        core, clock, wall, recorder = self.core, time.perf_counter, time.time, self.recorder
+    def _drain(self, first: can.Message, t_rx: float, arrival_s: float) -> can.Message | None:
+        """This process was not scheduled since ``arrival_s`` (the first frame waited until ``t_rx``): the
+        stall counted (and latched as a fault beyond ``daemon.stall_timeout_s``), then every queued frame to
+        the core, in order and with its arrival time, the law stepping on each sample; only the newest
+        sample's command is returned to be sent, the older ones are superseded (counted by the core)."""
+        core, clock, recorder, clocks = self.core, time.perf_counter, self.recorder, self.clocks
+        age_s = t_rx - arrival_s
         self.stalls.record(age_s)
         if age_s > self._stall_timeout_s and core.state in WATCHED:
             core.fault(t_rx, FaultCode.SCHEDULING_STALL,
@@ -263,7 +303,7 @@ class BusRunner:
                        f"its socket while the valve held its last command")
         stepped_before = core.superseded_commands
         msg: can.Message | None = first
-        arrival = t_rx - age_s
+        arrival = arrival_s
         for _ in range(DRAIN_MAX):  # the rest, if any, waits for the next iteration, in order
             if recorder is not None:
                 recorder.rx(msg)
@@ -271,9 +311,7 @@ class BusRunner:
             msg = self._poll()
             if msg is None:
                 break
-            age = wall() - msg.timestamp
-            now = clock()
-            arrival = now - age if 0.0 <= age < MAX_FRAME_AGE_S else now
+            arrival = clocks.arrival_s(msg, clock())
         else:
             if msg is not None:
                 self._held = msg
