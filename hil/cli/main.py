@@ -1,17 +1,30 @@
-"""`hil`: entry point; each subcommand lives in its own module with add_parser() and run()."""
+"""`hil`: entry point; each subcommand lives in its own module with add_parser() and run().
+
+A command line that names its subcommand imports that module alone: `hil run` does not load the
+benchmark, the monitor's terminal UI or the report writer (a process start costs less, which counts
+where many are started: the test suite, and the SocketCAN VM, where code runs 15-20x slower).
+"""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
-from hil.cli import bench_cmd, ctl_cmd, demo_cmd, doctor_cmd, monitor_cmd, replay_cmd, report_cmd, run_cmd, sim_cmd
 from hil.schema import ConfigError
 
-SUBCOMMANDS = (demo_cmd, sim_cmd, run_cmd, ctl_cmd, monitor_cmd, bench_cmd, doctor_cmd, replay_cmd, report_cmd)
+#: subcommand -> its module in hil.cli, in the order `hil --help` lists them
+SUBCOMMANDS = {"demo": "demo_cmd", "sim": "sim_cmd", "run": "run_cmd", "ctl": "ctl_cmd", "monitor": "monitor_cmd",
+               "bench": "bench_cmd", "doctor": "doctor_cmd", "replay": "replay_cmd", "report": "report_cmd"}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _modules(names: Sequence[str]) -> list[ModuleType]:
+    return [importlib.import_module(f"hil.cli.{SUBCOMMANDS[n]}") for n in names]
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or of ``command`` alone (a known name: the line names it)."""
     parser = argparse.ArgumentParser(
         prog="hil",
         description="vccs-hil: hardware-in-the-loop control of a valve-controlled asymmetric cylinder over CAN.",
@@ -20,13 +33,14 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in SUBCOMMANDS:
+    for module in _modules([command] if command in SUBCOMMANDS else list(SUBCOMMANDS)):
         module.add_parser(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return int(args.run(args) or 0)
     except ConfigError as exc:
