@@ -13,6 +13,17 @@ from hil.bus import only_loopback
 ROOT = Path(__file__).resolve().parent.parent
 
 
+#: the golden lock-step trace's sidecar (ARDSC, case 2, 2.5 s, recorded over udp_multicast on the host): its
+#: ``result.commands_sha256`` is what the same experiment must command over any transport (tests/data/README.md)
+GOLDEN_LOCKSTEP = ROOT / "tests" / "data" / "lockstep_ardsc_case2.log.meta.json"
+
+
+def golden_lockstep() -> tuple[dict, list[str]]:
+    """The golden trace's sidecar, and the `hil demo` arguments that repeat its experiment."""
+    meta = json.loads(GOLDEN_LOCKSTEP.read_text())
+    return meta, ["--lockstep", "--controller", meta["controller"], "--case", "2", "--duration", str(meta["duration_s"])]
+
+
 def require_private_netns() -> None:
     """IP multicast (udp_multicast profiles) tests must run inside a private network namespace (network rule):
     fail loudly otherwise."""

@@ -1,7 +1,9 @@
 """The real emulator and daemon on SocketCAN vcan0 (scripts/test runs this inside scripts/with-vcan).
 
 Code in the VM runs 15-20x slower than on the host, so these runs are lock-step:
-the result must not depend on the transport.
+the result must not depend on the transport.  One short run (the golden trace's
+experiment, 2.5 s) rather than two long ones: a process start alone takes 20-40 s
+in the VM.
 """
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import subprocess
 
 import pytest
 
-from tests.procs import demo_json
+from tests.procs import demo_json, golden_lockstep
 
 pytestmark = pytest.mark.vcan
 
@@ -22,22 +24,24 @@ def _vcan0():
 
 
 @pytest.fixture(scope="module")
-def udp_and_vcan():
-    """The same lock-step experiment over udp_multicast (hil demo makes its private namespace) and vcan0."""
-    args = ("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "7")
-    return demo_json(*args, "--bus", "udp_multicast", timeout=900), demo_json(*args, "--bus", "vcan", timeout=900)
+def vcan_run():
+    """The golden trace's lock-step experiment (ARDSC, case 2, 2.5 s) over vcan0."""
+    meta, args = golden_lockstep()
+    return meta, demo_json(*args, "--bus", "vcan", timeout=900)
 
 
-def test_vcan_lockstep_tracks_inside_the_band(udp_and_vcan):
-    _, vcan = udp_and_vcan
+def test_vcan_lockstep_runs_clean(vcan_run):
+    _, vcan = vcan_run
     assert vcan["exit_status"] == {"daemon": 0, "emulator": 0} and vcan["faults"] == []
-    assert -0.5 <= vcan["steady"]["e_min_mm"] and vcan["steady"]["e_max_mm"] <= 0.5, vcan["steady"]
     assert vcan["frames"]["rejected"] == {} and sum(vcan["frames_lost"].values()) == 0
-
-
-def test_transport_does_not_change_the_result(udp_and_vcan):
-    udp, vcan = udp_and_vcan
     # a lock-step resend (liveness backstop after emulator.lockstep_resend_s of silence) changes the sequence
-    assert udp["emulator"]["resends"] == 0 and vcan["emulator"]["resends"] == 0
-    assert vcan["commands_sha256"] == udp["commands_sha256"]
-    assert vcan["steady"] == udp["steady"]
+    assert vcan["emulator"]["resends"] == 0
+
+
+def test_transport_does_not_change_the_result(vcan_run):
+    """Every command bit-identical to the golden trace's run over udp_multicast on the host (the VM runs
+    the kernels as Python, VCCS_HIL_JIT=0): neither the transport nor the JIT may change a bit, so the
+    tracking is that of the host's lock-step band tests (tests/test_bus_integration.py)."""
+    meta, vcan = vcan_run
+    assert vcan["commands_sha256"] == meta["result"]["commands_sha256"], \
+        "different commands over vcan0 than in tests/data (re-recorded after an intended change? see its README)"

@@ -51,7 +51,7 @@ import can
 import pytest
 
 from hil.codec import Codec
-from tests.procs import ROOT, hil
+from tests.procs import ROOT, golden_lockstep, hil
 
 pytestmark = pytest.mark.vcan
 
@@ -370,7 +370,7 @@ def test_flood_of_foreign_frames_does_not_disturb_a_lockstep_demo(tmp_path):
     """Three flooders for the whole demo; the kernel's receive filters drop them (but for a few at start-up).
 
     cangen cannot draw random IDs from a range, and random standard IDs hit one of
-    the five DBC IDs 5 times in 2048: over a ~80 s demo at ~1 kHz that is ~200
+    the five DBC IDs 5 times in 2048: over a ~40 s demo at ~1 kHz that is ~100
     frames on our IDs, which the codecs reject (CRC/DLC) and which latch an
     e2e_errors fault when 5 land within 1 s - the correct response, checked on
     its own in test_forged_sensor_frames_are_rejected_and_latch_e2e_errors.  So
@@ -392,12 +392,12 @@ def test_flood_of_foreign_frames_does_not_disturb_a_lockstep_demo(tmp_path):
         ["cangen", "vcan0", "-g", "1", "-c", "2", "-I", "7FF", "-L", "r", "-D", "r"],
         ["canplayer", "-I", str(foreign), "-l", "i", "vcan0=vcan0"],
     ]
+    golden, golden_args = golden_lockstep()  # the experiment of the golden trace: its commands are known
     before = tx_packets()
     t0 = time.monotonic()
     flooders = [subprocess.Popen(f, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for f in floods]
     try:
-        demo = demo_json("--bus", "vcan", "--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "6",
-                         timeout=900)
+        demo = demo_json(*golden_args, "--bus", "vcan", timeout=900)
         running = [f.poll() is None for f in flooders]
     finally:
         codes = [stop(f, signal.SIGINT) for f in flooders]
@@ -409,9 +409,8 @@ def test_flood_of_foreign_frames_does_not_disturb_a_lockstep_demo(tmp_path):
     assert flood / wall >= 1000, "the flood was too thin to show anything"
 
     assert demo["exit_status"] == {"daemon": 0, "emulator": 0} and demo["faults"] == []
-    steady = demo["steady"]
-    assert steady["e_min_mm"] == steady["e_min_mm"], "steady window t >= 5 s is empty"   # not NaN
-    assert -0.5 <= steady["e_min_mm"] and steady["e_max_mm"] <= 0.5, steady
+    # not one bit of the closed loop changed: the commands of the golden trace's run without a flood
+    assert demo["commands_sha256"] == golden["result"]["commands_sha256"]
     # The kernel filtered the flood: no frame counted against a message of ours (no id_type, crc, dlc, ...),
     # and none between bind() and CAN_RAW_FILTER either (open_bus drains that window).
     leaked = {"daemon": demo["frames"]["rejected"], "emulator": demo["emulator"]["frames"]["rejected"]}
