@@ -24,6 +24,15 @@ def golden_lockstep() -> tuple[dict, list[str]]:
     return meta, ["--lockstep", "--controller", meta["controller"], "--case", "2", "--duration", str(meta["duration_s"])]
 
 
+def longest_stall_ms(run: dict) -> float:
+    """The longest time either process of a `hil demo --json` run was not scheduled, as each counted it: what
+    a wall-clock bound must allow for on a machine that is not real-time (the design rides through it, and
+    says so)."""
+    daemon = run["stalls"]["longest_ms"] or 0.0
+    emulator = (run["emulator"].get("stalls") or {}).get("longest_ms") or 0.0
+    return max(daemon, emulator)
+
+
 def require_private_netns() -> None:
     """IP multicast (udp_multicast profiles) tests must run inside a private network namespace (network rule):
     fail loudly otherwise."""

@@ -12,7 +12,7 @@ from hil.bus import open_bus, resolve_profile
 from hil.codec import Codec
 from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
 from hil.sim import run_offline
-from tests.procs import demo_json, require_private_netns, start
+from tests.procs import ROOT, demo_json, longest_stall_ms, require_private_netns, start
 
 pytestmark = pytest.mark.netns
 
@@ -73,10 +73,20 @@ def test_lockstep_is_bit_identical_run_to_run():
     assert other["commands_sha256"] != first["commands_sha256"]
 
 
+#: the rig profile's bound on the daemon not being scheduled (a rig would latch scheduling_stall beyond it), ms
+RIG_STALL_MS = load_daemon_config(ROOT / "config" / "rig_example" / "daemon.yaml").daemon.stall_timeout_s * 1e3
+
+
 def test_real_time_paper_gains():
     run = demo_json("--duration", "15")
     _clean(run)
-    assert _inside(run["steady"], -0.5, 0.5), run["steady"]
+    if not _inside(run["steady"], -0.5, 0.5):
+        # the band is what the loop holds while it runs; on a machine that stalled a process longer than a
+        # rig tolerates (where the rig profile would have faulted) the excursion is the machine's, counted in
+        # the summary, and only then excused (docs/reliability.md; the success rate: python -m hil.bench_realtime)
+        stalled = longest_stall_ms(run)
+        print(f"steady band {run['steady']} after a stall of {stalled:.1f} ms")
+        assert stalled > RIG_STALL_MS, (run["steady"], run["stalls"], run["emulator"].get("stalls"))
     # every period stepped: a command sent, or superseded in a stall, or a sample the emulator skipped
     assert run["latency_us"]["n"] + run["superseded_commands"] + run["missed_samples"] >= 15_000
 

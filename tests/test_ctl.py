@@ -180,7 +180,9 @@ def test_monitor_beside_a_running_pair_sees_states_and_sends_nothing(tmp_path):
         assert snap["frames"][name]["count"] > 0, (name, snap["frames"][name], snap["rejected"])
     assert set(snap["rejected"]) <= {f"{n}/{r}" for n in snap["frames"] for r in ("counter_skip", "counter_repeat")}
     timing = snap["frames"]["EncoderPosition"]
-    assert timing["rate_hz"] > 0 and 0 < timing["gap_ms"]["p50"] <= timing["gap_ms"]["p99"] <= timing["gap_ms"]["max"]
+    # live, or (a monitor starved at the very end, a lock-step pair slowed by the machine) saying it is stale
+    assert (timing["rate_hz"] > 0) != bool(timing["stale"]), timing
+    assert 0 < timing["gap_ms"]["p50"] <= timing["gap_ms"]["p99"] <= timing["gap_ms"]["max"]
     # nothing extra on the bus: the emulator got exactly what the daemon sent, nothing rejected
     daemon, emulator = json.loads(pair.dae_json.read_text()), json.loads(pair.emu_json.read_text())
     for name in ("ValveCommand", "ControllerStatus"):

@@ -14,7 +14,7 @@ import yaml
 
 from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
 from hil.schema import load_yaml
-from tests.procs import ROOT, demo_json, require_private_netns
+from tests.procs import ROOT, demo_json, longest_stall_ms, require_private_netns
 
 pytestmark = pytest.mark.netns
 
@@ -71,14 +71,6 @@ def _rode_through(run: dict) -> None:
     assert run["faults"] == [] and run["state_at_stop"] == "inactive", run["faults"]  # ended at --duration
     assert run["valve_zero_after_fault_ms"] is None and run["valve_zero_reason"].startswith("no fault")
     assert run["exit_status"] == {"daemon": 0, "emulator": 0}
-
-
-def _stalled_ms(run: dict) -> float:
-    """The longest time either process was not scheduled, as each counted it: what a wall-clock bound
-    must allow for on a machine that is not real-time (the design rides through it, and says so)."""
-    daemon = run["stalls"]["longest_ms"] or 0.0
-    emulator = (run["emulator"].get("stalls") or {}).get("longest_ms") or 0.0
-    return max(daemon, emulator)
 
 
 # ----------------------------------------------------------- lock-step
@@ -145,8 +137,8 @@ E2E_BOUND_MS = DAEMON.daemon.e2e_fault_count * 3 * PERIOD_MS + SLACK_MS
 def test_realtime_fault_within_its_bound(name, codes, bound_ms, tmp_path, plant_config):
     run = _run(name, tmp_path, plant_config, lockstep=False)
     _faulted(run, codes)
-    assert run["valve_zero_after_fault_ms"] <= bound_ms + _stalled_ms(run), (run["valve_zero_after_fault_ms"],
-                                                                             _stalled_ms(run))
+    assert run["valve_zero_after_fault_ms"] <= bound_ms + longest_stall_ms(run), (run["valve_zero_after_fault_ms"],
+                                                                                 longest_stall_ms(run))
 
 
 # Frame losses ride through in real time only: in lock-step a lost frame is published again for the same
@@ -179,6 +171,6 @@ def test_realtime_emulator_exit_faults_stale_and_the_demo_still_reports(tmp_path
     codes = [f["code"] for f in run["faults"]]
     assert codes in (["stale_encoder"], ["stale_pressure"]) and run["state_at_stop"] == "fault", run["faults"]
     age_ms = float(run["faults"][0]["reason"].split(" for ")[1].split(" ms")[0])
-    assert age_ms <= STALE_BOUND_MS + _stalled_ms(run), run["faults"][0]["reason"]
+    assert age_ms <= STALE_BOUND_MS + longest_stall_ms(run), run["faults"][0]["reason"]
     assert run["valve_zero_after_fault_ms"] is None and "SIGKILL" in run["valve_zero_reason"]
     assert run["exit_status"] == {"daemon": 1, "emulator": 0}
