@@ -59,6 +59,7 @@ PY = sys.executable
 DBC = ROOT / "dbc" / "vccs.dbc"
 CMD, ENC, PRES, VSTAT, CSTAT = 0x100, 0x110, 0x111, 0x200, 0x210
 DBC_IDS = {CMD, ENC, PRES, VSTAT, CSTAT}
+CANDUMP_RCVBUF_BYTES = 64 << 20
 MARKER = "7FF#C0FFEE"        # sent once candump listens: 1 unknown_id rejection, explained
 ACTIVE, FAULT = 2, 3         # ControllerStatus.LifecycleState
 E2E_ERRORS = 5               # ControllerStatus.FaultCode
@@ -207,7 +208,12 @@ def recording(tmp_path_factory):
     """candump -L of one lock-step demo (ardsc, case 2, 2 s): (capture path, demo JSON)."""
     path = tmp_path_factory.mktemp("candump") / "run.log"   # .log: python-can's candump -L reader
     with open(path, "w") as out:
-        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=out, stderr=subprocess.PIPE, text=True)
+        # -r: a receive buffer that holds the whole demo (about 11,000 frames of ~1 KiB each with the
+        # kernel's bookkeeping): on a loaded host the VM's CPUs are taken away for tens of ms, and
+        # candump's default 208 KiB (about 250 frames) overflowed (CI: 2.5 % of every message lost).
+        # As root candump forces it past rmem_max (SO_RCVBUFFORCE).  -d: a drop is printed, not hidden.
+        dump = subprocess.Popen(["candump", "-L", "-d", "-r", str(CANDUMP_RCVBUF_BYTES), "vcan0"],
+                                stdout=out, stderr=subprocess.PIPE, text=True)
     try:
         # candump flushes each line: once the marker is in the file, candump is listening
         for _ in range(50):
@@ -223,6 +229,8 @@ def recording(tmp_path_factory):
     finally:
         rc = stop(dump, signal.SIGINT)
     assert rc == 0, dump.stderr.read()
+    drops = [line for line in path.read_text().splitlines() if line.startswith("DROPCOUNT")]
+    assert not drops, f"candump lost frames (its receive buffer overflowed): {drops[-1]}"
     return path, demo
 
 
