@@ -285,7 +285,7 @@ class DaemonCore:
         lo, hi = self._u_window_V
         off = lo - feedback_V if feedback_V < lo else feedback_V - hi if feedback_V > hi else 0.0
         self._spool_off_frames = self._spool_off_frames + 1 if off > limit else 0
-        self._u_window_V = [self._u_sent_V, self._u_sent_V]  # the next window starts where the spool heads
+        self._u_window_V[:] = (self._u_sent_V, self._u_sent_V)  # the next window starts where the spool heads
         if self._spool_off_frames >= SPOOL_FEEDBACK_FRAMES:
             self.fault(now_s, FaultCode.VALVE_FEEDBACK,
                        f"{name}: spool feedback {feedback_V:.3f} V is {off:.3f} V outside the commands since the "
@@ -331,7 +331,7 @@ class DaemonCore:
         else:
             # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
             steps = (counter - self.last_counter) % self._counter_modulus
-            if self._real_time and self.encoder_time_s is not None:
+            if self._real_time:  # encoder_time_s is set wherever last_counter is
                 steps = self._unwrapped(steps, x, now_s)
                 if not self._counter_plausible(steps, now_s):
                     # ignored as if lost: the next frame's counter step counts from the last accepted one

@@ -78,7 +78,6 @@ class WallToMonotonic:
     def __init__(self, refresh_s: float = 1.0) -> None:
         self.refresh_s = refresh_s
         self.offset_s = 0.0
-        self.next_refresh_s = -math.inf
         self.refresh(time.perf_counter())
 
     def refresh(self, now_s: float) -> None:
