@@ -12,6 +12,15 @@ disturbance and model error go into w.  Discretised exactly for a held force
 over one period T; the gain is the steady-state one (Riccati iterated to
 convergence at construction), so a step costs a dozen float operations and no
 allocation.  Position noise: the quantisation, 1e-6/sqrt(12) m, with margin.
+
+After a gap of k periods (samples lost, a sender or this process not scheduled)
+the filter is a Kalman filter again, not a steady one: the covariance is
+predicted over the k periods, the gain for that update follows from it, and the
+covariance is carried until it is back at the steady state.  With the one-period
+gain an innovation built up over k periods was read as one period's worth: the
+velocity was corrected about k times too much and the estimate rang (seen on a
+loaded machine: predictions off by -0.06, +0.12, -0.62, +1.15 mm after gaps of
+20, 2, 10 and 2 periods at 0.37 m/s, an estimator_disagreement fault).
 """
 from __future__ import annotations
 
@@ -32,37 +41,64 @@ class VelocityEstimator:
         gain_x = (T - gain_v) / theta2 if theta2 > 0 else 0.5 * T * T   # int_0^T int e^{..}
         self._a01, self._a11 = gain_v, decay
         self._bx, self._bv = theta1 * gain_x, theta1 * gain_v
-        self.gain_x, self.gain_v = self._steady_gain(T, accel_noise_m_s2, position_noise_m)
+        # Process noise of a white acceleration over one period (discrete white-noise acceleration model).
+        q = accel_noise_m_s2 * accel_noise_m_s2
+        self._q = (q * T ** 4 / 4.0, q * T ** 3 / 2.0, q * T * T)
+        self._r = position_noise_m * position_noise_m
+        (self.gain_x, self.gain_v), self._steady_P = self._steady_state()
+        #: the covariance (x-x, x-v, v-v in m^2, m^2/s, m^2/s^2) after the last update while it is not the
+        #: steady one (after a gap); None at the steady state
+        self._P: tuple[float, float, float] | None = None
         self.x_m = self.v_m_s = 0.0
         self._force_N = 0.0
         self._started = False
-        #: the last sample minus its one-period prediction, in m (0 at the first sample)
+        #: the last sample minus its prediction over the elapsed periods, in m (0 at the first sample)
         self.innovation_m = 0.0
 
-    def _steady_gain(self, T: float, sigma_a: float, sigma_x: float) -> tuple[float, float]:
+    def _predicted_covariance(self, p: tuple[float, float, float], periods: int) -> tuple[float, float, float]:
+        """P = A P A' + Q, ``periods`` times, with A = [[1, a01], [0, a11]]."""
         a01, a11 = self._a01, self._a11
-        # Process noise of a white acceleration over one period (discrete white-noise acceleration model).
-        q = sigma_a * sigma_a
-        q00, q01, q11 = q * T ** 4 / 4.0, q * T ** 3 / 2.0, q * T * T
-        r = sigma_x * sigma_x
-        p00, p01, p11 = r, 0.0, 1.0
+        q00, q01, q11 = self._q
+        p00, p01, p11 = p
+        for _ in range(periods):
+            p00, p01, p11 = (p00 + 2 * a01 * p01 + a01 * a01 * p11 + q00, a11 * (p01 + a01 * p11) + q01,
+                             a11 * a11 * p11 + q11)
+        return p00, p01, p11
+
+    def _gain(self, m: tuple[float, float, float]) -> tuple[float, float]:
+        """The Kalman gain of a position sample for the predicted covariance ``m``."""
+        s = m[0] + self._r
+        return m[0] / s, m[1] / s
+
+    def _steady_state(self) -> tuple[tuple[float, float], tuple[float, float, float]]:
+        """The gain and the posterior covariance that one-period updates converge to (the Riccati recursion
+        iterated)."""
+        p = (self._r, 0.0, 1.0)
         k0 = k1 = 0.0
         for _ in range(100_000):
-            # predict: P = A P A' + Q with A = [[1, a01], [0, a11]]
-            m00 = p00 + 2 * a01 * p01 + a01 * a01 * p11 + q00
-            m01 = a11 * (p01 + a01 * p11) + q01
-            m11 = a11 * a11 * p11 + q11
-            s = m00 + r
-            n0, n1 = m00 / s, m01 / s
-            p00, p01, p11 = (1 - n0) * m00, (1 - n0) * m01, m11 - n1 * m01
+            m = self._predicted_covariance(p, 1)
+            n0, n1 = self._gain(m)
+            p = ((1 - n0) * m[0], (1 - n0) * m[1], m[2] - n1 * m[1])
             if abs(n0 - k0) < 1e-15 and abs(n1 - k1) < 1e-12:
                 break
             k0, k1 = n0, n1
-        return n0, n1
+        return (n0, n1), p
+
+    def _gap_gain(self, periods: int) -> tuple[float, float]:
+        """The gain of an update ``periods`` after the last one, or the first after such an update; the
+        covariance is carried on, and dropped once its gain is the steady one again."""
+        m = self._predicted_covariance(self._steady_P if self._P is None else self._P, periods)
+        k0, k1 = self._gain(m)
+        if periods == 1 and abs(k0 - self.gain_x) < 1e-12 and abs(k1 - self.gain_v) < 1e-9:
+            self._P = None
+            return self.gain_x, self.gain_v
+        self._P = ((1 - k0) * m[0], (1 - k0) * m[1], m[2] - k1 * m[1])
+        return k0, k1
 
     def reset(self) -> None:
         """Forget the state: the next sample starts it again (at rest, no innovation)."""
         self._started = False
+        self._P = None
         self.innovation_m = 0.0
 
     def _predicted(self, periods: int) -> tuple[float, float]:
@@ -82,14 +118,19 @@ class VelocityEstimator:
         the measured position and pressure force of this instant -> (x_hat, v_hat).
 
         The prediction covers every elapsed period (force held), so a lost sample
-        does not show up as a jump in position and velocity.
+        does not show up as a jump in position and velocity; the gain is that of the
+        elapsed periods (module docstring), so neither does the correction after it.
         """
         if not self._started:
             self.x_m, self.v_m_s, self._started = x_meas_m, 0.0, True
         else:
             xp, vp = self._predicted(periods)
             innovation = self.innovation_m = x_meas_m - xp
-            self.x_m = xp + self.gain_x * innovation
-            self.v_m_s = vp + self.gain_v * innovation
+            if periods == 1 and self._P is None:
+                gain_x, gain_v = self.gain_x, self.gain_v
+            else:
+                gain_x, gain_v = self._gap_gain(periods)
+            self.x_m = xp + gain_x * innovation
+            self.v_m_s = vp + gain_v * innovation
         self._force_N = force_N
         return self.x_m, self.v_m_s
