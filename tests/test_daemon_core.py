@@ -331,6 +331,22 @@ def test_a_late_frame_just_before_a_turn_is_told_apart_by_the_motion(daemon_cfg)
     assert max(abs(i) for i in innovations) < 5e-4, innovations  # the wrong turn: 2.4 mm
 
 
+def test_a_frame_sent_late_after_a_gap_is_not_taken_turns_on_by_the_clock(daemon_cfg):
+    """20 instants lost, then the next sent 15 ms late (its sender stalled before sending): 36 ms after the
+    last frame, counter step 5.  The clock allows 37 periods; the cylinder at 0.05 m/s moved 21 periods'
+    worth, and 37 would be 0.8 mm off: inside the fault bound over 37 periods (5 mm), so before it was taken,
+    two turns on (seen on a noisy machine, then an estimator_disagreement fault)."""
+    core, emu = _real_time_core(daemon_cfg)
+    x = lambda k: 0.1 + 0.05 * k * 1e-3  # noqa: E731 - the ramp's position at instant k, m
+    for k in range(100):
+        _moving(core, emu, k * 1e-3, x(k))
+    for k in range(100, 120):
+        _moving(core, emu, k * 1e-3, x(k), send=False)
+    _moving(core, emu, 0.135, x(120))
+    assert core.missed_samples == 20 and core.codec.rejected == {}
+    assert abs(core.estimator.innovation_m) < 2e-4, core.estimator.innovation_m  # two turns on: 0.8 mm
+
+
 def test_a_gap_longer_than_the_stale_timeout_restarts_the_estimate(daemon_cfg):
     """Inactive, frames stopped for 0.4 s while the pressures push: the held-force prediction over 400
     periods is metres off; the estimate starts again from the next sample, which activates the loop, without

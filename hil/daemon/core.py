@@ -53,6 +53,11 @@ COUNTER_REASONS = frozenset(("counter_skip", "counter_repeat"))
 GAP_ACCEL_SIGMAS = 3.0
 #: periods of a gap the law steps through (the last ones), at most, before the newest sample
 MAX_CATCH_UP_PERIODS = 100
+#: a step that hides fewer turns than the clock allows is taken when the estimator predicts the sample clearly
+#: better with it: its error below this fraction of the clock's pick's, and smaller by more than the floor (m;
+#: 50 encoder counts; a turn at 1 kHz is 16 ms of motion, 0.16 mm at 10 mm/s)
+TURN_ERROR_RATIO = 0.5
+TURN_ERROR_FLOOR_M = 5e-5
 #: counter against clock: encoder frames whose arrival sets the transport baseline before it is checked
 CLOCK_LEARN_FRAMES = 50
 #: ... then the baseline follows the arrivals at most this fast (s per s: 0.1 %, ten times a crystal's drift)
@@ -381,12 +386,14 @@ class DaemonCore:
             return chosen
         predicted = self.estimator.predicted_m
         error = abs(x_m - predicted(chosen))
-        if error <= self._disagreement_bound_m(chosen):
-            return chosen
+        best, best_error = chosen, error
         for candidate in range(first, chosen, modulus):
             e = abs(x_m - predicted(candidate))
-            if e < error:
-                chosen, error = candidate, e
+            if e < best_error:
+                best, best_error = candidate, e
+        if best != chosen and (error > self._disagreement_bound_m(chosen) or (
+                best_error < TURN_ERROR_RATIO * error and error - best_error > TURN_ERROR_FLOOR_M)):
+            return best
         return chosen
 
     def _counter_plausible(self, steps: int, now_s: float) -> bool:
