@@ -14,6 +14,7 @@ daemon:
   stale_timeout_s: 0.05              # no encoder or pressure frame *arrived* for this long -> fault (rig: 0.005)
   stall_detect_s: 0.002              # a frame that waited this long in the socket: the daemon was not scheduled
   stall_timeout_s: 0.1               # the daemon itself not scheduled this long -> scheduling_stall fault (rig: 0.005)
+  valve_command_timeout_s: 0.1       # the amplifier's own timeout: the emulator's valve.command_timeout_s (rig: its amplifier's, 0.02)
   e2e_max_counter_delta: 14          # alive counter steps up to 14 accepted: frames lost in an emulator stall
                                      # (it catches up), a swapped frame (a step of 15) still rejected (rig: 1)
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)

@@ -53,7 +53,10 @@ sensors:
 valve:
   spool_time_constant_s: 0.0         # 0: spool proportional to u, assumption (4) of sec. 2
   u_max_V: 10.0                      # output saturation (SpoolCommand range of the DBC)
-  command_timeout_s: 0.02            # no valid ValveCommand this long -> spool to 0, CommandTimeout = 1
+  command_timeout_s: 0.1             # no valid ValveCommand this long -> spool to 0, CommandTimeout = 1. As long
+                                     # as the daemon's stall_timeout_s (config/daemon.yaml): this profile runs on an
+                                     # ordinary computer, whose stalls of 20-40 ms zeroed a 20 ms amplifier's spool
+                                     # (excursions of 2-8 mm); a rig's amplifier: config/rig_example/emulator.yaml
 
 # Bus timing of the emulator.
 emulator:

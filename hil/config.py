@@ -264,6 +264,9 @@ class DaemonSettings:
     stall_detect_s: float = check(POSITIVE, default=0.002)
     #: the daemon itself not scheduled for longer than this (the valve held its last command) -> fault
     stall_timeout_s: float = check(POSITIVE, default=0.005)
+    #: the valve amplifier's own command timeout (no valid command this long: it zeroes the spool), a fact
+    #: of the rig (against the emulator: its valve.command_timeout_s); hil doctor's third bound
+    valve_command_timeout_s: float = check(POSITIVE, default=0.02)
     #: AUTOSAR E2E MaxDeltaCounter of received frames: an alive counter step of up to this is accepted
     #: (the frames between counted lost), beyond it the frame is rejected (counter_skip)
     e2e_max_counter_delta: int = check(between(1, 255), default=1)

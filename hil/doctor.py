@@ -38,9 +38,8 @@ from hil.config import DaemonSettings, RealtimeConfig
 from hil.metrics import DurationHistogram
 from hil.rt import apply_realtime, freeze_gc
 
-#: The valve amplifier's command timeout: no valid ValveCommand this long and it drives the spool to 0
-#: (README, deploy/README.md; plant_emulator.valve.ValveConfig.command_timeout_s models it).
-VALVE_COMMAND_TIMEOUT_S = 0.02
+#: The valve amplifier's command timeout (``daemon.valve_command_timeout_s``): no valid ValveCommand this long
+#: and it drives the spool to 0 (plant_emulator.valve.ValveAmpConfig.command_timeout_s models it).
 VALVE_BOUND_NAME = "valve amplifier command timeout"
 #: the round trip's frames: standard IDs used by neither dbc/vccs.dbc nor dbc/rig_example.dbc
 PING_ID, ECHO_ID = 0x7A0, 0x7A1
@@ -76,7 +75,7 @@ def bounds_of(daemon: DaemonSettings) -> list[Bound]:
     """The bounds of a daemon config: stale_timeout_s, stall_timeout_s and the valve's."""
     return [Bound("daemon.stale_timeout_s", daemon.stale_timeout_s),
             Bound("daemon.stall_timeout_s", daemon.stall_timeout_s),
-            Bound(VALVE_BOUND_NAME, VALVE_COMMAND_TIMEOUT_S)]
+            Bound(VALVE_BOUND_NAME, daemon.valve_command_timeout_s)]
 
 
 class LatenessRecorder:
@@ -489,9 +488,10 @@ def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str
                   if b["count"] and b["name"].startswith("daemon.")]
         if longer:
             needs.append("longer timeouts, twice the worst wake-up rounded up to the ms: " + ", ".join(longer))
-        if suggested > VALVE_COMMAND_TIMEOUT_S:
+        valve_s = next((b["bound_s"] for b in lateness["late_beyond"] if b["name"] == VALVE_BOUND_NAME), math.inf)
+        if suggested > valve_s:
             needs.append(f"the worst wake-up with that margin exceeds the {VALVE_BOUND_NAME} "
-                         f"({VALVE_COMMAND_TIMEOUT_S * 1e3:g} ms, the amplifier's own): no timeout in our config "
+                         f"({valve_s * 1e3:g} ms, the amplifier's own): no timeout in our config "
                          f"can hold the loop here; the machine must get faster")
         needs.append("--lockstep for deterministic runs against the emulator (it waits for each command, so a late "
                      "wake-up trips nothing; never on a rig)")

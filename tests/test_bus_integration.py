@@ -27,6 +27,9 @@ def _inside(band, lo, hi):
 
 
 STALE_S = load_daemon_config(DEFAULT_DAEMON_CONFIG).daemon.stale_timeout_s
+#: the emulated amplifier's command timeout, as the daemon config states it (a test of tests/test_emulator.py
+#: holds the two profiles' pairs equal)
+VALVE_TIMEOUT_S = load_daemon_config(DEFAULT_DAEMON_CONFIG).daemon.valve_command_timeout_s
 
 
 def _clean(run):
@@ -174,9 +177,10 @@ def test_daemon_killed_emulator_spool_to_zero_within_command_timeout(tmp_path):
     status_after = [(t, sig) for t, sig in listener.of("ValveStatus") if t > last_command]
     timed_out = next(t for t, sig in status_after if sig["CommandTimeout"] and sig["SpoolFeedback"] == 0)
     emulator = json.loads((tmp_path / "emu.json").read_text())
-    # 20 ms amplifier timeout + one 10 ms status period + the emulator's own longest stall (it counts them) + slack
+    # the amplifier's timeout + one 10 ms status period + the emulator's own longest stall (it counts them) + slack
     stalled_s = (emulator["stalls"]["longest_ms"] or 0.0) * 1e-3
-    assert timed_out - last_command < 0.020 + 0.010 + stalled_s + 0.010, (timed_out - last_command, stalled_s)
+    assert timed_out - last_command < VALVE_TIMEOUT_S + 0.010 + stalled_s + 0.010, (timed_out - last_command,
+                                                                                  stalled_s)
     assert emulator["valve_timeouts"] >= 1
 
 

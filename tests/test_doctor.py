@@ -23,7 +23,7 @@ pytestmark = pytest.mark.netns
 
 PERIOD_S = 0.001
 STALE = doctor.Bound("daemon.stale_timeout_s", 0.005)
-VALVE = doctor.Bound(doctor.VALVE_BOUND_NAME, doctor.VALVE_COMMAND_TIMEOUT_S)
+VALVE = doctor.Bound(doctor.VALVE_BOUND_NAME, 0.02)  # a rig amplifier's
 #: a machine as unlike a rig computer as this one: no RT kernel, nothing isolated, a VM
 PLAIN = {"kernel_release": "6.8.0", "kernel_version": "#1 SMP PREEMPT_DYNAMIC", "preempt_rt": False,
          "isolcpus": None, "nohz_full": None, "cpus": 2, "virtualised": True}
@@ -104,7 +104,7 @@ def test_refused_real_time_settings_are_needs():
 
 
 def test_the_stale_and_stall_bounds_and_the_valve_timeout_count():
-    with_stall = SimpleNamespace(stale_timeout_s=0.005, stall_timeout_s=0.01)
+    with_stall = SimpleNamespace(stale_timeout_s=0.005, stall_timeout_s=0.01, valve_command_timeout_s=0.02)
     bounds = doctor.bounds_of(with_stall)
     assert [(b.name, b.bound_s) for b in bounds] == [("daemon.stale_timeout_s", 0.005),
                                                      ("daemon.stall_timeout_s", 0.01),
@@ -209,7 +209,7 @@ def test_a_short_real_run_on_udp_multicast_json():
     assert set(r["lateness_us"]) == {"p50", "p99", "p99.9", "max", "mean"}
     assert r["wakeups"] > 0 and r["wakeups"] + r["periods_missed"] >= 999  # every deadline woke or was skipped
     assert [b["name"] for b in r["late_beyond"]][0] == "daemon.stale_timeout_s"
-    assert r["late_beyond"][-1] == {**r["late_beyond"][-1], "name": doctor.VALVE_BOUND_NAME, "bound_s": 0.02}
+    assert r["late_beyond"][-1] == {**r["late_beyond"][-1], "name": doctor.VALVE_BOUND_NAME, "bound_s": 0.1}
     assert {"preempt_rt", "isolcpus", "nohz_full", "cpus", "virtualised"} <= set(r["machine"])
     assert {"sched_fifo", "mlockall", "cpu_affinity", "gc_frozen"} <= set(r["realtime"])
     rt = r["round_trip"]

@@ -156,12 +156,23 @@ def _mutated(tmp_path: Path, mutate) -> Path:
     return path
 
 
+@pytest.mark.parametrize("profile", ["", "rig_example"])
+def test_the_daemon_config_states_its_amplifiers_timeout(profile):
+    """hil doctor checks a machine against daemon.valve_command_timeout_s: the shipped pairs state the
+    amplifier their emulator plays (100 ms beside an ordinary computer's daemon profile, a rig's 20 ms)."""
+    from hil.config import load_daemon_config
+    emulator = load_emulator_config(ROOT / "config" / profile / "emulator.yaml")
+    daemon = load_daemon_config(ROOT / "config" / profile / "daemon.yaml").daemon
+    assert emulator.valve.command_timeout_s == daemon.valve_command_timeout_s
+    assert daemon.valve_command_timeout_s >= daemon.stall_timeout_s  # the daemon's own bound answers first
+
+
 def test_shipped_config_loads_with_its_defaults():
     assert CFG.lockstep is False and CFG.seed == 1
     assert CFG.bus["interface"] == "hil_udp_multicast" and CFG.bus["hop_limit"] == 0
     assert CFG.dbc_path == DBC.resolve()
     assert CFG.sensors.pressure_noise_std_Pa == 0.0 and CFG.sensor_model_config().seed == 1
-    assert CFG.valve.spool_time_constant_s == 0.0 and CFG.valve.command_timeout_s == 0.02
+    assert CFG.valve.spool_time_constant_s == 0.0 and CFG.valve.command_timeout_s == 0.1
     e = CFG.emulator
     assert (e.encoder_period_s, e.pressure_period_s, e.status_period_s, e.lockstep_resend_s, e.startup_wait_s) == \
         (0.001, 0.001, 0.01, 10.0, 120.0)
@@ -250,7 +261,7 @@ def test_command_applies_from_the_first_substep_after_its_arrival():
 def test_valve_watchdog_runs_on_emulator_time():
     core = PlantCore(CFG)
     core.command(0.0, True, 3.0)
-    for _ in range(20):                       # 20 ms: the command is exactly 20 ms old, still valid
+    for _ in range(round(CFG.valve.command_timeout_s / CFG.emulator.encoder_period_s)):  # exactly as old: valid
         core.advance()
     assert core.valve.spool_V == 3.0 and core.valve_timeouts == 0
     core.advance()
@@ -394,7 +405,7 @@ def test_lockstep_is_reproducible_and_seeded():
 # ---------------------------------------------------------------- real time
 
 def test_realtime_rate_timeout_and_recovery():
-    cfg = virtual_cfg()
+    cfg = virtual_cfg(valve={"command_timeout_s": 0.02})  # a rig's amplifier: times out inside the silent 100 ms
     emu = Emulator(cfg, disturbance=Disturbance(0.0, 0.0))
     statuses = []                                     # (wall time, signals) of each ValveStatus
     with EmulatorRun(emu, 0.45) as run:

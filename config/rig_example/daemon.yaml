@@ -14,6 +14,7 @@ daemon:
   stale_timeout_s: 0.005             # no encoder or pressure frame arrived for this long -> fault
   stall_detect_s: 0.002              # a frame that waited this long in the socket: the daemon was not scheduled
   stall_timeout_s: 0.005             # the daemon itself not scheduled this long -> scheduling_stall fault
+  valve_command_timeout_s: 0.02      # the rig amplifier's own command timeout (hil doctor checks the machine against it)
   e2e_max_counter_delta: 1           # any lost frame is a counter_skip rejection
   lockstep_stale_timeout_s: 30.0     # the same in lock-step (wall time; a VM under load can stall for seconds)
   startup_timeout_s: 10.0            # no sensor frame at all this long after start -> fault

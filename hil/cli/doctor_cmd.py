@@ -40,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "(SCHED_FIFO, mlockall, CPU affinity, gc freeze; restored afterwards): measure how late a loop "
                     "sleeping to absolute deadlines at controller.period_s wakes up (p50, p99, p99.9, max; counts "
                     "and rates beyond daemon.stale_timeout_s, daemon.stall_timeout_s, and "
-                    "the valve amplifier's 20 ms command timeout), then the bus round trip to a second process "
+                    "the valve amplifier's command timeout, daemon.valve_command_timeout_s), then the bus round trip to a second process "
                     f"(pings on 0x{doctor.PING_ID:X}, echoes on 0x{doctor.ECHO_ID:X}; on a rig's bus they go on the "
                     "wire), and the machine facts (PREEMPT_RT, isolcpus, nohz_full, SCHED_FIFO and mlockall granted, "
                     "CPUs, a VM). The verdict says whether the config holds and which settings it would need "
