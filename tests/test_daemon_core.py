@@ -347,6 +347,27 @@ def test_a_frame_sent_late_after_a_gap_is_not_taken_turns_on_by_the_clock(daemon
     assert abs(core.estimator.innovation_m) < 2e-4, core.estimator.innovation_m  # two turns on: 0.8 mm
 
 
+def test_an_encoder_frame_before_any_pressure_frame_waits_for_them(daemon_cfg):
+    """A daemon that joins the bus between an instant's pressure and encoder frames sees the encoder first:
+    no fault (before: stale_pressure "never received", 1 demo in 40); it goes active only with pressures;
+    and with none at all the start-up watchdog faults."""
+    core, emu = _real_time_core(daemon_cfg)
+    core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0)
+    assert core.state is State.INACTIVE and core.fresh_frames == 0
+    for k in range(1, core.cfg.daemon.activate_after_frames + 1):
+        _sample(core, emu, k * 1e-3)
+    assert core.state is State.ACTIVE
+    silent, _ = _real_time_core(daemon_cfg)
+    t = 0.0
+    while t < silent.cfg.daemon.startup_timeout_s + 0.05:  # encoder frames alone, fresh all along
+        silent.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), t)
+        t += 1e-3
+    assert silent.state is State.INACTIVE
+    silent.on_tick(t)
+    assert silent.state is State.FAULT and silent.lifecycle.fault_code is FaultCode.STALE_PRESSURE
+    assert "of start-up" in silent.lifecycle.faults[-1].reason, silent.lifecycle.faults
+
+
 def test_a_gap_longer_than_the_stale_timeout_restarts_the_estimate(daemon_cfg):
     """Inactive, frames stopped for 0.4 s while the pressures push: the held-force prediction over 400
     periods is metres off; the estimate starts again from the next sample, which activates the loop, without

@@ -426,7 +426,8 @@ class DaemonCore:
         state = self.lifecycle.state
         u = 0.0
         if state is State.INACTIVE:
-            self.fresh_frames += 1
+            if self.pressure_time_s is not None:  # the law needs both chambers' pressures
+                self.fresh_frames += 1
             if self.auto_start and self.fresh_frames >= self.cfg.daemon.activate_after_frames:
                 self.activate(x)
                 self.active_since_s = now_s
@@ -543,10 +544,12 @@ class DaemonCore:
         valid, error = self._position_valid, self._sensor_error
         if (valid is not None and not sig[valid]) or (error is not None and sig[error]):
             self.fault(now_s, FaultCode.SENSOR_STATUS, self._encoder_status_text)
-        elif self.pressure_time_s is None or now_s - self.pressure_time_s > self.stale_s:
-            age = ("never received" if self.pressure_time_s is None
-                   else f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} old")
-            self.fault(now_s, FaultCode.STALE_PRESSURE, f"{self._pressure_names} {age} at an encoder sample "
+        elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
+            # none yet is no fault: a daemon that joins the bus between an instant's pressure and encoder frames
+            # sees the encoder first (a demo in 40 faulted so); it does not go active without them (control),
+            # and the start-up watchdog bounds the wait (_stale_reason)
+            self.fault(now_s, FaultCode.STALE_PRESSURE, f"{self._pressure_names} "
+                       f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} old at an encoder sample "
                        f"(limit {self.stale_s * 1e3:g} ms, {self._stale_key})")
         elif not lim.position_min_m <= x <= lim.position_max_m:
             self.fault(now_s, FaultCode.POSITION_LIMIT,
@@ -590,7 +593,11 @@ class DaemonCore:
             return FaultCode.STALE_ENCODER, (f"no valid {self.encoder_message} frame arrived for "
                                              f"{ms_beyond(now_s - self.encoder_time_s, self.stale_s)} (limit "
                                              f"{self.stale_s * 1e3:g} ms, {self._stale_key})")
-        elif self.pressure_time_s is not None and now_s - self.pressure_time_s > self.stale_s:
+        elif self.pressure_time_s is None:
+            if now_s - self.start_s > self.cfg.daemon.startup_timeout_s:
+                return FaultCode.STALE_PRESSURE, (f"no {self._pressure_names} frame within "
+                                                  f"{self.cfg.daemon.startup_timeout_s:g} s of start-up")
+        elif now_s - self.pressure_time_s > self.stale_s:
             return FaultCode.STALE_PRESSURE, (f"no valid {self._pressure_names} frame arrived for "
                                               f"{ms_beyond(now_s - self.pressure_time_s, self.stale_s)} (limit "
                                               f"{self.stale_s * 1e3:g} ms, {self._stale_key})")
