@@ -364,14 +364,14 @@ class DaemonCore:
         """The periods since the last accepted sample, from a counter step of ``steps`` modulo the counter's
         range (real time): which whole turns the step hides.
 
-        Once the transport baseline is known: the most the arrival clock allows (the frame's instant no later
-        than the baseline says, within ``daemon.stall_detect_s``), anchored, so a frame sent up to 14 ms late
-        costs nothing and an error never carries over to the next frame.  Before (the first frames), the
-        arrival gap since the last frame: a turn needs all but a quarter of it in the gap beyond the step.
-        Either way, when the sample then disagrees with the estimator beyond the fault bound, every step the
-        clock allows is tried and the one the estimator predicts best is taken if it agrees better: a frame
-        its sender sent 16 ms late (its host stalled between building and sending it) looks a turn later
-        than it is, but the cylinder did not move 16 periods' worth."""
+        Before the transport baseline is known (the first CLOCK_LEARN_FRAMES frames): the arrival gap since the
+        last frame; a turn needs all but a quarter of it in the gap beyond the step.  After: the most the
+        arrival clock allows (the frame's instant no later than the baseline says, within
+        ``daemon.stall_detect_s``), anchored, so no error carries over to the next frame; then every step with
+        fewer turns is tried against the estimator's prediction, and the best is taken when it predicts the
+        sample clearly better (TURN_ERROR_RATIO, TURN_ERROR_FLOOR_M) or the clock's pick disagrees beyond the
+        fault bound: a frame its sender sent late (its host stalled between building and sending it) looks a
+        turn later than it is, but the cylinder did not move 16 periods' worth."""
         modulus, period = self._counter_modulus, self.period_s
         base = self._offset_base_s
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:

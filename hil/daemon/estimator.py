@@ -70,6 +70,10 @@ class VelocityEstimator:
         s = m[0] + self._r
         return m[0] / s, m[1] / s
 
+    def _posterior(self, m: tuple[float, float, float], k0: float, k1: float) -> tuple[float, float, float]:
+        """The covariance after a position sample with gain (k0, k1) on the predicted covariance ``m``."""
+        return (1 - k0) * m[0], (1 - k0) * m[1], m[2] - k1 * m[1]
+
     def _steady_state(self) -> tuple[tuple[float, float], tuple[float, float, float]]:
         """The gain and the posterior covariance that one-period updates converge to (the Riccati recursion
         iterated)."""
@@ -78,7 +82,7 @@ class VelocityEstimator:
         for _ in range(100_000):
             m = self._predicted_covariance(p, 1)
             n0, n1 = self._gain(m)
-            p = ((1 - n0) * m[0], (1 - n0) * m[1], m[2] - n1 * m[1])
+            p = self._posterior(m, n0, n1)
             if abs(n0 - k0) < 1e-15 and abs(n1 - k1) < 1e-12:
                 break
             k0, k1 = n0, n1
@@ -92,7 +96,7 @@ class VelocityEstimator:
         if periods == 1 and abs(k0 - self.gain_x) < 1e-12 and abs(k1 - self.gain_v) < 1e-9:
             self._P = None
             return self.gain_x, self.gain_v
-        self._P = ((1 - k0) * m[0], (1 - k0) * m[1], m[2] - k1 * m[1])
+        self._P = self._posterior(m, k0, k1)
         return k0, k1
 
     def reset(self) -> None:
