@@ -241,6 +241,7 @@ class BusLink:
         self.publishing = True
         self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
         self.malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
+        self._queue_empty = False  # the last receive found nothing queued (or the bus failed): drain() ends
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
         self.encoder_counter: int | None = None
@@ -385,9 +386,11 @@ class BusLink:
             return None
         except (can.CanError, OSError) as exc:
             if self.stop is not None and self.stop.is_set():
+                self._queue_empty = True
                 return None  # a signal ended the wait
             raise BusError(f"cannot receive from the CAN bus: {exc}") from exc
         if msg is None:
+            self._queue_empty = True
             return None
         t_ns = self.clock()
         if self.recorder is not None:
@@ -406,6 +409,24 @@ class BusLink:
         if self.observer is not None:
             self.observer(rx)
         return rx
+
+    def drain(self, max_frames: int = 10_000) -> int:
+        """Read the frames already queued when the loop stopped, without waiting; how many were read.
+
+        A controller that stopped just before this emulator left its last
+        frames (the disable, its final status) in the receive queue; read,
+        recorded and counted as any other, so that the summary's received
+        counts are what the controller sent even when this process was
+        starved of CPU at the end.  They no longer move the plant.
+        """
+        self._queue_empty = False
+        read = 0
+        while read < max_frames:
+            self.receive(0.0)
+            if self._queue_empty:
+                break
+            read += 1
+        return read
 
     def command(self, rx: Received) -> tuple[bool, float]:
         """(enable, u in V) of a received command frame (enabled when the map has no enable signal)."""
@@ -664,14 +685,16 @@ class Emulator:
         log.info("%s emulator on %s, period %g s%s", self.mode, self.cfg.bus, self.core.period_s,
                  f", for {duration_s:g} s" if duration_s is not None else "")
         wall0, cpu0 = time.perf_counter(), time.process_time()
+        drained = 0
         try:
             loop.run()
+            drained = self.link.drain()
         finally:
             restore_scheduler()
             wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
             final = self.core.final_state()
             self._shutdown()
-            self.summary = self._summary(wall_s, cpu_s, final)
+            self.summary = self._summary(wall_s, cpu_s, final, drained)
         log.info("stopped after %d steps (%.3f s simulated, %.3f s wall, %.1f %% CPU)",
                  self.core.steps, self.core.t_s, wall_s, self.summary["cpu_pct"])
         return self.summary
@@ -689,7 +712,7 @@ class Emulator:
             except Exception as exc:  # noqa: BLE001 - shutting down, nothing left to do about it
                 log.debug("bus shutdown: %s", exc)
 
-    def _summary(self, wall_s: float, cpu_s: float, final_state: dict[str, float]) -> dict[str, Any]:
+    def _summary(self, wall_s: float, cpu_s: float, final_state: dict[str, float], drained: int) -> dict[str, Any]:
         stats = self.loop.stats if self.loop is not None else RunStats()
         return {
             "role": "emulator",
@@ -700,6 +723,7 @@ class Emulator:
             "cpu_s": round(cpu_s, 6),
             "cpu_pct": round(100.0 * cpu_s / wall_s, 2) if wall_s > 0 else 0.0,
             "frames": self.link.frame_counts(),
+            "frames_read_at_stop": drained,  # queued when the loop stopped (BusLink.drain), in frames' counts
             "stale_commands": stats.stale_commands,
             "resends": stats.resends,
             "late_periods": stats.late_periods,

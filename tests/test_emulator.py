@@ -325,6 +325,25 @@ def test_lockstep_protocol_on_a_virtual_bus():
     assert summary["final_state"]["spool_V"] == -2.0
 
 
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_frames_queued_when_the_loop_stops_are_read_and_counted(lockstep):
+    # a controller stopped first: its last frames sit in the queue of an emulator starved of CPU at the end
+    emu = Emulator(virtual_cfg(lockstep=lockstep))
+    fake = FakeController(emu.cfg.bus["channel"])
+    try:
+        for _ in range(3):
+            fake.status()
+        fake.command(0.0, 0, enable=0)
+        fake.command(0.0, 1, enable=0)
+        emu.stop.set()
+        summary = emu.run()
+    finally:
+        fake.close()
+    assert summary["frames_read_at_stop"] == 5
+    assert summary["frames"]["received"] == {"ValveCommand": 2, "ControllerStatus": 3}
+    assert summary["frames"]["rejected"] == {}
+
+
 def test_lockstep_resends_the_instant_when_no_command_comes():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 0.05})
     emu = Emulator(cfg)
