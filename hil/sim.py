@@ -7,6 +7,7 @@ command held in between, plant integrated by ode3 sub-steps.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -34,6 +35,7 @@ class RunRecord:
     p2_Pa: list[float] = field(default_factory=list)
     theta_hat: list[tuple[float, ...]] = field(default_factory=list)
     theta_true: tuple[float, ...] = ()
+    delay_periods: int = 0
     wall_s: float = 0.0
 
     @property
@@ -48,6 +50,7 @@ class RunRecord:
             "case": self.case,
             "gains": self.gains,
             "duration_s": round(len(self.t_s) * self.period_s, 9),
+            "delay_s": round(self.delay_periods * self.period_s, 9),
             "steady": metrics["steady"],
             "total": metrics["total"],
             "u_max_V": max((abs(u) for u in self.u_V), default=0.0),
@@ -57,9 +60,17 @@ class RunRecord:
 
 
 def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = None, case: int = 2,
-                gains: str | None = None, duration_s: float = 15.0,
+                gains: str | None = None, duration_s: float = 15.0, delay_periods: int = 0,
                 progress: Callable[[float], None] | None = None) -> RunRecord:
-    """Run one experiment of sec. 4 for ``duration_s`` and return its record."""
+    """Run one experiment of sec. 4 for ``duration_s`` and return its record.
+
+    ``delay_periods``: the command of step k reaches the valve at step k + delay_periods (zero
+    before the first), a transport delay: how much of it a gain set tolerates is the margin it
+    has for a computer that is late (README, "Beat the paper").  The record keeps the commands
+    as computed.
+    """
+    if delay_periods < 0:
+        raise ValueError(f"delay_periods must be >= 0, got {delay_periods}")
     controller = make_controller(sim.controller, law=law, gains=gains)
     disturbance = disturbance_for_case(case, plant_cfg.disturbance)
     plant = Plant(plant_cfg.plant, disturbance=disturbance)
@@ -68,7 +79,8 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
                          f"({sim.controller.period_s}) offline: one plant step per control period")
     reference = Reference(sim.trajectory, start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
-                    theta_true=plant_cfg.plant.theta)
+                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods)
+    in_flight = deque([0.0] * delay_periods)  # commands sent, not yet at the valve
     dt = sim.controller.period_s
     steps = int(round(duration_s / dt))
     report_every = max(1, steps // 50)
@@ -85,6 +97,9 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
         rec.p1_Pa.append(p1)
         rec.p2_Pa.append(p2)
         rec.theta_hat.append(controller.theta_hat)
+        if delay_periods:
+            in_flight.append(u)
+            u = in_flight.popleft()
         plant.step(u)
         if progress is not None and k % report_every == 0:
             progress(k / steps)

@@ -11,10 +11,7 @@ PERIOD_S = CFG.controller.period_s
 
 
 def _estimator() -> VelocityEstimator:
-    th = CFG.controller.adaptation.theta_initial
-    return VelocityEstimator(period_s=PERIOD_S, theta1=th[0], theta2=th[1],
-                             accel_noise_m_s2=CFG.estimator.accel_noise_m_s2,
-                             position_noise_m=CFG.estimator.position_noise_m)
+    return VelocityEstimator.for_config(CFG)
 
 
 def _innovations(gaps: list[int], *, v_m_s: float = 0.37, a_m_s2: float = 3.0) -> list[float]:

@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from hil.cli.main import main
+from hil.config import load_sim_config
 from hil.sim import run_offline
+
+RIG = Path(__file__).resolve().parents[1] / "config" / "rig_example"
 
 # (law, case, gains) -> steady band [lo, hi] in mm that the run must stay inside.
 BANDS = {
@@ -62,3 +66,30 @@ def test_sim_plot_and_csv(tmp_path, capsys):
     rows = csv.read_text().splitlines()
     assert rows[0].startswith("t_s,xd_m,x_m,e_m,u_V") and len(rows) == 1001
     assert "steady (t >= 5 s)" in capsys.readouterr().out
+
+
+def _peak_mm(summary: dict) -> float:
+    return max(-summary["steady"]["e_min_mm"], summary["steady"]["e_max_mm"])
+
+
+def test_tuned_set_holds_ten_ms_of_command_delay(sim_config):
+    # an ordinary computer is late now and then: the shipped tuned set keeps its band with the command
+    # 10 ms late (README "Beat the paper"); the paper set there is +-0.64 mm
+    sim, plant = sim_config
+    late = run_offline(sim, plant, law="ardsc", case=2, gains="tuned", duration_s=15.0, delay_periods=10).summary()
+    assert late["delay_s"] == pytest.approx(0.010) and _peak_mm(late) < 0.2, late["steady"]
+
+
+def test_the_fast_rig_set_limit_cycles_with_five_ms_of_delay():
+    # why it is not the shipped tuned set: 4x narrower when on time, at the rails when 5 ms late
+    sim, plant = load_sim_config(RIG / "daemon.yaml", RIG / "emulator.yaml")
+    on_time = run_offline(sim, plant, law="ardsc", case=2, gains="fast", duration_s=8.0).summary()
+    late = run_offline(sim, plant, law="ardsc", case=2, gains="fast", duration_s=8.0, delay_periods=5).summary()
+    assert _peak_mm(on_time) < 0.05 and _peak_mm(late) > 1.0 and late["u_max_steady_V"] == sim.controller.u_max_V
+
+
+def test_sim_delay_must_be_whole_periods(capsys):
+    with pytest.raises(SystemExit, match="--delay-ms 0.5: expected a whole number of control periods"):
+        main(["sim", "--delay-ms", "0.5", "--duration", "1"])
+    assert main(["sim", "--delay-ms", "2", "--duration", "1"]) == 0
+    assert "command delay 2 ms" in capsys.readouterr().out

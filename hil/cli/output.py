@@ -17,7 +17,8 @@ def results_table(summary: dict[str, Any]) -> str:
     """The table of `hil sim` and `hil demo`: error bands in mm, peak command, final estimates."""
     lines = [
         f"controller {summary['controller']}  case {summary['case']}  gains {summary['gains']}  "
-        f"duration {summary['duration_s']:g} s",
+        f"duration {summary['duration_s']:g} s"
+        + (f"  command delay {summary['delay_s'] * 1e3:g} ms" if summary.get("delay_s") else ""),
         f"{'window':<20}{'e_min [mm]':>12}{'e_max [mm]':>12}{'e_rms [mm]':>12}",
     ]
     for key, label in (("steady", "steady (t >= 5 s)"), ("total", "total")):

@@ -18,12 +18,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "Simulink runs (sec. 4): ode3, 1 ms, full-state feedback. Error e = x - x_d.",
         epilog="examples:\n  hil sim --controller ardsc --case 2 --duration 15 --json\n"
                "  hil sim --controller rc --case 1 --plot rc_case1.png --csv rc_case1.csv\n"
-               "  hil sim --gains tuned",
+               "  hil sim --gains tuned\n"
+               "  hil sim --gains tuned --delay-ms 10     # the command 10 ms late: the set's margin for a late computer",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", choices=LAWS, default=None, help="control law (default: controller.law of the config)")
     p.add_argument("--case", type=int, choices=(1, 2), default=2, help="paper case: 1 no disturbance, 2 f(t) of eq (35)")
     p.add_argument("--gains", default=None, help="gain set name in controller.gain_sets (default: controller.gains)")
     p.add_argument("--duration", type=float, default=15.0, metavar="S", help="simulated seconds (default 15)")
+    p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+                   help="transport delay of the command, a whole number of control periods (default 0)")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon config with controller and trajectory")
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator config with plant and disturbance")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -36,8 +39,13 @@ def run(args: argparse.Namespace) -> int:
     if args.duration <= 0:
         raise SystemExit("hil sim: --duration must be positive")
     sim, plant = load_sim_config(args.config, args.plant_config)
+    period_ms = sim.controller.period_s * 1e3
+    delay_periods = round(args.delay_ms / period_ms)
+    if args.delay_ms < 0 or abs(delay_periods * period_ms - args.delay_ms) > 1e-9:
+        raise SystemExit(f"hil sim: --delay-ms {args.delay_ms:g}: expected a whole number of control periods "
+                         f"(controller.period_s = {period_ms:g} ms), >= 0")
     rec = run_offline(sim, plant, law=args.controller, case=args.case, gains=args.gains,
-                      duration_s=args.duration, progress=Progress("hil sim"))
+                      duration_s=args.duration, delay_periods=delay_periods, progress=Progress("hil sim"))
     summary = rec.summary()
     summary["wall_s"] = rec.wall_s
     if args.csv:

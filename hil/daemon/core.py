@@ -103,10 +103,7 @@ class DaemonCore:
         self._slew_run = 0           # ... running, now
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
-        th = cfg.controller.adaptation.theta_initial
-        self.estimator = VelocityEstimator(period_s=self.period_s, theta1=th[0], theta2=th[1],
-                                           accel_noise_m_s2=cfg.estimator.accel_noise_m_s2,
-                                           position_noise_m=cfg.estimator.position_noise_m)
+        self.estimator = VelocityEstimator.for_config(cfg)
         self.lifecycle = Lifecycle()
         self._wire(cfg.signals, codec)
         self.start_s = start_s

@@ -25,6 +25,10 @@ loaded machine: predictions off by -0.06, +0.12, -0.62, +1.15 mm after gaps of
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from hil.config import DaemonConfig
 
 
 class VelocityEstimator:
@@ -54,6 +58,14 @@ class VelocityEstimator:
         self._started = False
         #: the last sample minus its prediction over the elapsed periods, in m (0 at the first sample)
         self.innovation_m = 0.0
+
+    @classmethod
+    def for_config(cls, cfg: DaemonConfig) -> VelocityEstimator:
+        """The daemon's filter: its control period, the initial estimates of theta1 and theta2 (eq (6)),
+        the noise of the config's ``estimator`` section."""
+        th = cfg.controller.adaptation.theta_initial
+        return cls(period_s=cfg.controller.period_s, theta1=th[0], theta2=th[1],
+                   accel_noise_m_s2=cfg.estimator.accel_noise_m_s2, position_noise_m=cfg.estimator.position_noise_m)
 
     def _predicted_covariance(self, p: tuple[float, float, float], periods: int) -> tuple[float, float, float]:
         """P = A P A' + Q, ``periods`` times, with A = [[1, a01], [0, a11]]."""
