@@ -55,7 +55,12 @@ class UdpMulticastBus(stock.UdpMulticastBus):
     """python-can's udp_multicast bus with kernel ID filtering and a lean receive and send path.
 
     The arguments are python-can's (``channel`` the multicast group, ``port``,
-    ``hop_limit``, ``fd``, ``can_filters``); unknown ones are refused.
+    ``hop_limit``, ``fd``, ``can_filters``).  python-can hands an interface the
+    whole bus configuration (can.rc, the ``CAN_*`` environment, a tool's
+    ``--bitrate``): the other keys (``bitrate``, ``single_handle``, ...) mean
+    nothing on IP multicast and are accepted and ignored, as python-can's own
+    interfaces do.  Our bus profiles are checked key by key where they are read
+    (:func:`hil.bus.resolve_profile`).
 
     Example::
 
@@ -65,13 +70,16 @@ class UdpMulticastBus(stock.UdpMulticastBus):
 
     def __init__(self, channel: str = stock.UdpMulticastBus.DEFAULT_GROUP_IPv6, port: int = 43113,
                  hop_limit: int = 1, receive_own_messages: bool = False, fd: bool = True,
-                 can_filters: can.typechecking.CanFilters | None = None) -> None:
+                 can_filters: can.typechecking.CanFilters | None = None, **kwargs: object) -> None:
         self._sock: socket.socket | None = None   # BusABC.__init__ sets the filters before the socket exists
         self._kernel_exact = False   # the kernel filter matches exactly what the filters set match
         self._filtered = False       # ... and no datagram queued before it was attached is left
         self._warned = False
+        if kwargs:
+            log.debug("%s: ignoring configuration keys that mean nothing on IP multicast: %s",
+                      INTERFACE, ", ".join(sorted(kwargs)))
         super().__init__(channel=channel, port=port, hop_limit=hop_limit,
-                         receive_own_messages=receive_own_messages, fd=fd, can_filters=can_filters)
+                         receive_own_messages=receive_own_messages, fd=fd, can_filters=can_filters, **kwargs)
         multicast = self._multicast
         if not multicast.timestamp_nanosecond:
             self.shutdown()

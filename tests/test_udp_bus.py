@@ -198,11 +198,6 @@ def test_refused_outside_a_private_namespace(monkeypatch):
         open_bus(resolve_profile("udp_multicast", "x.yaml"), [(0x110, False)])
 
 
-def test_the_constructor_refuses_unknown_arguments():
-    with pytest.raises(TypeError, match="bitrate"):
-        UdpMulticastBus(channel="239.74.163.2", hop_limit=0, bitrate=500_000)
-
-
 def test_the_entry_point_is_declared_under_the_interface_name():
     import tomllib
     from tests.procs import ROOT
@@ -260,6 +255,27 @@ def test_interop_both_ways_with_python_cans_own_interface(buses):
             assert g.equals(sent, timestamp_delta=None, check_direction=False), (sent, g)
         assert receiver.recv(0.05) is None
         assert len(below(sender)) == len(SAMPLES)   # no filters: each got its own frames back, as python-can's
+
+
+def test_python_cans_common_configuration_keys_are_accepted_and_ignored(group):
+    # python-can hands an interface the whole config: what can.Bus passes from can.rc or a tool's --bitrate
+    bus = can.Bus(interface=udp_bus.INTERFACE, channel=group, hop_limit=0, bitrate=500_000,
+                  data_bitrate=2_000_000, single_handle=True)
+    other = can.Bus(interface="udp_multicast", channel=group, hop_limit=0, bitrate=500_000)
+    try:
+        assert isinstance(bus, UdpMulticastBus)
+        other.send(frame(0x5A, False, b"\x01"))
+        got = bus.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x5A and bytes(got.data) == b"\x01"
+    finally:
+        bus.shutdown()
+        other.shutdown()
+
+
+def test_a_bus_profile_still_refuses_an_unknown_key():
+    with pytest.raises(ConfigError, match="bitrate"):
+        resolve_profile({"interface": udp_bus.INTERFACE, "channel": "239.74.163.2", "hop_limit": 0,
+                         "bitrate": 500_000}, "x.yaml")
 
 
 def test_kernel_filter_passes_exactly_the_wanted_ids(buses):
