@@ -44,9 +44,6 @@ class Durations:
     def for_mode(cls, quick: bool) -> Durations:
         return cls(5.0, 5.0, 3.0) if quick else cls(30.0, 30.0, 15.0)
 
-    def total_s(self) -> float:
-        return self.latency_s + 2 * self.loop_s + self.lockstep_s
-
 
 def derived_config(base: Path, out: Path, *, trigger: str, realtime: dict | None = None) -> Path:
     """Write a copy of the daemon config ``base`` to ``out`` with the trigger (and real-time settings) set."""

@@ -114,11 +114,6 @@ class ValveAmp:
         return self._spool_V
 
     @property
-    def target_V(self) -> float:
-        """The (saturated) target the spool is moving to, in V."""
-        return self._target_V
-
-    @property
     def timed_out(self) -> bool:
         return self._timed_out
 

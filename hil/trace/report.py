@@ -34,7 +34,6 @@ from hil.trace.replay import ReplayRun  # noqa: E402
 from hil.units import BAR_Pa  # noqa: E402
 
 STATE_NAMES = [s.name.lower() for s in State]
-STATE_COLOURS = {"unconfigured": "0.6", "inactive": "C0", "active": "C2", "fault": "C3", "finalized": "0.3"}
 
 
 def _si(sig: dict[str, float] | None, ref: SignalRef | None, default: float) -> float:
