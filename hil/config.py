@@ -79,7 +79,8 @@ class PlantParams:
     def validate(self) -> Problems:
         g = self.geometry
         if not g.stroke_min_m <= self.initial_position_m <= g.stroke_max_m:
-            yield "initial_position_m", f"a position inside the stroke [{g.stroke_min_m:g}, {g.stroke_max_m:g}] m", self.initial_position_m
+            yield ("initial_position_m", f"a position inside the stroke [{g.stroke_min_m:g}, {g.stroke_max_m:g}] m",
+                   self.initial_position_m)
         for name in ("initial_p1_Pa", "initial_p2_Pa"):
             if getattr(self, name) > g.supply_pressure_Pa:
                 yield name, f"a pressure <= supply_pressure_Pa ({g.supply_pressure_Pa:g})", getattr(self, name)

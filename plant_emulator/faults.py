@@ -358,7 +358,8 @@ class FaultInjector:
             self.first_injection_ns, self.first_injection_step = t_ns, k
         record = {"fault": e.fault, **e.params(), "at_s": e.at_s, "duration_s": e.duration_s,
                   "t_emulator_s": round(k * self.period_s, 9),
-                  "t_closed_loop_s": round((k - self.origin_step) * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9, "ended_t_emulator_s": None}
+                  "t_closed_loop_s": round((k - self.origin_step) * self.period_s, 9), "t_monotonic_s": t_ns * 1e-9,
+                  "ended_t_emulator_s": None}
         self.injected.append(record)
         log.warning("fault injected at t = %.3f s: %s %s", k * self.period_s, e.fault, e.params() or "")
         if isinstance(e, Exit):

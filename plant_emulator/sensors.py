@@ -8,8 +8,8 @@
   (default 500 Pa = 0.005 bar) and clipped to the transducer range
   [0, ``pressure_full_scale_Pa``] (default 250 bar).
 
-Rounding uses Python's ``round`` (ties to even), which only matters on exact ties.  When 1/resolution is an integer (1e-6 m -> 1e6), the
-value is computed as counts / 1e6, so 0.1234567 m reads exactly 0.123457.
+Rounding uses Python's ``round`` (ties to even), which only matters on exact ties.  When 1/resolution is an
+integer (1e-6 m -> 1e6), the value is computed as counts / 1e6, so 0.1234567 m reads exactly 0.123457.
 """
 from __future__ import annotations
 

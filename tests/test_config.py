@@ -47,8 +47,9 @@ CASES = [
      lambda d: d["controller"]["gain_sets"]["paper"]["pid"].__setitem__("kp_V_per_m", -3),
      "controller.gain_sets.paper.pid.kp_V_per_m: expected a number >= 0, got -3"),
     ("zero DSC gain", DEFAULT_DAEMON_CONFIG,
-     lambda d: d["controller"]["gain_sets"].__setitem__("x", {**d["controller"]["gain_sets"]["paper"],
-                                                                "ardsc": {**d["controller"]["gain_sets"]["paper"]["ardsc"], "k1_per_s": 0}}),
+     lambda d: d["controller"]["gain_sets"].__setitem__(
+         "x", {**d["controller"]["gain_sets"]["paper"],
+               "ardsc": {**d["controller"]["gain_sets"]["paper"]["ardsc"], "k1_per_s": 0}}),
      "controller.gain_sets.x.ardsc.k1_per_s: expected a positive number, got 0"),
     ("unknown key", DEFAULT_DAEMON_CONFIG,
      lambda d: d["controller"].__setitem__("k9", 1),

@@ -39,8 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="also write the JSON object to this file")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator YAML")
-    p.add_argument("--bus", metavar="PROFILE", help="bus profile of the bus runs: udp_multicast (default), udp_multicast_stock or vcan; "
-                                                    "never a rig's bus (the emulator runs on it)")
+    p.add_argument("--bus", metavar="PROFILE",
+                   help="bus profile of the bus runs: udp_multicast (default), udp_multicast_stock or vcan; "
+                        "never a rig's bus (the emulator runs on it)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep the derived configs, summaries and logs in DIR")
     p.set_defaults(run=run)
 

@@ -28,7 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
                    help="transport delay of the command, a whole number of control periods (default 0)")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon config with controller and trajectory")
-    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG, help="emulator config with plant and disturbance")
+    p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG,
+                   help="emulator config with plant and disturbance")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw the paper's Fig. 3/4 layout")
     p.add_argument("--csv", type=Path, metavar="FILE", help="write the time series")
