@@ -35,3 +35,27 @@ def reexec_in_private_netns() -> None:
     argv = [sys.executable, *sys.orig_argv[1:]] if hasattr(sys, "orig_argv") else [sys.executable, *sys.argv]
     cmd = private_netns_command(argv)
     os.execv(cmd[0], cmd)
+
+
+USAGE = """usage: python -m hil.netns CMD [ARG ...]
+
+Run CMD inside a new private network namespace with loopback alone (multicast on, a route for
+224.0.0.0/4): IP multicast sent there never leaves the machine. As root: unshare -n; else unshare -rn.
+
+example:
+  python -m hil.netns python3 -m pytest -m "not vcan" tests/test_udp_bus.py
+"""
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m hil.netns CMD [ARG ...]``: CMD replaces this process inside a private namespace."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        sys.stdout.write(USAGE)
+        raise SystemExit(0 if args else 2)
+    cmd = private_netns_command(args)
+    os.execv(cmd[0], cmd)
+
+
+if __name__ == "__main__":
+    main()

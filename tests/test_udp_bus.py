@@ -437,3 +437,13 @@ def test_the_transport_benchmark_measures_both_interfaces():
     for per_call in figures.values():
         assert set(per_call) == {"recv", "send", "unpack", "pack"}
         assert all(0.0 < us < 10_000.0 and math.isfinite(us) for us in per_call.values())
+
+
+def test_python_m_hil_netns_runs_a_command_with_loopback_alone():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "hil.netns", "sh", "-c", "ip -o link show | wc -l; ip route show 224.0.0.0/4"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    count, route = out.stdout.splitlines()[:2]
+    assert count.strip() == "1" and route.startswith("224.0.0.0/4 dev lo"), out.stdout
