@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 from hil.config import RealtimeConfig
 
-log = logging.getLogger("hil.rt")
+log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 

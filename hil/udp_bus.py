@@ -41,7 +41,7 @@ from can.interfaces.udp_multicast import bus as stock
 from hil import udp_filter
 from hil.udp_wire import pack, unpack_any, unpack_canonical
 
-log = logging.getLogger("hil.bus")
+log = logging.getLogger(__name__)
 
 #: The interface name (python-can's own ``udp_multicast`` stays python-can's).
 INTERFACE = "hil_udp_multicast"

@@ -40,7 +40,7 @@ from can.interfaces.udp_multicast.utils import pack_message
 
 from hil.bus_errors import MalformedFrame
 
-log = logging.getLogger("hil.bus")
+log = logging.getLogger(__name__)
 
 # the fixed bytes of pack_message's map for a classic data frame (msgpack: 0x8b map of 11, 0xa0|n fixstr,
 # 0xcb float64, 0xc2/0xc3 false/true, 0xc0 nil, 0xc4 bin8)

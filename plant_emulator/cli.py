@@ -183,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if recorder is not None:
                 recorder.close()
     if signals.received is not None:
-        logging.getLogger("plant_emulator").info("stopped by %s", signal.Signals(signals.received).name)
+        logging.getLogger(__name__).info("stopped by %s", signal.Signals(signals.received).name)
     if emulator.summary is not None:
         _write_summary(emulator.summary, args)
     return status

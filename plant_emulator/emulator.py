@@ -56,7 +56,7 @@ from plant_emulator.valve import ValveAmp
 __all__ = ["PlantCore", "LatencyTracker", "BusLink", "Received", "RealtimeLoop", "LockstepLoop",
            "RunStats", "Emulator", "StartupTimeout"]
 
-log = logging.getLogger("plant_emulator")
+log = logging.getLogger(__name__)
 
 Clock = Callable[[], int]
 

@@ -68,7 +68,7 @@ from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, Raw, betwee
 __all__ = ["FAULTS", "FaultEntry", "Scenario", "load_scenario", "parse_scenario", "configured_scenario",
            "FaultInjector"]
 
-log = logging.getLogger("plant_emulator.faults")
+log = logging.getLogger(__name__)
 
 Transmit = Callable[[can.Message], None]
 

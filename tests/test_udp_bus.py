@@ -326,7 +326,7 @@ def test_a_filter_change_filters_what_was_queued_before_it_in_python(buses):
 
 def test_masks_fail_open_logged_once_and_python_can_filters(buses, caplog):
     rx, tx = buses(), buses(StockBus)
-    with caplog.at_level(logging.DEBUG, logger="hil.bus"):
+    with caplog.at_level(logging.DEBUG, logger="hil.udp_bus"):
         rx.set_filters([{"can_id": 0x100, "can_mask": 0x700}])
         rx.set_filters([{"can_id": 0x100, "can_mask": 0x700, "extended": False}])
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
@@ -341,7 +341,7 @@ def test_masks_fail_open_logged_once_and_python_can_filters(buses, caplog):
 
 def test_too_many_ids_for_the_program_fail_open(buses, caplog):
     rx, tx = buses(), buses(StockBus)
-    with caplog.at_level(logging.WARNING, logger="hil.bus"):
+    with caplog.at_level(logging.WARNING, logger="hil.udp_bus"):
         rx.set_filters(exact([(i, False) for i in range(300)]))
     assert "cannot be attached" in caplog.text
     tx.send(frame(0x500, False))

@@ -32,7 +32,7 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
-log = logging.getLogger("hil.control")
+log = logging.getLogger(__name__)
 
 SOCKET_MODE = 0o660
 #: where `hil ctl` looks by default: the systemd unit's RuntimeDirectory (deploy/vccs-hil.service)

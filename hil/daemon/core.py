@@ -40,7 +40,7 @@ from hil.signals import SignalMap, SignalRef
 from hil.trajectory import Reference, StopRamp
 from hil.units import BAR_Pa, ms_beyond
 
-log = logging.getLogger("hil.core")
+log = logging.getLogger(__name__)
 
 #: the states in which the watchdogs and the sensor checks run (bus open, valve zero or closed loop)
 WATCHED = frozenset((State.INACTIVE, State.ACTIVE))

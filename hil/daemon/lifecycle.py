@@ -13,7 +13,7 @@ import logging
 from dataclasses import dataclass
 from enum import IntEnum
 
-log = logging.getLogger("hil.lifecycle")
+log = logging.getLogger(__name__)
 
 
 class State(IntEnum):

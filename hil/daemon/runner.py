@@ -53,7 +53,7 @@ from hil.rt import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 from hil.units import ms_beyond
 
-log = logging.getLogger("hil.runner")
+log = logging.getLogger(__name__)
 
 #: errno values that mean the interface itself is gone (down, removed), not a full queue
 LINK_GONE = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO}
