@@ -9,17 +9,13 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
-from hil.codec import Codec
-from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, Raw, between, build, check, load_yaml
-from hil.signals import load_signal_map
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
-DEFAULT_DAEMON_CONFIG = CONFIG_DIR / "daemon.yaml"
-DEFAULT_EMULATOR_CONFIG = CONFIG_DIR / "emulator.yaml"
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
 UNIX_PATH_MAX = 107
 
@@ -217,7 +213,7 @@ def load_sim_config(daemon_path: str | Path = DEFAULT_DAEMON_CONFIG,
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Velocity estimator of the daemon (hil/daemon/estimator.py): a steady-state Kalman filter."""
+    """Velocity estimator of the daemon (hil/control/estimator.py): a steady-state Kalman filter."""
 
     accel_noise_m_s2: float = check(POSITIVE, default=2.0)
     position_noise_m: float = check(POSITIVE, default=5e-7)
@@ -288,70 +284,3 @@ class DaemonSettings:
     def validate(self) -> Problems:
         if len(os.fsencode(self.control_socket)) > UNIX_PATH_MAX:
             yield "control_socket", f"a path of at most {UNIX_PATH_MAX} bytes (the AF_UNIX limit)", self.control_socket
-
-
-class ProcessFiles:
-    """What both processes' config files have: a DBC path relative to the file, the signal map, the file itself."""
-
-    dbc: str
-    signals: Any
-    source: str
-
-    @property
-    def dbc_path(self) -> Path:
-        """The DBC file, relative to the directory of the config file."""
-        return (Path(self.source).parent / self.dbc).resolve()
-
-    #: AUTOSAR E2E MaxDeltaCounter of the frames this process receives (the daemon's is configurable)
-    max_counter_delta = 1
-
-    def make_codec(self) -> Codec:
-        """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`).
-
-        A DBC that cantools or the codec refuses is a ConfigError on ``dbc``; a
-        map that does not fit the DBC one on the map's key.
-        """
-        try:
-            return self.signals.make_codec(self.dbc_path, max_counter_delta=self.max_counter_delta)
-        except ConfigError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds for a broken DBC
-            raise ConfigError(self.source, "dbc", "a DBC file the codec accepts", Raw(str(exc))) from None
-
-
-@dataclass(frozen=True)
-class DaemonConfig(ProcessFiles):
-    """Everything `hil run` reads from its one YAML file."""
-
-    dbc: str
-    signals: Any                     # a SignalMap after load (hil/signals.py): file, shipped name or mapping
-    bus: Any
-    lockstep: bool
-    daemon: DaemonSettings
-    estimator: EstimatorConfig
-    limits: LimitsConfig
-    controller: ControllerConfig
-    trajectory: Trajectory
-    source: str = ""
-
-    @property
-    def max_counter_delta(self) -> int:  # type: ignore[override]
-        return self.daemon.e2e_max_counter_delta
-
-
-def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
-    """Load and check the daemon's YAML file: bus profile resolved, DBC present, signal map checked against it."""
-    return load_process_config(DaemonConfig, path)
-
-
-def load_process_config(cls: type, path: str | Path) -> Any:
-    """A process's whole config file (a ProcessFiles dataclass): built, bus profile resolved, DBC present,
-    signal map loaded and checked against the DBC."""
-    from hil.bus import resolve_profile  # hil.bus imports this module
-
-    cfg = build(cls, load_yaml(path), path, "")
-    cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path), signals=load_signal_map(cfg.signals, path))
-    if not cfg.dbc_path.is_file():
-        raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
-    cfg.make_codec()  # every name of the map against the DBC, now rather than when the bus is open
-    return cfg

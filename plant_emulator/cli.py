@@ -16,10 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from hil.bus import BusError, profile_names, resolve_profile
-from hil.cases import CASES, disturbance_for_case
+from hil.transport.bus import BusError, profile_names, resolve_profile
+from hil.control.cases import CASES, disturbance_for_case
 from hil.cli.output import print_json
-from hil.rt import apply_realtime, freeze_gc
+from hil.realtime import apply_realtime, freeze_gc
 from hil.schema import ConfigError
 from hil.trace.recorder import TraceRecorder
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config

@@ -15,12 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from hil.config import (DEFAULT_EMULATOR_CONFIG, Disturbance, PlantParams, ProcessFiles, RealtimeConfig,
-                        load_process_config)
+from hil.config import Disturbance, PlantParams, RealtimeConfig
+from hil.process_config import ProcessFiles, load_process_config
+from hil.resources import DEFAULT_EMULATOR_CONFIG
 from hil.codec import Codec
 from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, between, check
-from plant_emulator.sensors import SensorModelConfig
-from plant_emulator.valve import ValveAmpConfig
+from plant_emulator.physics.sensors import SensorModelConfig
+from plant_emulator.physics.valve import ValveAmpConfig
 
 __all__ = ["EmulatorConfig", "EmulatorTiming", "SensorSection", "load_emulator_config", "check_signal_map",
            "DEFAULT_EMULATOR_CONFIG"]
@@ -66,7 +67,7 @@ class EmulatorTiming:
 
 @dataclass(frozen=True)
 class SensorSection:
-    """Section ``sensors``: :class:`~plant_emulator.sensors.SensorModelConfig` without its seed (top-level ``seed``)."""
+    """Section ``sensors``: :class:`~plant_emulator.physics.sensors.SensorModelConfig` without its seed (top-level ``seed``)."""
 
     encoder_resolution_m: float = check(POSITIVE, default=SensorModelConfig.encoder_resolution_m)
     pressure_resolution_Pa: float = check(POSITIVE, default=SensorModelConfig.pressure_resolution_Pa)
@@ -87,7 +88,7 @@ class EmulatorConfig(ProcessFiles):
     """
 
     dbc: str
-    signals: Any                     # a SignalMap after load (hil/signals.py), the daemon's map of the same DBC
+    signals: Any                     # a SignalMap after load (hil/codec/signals.py), the daemon's map of the same DBC
     bus: Any
     plant: PlantParams
     disturbance: Disturbance

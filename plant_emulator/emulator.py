@@ -1,7 +1,7 @@
 """The plant emulator on the bus: the VCCS, its valve amplifier and its sensors, as CAN nodes.
 
 Frame and signal names below are those of ``dbc/vccs.dbc``; which frames they
-are on another bus is the config's signal map (:mod:`hil.signals`).
+are on another bus is the config's signal map (:mod:`hil.codec.signals`).
 
 One concept per class:
 
@@ -38,20 +38,21 @@ from typing import Any
 
 import can
 
-from hil.bus import BusError, open_bus
-from hil.bus_errors import MalformedFrame, log_malformed
+from hil.transport.bus import BusError, open_bus
+from hil.transport.malformed import MalformedFrame, log_malformed
 from hil.codec import Codec
 from hil.config import Disturbance
-from hil.e2e import AliveCounter
+from hil.codec.e2e import AliveCounter
 from hil.jit import array
 from hil.metrics import DurationHistogram
-from hil.rt import restore_scheduler
-from hil.signals import SignalMap, dbc_range
+from hil.realtime import restore_scheduler
+from hil.codec.binding import SignalBinding
+from hil.codec.signals import SignalMap
 from plant_emulator.config import EmulatorConfig, check_signal_map
 from plant_emulator.faults import FaultInjector, Scenario
-from plant_emulator.plant import Plant
-from plant_emulator.sensors import SensorModel
-from plant_emulator.valve import ValveAmp
+from plant_emulator.physics.plant import Plant
+from plant_emulator.physics.sensors import SensorModel
+from plant_emulator.physics.valve import ValveAmp
 
 __all__ = ["PlantCore", "LatencyTracker", "BusLink", "Received", "RealtimeLoop", "LockstepLoop",
            "RunStats", "Emulator", "StartupTimeout"]
@@ -207,7 +208,7 @@ class BusLink:
     """The emulator's frames on one bus: what it sends, what it receives, and the counts of both.
 
     Which frames and signals, and their units, come from the signal map
-    (:mod:`hil.signals`), read once here into keys, factors and one reusable
+    (:mod:`hil.codec.signals`), read once here into keys, factors and one reusable
     dict of values per frame.  Physical values are clamped to the DBC range
     before encoding (the codec refuses out-of-range values).  A command frame
     the codec rejects (CRC, alive counter, ...) is what the amplifier reports
@@ -229,56 +230,48 @@ class BusLink:
         self.recorder = recorder
         self.clock = clock
         self.stop = stop
-        s, c, v = signals.sensors, signals.command, signals.valve
-        self.encoder_message, self.command_message = signals.encoder_message, signals.command_message
-        self.status_message = signals.status_message      # the controller's, received
-        self.valve_message = signals.valve_message        # the amplifier's, sent (None: not on this bus)
-        tx = [*signals.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
+        b = self.binding = SignalBinding(signals, codec)
+        self.encoder_message, self.command_message = b.encoder_message, b.command_message
+        self.status_message = b.status_message      # the controller's, received
+        self.valve_message = b.valve_message        # the amplifier's, sent (None: not on this bus)
+        tx = [*b.pressure_messages, self.encoder_message] + ([self.valve_message] if self.valve_message else [])
         self.sent: dict[str, int] = dict.fromkeys(tx, 0)
         self.commands_rejected = 0
         #: False while a late real-time loop catches up: the instants it passes are built (counters advance)
         #: but not sent, as frames lost on the wire; counted by message in :attr:`unpublished`
         self.publishing = True
         self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
-        self.malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
+        self.malformed = 0  # received units that were no CAN frame (hil.transport.malformed.MalformedFrame)
         self._queue_empty = False  # the last receive found nothing queued (or the bus failed): drain() ends
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
         self.encoder_counter: int | None = None
         self._cmd_key = codec.key(self.command_message)
-        self._limits = {name: self._signal_limits(name) for name in tx}
+        self._limits = {name: {s.name: codec.signal_range(name, s.name) for s in codec.message(name).signals}
+                        for name in tx}
         # encoder frame: position, fixed status flags, the counter (codec, here, or off the wire)
-        self._position = (s.position_m.signal, s.position_m.scale, s.position_m.offset)
-        flags = ((s.position_valid, 1), (s.position_referenced, 1), (s.sensor_error, 0))
-        self._encoder_values: dict[str, float] = {r.signal: value for r, value in flags if r is not None}
-        e2e = signals.e2e.get(self.encoder_message)
-        counter = s.encoder_counter
-        self._codec_counter = counter is not None and e2e is not None and e2e.counter == counter.signal
-        self._counter_key = None if s.encoder_counter is None or self._codec_counter else s.encoder_counter.signal
-        modulus = signals.counter_modulus(codec) or 16
+        self._position = b.position
+        flags = ((b.position_valid, 1), (b.position_referenced, 1), (b.sensor_error, 0))
+        self._encoder_values: dict[str, float] = {key: value for key, value in flags if key is not None}
+        self._codec_counter = b.counter_is_e2e
+        self._counter_key = None if b.counter_is_e2e else b.encoder_counter
+        modulus = b.counter_modulus or 16
         self._sequence = AliveCounter(modulus=modulus)
         self.latency = LatencyTracker(slots=modulus)
         # pressure frames: (message, its reusable values, its chambers as (signal, 0 = p1 / 1 = p2, scale, offset))
-        plans = {name: ({}, []) for name in signals.pressure_messages}
-        for i, (p, valid) in enumerate(((s.p1_Pa, s.p1_valid), (s.p2_Pa, s.p2_valid))):
-            values, chambers = plans[p.message]
-            chambers.append((p.signal, i, p.scale, p.offset))
-            if valid is not None:
-                values[valid.signal] = 1
-        self._pressure_plans = tuple((name, values, tuple(ch)) for name, (values, ch) in plans.items())
+        self._pressure_plans = tuple(
+            (name, {ch.valid: 1 for ch in chambers if ch.valid is not None},
+             tuple((ch.signal, ch.index, ch.scale, ch.offset) for ch in chambers))
+            for name, chambers in b.pressure_frames.items())
         # valve status frame: the spool feedback (signal, scale, offset) and the flags' signals (None: not in the map)
-        fb = v.spool_feedback_V if v else None
-        self._feedback = (fb.signal, fb.scale, fb.offset) if fb else None
-        self._timeout, self._invalid, self._saturated, self._disabled, self._rejected = (
-            getattr(v, k).signal if v and getattr(v, k) else None
-            for k in ("command_timeout", "command_invalid", "saturated", "disabled", "commands_rejected"))
-        rejected = v.commands_rejected if v else None
-        self._rejected_modulus = int(signals.si_range(codec, rejected)[1]) + 1 if rejected else 1
+        self._feedback = b.spool_feedback[1] if b.spool_feedback else None
+        self._timeout = b.command_timeout.signal if b.command_timeout else None
+        self._invalid, self._saturated, self._disabled = b.command_invalid, b.saturated, b.disabled
+        self._rejected, self._rejected_modulus = b.commands_rejected, b.commands_rejected_modulus
         self._valve_values: dict[str, float] = {}
         # command frame: (valve signal, scale, offset), enable and echo signals (None: not in the map)
-        self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
-        self._enable = c.enable.signal if c.enable else None
-        self._echo = c.encoder_counter_echo.signal if c.encoder_counter_echo else None
+        self._command = b.valve_V
+        self._enable, self._echo = b.enable, b.encoder_counter_echo
         #: set by a FaultInjector while a frame fault is active: hook(msg, transmit) sends what it decides
         self.frame_hook: Callable[[can.Message, Callable[[can.Message], None]], None] | None = None
         #: set by a FaultInjector: observer(received) of every accepted frame received
@@ -288,10 +281,7 @@ class BusLink:
     @staticmethod
     def receive_filters(codec: Codec, signals: SignalMap) -> list[tuple[int, bool]]:
         """(arbitration ID, extended) of exactly the frames the emulator reads: the command and the status."""
-        return [codec.key(n) for n in (signals.command_message, signals.status_message) if n is not None]
-
-    def _signal_limits(self, name: str) -> dict[str, tuple[float, float]]:
-        return {s.name: dbc_range(s) for s in self.codec.message(name).signals}
+        return SignalBinding(signals, codec).emulator_receives
 
     def _clamped(self, name: str, signals: dict[str, float]) -> dict[str, float]:
         limits = self._limits[name]
@@ -446,7 +436,7 @@ class BusLink:
         received.update({n: c for n, c in self.codec.accepted.items() if c and n not in received})
         return {"sent": dict(self.sent), "received": received,
                 "unpublished": {n: c for n, c in self.unpublished.items() if c},
-                "rejected": {f"{n}/{r}": c for (n, r), c in sorted(self.codec.rejected.items())}
+                "rejected": self.codec.rejected_counts()
                 | ({"unknown/malformed": self.malformed} if self.malformed else {})}
 
 
@@ -672,7 +662,7 @@ class Emulator:
             self.injector.attach(self.core, self.link)
         self.loop: RealtimeLoop | LockstepLoop | None = None
         self.summary: dict[str, Any] | None = None
-        self.realtime: dict[str, object] = {}  # what hil.rt granted (the CLI applies it), for the summary
+        self.realtime: dict[str, object] = {}  # what hil.realtime granted (the CLI applies it), for the summary
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         """Run until stopped (``stop.set()``) or ``duration_s`` (simulated in lock-step, wall in real time).

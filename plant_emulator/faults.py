@@ -62,7 +62,7 @@ from typing import Any, Literal
 
 import can
 
-from hil.e2e import frame_crc
+from hil.codec.e2e import frame_crc
 from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, Raw, between, build, check, load_yaml
 
 __all__ = ["FAULTS", "FaultEntry", "Scenario", "load_scenario", "parse_scenario", "configured_scenario",
@@ -441,7 +441,7 @@ class FaultInjector:
             data[0] ^= 0xFF
         elif isinstance(e, WrongDlc):
             data = data[:-1]
-        else:  # the alive counter (low nibble of byte 1, hil.e2e), with a valid CRC
+        else:  # the alive counter (low nibble of byte 1, hil.codec.e2e), with a valid CRC
             counter = data[1] & 0x0F
             if isinstance(e, CounterRepeat):  # stuck at the value of the frame before the fault
                 if a.value is None:

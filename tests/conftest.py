@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+from hil.config import load_sim_config
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 
 
 def pytest_configure(config: pytest.Config) -> None:

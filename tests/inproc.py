@@ -10,13 +10,14 @@ from dataclasses import replace
 
 import can
 
-from hil.cases import disturbance_for_case
+from hil.control.cases import disturbance_for_case
 from hil.codec import Codec
-from hil.config import DaemonConfig, PlantSection
-from hil.controllers import make_controller
+from hil.config import PlantSection
+from hil.process_config import DaemonConfig
+from hil.control import make_controller
 from hil.daemon.core import DaemonCore
-from plant_emulator.plant import Plant
-from plant_emulator.sensors import SensorModel, SensorModelConfig
+from plant_emulator.physics.plant import Plant
+from plant_emulator.physics.sensors import SensorModel, SensorModelConfig
 
 
 def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, duration_s: float = 15.0,
@@ -32,7 +33,7 @@ def run_inproc(cfg: DaemonConfig, plant_cfg: PlantSection, *, case: int = 2, dur
     cfg = replace(cfg, lockstep=True)
     emu, daemon_codec = Codec(cfg.dbc_path), Codec(cfg.dbc_path)
     core = DaemonCore(cfg, daemon_codec, make_controller(cfg.controller), duration_s=duration_s, keep_steps=True)
-    core.configure()
+    core.start(0.0)
     plant = Plant(plant_cfg.plant, disturbance=disturbance_for_case(case, plant_cfg.disturbance))
     sensors = SensorModel(SensorModelConfig(pressure_noise_std_Pa=noise_Pa, seed=seed))
     commands: list[bytes] = []

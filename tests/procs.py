@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.bus import only_loopback
+from hil.transport.bus import only_loopback
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -11,11 +11,20 @@ from pathlib import Path
 
 import pytest
 
-from hil import bench, bench_bus, bench_busload, bench_codec, bench_report
+from hil.tools.bench import inprocess as bench
+
+from hil.tools.bench import bus_runs as bench_bus
+
+from hil.tools.bench import busload as bench_busload
+
+from hil.tools.bench import codec as bench_codec
+
+from hil.tools.bench import report as bench_report
 from hil.cli.main import build_parser
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_daemon_config
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.daemon.runner import LoopTiming
-from hil.experiment import PairResult, PairSpec
+from hil.tools.experiment import PairResult, PairSpec
 
 DBC = Path(__file__).resolve().parent.parent / "dbc" / "vccs.dbc"
 

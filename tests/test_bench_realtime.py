@@ -1,9 +1,9 @@
-"""python -m hil.bench_realtime: how a demo's result is judged and summed (no demo runs here)."""
+"""python -m hil.tools.bench.realtime: how a demo's result is judged and summed (no demo runs here)."""
 from __future__ import annotations
 
 import math
 
-from hil import bench_realtime as br
+from hil.tools.bench import realtime as br
 
 
 def _result(status=0, faults=(), steady=(-0.31, 0.42), stalls=None):

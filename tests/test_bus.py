@@ -4,8 +4,8 @@ from __future__ import annotations
 import can
 import pytest
 
-from hil import bus
-from hil.bus import BusError, open_bus, resolve_profile
+from hil.transport import bus
+from hil.transport.bus import BusError, open_bus, resolve_profile
 from hil.schema import ConfigError
 
 

@@ -8,10 +8,11 @@ import time
 
 import pytest
 
-from hil.bus import open_bus, resolve_profile
+from hil.transport.bus import open_bus, resolve_profile
 from hil.codec import Codec
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
-from hil.sim import run_offline
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.tools.sim import run_offline
 from tests.procs import ROOT, demo_json, longest_stall_ms, require_private_netns, start
 
 pytestmark = pytest.mark.netns
@@ -86,7 +87,7 @@ def test_real_time_paper_gains():
     if not _inside(run["steady"], -0.5, 0.5):
         # the band is what the loop holds while it runs; on a machine that stalled a process longer than a
         # rig tolerates (where the rig profile would have faulted) the excursion is the machine's, counted in
-        # the summary, and only then excused (docs/reliability.md; the success rate: python -m hil.bench_realtime)
+        # the summary, and only then excused (docs/reliability.md; the success rate: python -m hil.tools.bench.realtime)
         stalled = longest_stall_ms(run)
         print(f"steady band {run['steady']} after a stall of {stalled:.1f} ms")
         assert stalled > RIG_STALL_MS, (run["steady"], run["stalls"], run["emulator"].get("stalls"))

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil.codec import REJECT_REASONS, Codec
-from hil.e2e import CounterMonitor, CounterStatus, frame_crc
+from hil.codec.e2e import CounterMonitor, CounterStatus, frame_crc
 from tests.dbcs import E2E_INTEL, E2E_MOTOROLA, PREAMBLE
 
 DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
@@ -52,7 +52,7 @@ def frame(arb_id: int, data, **kw) -> can.Message:
 
 
 def cantools_frame(name: str, values: dict, counter: int = 0, *, fix_crc: bool = True) -> can.Message:
-    """A frame built with plain cantools, CRC computed with hil.e2e."""
+    """A frame built with plain cantools, CRC computed with hil.codec.e2e."""
     m = DB.get_message_by_name(name)
     data = bytearray(m.encode(dict(values, Crc=0, Counter=counter), strict=True))
     if fix_crc:

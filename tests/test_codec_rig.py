@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.codec import Codec
-from hil.e2e import frame_crc
-from hil.signals import load_signal_map
+from hil.codec.e2e import frame_crc
+from hil.codec.signals import load_signal_map
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "rig_example.dbc"

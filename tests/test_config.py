@@ -8,7 +8,8 @@ import pytest
 import yaml
 
 from hil.cli.main import main
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
+from hil.config import load_sim_config
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.schema import ConfigError
 
 

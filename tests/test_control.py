@@ -20,12 +20,12 @@ import pytest
 
 from hil.cli.ctl_cmd import request
 from hil.codec import Codec
-from hil.config import load_daemon_config
-from hil.daemon.control import ControlError, ControlServer, Request
+from hil.process_config import load_daemon_config
+from hil.daemon.operator_socket import ControlError, ControlServer, Request
 from hil.daemon.lifecycle import State
 from hil.daemon.operator import COMMANDS
 from hil.daemon.runner import BusRunner
-from hil.trajectory import StopRamp
+from hil.control.reference import StopRamp
 from tests.inproc import run_inproc
 
 
@@ -242,7 +242,7 @@ def test_a_socket_path_beyond_the_af_unix_limit_is_refused_naming_the_key(tmp_pa
     import yaml
 
     from hil.cli.main import main
-    from hil.config import DEFAULT_DAEMON_CONFIG
+    from hil.resources import DEFAULT_DAEMON_CONFIG
     from hil.schema import ConfigError
 
     long_path = "/run/" + "x" * 120 + ".sock"

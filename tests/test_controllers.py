@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil import jit
-from hil.controllers import DscController, PidController, dsc, make_controller
-from hil.controllers.projection import adapt, project
-from hil.sim import run_offline
+from hil.control import DscController, PidController, dsc, make_controller
+from hil.control.projection import adapt, project
+from hil.tools.sim import run_offline
 
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e12, max_value=1e12)
 

@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from hil.cli.ctl_cmd import request
-from hil.config import DEFAULT_DAEMON_CONFIG
+from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.trace.reader import read_trace
 from tests.procs import hil, require_private_netns, start
 

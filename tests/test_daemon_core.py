@@ -7,7 +7,7 @@ import can
 import pytest
 
 from hil.codec import Codec
-from hil.config import load_daemon_config
+from hil.process_config import load_daemon_config
 from hil.daemon.lifecycle import FaultCode, State
 from tests.inproc import run_inproc
 
@@ -81,10 +81,10 @@ def test_one_lost_encoder_frame_rides_through(daemon_cfg, sim_config):
 def test_stale_encoder_faults_on_tick_and_commands_zero(daemon_cfg, sim_config):
     cfg = replace(daemon_cfg, lockstep=False, daemon=replace(daemon_cfg.daemon, stale_timeout_s=0.005))
     from hil.codec import Codec
-    from hil.controllers import make_controller
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
-    core.configure()
+    core.start(0.0)
     emu = Codec(cfg.dbc_path)
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
     assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is not None
@@ -116,10 +116,10 @@ def test_ms_beyond_shows_enough_decimals_to_exceed_the_limit():
 ])
 def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
     from hil.codec import Codec
-    from hil.controllers import make_controller
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller))
-    core.configure()
+    core.start(0.0)
     emu = Codec(daemon_cfg.dbc_path)
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
     core.on_frame(emu.encode("EncoderPosition", signals), 0.0)
@@ -131,26 +131,26 @@ def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
 
 
 def test_timer_trigger_steps_on_control_not_on_the_frame(daemon_cfg):
-    from hil.controllers import make_controller
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
-    core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller),
-                      step_on_encoder=False)
-    core.configure()
+    cfg = replace(daemon_cfg, daemon=replace(daemon_cfg.daemon, trigger="timer"))
+    core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
+    core.start(0.0)
     emu = Codec(daemon_cfg.dbc_path)
-    assert core.control(0.0) is None  # no sample yet: nothing to command
+    assert core.on_deadline(0.0) is None  # no sample yet: nothing to command
     core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
     assert core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0) is None
-    cmd = core.control(0.0005)
+    cmd = core.on_deadline(0.0005)
     assert cmd is not None and _command(daemon_cfg, bytes(cmd.data))["Enable"] == 0
 
 
 def _active_core(cfg, **limits):
     """A core fed 20 quiet samples at x = 0: active, ready for a test frame."""
-    from hil.controllers import make_controller
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     cfg = replace(cfg, limits=replace(cfg.limits, **limits))
     core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller))
-    core.configure()
+    core.start(0.0)
     emu = Codec(cfg.dbc_path)
     t = 0.0
     while core.state is not State.ACTIVE:
@@ -209,8 +209,8 @@ def test_listen_only_decodes_and_sends_nothing(daemon_cfg):
     import threading
     import time
 
-    from hil.bus import open_bus
-    from hil.controllers import make_controller
+    from hil.transport.bus import open_bus
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     from hil.daemon.runner import BusRunner
     # a thread plays the sensors with sleep(): a loaded machine may stretch a gap beyond 5 ms,
@@ -246,11 +246,11 @@ def test_listen_only_decodes_and_sends_nothing(daemon_cfg):
 # ------------------------------------------------------------ time on an ordinary machine
 
 def _real_time_core(daemon_cfg):
-    from hil.controllers import make_controller
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     cfg = replace(daemon_cfg, lockstep=False)
     core = DaemonCore(cfg, cfg.make_codec(), make_controller(cfg.controller))
-    core.configure()
+    core.start(0.0)
     return core, Codec(cfg.dbc_path)
 
 
@@ -398,8 +398,8 @@ def test_frames_that_waited_in_the_socket_are_a_stall_drained_and_counted(daemon
     import threading
     import time
 
-    from hil.bus import open_bus
-    from hil.controllers import make_controller
+    from hil.transport.bus import open_bus
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     from hil.daemon.runner import BusRunner
     cfg = replace(daemon_cfg, lockstep=False, daemon=replace(daemon_cfg.daemon, stale_timeout_s=1.0,

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import pytest
 
-from hil.bus import profile_names, resolve_profile
+from hil.transport.bus import profile_names, resolve_profile
 from hil.cli.main import build_parser
 from hil.codec import Codec
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -195,7 +196,7 @@ def test_unit_real_time_keys_match_the_daemon_config(unit: dict) -> None:
         "the unit and daemon.realtime.sched_fifo_priority should ask for the same SCHED_FIFO priority"
     rtprio = last(unit, svc, "LimitRTPRIO")
     assert rtprio is not None and int(rtprio) >= priority, \
-        "LimitRTPRIO below the daemon's own sched_setscheduler request (hil/rt.py) would be refused"
+        "LimitRTPRIO below the daemon's own sched_setscheduler request (hil/realtime.py) would be refused"
     assert last(unit, svc, "LimitMEMLOCK") == "infinity", "mlockall(MCL_CURRENT | MCL_FUTURE) needs an unlimited RLIMIT_MEMLOCK"
     assert last(unit, svc, "RestrictRealtime") in (None, "no"), "RestrictRealtime=yes refuses SCHED_FIFO"
     assert last(unit, svc, "PrivateNetwork") in (None, "no"), "PrivateNetwork=yes hides can0"

@@ -14,9 +14,11 @@ from types import SimpleNamespace
 import can
 import pytest
 
-from hil import doctor
-from hil.bus import open_bus, resolve_profile
-from hil.config import DEFAULT_DAEMON_CONFIG, RealtimeConfig, load_daemon_config
+from hil.tools import doctor
+from hil.transport.bus import open_bus, resolve_profile
+from hil.config import RealtimeConfig
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
 from tests.procs import hil, require_private_netns
 
 pytestmark = pytest.mark.netns

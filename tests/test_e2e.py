@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.codec import Codec
-from hil.e2e import (
+from hil.codec.e2e import (
     AliveCounter,
     CounterMonitor,
     CounterStatus,

@@ -29,11 +29,11 @@ from hil.config import Disturbance
 from hil.jit import array
 from hil.schema import ConfigError, load_yaml
 from plant_emulator.cli import main as cli_main
-from plant_emulator.ode3 import ode3_step
+from plant_emulator.physics.ode3 import ode3_step
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, load_emulator_config
-from hil.bus import open_bus
+from hil.transport.bus import open_bus
 from plant_emulator.emulator import BusLink, Emulator, LatencyTracker, PlantCore, RealtimeLoop, StartupTimeout
-from plant_emulator.plant import Plant
+from plant_emulator.physics.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "vccs.dbc"
@@ -160,7 +160,7 @@ def _mutated(tmp_path: Path, mutate) -> Path:
 def test_the_daemon_config_states_its_amplifiers_timeout(profile):
     """hil doctor checks a machine against daemon.valve_command_timeout_s: the shipped pairs state the
     amplifier their emulator plays (100 ms beside an ordinary computer's daemon profile, a rig's 20 ms)."""
-    from hil.config import load_daemon_config
+    from hil.process_config import load_daemon_config
     emulator = load_emulator_config(ROOT / "config" / profile / "emulator.yaml")
     daemon = load_daemon_config(ROOT / "config" / profile / "daemon.yaml").daemon
     assert emulator.valve.command_timeout_s == daemon.valve_command_timeout_s
@@ -495,7 +495,7 @@ def test_realtime_integrates_missed_periods_and_publishes_the_newest_instant():
 
 FAKE_CONTROLLER = textwrap.dedent("""\
     import sys, time
-    from hil.bus import open_bus, resolve_profile
+    from hil.transport.bus import open_bus, resolve_profile
     from hil.codec import Codec
     codec = Codec(sys.argv[1])
     bus = open_bus(resolve_profile("udp_multicast", "fake"),
@@ -518,7 +518,7 @@ FAKE_CONTROLLER = textwrap.dedent("""\
 @pytest.mark.netns
 @pytest.mark.skipif(not (shutil.which("unshare") and shutil.which("ip")), reason="needs unshare and ip")
 def test_cross_process_lockstep_over_udp_multicast_in_a_netns(tmp_path):
-    from hil.netns import SETUP
+    from hil.transport.netns import SETUP
 
     fake = tmp_path / "fake_controller.py"
     fake.write_text(FAKE_CONTROLLER)

@@ -1,17 +1,18 @@
-"""The daemon's velocity estimator (hil/daemon/estimator.py): steady on a steady stream, the gap's gain after a gap."""
+"""The daemon's velocity estimator (hil/control/estimator.py): steady on a steady stream, the gap's gain after a gap."""
 from __future__ import annotations
 
 import pytest
 
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
-from hil.daemon.estimator import VelocityEstimator
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.control.estimator import VelocityEstimator
 
 CFG = load_daemon_config(DEFAULT_DAEMON_CONFIG)
 PERIOD_S = CFG.controller.period_s
 
 
 def _estimator() -> VelocityEstimator:
-    return VelocityEstimator.for_config(CFG)
+    return VelocityEstimator.for_config(CFG.controller, CFG.estimator)
 
 
 def _innovations(gaps: list[int], *, v_m_s: float = 0.37, a_m_s2: float = 3.0) -> list[float]:

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.schema import load_yaml
 from tests.procs import ROOT, demo_json, longest_stall_ms, require_private_netns
 

@@ -1,8 +1,8 @@
-"""hil.framecode: the generated per-message encode/decode functions against the plain loops they stand for.
+"""hil.codec.framecode: the generated per-message encode/decode functions against the plain loops they stand for.
 
 The reference for decode's values is the loop the codec ran before the generated code
 (shift, mask, sign extension, range check, ``raw * scale + offset`` per
-signal), for encode's signal part :func:`hil.framecode.pack_checked` (the loop
+signal), for encode's signal part :func:`hil.codec.framecode.pack_checked` (the loop
 that also names the errors).  Both sides get the same layouts - those the codec compiles
 from three DBCs, and random ones - so what is compared is exactly the
 generated code: values, types and the sign of zero.  The layouts themselves
@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.codec import Codec
-from hil.framecode import Frame, Layout, bit_limits, make_decoder, make_encoder, pack_checked
+from hil.codec.framecode import Frame, Layout, bit_limits, make_decoder, make_encoder, pack_checked
 from tests.dbcs import E2E_INTEL, PREAMBLE
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil.codec import REJECT_REASONS, Codec
-from hil.config import load_daemon_config
+from hil.process_config import load_daemon_config
 
 CFG = load_daemon_config()
 SENDER = Codec(CFG.dbc_path)

@@ -14,7 +14,7 @@ from hil.cli.main import main
 from tests.procs import ROOT
 from hil.cli.monitor_cmd import render
 from hil.codec import Codec
-from hil.config import load_daemon_config
+from hil.process_config import load_daemon_config
 
 
 @pytest.fixture
@@ -113,7 +113,7 @@ def _text(renderable) -> str:
 
 def test_monitor_reads_a_rig_dbc_through_its_signal_map():
     """config/rig_example: other names, Motorola, counts, MPa, percent, mA - the same snapshot in SI at the edges."""
-    from hil.monitor import BusWatch
+    from hil.tools.monitor import BusWatch
     cfg = load_daemon_config(ROOT / "config" / "rig_example" / "daemon.yaml")
     sender, watch = cfg.make_codec(), BusWatch(cfg.make_codec(), cfg.signals)
     m = cfg.signals
@@ -158,7 +158,7 @@ def _encoder_frames(codec: Codec, n: int, clock: _Clock, watch, period_s: float 
 
 def test_rate_and_age_follow_the_clock_and_decay_when_frames_stop():
     """1 kHz for 3 s, then silence: the rate falls within the window and the message turns stale."""
-    from hil.monitor import RATE_WINDOW_S, STALE_S, BusWatch
+    from hil.tools.monitor import RATE_WINDOW_S, STALE_S, BusWatch
     cfg = load_daemon_config()
     clock = _Clock()
     watch = BusWatch(cfg.make_codec(), cfg.signals, clock=clock)
@@ -191,7 +191,7 @@ def test_rate_and_age_follow_the_clock_and_decay_when_frames_stop():
 
 
 def test_rate_of_a_message_that_began_and_stopped_inside_the_window():
-    from hil.monitor import BusWatch
+    from hil.tools.monitor import BusWatch
     cfg = load_daemon_config()
     clock = _Clock()
     watch = BusWatch(cfg.make_codec(), cfg.signals, clock=clock)

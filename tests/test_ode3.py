@@ -6,9 +6,10 @@ import math
 
 import pytest
 
-from hil.config import DEFAULT_EMULATOR_CONFIG, PlantSection, load_section
-from plant_emulator.ode3 import ode3_step
-from plant_emulator.plant import Plant
+from hil.config import PlantSection, load_section
+from hil.resources import DEFAULT_EMULATOR_CONFIG
+from plant_emulator.physics.ode3 import ode3_step
+from plant_emulator.physics.plant import Plant
 
 
 def integrate(f, y0, t_end, n):

@@ -9,11 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.config import DEFAULT_EMULATOR_CONFIG, Disturbance, PlantSection, load_section
+from hil.config import Disturbance, PlantSection, load_section
+from hil.resources import DEFAULT_EMULATOR_CONFIG
 from hil import jit
-from plant_emulator import kernel
-from plant_emulator.ode3 import ode3_step
-from plant_emulator.plant import Plant
+from plant_emulator.physics import kernel
+from plant_emulator.physics.ode3 import ode3_step
+from plant_emulator.physics.plant import Plant
 
 SEC = load_section(PlantSection, DEFAULT_EMULATOR_CONFIG, ("plant", "disturbance"))
 PARAMS = SEC.plant

@@ -7,8 +7,8 @@ import math
 import pytest
 
 from hil.schema import ConfigError, build
-from plant_emulator.sensors import SensorModel, SensorModelConfig
-from plant_emulator.valve import ValveAmp, ValveAmpConfig
+from plant_emulator.physics.sensors import SensorModel, SensorModelConfig
+from plant_emulator.physics.valve import ValveAmp, ValveAmpConfig
 
 # ------------------------------------------------------------------ sensors
 

@@ -1,4 +1,4 @@
-"""The signal map (hil/signals.py): checked against the DBC, converted both ways, and one daemon on two DBCs.
+"""The signal map (hil/codec/signals.py): checked against the DBC, converted both ways, and one daemon on two DBCs.
 
 The closed-loop tests run the same `hil demo` against config/daemon.yaml + config/emulator.yaml
 (dbc/vccs.dbc) and config/rig_example/ (dbc/rig_example.dbc, different in every way) and hold
@@ -16,15 +16,15 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.bus import open_bus
-from hil.config import load_daemon_config
-from hil.controllers import make_controller
+from hil.transport.bus import open_bus
+from hil.process_config import load_daemon_config
+from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.schema import ConfigError, load_yaml
-from hil.signals import SignalRef, load_signal_map
+from hil.codec.signals import SignalRef, load_signal_map
 from plant_emulator.config import check_signal_map, load_emulator_config
 from plant_emulator.emulator import BusLink
-from plant_emulator.valve import ValveAmp
+from plant_emulator.physics.valve import ValveAmp
 from tests.procs import demo_json, require_private_netns
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,7 +174,7 @@ def test_emulator_frames_read_back_by_the_daemon_in_si(name):
     dcfg, ecfg = load_daemon_config(daemon_path), load_emulator_config(emulator_path)
     channel = {"interface": "virtual", "channel": f"signal-map-{name}-{threading.get_ident()}"}
     core = DaemonCore(dcfg, dcfg.make_codec(), make_controller(dcfg.controller))
-    core.configure()
+    core.start(0.0)
     core_bus = open_bus(channel, core.receive_ids)
     emu_bus = open_bus(channel, BusLink.receive_filters(ecfg.make_codec(), ecfg.signals))
     link = BusLink(ecfg.make_codec(), emu_bus, ecfg.signals)

@@ -8,7 +8,7 @@ import pytest
 
 from hil.cli.main import main
 from hil.config import load_sim_config
-from hil.sim import run_offline
+from hil.tools.sim import run_offline
 
 RIG = Path(__file__).resolve().parents[1] / "config" / "rig_example"
 

@@ -17,7 +17,7 @@ noqueue, mtu 72, txqueuelen 1000):
   puts CAN_EFF_FLAG into the mask when a filter says ``extended``), not the RTR
   flag: a remote frame on an ID we read passes the filter; a new raw socket
   receives every ID until CAN_RAW_FILTER is set, and python-can sets it only
-  after bind(), so frames in that window would get through: hil.bus.open_bus
+  after bind(), so frames in that window would get through: hil.transport.bus.open_bus
   drains the socket once after opening it (test_open_bus_filters_hold_from_the_first_frame);
 * candump's receive timestamps are not monotonic across senders on two CPUs;
 * error frames bypass CAN_RAW_FILTER: they are delivered by CAN_RAW_ERR_FILTER,
@@ -428,7 +428,7 @@ def test_flood_of_foreign_frames_does_not_disturb_a_lockstep_demo(tmp_path):
 
 
 def test_open_bus_filters_hold_from_the_first_frame():
-    from hil.bus import open_bus
+    from hil.transport.bus import open_bus
     flood = subprocess.Popen(["cangen", "vcan0", "-g", "0", "-I", "7FF", "-L", "8", "-D", "r"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     leaked = []
@@ -590,8 +590,8 @@ def refusing_vcan0():
 
 
 def test_bus_runner_send_counts_and_drops_refused_frames_then_latches_bus_error(refusing_vcan0):
-    from hil.config import load_daemon_config
-    from hil.controllers import make_controller
+    from hil.process_config import load_daemon_config
+    from hil.control import make_controller
     from hil.daemon.core import DaemonCore
     from hil.daemon.lifecycle import State
     from hil.daemon.runner import BusRunner
@@ -602,8 +602,7 @@ def test_bus_runner_send_counts_and_drops_refused_frames_then_latches_bus_error(
     bus = socketcan(*core.receive_ids)
     try:
         runner = BusRunner(core, bus)
-        core.start_s = time.perf_counter()
-        core.configure()
+        core.start(time.perf_counter())
         with pytest.raises(can.CanOperationError) as refused:
             bus.send(core.status_message())
         assert refused.value.error_code == errno.ENOBUFS == 105
@@ -672,7 +671,7 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
       loaded) -> ENETDOWN on send means the interface is gone, not a full
       queue: bus_error "transmit failed, the interface is gone: ..." at once.
     """
-    from hil.config import load_daemon_config
+    from hil.process_config import load_daemon_config
     stale_s = load_daemon_config().daemon.lockstep_stale_timeout_s
     listener = StatusListener()
     daemon = Proc(tmp_path, "daemon", "hil.cli.main", "run", "--bus", "vcan", "--lockstep", "--duration", "60")

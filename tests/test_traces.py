@@ -21,10 +21,10 @@ import can
 import pytest
 import yaml
 
-from hil.bus import open_bus
+from hil.transport.bus import open_bus
 from hil.cli.main import main
 from hil.codec import Codec
-from hil.controllers import make_controller
+from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
 from hil.trace.reader import FORMATS, TraceError, meta_path, read_meta, read_trace

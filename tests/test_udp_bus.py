@@ -1,4 +1,4 @@
-"""hil_udp_multicast (hil.udp_bus, hil.udp_wire, hil.udp_filter): python-can's wire, a lean path, kernel filters.
+"""hil_udp_multicast (hil/transport/udp_multicast: bus, wire, kernel_filter): python-can's wire, a lean path, kernel filters.
 
 The codec tests run anywhere; the bus tests send IP multicast and run inside a
 private network namespace (network rule), each on a group of its own.
@@ -19,10 +19,12 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from hil import udp_bus, udp_wire
-from hil.bus import BusError, is_ip_multicast, open_bus, resolve_profile
+from hil.transport.udp_multicast import bus as udp_bus
+
+from hil.transport.udp_multicast import wire as udp_wire
+from hil.transport.bus import BusError, is_ip_multicast, open_bus, resolve_profile
 from hil.schema import ConfigError
-from hil.udp_bus import UdpMulticastBus
+from hil.transport.udp_multicast.bus import UdpMulticastBus
 from tests.procs import require_private_netns
 
 SETTINGS = settings(max_examples=400, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
@@ -192,7 +194,7 @@ def test_both_interfaces_are_ip_multicast_and_must_keep_datagrams_on_the_host():
 
 
 def test_refused_outside_a_private_namespace(monkeypatch):
-    from hil import bus
+    from hil.transport import bus
     monkeypatch.setattr(bus, "only_loopback", lambda: False)
     with pytest.raises(BusError, match="hil_udp_multicast sends IP multicast"):
         open_bus(resolve_profile("udp_multicast", "x.yaml"), [(0x110, False)])
@@ -202,7 +204,7 @@ def test_the_entry_point_is_declared_under_the_interface_name():
     import tomllib
     from tests.procs import ROOT
     points = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["can.interface"]
-    assert points == {udp_bus.INTERFACE: "hil.udp_bus:UdpMulticastBus"}
+    assert points == {udp_bus.INTERFACE: "hil.transport.udp_multicast.bus:UdpMulticastBus"}
 
 
 # ------------------------------------------------------------------ on the wire (private network namespace)
@@ -326,7 +328,7 @@ def test_a_filter_change_filters_what_was_queued_before_it_in_python(buses):
 
 def test_masks_fail_open_logged_once_and_python_can_filters(buses, caplog):
     rx, tx = buses(), buses(StockBus)
-    with caplog.at_level(logging.DEBUG, logger="hil.udp_bus"):
+    with caplog.at_level(logging.DEBUG, logger="hil.transport.udp_multicast.bus"):
         rx.set_filters([{"can_id": 0x100, "can_mask": 0x700}])
         rx.set_filters([{"can_id": 0x100, "can_mask": 0x700, "extended": False}])
     warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
@@ -341,7 +343,7 @@ def test_masks_fail_open_logged_once_and_python_can_filters(buses, caplog):
 
 def test_too_many_ids_for_the_program_fail_open(buses, caplog):
     rx, tx = buses(), buses(StockBus)
-    with caplog.at_level(logging.WARNING, logger="hil.udp_bus"):
+    with caplog.at_level(logging.WARNING, logger="hil.transport.udp_multicast.bus"):
         rx.set_filters(exact([(i, False) for i in range(300)]))
     assert "cannot be attached" in caplog.text
     tx.send(frame(0x500, False))
@@ -431,7 +433,7 @@ def test_the_timestamp_is_the_kernels_receive_time(buses):
 
 def test_the_transport_benchmark_measures_both_interfaces():
     require_private_netns()
-    from hil import bench_udp
+    from hil.tools.bench import udp as bench_udp
     figures = bench_udp.transport_us(calls=200)
     assert set(figures) == {"udp_multicast", udp_bus.INTERFACE}
     for per_call in figures.values():
@@ -442,7 +444,8 @@ def test_the_transport_benchmark_measures_both_interfaces():
 def test_python_m_hil_netns_runs_a_command_with_loopback_alone():
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "hil.netns", "sh", "-c", "ip -o link show | wc -l; ip route show 224.0.0.0/4"],
+    shell = "ip -o link show | wc -l; ip route show 224.0.0.0/4"
+    out = subprocess.run([sys.executable, "-m", "hil.transport.netns", "sh", "-c", shell],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     count, route = out.stdout.splitlines()[:2]

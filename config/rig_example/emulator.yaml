@@ -42,14 +42,14 @@ disturbance:
   amplitude_N: 60.0
   frequency_Hz: 0.4
 
-# What the rig's sensors would report (plant_emulator/sensors.py). The noise is seeded by `seed` above.
+# What the rig's sensors would report (plant_emulator/physics/sensors.py). The noise is seeded by `seed` above.
 sensors:
   encoder_resolution_m: 5.0e-7       # 0.5 um: one ENC_COUNTS count (checked against the map at start-up)
   pressure_resolution_Pa: 500.0      # one CapAdc count (500 Pa) and one RodPressure step (0.0005 MPa)
   pressure_noise_std_Pa: 0.0         # Gaussian, before quantisation; e.g. 2000.0 for a noisy transducer
   pressure_full_scale_Pa: 250.0e5    # 250 bar transducer range (and DBC maximum)
 
-# The valve amplifier (plant_emulator/valve.py).
+# The valve amplifier (plant_emulator/physics/valve.py).
 valve:
   spool_time_constant_s: 0.0         # 0: spool proportional to u, assumption (4) of sec. 2
   u_max_V: 10.0                      # output saturation (SpoolCommand range of the DBC)

@@ -1,7 +1,7 @@
-# Signal map of dbc/rig_example.dbc (hil/signals.py), read by daemon.yaml and emulator.yaml here.
+# Signal map of dbc/rig_example.dbc (hil/codec/signals.py), read by daemon.yaml and emulator.yaml here.
 # Each entry: {message, signal, scale, offset}; SI value = scale * DBC physical value + offset.
 
-# E2E (CRC-8 in byte 0 + alive counter, hil/e2e.py) on three frames, with this rig's own signal
+# E2E (CRC-8 in byte 0 + alive counter, hil/codec/e2e.py) on three frames, with this rig's own signal
 # names; RigPressCap, RIG_AMP_FB and RIG_CTRL_STAT have neither and are taken as they come.
 e2e:
   RIG_CMD: {crc: CMD_CRC, counter: CMD_ALIVE}

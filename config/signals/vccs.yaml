@@ -1,9 +1,9 @@
-# Signal map of dbc/vccs.dbc: which message and signal carries each quantity (hil/signals.py).
+# Signal map of dbc/vccs.dbc: which message and signal carries each quantity (hil/codec/signals.py).
 # Read by both processes (`signals: vccs` in config/daemon.yaml and config/emulator.yaml).
 # Each entry: {message, signal, scale, offset}; SI value = scale * DBC physical value + offset
 # (scale 1 and offset 0 when not given).
 
-# E2E (CRC-8 in byte 0 + alive counter, hil/e2e.py): every message of this bus; a message not
+# E2E (CRC-8 in byte 0 + alive counter, hil/codec/e2e.py): every message of this bus; a message not
 # listed here has no CRC and no counter checked.
 e2e:
   ValveCommand: {crc: Crc, counter: Counter}

@@ -9,11 +9,21 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil import bench, bench_bus, bench_busload, bench_codec, bench_report
-from hil.bus import is_ip_multicast, only_loopback, resolve_profile
+from hil.tools.bench import inprocess as bench
+
+from hil.tools.bench import bus_runs as bench_bus
+
+from hil.tools.bench import busload as bench_busload
+
+from hil.tools.bench import codec as bench_codec
+
+from hil.tools.bench import report as bench_report
+from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_daemon_config, load_sim_config
-from hil.netns import reexec_in_private_netns
+from hil.config import load_sim_config
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
+from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.config import load_emulator_config
 
 

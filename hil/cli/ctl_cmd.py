@@ -11,7 +11,7 @@ import socket
 import sys
 from typing import Any
 
-from hil.daemon.control import DEFAULT_CONTROL_SOCKET
+from hil.daemon.operator_socket import DEFAULT_CONTROL_SOCKET
 from hil.daemon.operator import COMMANDS
 
 EXIT_OK, EXIT_REFUSED, EXIT_NO_DAEMON = 0, 1, 2

@@ -14,12 +14,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hil.bus import is_ip_multicast, only_loopback, resolve_profile
+from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json, results_table
 from hil.cli.run_cmd import add_daemon_options
-from hil.config import DEFAULT_EMULATOR_CONFIG, load_daemon_config
-from hil.experiment import PairSpec, run_pair
-from hil.netns import reexec_in_private_netns
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_EMULATOR_CONFIG
+from hil.tools.experiment import PairSpec, run_pair
+from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.faults import load_scenario
 
 #: Fault codes that say the machine did not keep the loop's timing (not the plant or the bus content).

@@ -1,6 +1,6 @@
 """`hil doctor`: can this machine hold the daemon's loop?  The check before a computer is trusted with a valve.
 
-Measures (hil/doctor.py) wake-up lateness at the configured period with the
+Measures (hil/tools/doctor.py) wake-up lateness at the configured period with the
 config's own real-time settings, the bus round trip between two processes and the
 machine facts behind both, and says in plain words whether the config's bounds
 hold and what the machine would need otherwise.  On the IP multicast buses
@@ -16,12 +16,13 @@ from typing import Any
 
 import cantools
 
-from hil import doctor
-from hil.bus import BusError, is_ip_multicast, only_loopback, resolve_profile
+from hil.tools import doctor
+from hil.transport.bus import BusError, is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
-from hil.netns import reexec_in_private_netns
-from hil.rt import realtime_applied
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.transport.netns import reexec_in_private_netns
+from hil.realtime import realtime_applied
 
 
 def _positive(kind: type) -> Any:
@@ -105,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     report = {"config": str(args.config), "bus": profile, "machine": machine, "realtime": granted,
               **lateness, "round_trip": round_trip, "verdict": verdict, "exit_status": status}
     if args.plot:
-        from hil.plots import plot_lateness  # matplotlib only when asked for
+        from hil.tools.plots import plot_lateness  # matplotlib only when asked for
         report["plot"] = str(plot_lateness(recorder.histogram, recorder.bounds, args.plot,
                                            title=f"wake-up lateness at {period_s * 1e3:g} ms, {measured_s:.0f} s"))
     if args.json:

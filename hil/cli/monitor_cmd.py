@@ -19,10 +19,11 @@ from rich.live import Live
 from rich.markup import escape
 from rich.table import Table
 
-from hil.bus import BusError, is_ip_multicast, only_loopback, open_bus, profile_names, resolve_profile
+from hil.transport.bus import BusError, is_ip_multicast, only_loopback, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json
-from hil.config import DEFAULT_DAEMON_CONFIG, load_daemon_config
-from hil.monitor import RATE_WINDOW_S, STALE_S, BusWatch
+from hil.process_config import load_daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.tools.monitor import RATE_WINDOW_S, STALE_S, BusWatch
 from hil.schema import ConfigError
 
 REFRESH_S = 0.25      # the terminal view

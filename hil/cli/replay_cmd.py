@@ -12,9 +12,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.bus import BusError, open_bus, profile_names, resolve_profile
+from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json, results_table
-from hil.controllers import LAWS
+from hil.control import LAWS
 from hil.trace.reader import FORMATS, TraceError, read_trace
 from hil.trace.replay import (ReplayRun, compare_live, play_to_bus, replay_settings, result, run_core)
 

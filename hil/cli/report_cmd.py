@@ -10,7 +10,7 @@ from pathlib import Path
 
 from hil.cli.output import print_json
 from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why, say_problems
-from hil.controllers import LAWS
+from hil.control import LAWS
 from hil.trace.reader import FORMATS
 from hil.trace.replay import result
 

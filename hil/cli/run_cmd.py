@@ -5,19 +5,18 @@ import argparse
 import json
 import logging
 import sys
-from dataclasses import replace
 from pathlib import Path
 
-from hil.bus import BusError, open_bus, profile_names, resolve_profile
+from hil.transport.bus import BusError, open_bus, profile_names
 from hil.cli.output import print_json, results_table
-from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig, load_daemon_config
-from hil.controllers import LAWS, make_controller
-from hil.daemon.control import ControlError, ControlServer
-from hil.daemon.core import DaemonCore
+from hil.process_config import DaemonConfig
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.control import LAWS
+from hil.daemon.operator_socket import ControlError, ControlServer
 from hil.daemon.operator import COMMANDS
 from hil.daemon.runner import BusRunner
-from hil.rt import apply_realtime, freeze_gc
-from hil.schema import ConfigError
+from hil.daemon import build
+from hil.realtime import apply_realtime, freeze_gc
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
 
@@ -57,23 +56,9 @@ def add_daemon_options(p: argparse.ArgumentParser) -> None:
 
 def daemon_config(args: argparse.Namespace) -> DaemonConfig:
     """The daemon config with the command-line overrides applied."""
-    cfg = load_daemon_config(args.config)
-    ctl = cfg.controller
-    if args.controller:
-        ctl = replace(ctl, law=args.controller)
-    if args.gains:
-        ctl.gain_set(args.gains)  # unknown name -> ConfigError naming the choices
-        ctl = replace(ctl, gains=args.gains)
-    cfg = replace(cfg, controller=ctl, lockstep=cfg.lockstep or args.lockstep)
-    if getattr(args, "listen_only", False):
-        cfg = replace(cfg, daemon=replace(cfg.daemon, listen_only=True))
-    if getattr(args, "control_socket", None) is not None:
-        cfg = replace(cfg, daemon=replace(cfg.daemon, control_socket=args.control_socket))
-        for _key, expected, got in cfg.daemon.validate():
-            raise ConfigError("command line", "--control-socket", expected, got)
-    if args.bus:
-        cfg = replace(cfg, bus=resolve_profile(args.bus, "--bus", "bus"))
-    return cfg
+    return build.daemon_config(args.config, controller=args.controller, gains=args.gains, lockstep=args.lockstep,
+                               listen_only=getattr(args, "listen_only", False),
+                               control_socket=getattr(args, "control_socket", None), bus=args.bus)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,8 +66,7 @@ def run(args: argparse.Namespace) -> int:
     quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
     logging.basicConfig(level=quiet - 10 * args.verbose, stream=sys.stderr,
                         format="hil run: %(levelname)s %(name)s: %(message)s")
-    codec = cfg.make_codec()
-    core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=args.duration)
+    core = build.build_daemon(cfg, duration_s=args.duration)
     recorder = TraceRecorder(args.record) if args.record else None
     # Real-time settings before the bus opens: mlockall and gc.freeze take milliseconds,
     # and frames queued meanwhile would be stale on the first receive.
@@ -100,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         if control is not None:
             control.close()
         return 3
-    runner = BusRunner(core, bus, trigger=cfg.daemon.trigger, recorder=recorder, realtime=realtime, control=control)
+    runner = BusRunner(core, bus, recorder=recorder, realtime=realtime, control=control)
     try:
         status = runner.run()
     finally:

@@ -6,9 +6,10 @@ import csv
 from pathlib import Path
 
 from hil.cli.output import Progress, print_json, results_table
-from hil.config import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG, load_sim_config
-from hil.controllers import LAWS
-from hil.sim import RunRecord, run_offline
+from hil.config import load_sim_config
+from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
+from hil.control import LAWS
+from hil.tools.sim import RunRecord, run_offline
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.csv:
         write_csv(rec, args.csv)
     if args.plot:
-        from hil.plots import plot_run  # matplotlib only when asked for
+        from hil.tools.plots import plot_run  # matplotlib only when asked for
         plot_run(rec, args.plot)
     if args.json:
         print_json(summary)

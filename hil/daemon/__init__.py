@@ -1,1 +1,1 @@
-"""The controller daemon: lifecycle, velocity estimate, the control core and its bus loop."""
+"""The controller daemon: lifecycle, the control core, its bus loop and the operator socket."""

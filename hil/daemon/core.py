@@ -18,7 +18,7 @@ socket while this process was not scheduled is still fresh; the watchdogs
 measure how long no frame arrived, never how long this process slept.
 
 Which frames and signals carry what, and in which units, is the signal map of
-the config (:mod:`hil.signals`); the core reads it once, here, into plain
+the config (:mod:`hil.codec.signals`); the core reads it once, here, into plain
 keys and factors, so the per-frame path does no name building.
 """
 from __future__ import annotations
@@ -31,13 +31,14 @@ from collections.abc import Callable
 import can
 
 from hil.codec import Codec
-from hil.config import DaemonConfig
-from hil.controllers.base import Controller
-from hil.daemon.estimator import VelocityEstimator
+from hil.process_config import DaemonConfig
+from hil.control.law import Controller
+from hil.control.estimator import VelocityEstimator
 from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.metrics import STEADY_FROM_S, StepStats
-from hil.signals import SignalMap, SignalRef
-from hil.trajectory import Reference, StopRamp
+from hil.codec.binding import SignalBinding
+from hil.codec.signals import SignalMap
+from hil.control.reference import Reference, StopRamp
 from hil.units import BAR_Pa, ms_beyond
 
 log = logging.getLogger(__name__)
@@ -64,20 +65,17 @@ CLOCK_LEARN_FRAMES = 50
 CLOCK_FOLLOW_RATE = 0.001
 
 
-def _key(ref: SignalRef | None) -> str | None:
-    return ref.signal if ref is not None else None
-
-
 class DaemonCore:
     """Lifecycle, watchdogs, estimator and control law wired between decoded frames and commands."""
 
     def __init__(self, cfg: DaemonConfig, codec: Codec, controller: Controller, *,
-                 duration_s: float | None = None, start_s: float = 0.0, step_on_encoder: bool = True,
-                 keep_steps: bool = False) -> None:
+                 duration_s: float | None = None, keep_steps: bool = False) -> None:
         self.cfg, self.codec, self.controller = cfg, codec, controller
         self.period_s = cfg.controller.period_s
         self.duration_s = duration_s
-        self.step_on_encoder = step_on_encoder
+        #: sensor: a control step on each encoder frame; timer: on the caller's deadlines (:meth:`on_deadline`)
+        self.trigger = cfg.daemon.trigger
+        self.step_on_encoder = self.trigger == "sensor"
         #: set by a runner on a live socket: True when a frame already waits there (the runner keeps it for
         #: its next iteration), asked before a stale watchdog fires; None (replay): no socket to ask
         self.frame_waiting: Callable[[], bool] | None = None
@@ -103,15 +101,16 @@ class DaemonCore:
         self._slew_run = 0           # ... running, now
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
-        self.estimator = VelocityEstimator.for_config(cfg)
+        self.estimator = VelocityEstimator.for_config(cfg.controller, cfg.estimator)
         self.lifecycle = Lifecycle()
         self._wire(cfg.signals, codec)
-        self.start_s = start_s
+        self.start_s = 0.0
         self.finished = False
         #: go active by itself once the sensors are fresh; an operator command (hil ctl) turns this off for good
         self.auto_start = d.auto_start and not d.listen_only
         self.stop_at_s = math.inf  # operator stop: when (reference time) the stop ramp is at rest
-        self.overruns = 0
+        self.deadline_misses = 0  # timer trigger: deadlines that passed without their control step
+        self.late_commands = 0    # commands sent more than a period after the frame that triggered them
         self.missed_samples = 0
         self.spool_feedback_V = 0.0
         self._spool_off_frames = 0
@@ -120,7 +119,7 @@ class DaemonCore:
         self._u_window_V = [0.0, 0.0]
         self._reset_inputs()
         self._e2e_rejects: deque[float] = deque()
-        #: the state the run ended in, before the shutdown finalised it (the runner sets it)
+        #: the state the run ended in, before :meth:`shutdown` finalised it
         self.state_at_stop: State | None = None
         # tracking figures of the active phase, streaming (constant memory, however long the run)
         self._transient, self._steady = StepStats(), StepStats()
@@ -134,41 +133,26 @@ class DaemonCore:
         self.u_V: list[float] = []
 
     def _wire(self, smap: SignalMap, codec: Codec) -> None:
-        """The signal map as plain keys, factors and frame IDs for the per-frame path."""
-        self.signals = smap
-        s, c, st = smap.sensors, smap.command, smap.status
-        self.encoder_message, self.command_message = smap.encoder_message, smap.command_message
-        self.status_message_name = smap.status_message
-        self._position = (s.position_m.signal, s.position_m.scale, s.position_m.offset)
-        self._position_valid, self._sensor_error = _key(s.position_valid), _key(s.sensor_error)
+        """The signal map's binding (hil.codec.binding) as the attributes the per-frame path reads."""
+        self.signals, self.binding = smap, b = smap, SignalBinding(smap, codec)
+        self.encoder_message, self.command_message = b.encoder_message, b.command_message
+        self.status_message_name = b.status_message
+        self._position = b.position
+        self._position_valid, self._sensor_error = b.position_valid, b.sensor_error
         flags = [f"{k} = {v}" for k, v in ((self._position_valid, 0), (self._sensor_error, 1)) if k]
         self._encoder_status_text = f"{self.encoder_message}: {' or '.join(flags)}"
-        self._counter = _key(s.encoder_counter)
-        self._counter_modulus = smap.counter_modulus(codec)
-        # per pressure message: its chambers as (index 0 = p1 / 1 = p2, signal, scale, offset, valid flag or None)
-        chambers: dict[str, list[tuple]] = {}
-        for i, (p, valid) in enumerate(((s.p1_Pa, s.p1_valid), (s.p2_Pa, s.p2_valid))):
-            chambers.setdefault(p.message, []).append((i, p.signal, p.scale, p.offset, _key(valid)))
-        self._pressure_frames = {name: tuple(ch) for name, ch in chambers.items()}
+        self._counter, self._counter_modulus = b.encoder_counter, b.counter_modulus
+        self._pressure_frames = b.pressure_frames
         self._pressure_names = "/".join(self._pressure_frames)
-        fb = smap.valve.spool_feedback_V if smap.valve else None
-        self._feedback = (fb.message, fb.signal, fb.scale, fb.offset) if fb else None
-        timeout = smap.valve.command_timeout if smap.valve else None
-        self._valve_timeout = timeout.signal if timeout is not None and fb is not None and timeout.message == fb.message \
-            else None
-        sensors = [self.encoder_message, *self._pressure_frames]
-        self.sensor_keys = {codec.key(n) for n in sensors}
-        received = sensors + ([smap.valve_message] if smap.valve_message else [])
-        self.receive_ids = [codec.key(n) for n in received]
+        self._feedback = (b.spool_feedback[0], *b.spool_feedback[1]) if b.spool_feedback else None
+        timeout = b.command_timeout  # the amplifier's own timeout counts only when it comes with the feedback
+        self._valve_timeout = timeout.signal if timeout is not None and self._feedback is not None \
+            and timeout.message == self._feedback[0] else None
+        self.sensor_keys, self.receive_ids = b.sensor_keys, b.daemon_receives
         # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
-        self._command = (c.valve_V.signal, c.valve_V.scale, c.valve_V.offset)
-        self._enable, self._echo = _key(c.enable), _key(c.encoder_counter_echo)
-        self._command_values: dict[str, float] = {k: 0.0 for k in (c.valve_V.signal, self._enable, self._echo) if k}
-        self._status = st
-        if st is not None and st.tracking_error_m is not None:
-            self._tracking_error_range_m = smap.si_range(codec, st.tracking_error_m)
-        if st is not None and st.overrun_count is not None:
-            self._overrun_max = int(smap.si_range(codec, st.overrun_count)[1])
+        self._command = b.valve_V
+        self._enable, self._echo = b.enable, b.encoder_counter_echo
+        self._command_values: dict[str, float] = {k: 0.0 for k in (b.valve_V.signal, self._enable, self._echo) if k}
 
     def _reset_inputs(self) -> None:
         self.p1_Pa = self.p2_Pa = 0.0
@@ -196,8 +180,38 @@ class DaemonCore:
         self.active_since_s: float | None = None
 
     # ------------------------------------------------------------------ life
-    def configure(self) -> None:
+    def start(self, now_s: float) -> None:
+        """Begin at ``now_s`` (the caller's clock): unconfigured -> inactive, the start-up timeout from here."""
+        self.start_s = now_s
         self.lifecycle.configure()
+
+    def shutdown(self, now_s: float) -> list[can.Message]:
+        """End the run: an active core is deactivated, then finalized; the frames to send, in order - the zero
+        command with the amplifier disabled (when the valve was left enabled or never commanded), the status
+        after it and the final status."""
+        self.state_at_stop = self.lifecycle.state
+        if self.lifecycle.state is State.ACTIVE:
+            self.lifecycle.deactivate()
+        out: list[can.Message | None] = []
+        if self.last_command_enabled or self.last_command_time_s is None:
+            out.append(self.command(0.0, now_s))
+        out.append(self.status_message())
+        self.lifecycle.finalize()
+        out.append(self.status_message())
+        return [m for m in out if m is not None]
+
+    def operator_takes_over(self) -> None:
+        """An operator command arrived (hil ctl): no going active by itself from now on."""
+        self.auto_start = False
+
+    @property
+    def overruns(self) -> int:
+        """Missed deadlines and late commands, the count the status frame carries."""
+        return self.deadline_misses + self.late_commands
+
+    def note_late_command(self) -> None:
+        """The caller sent a command more than a period after its trigger frame."""
+        self.late_commands += 1
 
     def activate(self, x_start_m: float) -> None:
         """Go active: the reference ramps from where the cylinder stands onto eq (35)."""
@@ -321,7 +335,7 @@ class DaemonCore:
                        f"(limit {self.cfg.daemon.e2e_fault_count}): {self._reject_summary()}")
 
     def _reject_summary(self) -> str:
-        return ", ".join(f"{m}/{r}: {n}" for (m, r), n in sorted(self.codec.rejected.items())) or "none"
+        return ", ".join(f"{k}: {n}" for k, n in self.codec.rejected_counts().items()) or "none"
 
     def _step(self, sig: dict[str, float], now_s: float, transmit: bool) -> can.Message | None:
         """An accepted encoder sample: checks; then, when stepping on the sensor, the control step."""
@@ -413,9 +427,14 @@ class DaemonCore:
         self._sample_periods = claimed
         return True
 
+    def on_deadline(self, now_s: float, missed: int = 0) -> can.Message | None:
+        """The timer trigger's deadline at ``now_s``, ``missed`` earlier ones passed without a step (counted):
+        one control step on the newest sample, its command frame."""
+        self.deadline_misses += missed
+        return self.control(now_s)
+
     def control(self, now_s: float, transmit: bool = True) -> can.Message | None:
-        """One control step on the newest encoder sample (the timer trigger calls this on its deadlines); its
-        command frame, unless ``transmit`` is False."""
+        """One control step on the newest encoder sample; its command frame, unless ``transmit`` is False."""
         x = self._x_m
         if x is None:
             return None
@@ -628,20 +647,61 @@ class DaemonCore:
 
     def status_message(self) -> can.Message | None:
         """The controller status frame; None when the signal map has no status message."""
-        st = self._status
-        if st is None:
+        b = self.binding
+        if b.status_message is None:
             return None
         values: dict[str, float] = {}
-        if st.lifecycle_state is not None:
-            values[st.lifecycle_state.signal] = int(self.lifecycle.state)
-        if st.fault_code is not None:
-            values[st.fault_code.signal] = int(self.lifecycle.fault_code)
-        if st.tracking_error_m is not None:
-            lo, hi = self._tracking_error_range_m
-            values[st.tracking_error_m.signal] = st.tracking_error_m.to_dbc(max(lo, min(hi, self.last_error_m)))
-        if st.overrun_count is not None:
-            values[st.overrun_count.signal] = min(self.overruns, self._overrun_max)
-        return self.codec.encode(self.status_message_name, values)
+        if b.lifecycle_state is not None:
+            values[b.lifecycle_state] = int(self.lifecycle.state)
+        if b.fault_code is not None:
+            values[b.fault_code] = int(self.lifecycle.fault_code)
+        if b.tracking_error is not None:
+            lo, hi = b.tracking_error_range_m
+            values[b.tracking_error.signal] = b.tracking_error.to_dbc(max(lo, min(hi, self.last_error_m)))
+        if b.overrun_count is not None:
+            values[b.overrun_count] = min(self.overruns, b.overrun_max)
+        return self.codec.encode(b.status_message, values)
+
+    def sensors_stale(self, now_s: float) -> str | None:
+        """Why the sensors are not fresh enough to start on (no frame yet, or older than the stale timeout), or None."""
+        pressures = self._pressure_names
+        for name, t in ((self.encoder_message, self.encoder_time_s), (pressures, self.pressure_time_s)):
+            if t is None:
+                return f"no {name} frame received yet"
+            if now_s - t > self.stale_s:
+                return f"{name} {(now_s - t) * 1e3:.1f} ms old (limit {self.stale_s * 1e3:g} ms)"
+        return None
+
+    def snapshot(self, now_s: float) -> dict:
+        """The state a person asks for while it runs (`hil ctl status`): lifecycle, sensors, reference, command,
+        counts; rounded for reading (mm, bar, V, ms)."""
+        active = self.lifecycle.state is State.ACTIVE
+        x = self._x_m
+        faults = self.lifecycle.faults
+        stopping = active and math.isfinite(self.stop_at_s)
+        return {
+            "auto_start": self.auto_start,
+            "listen_only": self.cfg.daemon.listen_only,
+            "fault_reason": faults[-1].reason if self.lifecycle.state is State.FAULT else None,
+            "faults": [f.as_dict() for f in faults],
+            "stopping": {"rest_mm": round(self.reference.rest_m * 1e3, 3),
+                         "at_rest_in_s": round(self.stop_at_s - self.samples_active * self.period_s, 4)}
+                        if stopping else None,
+            "sensors": {"fresh": self.sensors_stale(now_s) is None,
+                        "encoder_age_ms": _age_ms(self.encoder_time_s, now_s),
+                        "pressure_age_ms": _age_ms(self.pressure_time_s, now_s), "stale_timeout_ms": self.stale_s * 1e3},
+            "position_mm": None if x is None else round(x * 1e3, 4),
+            "reference_mm": round(self.last_reference_m * 1e3, 4) if active else None,
+            "error_mm": round(self.last_error_m * 1e3, 4) if active else None,
+            "p1_bar": round(self.p1_Pa / BAR_Pa, 3),
+            "p2_bar": round(self.p2_Pa / BAR_Pa, 3),
+            "command_V": round(self.last_command_V, 4) if self.last_command_enabled else 0.0,
+            "enabled": self.last_command_enabled,
+            "spool_feedback_V": self.spool_feedback_V,
+            "uptime_s": round(now_s - self.start_s, 3),
+            "counts": {"received": dict(self.codec.accepted), "rejected": self.codec.rejected_counts(),
+                       "overruns": self.overruns, "missed_samples": self.missed_samples},
+        }
 
     def sensor_line(self) -> str:
         """The newest sensor values and the frame counts, for a person watching a listen-only run."""
@@ -670,4 +730,11 @@ class DaemonCore:
             "superseded_commands": self.superseded_commands,
             "gap_rejections": self.gap_rejections,
             "valve_timeouts_seen": self.valve_timeouts_seen,
+            "overruns": self.overruns,
+            "deadline_misses": self.deadline_misses,
+            "late_commands": self.late_commands,
         }
+
+
+def _age_ms(t_s: float | None, now_s: float) -> float | None:
+    return None if t_s is None else round((now_s - t_s) * 1e3, 3)

@@ -20,13 +20,13 @@ run: once an operator has taken over, only an operator starts the loop.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from hil.daemon.lifecycle import FaultCode, State
-from hil.units import BAR_Pa
 
 if TYPE_CHECKING:
-    from hil.daemon.runner import BusRunner
+    from hil.daemon.core import DaemonCore
 
 COMMANDS = ("status", "arm", "start", "stop", "estop", "reset")
 
@@ -36,16 +36,16 @@ class Refused(Exception):
 
 
 class Operator:
-    """Applies operator commands to the runner's daemon core; one instance per run."""
+    """Applies operator commands to a daemon core; one instance per run."""
 
-    def __init__(self, runner: BusRunner) -> None:
-        self.runner = runner
-        self.core = runner.core
+    def __init__(self, core: DaemonCore, bus_counts: Callable[[], dict[str, int]]) -> None:
+        self.core = core
+        self.bus_counts = bus_counts  # what the loop counts on the bus (sent, suppressed, errors), for status
 
     def apply(self, command: str, now_s: float) -> dict[str, Any]:
         """Apply one command (a name in COMMANDS) at loop time ``now_s``; the reply to send."""
         if command != "status":
-            self.core.auto_start = False
+            self.core.operator_takes_over()
         try:
             message = getattr(self, "_" + command)(now_s)
         except Refused as refusal:
@@ -59,37 +59,9 @@ class Operator:
 
     # ------------------------------------------------------------ commands
     def _status(self, now_s: float) -> dict[str, Any]:
-        core, runner = self.core, self.runner
-        active = core.state is State.ACTIVE
-        x = core.position_m
-        enc_age, p_age = _age_ms(core.encoder_time_s, now_s), _age_ms(core.pressure_time_s, now_s)
-        faults = core.lifecycle.faults
-        stopping = active and math.isfinite(core.stop_at_s)
-        return {
-            "auto_start": core.auto_start,
-            "listen_only": runner.listen_only,
-            "fault_reason": faults[-1].reason if core.state is State.FAULT else None,
-            "faults": [f.as_dict() for f in faults],
-            "stopping": {"rest_mm": round(core.reference.rest_m * 1e3, 3),
-                         "at_rest_in_s": round(core.stop_at_s - core.samples_active * core.period_s, 4)}
-                        if stopping else None,
-            "sensors": {"fresh": self._stale_reason(now_s) is None, "encoder_age_ms": enc_age,
-                        "pressure_age_ms": p_age, "stale_timeout_ms": core.stale_s * 1e3},
-            "position_mm": None if x is None else round(x * 1e3, 4),
-            "reference_mm": round(core.last_reference_m * 1e3, 4) if active else None,
-            "error_mm": round(core.last_error_m * 1e3, 4) if active else None,
-            "p1_bar": round(core.p1_Pa / BAR_Pa, 3),
-            "p2_bar": round(core.p2_Pa / BAR_Pa, 3),
-            "command_V": round(core.last_command_V, 4) if core.last_command_enabled else 0.0,
-            "enabled": core.last_command_enabled,
-            "spool_feedback_V": core.spool_feedback_V,
-            "uptime_s": round(now_s - core.start_s, 3),
-            "counts": {"received": dict(core.codec.accepted),
-                       "rejected": {f"{m}/{r}": n for (m, r), n in sorted(core.codec.rejected.items())},
-                       "sent": dict(runner.sent), "suppressed": runner.suppressed,
-                       "overruns": core.overruns, "missed_samples": core.missed_samples,
-                       "tx_errors": runner.tx_errors, "rx_errors": runner.rx_errors},
-        }
+        snapshot = self.core.snapshot(now_s)
+        snapshot["counts"].update(self.bus_counts())
+        return snapshot
 
     def _arm(self, _now_s: float) -> str:
         self._refuse_listen_only("armed")
@@ -112,7 +84,7 @@ class Operator:
             raise Refused("already active")
         if not core.lifecycle.armed:
             raise Refused("not armed: run `hil ctl arm` first")
-        stale = self._stale_reason(now_s)
+        stale = core.sensors_stale(now_s)
         if stale is not None:
             raise Refused(f"sensors not fresh: {stale}")
         x, lim = core.position_m, core.cfg.limits
@@ -164,20 +136,5 @@ class Operator:
                           "run `hil ctl reset`, then `hil ctl arm`")
 
     def _refuse_listen_only(self, what: str) -> None:
-        if self.runner.listen_only:
+        if self.core.cfg.daemon.listen_only:
             raise Refused(f"listen-only: this daemon never transmits, so it cannot be {what}")
-
-    def _stale_reason(self, now_s: float) -> str | None:
-        """Why the sensors are not fresh enough to start on, or None."""
-        core = self.core
-        pressures = "/".join(core.signals.pressure_messages)
-        for name, t in ((core.encoder_message, core.encoder_time_s), (pressures, core.pressure_time_s)):
-            if t is None:
-                return f"no {name} frame received yet"
-            if now_s - t > core.stale_s:
-                return f"{name} {(now_s - t) * 1e3:.1f} ms old (limit {core.stale_s * 1e3:g} ms)"
-        return None
-
-
-def _age_ms(t_s: float | None, now_s: float) -> float | None:
-    return None if t_s is None else round((now_s - t_s) * 1e3, 3)

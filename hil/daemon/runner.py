@@ -11,7 +11,7 @@ full", a closed interface) is counted and dropped - the next period's command
 supersedes it and the amplifier's command timeout is the backstop; refusals
 lasting longer than the stale timeout latch a bus fault.
 
-Operator commands (hil.daemon.control, hil.daemon.operator) arrive in a deque
+Operator commands (hil.daemon.operator_socket, hil.daemon.operator) arrive in a deque
 filled by the control socket's thread; the loop tests it once per iteration
 and applies a request between two frames.  A command that leaves the valve
 disabled (estop) sends the zero command at once, not at the next sample.
@@ -43,13 +43,13 @@ from collections import Counter, deque
 
 import can
 
-from hil.bus_errors import MalformedFrame, log_malformed
-from hil.daemon.control import ControlServer, Request
+from hil.transport.malformed import MalformedFrame, log_malformed
+from hil.daemon.operator_socket import ControlServer, Request
 from hil.metrics import DurationHistogram
 from hil.daemon.core import WATCHED, DaemonCore
 from hil.daemon.lifecycle import FaultCode, State
 from hil.daemon.operator import Operator
-from hil.rt import restore_scheduler
+from hil.realtime import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 from hil.units import ms_beyond
 
@@ -144,29 +144,25 @@ class LoopTiming(DurationHistogram):
 class BusRunner:
     """Runs a DaemonCore against an open bus until it finishes or a signal stops it."""
 
-    def __init__(self, core: DaemonCore, bus: can.BusABC, *, trigger: str = "sensor",
-                 recorder: TraceRecorder | None = None, realtime: dict[str, object] | None = None,
-                 control: ControlServer | None = None) -> None:
-        if trigger not in ("sensor", "timer"):
-            raise ValueError(f"trigger must be 'sensor' or 'timer', got {trigger!r}")
-        self.core, self.bus, self.trigger, self.recorder = core, bus, trigger, recorder
-        core.step_on_encoder = trigger == "sensor"
+    def __init__(self, core: DaemonCore, bus: can.BusABC, *, recorder: TraceRecorder | None = None,
+                 realtime: dict[str, object] | None = None, control: ControlServer | None = None) -> None:
+        self.core, self.bus, self.recorder = core, bus, recorder
+        self.trigger = trigger = core.trigger
         self.sent: Counter[str] = Counter()
         self.tx_errors = 0
         self.rx_errors = 0
-        self.rx_malformed = 0  # received units that were no CAN frame (hil.bus_errors.MalformedFrame)
+        self.rx_malformed = 0  # received units that were no CAN frame (hil.transport.malformed.MalformedFrame)
         #: receive -> command sent, 0.1 us bins (constant memory: a rig daemon runs for hours)
         self.latency = DurationHistogram(max_us=20_000, resolution_us=0.1)
         self.commands = hashlib.sha256()  # of every ValveCommand payload sent: equal runs, equal digests
-        self.deadline_misses = 0
         self.loop_timing = LoopTiming(core.period_s) if trigger == "timer" else None
-        self.realtime = realtime or {}  # what hil.rt granted, for the summary
+        self.realtime = realtime or {}  # what hil.realtime granted, for the summary
         self._stop_signal: int | None = None
         self._tx_failing_since: float | None = None
         self.listen_only = core.cfg.daemon.listen_only
         self.suppressed = 0  # frames not sent because of listen-only
         self.control = control
-        self.operator = Operator(self)
+        self.operator = Operator(core, self.bus_counts)
         #: how long the oldest queued frame had waited when this process got the CPU back, once per stall
         self.stalls = DurationHistogram(max_us=1_000_000, resolution_us=10.0)
         # lock-step: the emulator waits for each command, so frames never queue beyond one instant and a slow
@@ -187,8 +183,8 @@ class BusRunner:
         clock = time.perf_counter
         period = core.period_s
         status_period = core.cfg.daemon.status_period_s
-        core.start_s = start = clock()
-        core.configure()
+        start = clock()
+        core.start(start)
         next_status = next_show = start
         next_deadline = start + period
         cpu0 = time.process_time()
@@ -238,11 +234,8 @@ class BusRunner:
                 if timer and now >= next_deadline:
                     self.loop_timing.record(now - next_deadline)
                     late_periods = int((now - next_deadline) / period)
-                    if late_periods:
-                        self.deadline_misses += late_periods
-                        core.overruns += late_periods
                     next_deadline += (late_periods + 1) * period
-                    cmd = core.control(now)
+                    cmd = core.on_deadline(now, late_periods)
                     if cmd is not None:
                         send(cmd, now)
                 cmd = on_tick(now)
@@ -357,7 +350,7 @@ class BusRunner:
                 dt = t_sent - t_rx
                 self.latency.record(dt)
                 if dt > self.core.period_s:
-                    self.core.overruns += 1
+                    self.core.note_late_command()
 
     def _malformed(self, exc: MalformedFrame) -> None:
         self.rx_malformed += 1
@@ -373,21 +366,19 @@ class BusRunner:
 
     def _shutdown(self) -> None:
         """Zero and disable the valve, say so in the status frame, then close the bus."""
-        core = self.core
-        core.state_at_stop = core.state
-        if core.state is State.ACTIVE:
-            core.lifecycle.deactivate()
-        if core.last_command_enabled or core.last_command_time_s is None:
-            self._send(core.command(0.0, time.perf_counter()), None)
-        self._send(core.status_message(), None)
-        core.lifecycle.finalize()
+        for msg in self.core.shutdown(time.perf_counter()):
+            self._send(msg, None)
         try:
-            self._send(core.status_message(), None)
             self.bus.shutdown()
         except (can.CanError, OSError) as exc:
             log.warning("closing the bus: %s", exc)
         if self.recorder is not None:
             self.recorder.close()
+
+    def bus_counts(self) -> dict[str, int | dict[str, int]]:
+        """What this loop counted on the bus so far: frames sent by message, suppressed (listen-only), errors."""
+        return {"sent": dict(self.sent), "suppressed": self.suppressed, "tx_errors": self.tx_errors,
+                "rx_errors": self.rx_errors}
 
     def stalls_summary(self) -> dict:
         """Count, longest and percentiles (ms) of the stalls, with the bounds that classify them."""
@@ -405,16 +396,14 @@ class BusRunner:
         out = core.summary()
         out.update({
             "latency_us": self.latency.summary(),
-            "overruns": core.overruns,
-            "deadline_misses": self.deadline_misses,
             # times this process was not scheduled while sensor frames waited in its socket (ride-through)
             "stalls": self.stalls_summary(),
             # timer trigger: period jitter (wake-up minus absolute deadline) and deadline-miss ratio
-            "loop": self.loop_timing.summary(self.deadline_misses) if self.loop_timing is not None else None,
+            "loop": self.loop_timing.summary(core.deadline_misses) if self.loop_timing is not None else None,
             "frames": {
                 "sent": dict(self.sent),
                 "received": dict(core.codec.accepted),
-                "rejected": {f"{m}/{r}": n for (m, r), n in sorted(core.codec.rejected.items())}
+                "rejected": core.codec.rejected_counts()
                 | ({"unknown/malformed": self.rx_malformed} if self.rx_malformed else {}),
             },
             "tx_errors": self.tx_errors,

@@ -31,7 +31,6 @@ Which frames the daemon received (the trace's *view*):
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import math
 import threading
@@ -44,10 +43,10 @@ from typing import Any
 import can
 
 from hil.codec import Codec
-from hil.config import DEFAULT_DAEMON_CONFIG, DaemonConfig
-from hil.controllers import make_controller
+from hil.process_config import DaemonConfig
+from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.daemon.core import DaemonCore
-from hil.daemon.lifecycle import State
+from hil.daemon.build import build_daemon, daemon_config
 from hil.trace.reader import Trace, read_meta
 
 MAX_GAP_TICKS = 200_000  # watchdog ticks simulated across one gap in the trace, at most
@@ -95,11 +94,9 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
                     trigger: str | None = None, use_meta: bool = True) -> ReplaySettings:
     """The daemon config for replaying ``trace_path``: its sidecar by default, arguments override.
 
-    Uses `hil run`'s own config handling (``run_cmd.daemon_config``); a
+    Uses `hil run`'s own config handling (:func:`hil.daemon.build.daemon_config`); a
     ConfigError (bad file, unknown gain set) propagates.
     """
-    from hil.cli.run_cmd import daemon_config  # the cli imports this module
-
     trace_path = Path(trace_path)
     meta = read_meta(trace_path) if use_meta else None
     meta = meta or {}
@@ -136,8 +133,7 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
     if duration is None and sources["duration_s"] != "command line":
         sources["duration_s"] = "sidecar" if "duration_s" in meta else "none"
     trig = pick("trigger", trigger, meta.get("trigger"))
-    args = argparse.Namespace(config=config_path, controller=law, gains=gain_set, lockstep=bool(lock), bus=None)
-    cfg = daemon_config(args)
+    cfg = daemon_config(config_path, controller=law, gains=gain_set, lockstep=bool(lock))
     if lock is not None and bool(lock) != cfg.lockstep:
         cfg = replace(cfg, lockstep=bool(lock))
     if trig is not None and trig != cfg.daemon.trigger:
@@ -224,18 +220,16 @@ class ReplayRun:
 def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
     """Feed the trace's received frames to a fresh DaemonCore built as `hil run` builds it."""
     cfg = settings.cfg
-    codec = cfg.make_codec()
-    core = DaemonCore(cfg, codec, make_controller(cfg.controller), duration_s=settings.duration_s, keep_steps=True)
-    timer = settings.trigger == "timer"
-    core.step_on_encoder = not timer
+    core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=True)
+    codec = core.codec
+    timer = core.trigger == "timer"
     view, received = classify(trace, core)
     cmd_key = codec.key(core.command_message)
     recorded = [i for i, (m, rx) in enumerate(zip(trace.frames, received))
                 if not rx and not m.is_error_frame and (m.arbitration_id, bool(m.is_extended_id)) == cmd_key]
     frames = trace.frames
     t0 = min((m.timestamp for m in frames), default=0.0)
-    core.start_s = frames[0].timestamp if frames else 0.0
-    core.configure()
+    core.start(frames[0].timestamp if frames else 0.0)
     tick = min(core.period_s, core.stale_s)
     computed: list[Computed] = []
     samples: list[tuple[int, int, int]] = []
@@ -268,7 +262,7 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
             d = deadlines[next_deadline]
             next_deadline += 1
             n = len(core.t_s)
-            emit(core.control(d), d, None, "deadline", len(core.t_s) > n)
+            emit(core.on_deadline(d), d, None, "deadline", len(core.t_s) > n)
         n_enc, n_steps = accepted.get(core.encoder_message, 0), len(core.t_s)
         cmd = core.on_frame(msg, now, i not in drained)
         grew = len(core.t_s) > n_steps
@@ -277,12 +271,9 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
             samples.append((i, len(core.t_s) - 1 if grew else -1, int(core.state)))
         emit(core.on_tick(now), now, None, "tick", False)
         last = max(last, now)
-    # the runner's shutdown: an active core is deactivated, a valve left enabled gets a zero command
-    if core.state is State.ACTIVE:
-        core.lifecycle.deactivate()
-    if core.last_command_enabled or core.last_command_time_s is None:
-        emit(core.command(0.0, last), last, None, "shutdown", False)
-    core.lifecycle.finalize()
+    for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
+        if (msg.arbitration_id, bool(msg.is_extended_id)) == cmd_key:
+            emit(msg, last, None, "shutdown", False)
     return ReplayRun(trace, settings, core, view, received, computed, recorded, samples, after_finish, t0)
 
 
@@ -414,7 +405,7 @@ def result(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
         **frame_counts(trace, codec, run.received),
         **compare(run, tolerance_V),
         "rejected": dict(rejected),
-        "rejected_by_message": {f"{m}/{r}": c for (m, r), c in sorted(codec.rejected.items())},
+        "rejected_by_message": codec.rejected_counts(),
         "frames_after_finish": run.frames_after_finish,
         "timestamps": trace.timestamp_issues(run.received),
         "commands_sha256": sha.hexdigest(),

@@ -11,7 +11,7 @@ status frames.  Right column, on the recording's clock: loop period
 latency (received encoder frame to the sent command echoing its alive
 counter; only where the signal map has counter and echo) [us], when the
 trace has both directions.  Which frames and signals those are, and their
-units, comes from the config's signal map (:mod:`hil.signals`); the names
+units, comes from the config's signal map (:mod:`hil.codec.signals`); the names
 above are those of ``dbc/vccs.dbc``.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ from matplotlib.gridspec import GridSpec  # noqa: E402
 
 from hil.metrics import percentile  # noqa: E402
 from hil.daemon.lifecycle import State  # noqa: E402
-from hil.signals import SignalRef  # noqa: E402
+from hil.codec.signals import SignalRef  # noqa: E402
 from hil.trace.replay import ReplayRun  # noqa: E402
 from hil.units import BAR_Pa  # noqa: E402
 

@@ -1,0 +1,462 @@
+"""CAN codec for the VCCS bus: DBC signals <-> ``can.Message`` with E2E protection.
+
+One :class:`Codec` serves both sides of the bus (controller and plant
+emulator).  It loads the DBC with cantools once, checks it, and compiles every
+message: each signal into a :class:`~hil.codec.framecode.Layout` (shift, mask,
+scale, raw and physical limits), the message into two functions generated as
+Python source (:mod:`hil.codec.framecode`: ``encode`` and ``decode``, straight-line
+code with the layout's numbers as constants) and, with E2E, the CRC look-up
+tables of its DLC and byte order (:func:`hil.codec.e2e.frame_crc_chunks`).  No
+cantools call on the hot path, and no allocation beyond the result itself
+and a few small ints.  The tests cross-check this path against plain
+cantools, the generated code against the plain loops it stands for, and the
+E2E checks against :mod:`hil.codec.e2e`.
+
+What :meth:`Codec.encode` does per frame: look the message up by name and
+call its generated ``encode``: the physical values into the frame's integer
+(or, for anything unusual - an unknown or E2E signal name, None, a value out
+of range or not a number - :func:`~hil.codec.framecode.pack_checked`, the loop over
+the caller's dict, which does the same arithmetic and raises the error that
+names the signal); with E2E the alive counter and the CRC ORed in (three
+table look-ups on the integer: no byte loop, no slice); ``to_bytes`` into a
+``bytearray``; a new ``can.Message`` filled slot by slot, the object
+``can.Message(...)`` would build, at half the cost.
+
+What :meth:`Codec.decode` does per frame: the frame type and DLC checks
+below (a dict look-up by ID), then the message's generated ``decode``:
+``int.from_bytes``, the CRC by the same look-ups compared with byte 0, the
+signals (sign extension and range check only where a signal needs them), and
+the counter check on the decoder's own state: a step of
+1..``max_counter_delta`` modulo the counter's modulus is OK, anything else is
+named by :func:`~hil.codec.e2e.classify_counter`, so the verdicts are
+:class:`~hil.codec.e2e.CounterMonitor`'s.  It returns the values or the reason,
+which the codec counts.
+
+Supported DBC subset (anything else is refused at construction with a
+``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
+not containers) with standard (11-bit) or extended (29-bit) IDs, whose
+signals are integers with linear scaling (any scale and offset, signed or
+unsigned), all signals of one message in one byte order: little endian
+(Intel) or big endian (Motorola).
+
+Bit positions
+    Each signal is compiled to a shift and a mask on one integer per frame:
+    ``int.from_bytes(data, "little")`` for an Intel message, where the DBC
+    start bit is the LSB's position; ``int.from_bytes(data, "big")`` for a
+    Motorola message, where the DBC start bit ``s`` names the MSB in sawtooth
+    numbering (byte ``s // 8``, bit ``s % 8`` counted from that byte's LSB), so
+    the MSB sits at ``(dlc - 1 - s // 8) * 8 + s % 8`` of the big endian
+    integer and the shift is that minus ``length - 1``.
+
+E2E (see :mod:`hil.codec.e2e`)
+    Switchable per message (the ``e2e`` argument).  For a message with E2E on,
+    the sender fills the alive counter signal from a per-message counter and
+    the CRC signal (byte 0) with :func:`~hil.codec.e2e.frame_crc`'s value; values
+    for those two signals passed to :meth:`Codec.encode` are ignored.  The
+    receiver checks the CRC and then the counter, with the semantics of a
+    per-message :class:`~hil.codec.e2e.CounterMonitor`.  The two signals' names are
+    per message (default ``Crc`` and ``Counter``); a message with E2E off
+    needs neither and is decoded as it comes.
+
+Decode checks, in this order (first failure wins; the reason is counted in
+``Codec.rejected[(message name, reason)]``):
+
+==============  ==============================================================
+reason          condition
+==============  ==============================================================
+error_frame     ``msg.is_error_frame`` (always counted under "unknown": the ID
+                of an error frame carries error class bits, not a message ID)
+remote_frame    ``msg.is_remote_frame``
+fd_frame        ``msg.is_fd``
+unknown_id      no message with this ID in the DBC (counted under "unknown")
+id_type         the ID exists but with the other ``is_extended_id`` flag
+dlc             ``msg.dlc`` or ``len(msg.data)`` differs from the DBC length
+crc             E2E CRC mismatch
+range           a decoded physical value is outside the signal's DBC min/max
+counter_repeat  alive counter did not advance
+counter_skip    alive counter advanced by more than ``max_counter_delta``
+internal        any unexpected exception (decode never raises)
+==============  ==============================================================
+
+Frame type rejections (remote/fd) are counted under the message name when
+the ID is known (with either ID type), else under "unknown".  A frame that is
+rejected before the counter check (CRC, range, ...) leaves the counter state
+untouched; a counter_repeat/counter_skip frame resynchronises it, so the next
+good frame is accepted.
+
+Threading: the send side (``encode``) and the receive side (``decode``) use
+separate state, so one thread may encode while another decodes.  Do not call
+``decode`` (or ``reset_counters``) from several threads at once, nor
+``encode`` for the same message.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+
+import can
+import cantools
+
+from hil.codec.e2e import check_counter_params, frame_crc, frame_crc_chunks
+from hil.codec.framecode import Frame, Layout, Seal, bit_limits, make_decoder, make_encoder
+
+__all__ = ["Codec", "REJECT_REASONS"]
+
+#: Every reason under which :meth:`Codec.decode` may reject a frame.
+REJECT_REASONS: tuple[str, ...] = (
+    "unknown_id",
+    "error_frame",
+    "remote_frame",
+    "fd_frame",
+    "id_type",
+    "dlc",
+    "crc",
+    "counter_repeat",
+    "counter_skip",
+    "range",
+    "internal",
+)
+
+_UNKNOWN = "unknown"
+_from_bytes = int.from_bytes  # bound once: ``int.from_bytes`` looks the classmethod up on every call
+
+# Relative tolerance (in raw steps) when turning DBC physical limits into raw
+# limits, so that e.g. 0.5 / 1e-6 = 500000.00000000006 still gives 500000.
+_RAW_EPS = 1e-6
+
+
+class _Msg:
+    """Everything the hot path needs for one message, precompiled."""
+
+    __slots__ = (
+        "name",
+        "frame_id",
+        "extended",
+        "dlc",
+        "e2e",
+        "byteorder",
+        "counter_shift",
+        "counter_mask",
+        "tx_signals",
+        "layouts",
+        "encode",
+        "decode",
+        "reset_rx",
+        "cantools_message",
+        "cycle_time_s",
+    )
+
+
+def _linear(scale: float, offset: float) -> tuple[float, float]:
+    """Scale/offset as cantools uses them (ints for integer conversions)."""
+    if float(scale).is_integer() and float(offset).is_integer():
+        return int(scale), int(offset)
+    return scale, offset
+
+
+class Codec:
+    """Encode and decode the messages of one DBC, with E2E protection.
+
+    :param dbc_path: DBC file; loaded with ``cantools.database.load_file(...,
+        strict=True)``.
+    :param e2e: message name -> whether E2E (CRC + alive counter) is applied
+        and checked: ``False``, ``True`` (with the signals ``crc_signal`` and
+        ``counter_signal``) or a pair ``(crc signal, counter signal)`` naming
+        that message's own signals.  Messages not named get the default: on
+        when the message has both ``crc_signal`` and ``counter_signal``, off
+        otherwise.
+    :param max_counter_delta: largest counter step still accepted (1: any
+        lost frame is reported as ``counter_skip``).
+    :param crc_signal: default name of the CRC signal (must be exactly byte 0,
+        8 bit unsigned, unscaled).
+    :param counter_signal: name of the alive counter signal (unsigned, not in
+        byte 0); its width gives the counter modulus.
+    """
+
+    def __init__(
+        self,
+        dbc_path: str | os.PathLike[str],
+        *,
+        e2e: Mapping[str, bool | tuple[str, str]] | None = None,
+        max_counter_delta: int = 1,
+        crc_signal: str = "Crc",
+        counter_signal: str = "Counter",
+    ) -> None:
+        if type(max_counter_delta) is not int or max_counter_delta < 1:
+            raise ValueError(f"max_counter_delta must be an int >= 1, got {max_counter_delta!r}")
+        self.dbc_path = os.fspath(dbc_path)
+        db = cantools.database.load_file(self.dbc_path, database_format="dbc", strict=True)
+        self._db = db
+        self._e2e_default = (crc_signal, counter_signal)
+        self._max_counter_delta = max_counter_delta
+
+        by_name_db = {m.name: m for m in db.messages}
+        e2e = dict(e2e) if e2e is not None else {}
+        for name in e2e:
+            if name not in by_name_db:
+                raise ValueError(f"e2e: unknown message {name!r} (not in {self.dbc_path})")
+
+        self._by_name: dict[str, _Msg] = {}
+        self._std: dict[int, _Msg] = {}
+        self._ext: dict[int, _Msg] = {}
+        for cm in db.messages:
+            m = self._compile(cm, e2e.get(cm.name))
+            self._by_name[m.name] = m
+            (self._ext if m.extended else self._std)[m.frame_id] = m
+
+        self.names: tuple[str, ...] = tuple(self._by_name)
+        #: accepted frames per message name
+        self.accepted: dict[str, int] = dict.fromkeys(self.names, 0)
+        #: rejected frames per (message name or "unknown", reason)
+        self.rejected: dict[tuple[str, str], int] = {}
+        #: (message name, reason) of the newest rejection (None before the first)
+        self.last_rejection: tuple[str, str] | None = None
+
+    # ------------------------------------------------------------------ setup
+
+    def _fail(self, cm: cantools.database.Message, what: str) -> ValueError:
+        return ValueError(f"{self.dbc_path}: message {cm.name!r} ({cm.frame_id:#x}): {what}")
+
+    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | tuple[str, str] | None) -> _Msg:
+        if cm.is_fd or cm.length > 8:
+            raise self._fail(cm, "only classical CAN messages (DLC <= 8) are supported")
+        if cm.is_multiplexed() or cm.is_container:
+            raise self._fail(cm, "multiplexed/container messages are not supported")
+        orders = {s.byte_order for s in cm.signals}
+        if len(orders) > 1:
+            raise self._fail(cm, "signals in both byte orders; one message must use one byte order")
+        for s in cm.signals:
+            if s.is_float:
+                raise self._fail(cm, f"signal {s.name!r}: float signals are not supported")
+
+        sig = {s.name: s for s in cm.signals}
+        crc_name, counter_name = e2e_wanted if isinstance(e2e_wanted, tuple) else self._e2e_default
+        has_e2e_signals = crc_name in sig and counter_name in sig
+        e2e_on = has_e2e_signals if e2e_wanted is None else bool(e2e_wanted)
+
+        m = _Msg()
+        m.name = cm.name
+        m.frame_id = cm.frame_id
+        m.extended = bool(cm.is_extended_frame)
+        m.dlc = cm.length
+        m.byteorder = "big" if orders == {"big_endian"} else "little"
+        m.e2e = e2e_on
+        m.cantools_message = cm
+        m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
+        m.counter_shift = 0
+        m.counter_mask = 0
+
+        skip_tx: set[str] = set()
+        seal = None
+        if e2e_on:
+            if not has_e2e_signals:
+                raise self._fail(cm, f"E2E requested but signals {crc_name!r}/{counter_name!r} missing "
+                                     f"(it has {', '.join(sig)})")
+            crc = sig[crc_name]
+            cnt = sig[counter_name]
+            byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
+            crc_layout = (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset)
+            if crc_layout != (byte0_shift, 8, False, 1, 0):
+                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
+            cnt_shift = self._shift(cnt, m.dlc)
+            in_byte0 = cnt_shift < 8 if m.byteorder == "little" else cnt_shift + cnt.length > byte0_shift
+            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_byte0 or cnt.length < 2:
+                raise self._fail(
+                    cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits outside byte 0"
+                )
+            modulus = 1 << cnt.length
+            check_counter_params(self._max_counter_delta, modulus)
+            seal = Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
+                        frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
+            m.counter_shift = cnt_shift
+            m.counter_mask = modulus - 1
+            skip_tx = {crc.name, cnt.name}
+
+        layouts = []
+        for s in cm.signals:
+            bit_lo, bit_hi = bit_limits(s.length, s.is_signed)
+            if s.scale == 0:
+                raise self._fail(cm, f"signal {s.name!r}: scale 0")
+            scale, offset = _linear(s.scale, s.offset)
+            # Physical limits: the DBC min/max where given, else what the bits hold.
+            phys_a, phys_b = bit_lo * scale + offset, bit_hi * scale + offset
+            phys_lo = s.minimum if s.minimum is not None else min(phys_a, phys_b)
+            phys_hi = s.maximum if s.maximum is not None else max(phys_a, phys_b)
+            if phys_lo > phys_hi:
+                raise self._fail(cm, f"signal {s.name!r}: minimum {phys_lo} > maximum {phys_hi}")
+            ra, rb = sorted(((phys_lo - offset) / scale, (phys_hi - offset) / scale))
+            raw_lo = max(bit_lo, math.ceil(ra - _RAW_EPS))
+            raw_hi = min(bit_hi, math.floor(rb + _RAW_EPS))
+            if raw_lo > raw_hi:
+                raise self._fail(cm, f"signal {s.name!r}: no raw value lies in [{phys_lo}, {phys_hi}]")
+            layouts.append(Layout(s.name, self._shift(s, m.dlc), s.length, bool(s.is_signed), scale, offset,
+                                  phys_lo, phys_hi, raw_lo, raw_hi))
+        m.layouts = {lay.name: lay for lay in layouts}
+        m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
+        frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
+        m.encode = make_encoder(m.name, m.tx_signals, frame, self.dbc_path)
+        m.decode, m.reset_rx = make_decoder(m.name, layouts, frame, self._max_counter_delta)
+        return m
+
+    @staticmethod
+    def _shift(s: cantools.database.Signal, dlc: int) -> int:
+        """Position of the signal's LSB in the frame's integer (little or big endian, by byte order).
+
+        cantools (strict) has already checked that the signal lies inside the frame.
+        """
+        if s.byte_order == "little_endian":
+            return s.start
+        return (dlc - 1 - s.start // 8) * 8 + s.start % 8 - (s.length - 1)  # Motorola: start is the MSB
+
+    # ------------------------------------------------------------- look-ups
+
+    def _msg(self, name: str) -> _Msg:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"unknown message {name!r} (not in {self.dbc_path})") from None
+
+    def frame_id(self, name: str) -> int:
+        """Arbitration ID of message ``name``."""
+        return self._msg(name).frame_id
+
+    def key(self, name: str) -> tuple[int, bool]:
+        """(arbitration ID, extended) of message ``name``: what a frame of it carries, and a receive filter."""
+        m = self._msg(name)
+        return m.frame_id, m.extended
+
+    def message(self, name: str) -> cantools.database.Message:
+        """The cantools message object for ``name``."""
+        return self._msg(name).cantools_message
+
+    def signal_range(self, message: str, signal: str) -> tuple[float, float]:
+        """The physical values (DBC units) ``message.signal`` can carry and :meth:`encode` accepts: the DBC's
+        minimum and maximum where given, else what its bits hold."""
+        lay = self._msg(message).layouts[signal]
+        return lay.phys_lo, lay.phys_hi
+
+    def cycle_time_s(self, name: str) -> float | None:
+        """``GenMsgCycleTime`` in seconds; None when not set or 0 (not cyclic)."""
+        return self._msg(name).cycle_time_s
+
+    def name_of(self, arbitration_id: int, extended: bool = False) -> str:
+        """The message name of an arbitration ID, or "unknown"."""
+        m = (self._ext if extended else self._std).get(arbitration_id)
+        return m.name if m is not None else "unknown"
+
+    def e2e_enabled(self, name: str) -> bool:
+        """Whether E2E (CRC + counter) is applied/checked for ``name``."""
+        return self._msg(name).e2e
+
+    def counter_modulus(self, name: str) -> int | None:
+        """Number of alive counter values of an E2E message; None when E2E is off for it."""
+        m = self._msg(name)
+        return m.counter_mask + 1 if m.e2e else None
+
+    def sent_counter(self, msg: can.Message) -> int:
+        """The alive counter in a frame that :meth:`encode` built for an E2E message (ValueError if E2E is off)."""
+        m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
+        if not m.e2e:
+            raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
+        return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
+
+    # ------------------------------------------------------------ statistics
+
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def rejected_counts(self) -> dict[str, int]:
+        """The rejected frames by ``"message/reason"``, sorted: the one form every summary and reply uses."""
+        return {f"{m}/{r}": n for (m, r), n in sorted(self.rejected.items())}
+
+    def reset_counters(self) -> None:
+        """Clear the receive-side alive counter state of every message.
+
+        The next frame of each message is accepted whatever its counter (use
+        after a reconnect).  Statistics and sender counters are untouched.
+        """
+        for m in self._by_name.values():
+            m.reset_rx()
+
+    # --------------------------------------------------------------- encode
+
+    def encode(self, name: str, signals: Mapping[str, float]) -> can.Message:
+        """Build the frame for message ``name`` from physical ``signals``.
+
+        Signals not given are sent as raw 0.  With E2E on, the alive counter
+        and the CRC are filled in here.  Raises ``KeyError`` for an unknown message,
+        ``ValueError`` for an unknown signal or a value outside the DBC
+        min/max (NaN included) - saturate before calling.
+        """
+        try:
+            m = self._by_name[name]
+        except KeyError:
+            m = self._msg(name)  # raises the KeyError that names the DBC file
+        return m.encode(signals)
+
+    # --------------------------------------------------------------- decode
+
+    def decode(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
+        """Check and decode a received frame.
+
+        Returns ``(message name, {signal: physical value})`` - numbers, also
+        for signals with a value table - or ``None`` when the frame is
+        rejected (the reason is counted in :attr:`rejected`).  Never raises.
+        """
+        try:
+            arb = msg.arbitration_id
+            m = (self._ext if msg.is_extended_id else self._std).get(arb)
+            if m is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+                return self._reject_frame(msg)
+            name = m.name
+            data = msg.data
+            dlc = m.dlc
+            if msg.dlc != dlc or len(data) != dlc:
+                return self._reject(name, "dlc")
+            out = m.decode(data)  # CRC, range and counter checks (hil/codec/framecode.py)
+            if type(out) is str:
+                return self._reject(name, out)
+            accepted = self.accepted
+            accepted[name] = accepted.get(name, 0) + 1
+            return name, out
+        except Exception:  # noqa: BLE001 - decode must never raise
+            return self._reject(self._name_or_unknown(msg), "internal")
+
+    def reject(self, name: str, reason: str) -> None:
+        """Count a frame of ``name`` that a receiver rejected after decoding, for ``reason`` (its own check,
+        e.g. the daemon's counter-against-clock check): with the codec's own reasons, in :attr:`rejected`."""
+        self._reject(name, reason)
+
+    def _reject(self, name: str, reason: str) -> None:
+        key = self.last_rejection = (name, reason)
+        rejected = self.rejected
+        rejected[key] = rejected.get(key, 0) + 1
+        return None
+
+    def _reject_frame(self, msg: can.Message) -> None:
+        """Slow path: error/remote/FD frame, or no message for this ID/type."""
+        if msg.is_error_frame:
+            return self._reject(_UNKNOWN, "error_frame")
+        arb = msg.arbitration_id
+        m = (self._ext if msg.is_extended_id else self._std).get(arb)
+        other = (self._std if msg.is_extended_id else self._ext).get(arb)
+        known = m if m is not None else other
+        name = known.name if known is not None else _UNKNOWN
+        if msg.is_remote_frame:
+            return self._reject(name, "remote_frame")
+        if msg.is_fd:
+            return self._reject(name, "fd_frame")
+        if m is None and other is not None:
+            return self._reject(name, "id_type")
+        if m is None:
+            return self._reject(_UNKNOWN, "unknown_id")
+        return self._reject(name, "internal")  # not reachable
+
+    def _name_or_unknown(self, msg: object) -> str:
+        try:
+            m = self._std.get(msg.arbitration_id) or self._ext.get(msg.arbitration_id)  # type: ignore[attr-defined]
+            return m.name if m is not None else _UNKNOWN
+        except Exception:  # noqa: BLE001
+            return _UNKNOWN

@@ -1,0 +1,319 @@
+"""The signal map: which DBC message and signal carries each quantity the daemon and the emulator exchange.
+
+Why: a rig's DBC may differ from ``dbc/vccs.dbc`` in every way (IDs, names,
+byte order, scaling, units, E2E); the map makes that a YAML change.  Both
+processes read the same map (``signals:`` in their config file: a YAML file
+relative to the config file, or an inline mapping), so the emulator encodes
+the sensor frames that the daemon decodes and decodes the command it encodes.
+
+Conversion (one rule for every entry)::
+
+    SI value = scale * DBC physical value + offset      (scale default 1, offset 0)
+
+so a DBC position in encoder counts of 0.5 um with zero at -0.32 m takes
+``scale: 5.0e-7, offset: -0.32`` (m), a pressure in bar ``scale: 1.0e5`` (Pa),
+in MPa ``scale: 1.0e6``, in 16-bit ADC counts of a 4-20 mA transducer a
+Pa/count ``scale`` and an ``offset`` (Pa at count 0), a valve command in
+percent of full spool ``scale: 0.1`` (V, 100 % = 10 V), in mA V/mA.  Flags
+and counts (valid bits, counters, lifecycle state) are used as they are.
+
+Sections (each entry ``{message: NAME, signal: NAME, scale: S, offset: O}``):
+
+``sensors`` (rig -> daemon)
+    ``position_m``, ``p1_Pa``, ``p2_Pa`` required; ``position_valid``,
+    ``sensor_error``, ``position_referenced``, ``encoder_counter``,
+    ``p1_valid``, ``p2_valid`` optional.  The position entries share one
+    message (the encoder frame, one control step each); p1 and p2 may sit in
+    one message or in two.  Without ``encoder_counter`` every encoder frame is
+    one period.
+``command`` (daemon -> valve amplifier), one message
+    ``valve_V`` required; ``enable`` and ``encoder_counter_echo`` optional.
+    The echo (the counter of the encoder frame a command answers) lets the
+    emulator match commands in lock-step and measure sample -> command
+    latency; without it a command answers the newest encoder frame.
+``valve`` (amplifier -> daemon), optional, one message
+    ``spool_feedback_V``, ``command_timeout``, ``command_invalid``,
+    ``saturated``, ``disabled``, ``commands_rejected``, all optional.
+``status`` (daemon -> anyone), optional, one message
+    ``lifecycle_state``, ``fault_code``, ``tracking_error_m``,
+    ``overrun_count``, all optional.  Lock-step needs it: the emulator starts
+    when it sees this message (checked at the emulator's start-up).
+``e2e``
+    message name -> ``{crc: NAME, counter: NAME}``: CRC-8 in byte 0 and alive
+    counter (:mod:`hil.codec.e2e`) on that message; every message not named has
+    E2E off (no CRC, no counter checked).
+
+Checked once at start-up (:meth:`SignalMap.check`): every named message and
+signal exists in the DBC (else a :class:`~hil.schema.ConfigError` naming the
+key and listing what the DBC has), each section's entries share their
+message, the counter and its echo are unsigned integers that fit each other.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from collections.abc import Iterable
+from typing import Any
+
+import cantools
+
+from hil.codec.codec import Codec
+from hil.schema import NOTHING, ConfigError, Raw, build, check, load_yaml
+from hil.resources import CONFIG_DIR
+
+__all__ = ["SignalRef", "E2ESignals", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
+           "SignalMap", "load_signal_map", "map_names", "MAP_DIR"]
+
+_NONZERO = ("a non-zero number", lambda v: v != 0)
+
+#: Entries used as they are on the wire (flags, counters, states): no scale or offset in the map.
+AS_IS = frozenset({"position_valid", "sensor_error", "position_referenced", "encoder_counter", "p1_valid", "p2_valid",
+                   "enable", "encoder_counter_echo", "command_timeout", "command_invalid", "saturated", "disabled",
+                   "commands_rejected", "lifecycle_state", "fault_code", "overrun_count"})
+
+
+@dataclass(frozen=True)
+class SignalRef:
+    """One quantity on the bus: SI value = scale * (DBC physical value) + offset."""
+
+    message: str
+    signal: str
+    scale: float = check(_NONZERO, default=1.0)
+    offset: float = 0.0
+
+    def to_si(self, dbc_value: float) -> float:
+        return self.scale * dbc_value + self.offset
+
+    def to_dbc(self, si_value: float) -> float:
+        return (si_value - self.offset) / self.scale
+
+
+@dataclass(frozen=True)
+class E2ESignals:
+    """The CRC-8 (byte 0) and alive counter signals of one E2E-protected message."""
+
+    crc: str
+    counter: str
+
+
+@dataclass(frozen=True)
+class SensorSignals:
+    """Encoder and chamber pressures: what the daemon reads every period."""
+
+    position_m: SignalRef
+    p1_Pa: SignalRef
+    p2_Pa: SignalRef
+    position_valid: SignalRef | None = None
+    sensor_error: SignalRef | None = None
+    position_referenced: SignalRef | None = None
+    encoder_counter: SignalRef | None = None
+    p1_valid: SignalRef | None = None
+    p2_valid: SignalRef | None = None
+
+
+@dataclass(frozen=True)
+class CommandSignals:
+    """The valve command frame the daemon sends every period."""
+
+    valve_V: SignalRef
+    enable: SignalRef | None = None
+    encoder_counter_echo: SignalRef | None = None
+
+
+@dataclass(frozen=True)
+class ValveSignals:
+    """The valve amplifier's feedback frame."""
+
+    spool_feedback_V: SignalRef | None = None
+    command_timeout: SignalRef | None = None
+    command_invalid: SignalRef | None = None
+    saturated: SignalRef | None = None
+    disabled: SignalRef | None = None
+    commands_rejected: SignalRef | None = None
+
+
+@dataclass(frozen=True)
+class StatusSignals:
+    """The controller's status frame: lifecycle, fault and loop diagnostics."""
+
+    lifecycle_state: SignalRef | None = None
+    fault_code: SignalRef | None = None
+    tracking_error_m: SignalRef | None = None
+    overrun_count: SignalRef | None = None
+
+
+def _refs(section: Any) -> dict[str, SignalRef]:
+    """The entries of a section that are set, by field name."""
+    if section is None:
+        return {}
+    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section)
+            if getattr(section, f.name) is not None}
+
+
+@dataclass(frozen=True)
+class SignalMap:
+    """The whole map (see the module docstring).
+
+    ``source`` (the file it came from) and ``key`` (its place in that file,
+    "" for a file of its own) are set by :func:`load_signal_map`, for errors.
+    """
+
+    sensors: SensorSignals
+    command: CommandSignals
+    valve: ValveSignals | None = None
+    status: StatusSignals | None = None
+    e2e: dict[str, E2ESignals] = dataclasses.field(default_factory=dict)
+    source: str = dataclasses.field(default="", init=False, compare=False)
+    key: str = dataclasses.field(default="", init=False, compare=False)
+
+    # ------------------------------------------------------------ messages
+    @property
+    def encoder_message(self) -> str:
+        return self.sensors.position_m.message
+
+    @property
+    def pressure_messages(self) -> tuple[str, ...]:
+        """The message(s) carrying p1 and p2: one, or two when each chamber has its own."""
+        return tuple(dict.fromkeys((self.sensors.p1_Pa.message, self.sensors.p2_Pa.message)))
+
+    @property
+    def command_message(self) -> str:
+        return self.command.valve_V.message
+
+    @property
+    def valve_message(self) -> str | None:
+        refs = _refs(self.valve)
+        return next(iter(refs.values())).message if refs else None
+
+    @property
+    def status_message(self) -> str | None:
+        refs = _refs(self.status)
+        return next(iter(refs.values())).message if refs else None
+
+    def codec_e2e(self, message_names: Iterable[str]) -> dict[str, bool | tuple[str, str]]:
+        """The ``e2e`` argument of :class:`hil.codec.Codec`: the messages of ``e2e`` on, every other one off."""
+        out: dict[str, bool | tuple[str, str]] = dict.fromkeys(message_names, False)
+        out.update({name: (e.crc, e.counter) for name, e in self.e2e.items()})
+        return out
+
+    def make_codec(self, dbc_path: str | Path, *, max_counter_delta: int = 1) -> Codec:
+        """The codec of ``dbc_path`` with this map's E2E settings (the map checked against the DBC first);
+        ``max_counter_delta``: the receiver's AUTOSAR MaxDeltaCounter."""
+        db = cantools.database.load_file(str(dbc_path), database_format="dbc", strict=True)
+        self.check(db, dbc_path)
+        names = [m.name for m in db.messages]
+        try:
+            return Codec(dbc_path, e2e=self.codec_e2e(names), max_counter_delta=max_counter_delta)
+        except ValueError as exc:
+            Codec(dbc_path, e2e=dict.fromkeys(names, False))  # raises if the DBC itself is the trouble
+            raise ConfigError(self.source, self._key("e2e"), "CRC and alive counter signals the codec can use",
+                              Raw(str(exc))) from None
+
+    # -------------------------------------------------------------- checks
+    def _key(self, *parts: str) -> str:
+        """The dotted key of an entry, in the file the map came from."""
+        return ".".join(p for p in (self.key, *parts) if p)
+
+    def check(self, db: cantools.database.Database, dbc_path: str | Path) -> None:
+        """Every name against the DBC ``db`` (loaded from ``dbc_path``); ConfigError at the first problem."""
+        messages = {m.name: m for m in db.messages}
+        known = ", ".join(sorted(messages))
+
+        def message_of(key: str, name: str) -> cantools.database.Message:
+            if name not in messages:
+                raise ConfigError(self.source, key, f"a message of {dbc_path} ({known})", name)
+            return messages[name]
+
+        def signal_of(key: str, ref: SignalRef) -> cantools.database.Signal:
+            m = message_of(f"{key}.message", ref.message)
+            sig = {s.name: s for s in m.signals}
+            if ref.signal not in sig:
+                raise ConfigError(self.source, f"{key}.signal",
+                                  f"a signal of {ref.message} in {dbc_path} ({', '.join(sig)})", ref.signal)
+            return sig[ref.signal]
+
+        sections = {"sensors": self.sensors, "command": self.command, "valve": self.valve, "status": self.status}
+        for section_name, section in sections.items():
+            for name, ref in _refs(section).items():
+                signal_of(self._key(section_name, name), ref)
+        for name, e in self.e2e.items():
+            m = message_of(self._key("e2e", name), name)
+            sig = {s.name for s in m.signals}
+            for what in ("crc", "counter"):
+                if getattr(e, what) not in sig:
+                    raise ConfigError(self.source, self._key("e2e", name, what),
+                                      f"a signal of {name} in {dbc_path} ({', '.join(sorted(sig))})", getattr(e, what))
+
+        s = self.sensors
+        groups = {  # entries that must share one frame: (section, {name: ref})
+            "encoder": ("sensors", {k: v for k, v in _refs(s).items() if not k.startswith(("p1", "p2"))}),
+            "p1": ("sensors", {k: v for k, v in _refs(s).items() if k.startswith("p1")}),
+            "p2": ("sensors", {k: v for k, v in _refs(s).items() if k.startswith("p2")}),
+            "command": ("command", _refs(self.command)),
+            "valve": ("valve", _refs(self.valve)),
+            "status": ("status", _refs(self.status)),
+        }
+        for section, refs in groups.values():
+            first_name, first = next(iter(refs.items()), (None, None))
+            for name, ref in refs.items():
+                if ref.message != first.message:
+                    raise ConfigError(self.source, self._key(section, name, "message"),
+                                      f"the message of {section}.{first_name} ({first.message}): these share a frame",
+                                      ref.message)
+
+        for section, refs in groups.values():
+            for name, ref in refs.items():
+                if name in AS_IS and (ref.scale, ref.offset) != (1.0, 0.0):
+                    raise ConfigError(self.source, self._key(section, name), "no scale or offset: flags, counters "
+                                      "and states are used as they are", f"scale {ref.scale:g}, offset {ref.offset:g}")
+        counter, echo = s.encoder_counter, self.command.encoder_counter_echo
+        for key, ref in (("sensors.encoder_counter", counter), ("command.encoder_counter_echo", echo)):
+            if ref is None:
+                continue
+            sig = signal_of(self._key(key), ref)
+            if sig.is_signed or (sig.scale, sig.offset) != (1, 0):
+                raise ConfigError(self.source, self._key(key), "an unscaled unsigned integer signal", ref.signal)
+        if echo is not None:
+            if counter is None:
+                raise ConfigError(self.source, self._key("sensors.encoder_counter"),
+                                  "the encoder's alive counter (command.encoder_counter_echo echoes it)", NOTHING)
+            if signal_of("", echo).length < signal_of("", counter).length:
+                raise ConfigError(self.source, self._key("command.encoder_counter_echo"),
+                                  f"a signal at least as wide as {counter.message}.{counter.signal}", echo.signal)
+
+    def counter_modulus(self, codec: Codec) -> int | None:
+        """Number of values of the encoder's alive counter; None without one."""
+        c = self.sensors.encoder_counter
+        if c is None:
+            return None
+        return 1 << codec.message(c.message).get_signal_by_name(c.signal).length
+
+
+
+#: Shipped maps, by name (``signals: vccs`` is ``config/signals/vccs.yaml``).
+MAP_DIR = CONFIG_DIR / "signals"
+
+
+def map_names() -> list[str]:
+    return sorted(p.stem for p in MAP_DIR.glob("*.yaml"))
+
+
+def load_signal_map(value: Any, file: str | Path, key: str = "signals") -> SignalMap:
+    """A signal map from a config value: a shipped map's name, a YAML file (relative to ``file``), or a mapping."""
+    if isinstance(value, str):
+        path = MAP_DIR / f"{value}.yaml"
+        if not path.is_file():
+            path = Path(value) if Path(value).is_absolute() else Path(file).parent / value
+        if not path.is_file() or path.suffix not in (".yaml", ".yml"):
+            raise ConfigError(file, key, "a shipped signal map (" + ", ".join(map_names()) +
+                              "), a YAML file relative to the config file, or a mapping", value)
+        source, key, data = path, "", load_yaml(path)
+    elif isinstance(value, dict):
+        source, data = file, value
+    else:
+        raise ConfigError(file, key, "a signal map name, a YAML file or a mapping", value)
+    smap = build(SignalMap, data, source, key)
+    object.__setattr__(smap, "source", str(source))  # not YAML keys (init=False): where the map came from
+    object.__setattr__(smap, "key", key)
+    return smap

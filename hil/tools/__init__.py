@@ -1,0 +1,1 @@
+"""Tools around the daemon that may run the plant emulator: offline simulation, benchmarks, the monitor, plots, doctor."""

@@ -1,0 +1,1 @@
+"""hil bench: the timing figures of the project on this machine, each beside its target."""

@@ -1,0 +1,529 @@
+"""`hil doctor`: can this machine hold the daemon's loop?  Measured before a valve is trusted to it.
+
+Why: the daemon's watchdogs are wall-clock bounds (``daemon.stale_timeout_s``, the
+valve amplifier's command timeout); a computer that wakes the loop up later than
+one of them trips it, whatever the controller does.  In the spirit of cyclictest,
+with the daemon config's own real-time settings applied (:func:`hil.realtime.realtime_applied`),
+this module measures what the loop depends on:
+
+* wake-up lateness: a loop sleeping to absolute deadlines ``start + k*period_s`` on
+  ``time.perf_counter``, waiting in ``select`` with the time left as timeout (as the
+  daemon's loop waits in ``select``/``recv``); percentiles in a
+  :class:`~hil.metrics.DurationHistogram` and exact counts beyond each bound;
+* the transport's round trip: a ping on :data:`PING_ID` to a child process on the
+  same bus profile that sends it back on :data:`ECHO_ID` (IDs no shipped DBC uses);
+* the machine facts that explain both (PREEMPT_RT, isolated CPUs, a VM, ...).
+
+The verdict (:func:`assess`) is a pure function of those figures, so the tests
+check it on synthetic lateness.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import can
+
+from hil.transport.bus import BusError, open_bus
+from hil.config import DaemonSettings, RealtimeConfig
+from hil.metrics import DurationHistogram
+from hil.realtime import apply_realtime, freeze_gc
+
+#: The valve amplifier's command timeout (``daemon.valve_command_timeout_s``): no valid ValveCommand this long
+#: and it drives the spool to 0 (plant_emulator.physics.valve.ValveAmpConfig.command_timeout_s models it).
+VALVE_BOUND_NAME = "valve amplifier command timeout"
+#: the round trip's frames: standard IDs used by neither dbc/vccs.dbc nor dbc/rig_example.dbc
+PING_ID, ECHO_ID = 0x7A0, 0x7A1
+#: range of the 1 us lateness and round-trip histograms; beyond it the overflow bin (the exact max is kept)
+HISTOGRAM_MAX_US = 200_000
+#: late wake-ups kept with their time (the first ones beyond the smallest bound), for the report
+EVENTS_KEPT = 20
+#: how long the last pings' echoes are waited for after the last ping was sent
+ECHO_GRACE_S = 0.25
+#: the echo process has this long to open its bus (it imports python-can and the project first)
+ECHO_READY_TIMEOUT_S = 30.0
+#: interfaces whose bus does not cross processes, and why
+IN_PROCESS_INTERFACES = {
+    "virtual": "the virtual profile is python-can's in-process bus: it cannot cross processes, so there is no "
+               "round trip between two processes to measure",
+}
+#: DMI product names of virtual machines (with the CPU's `hypervisor` flag, the test for a VM)
+VM_PRODUCT_NAMES = ("KVM", "QEMU", "VMware", "VirtualBox", "Virtual Machine", "HVM domU", "Standard PC", "Bochs",
+                    "Xen", "Google Compute Engine", "BHYVE", "Parallels")
+#: one-sided confidence of the projected rate's upper bound
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class Bound:
+    """A wall-clock bound that a wake-up that late trips: its config key (or name) and its value in s."""
+
+    name: str
+    bound_s: float
+
+
+def bounds_of(daemon: DaemonSettings) -> list[Bound]:
+    """The bounds of a daemon config: stale_timeout_s, stall_timeout_s and the valve's."""
+    return [Bound("daemon.stale_timeout_s", daemon.stale_timeout_s),
+            Bound("daemon.stall_timeout_s", daemon.stall_timeout_s),
+            Bound(VALVE_BOUND_NAME, daemon.valve_command_timeout_s)]
+
+
+class LatenessRecorder:
+    """Wake-up lateness in constant memory: a 1 us histogram, exact counts beyond each bound, the first events."""
+
+    __slots__ = ("bounds", "period_s", "histogram", "beyond", "events", "periods_missed", "_smallest_s")
+
+    def __init__(self, bounds: Sequence[Bound], period_s: float) -> None:
+        if not bounds:
+            raise ValueError("LatenessRecorder needs at least one bound")
+        self.bounds = tuple(bounds)
+        self.period_s = period_s
+        self.histogram = DurationHistogram(max_us=HISTOGRAM_MAX_US)
+        self.beyond = [0] * len(self.bounds)
+        self.events: list[tuple[float, float]] = []  # (t_s since the start, late_s)
+        self.periods_missed = 0
+        self._smallest_s = min(b.bound_s for b in self.bounds)
+
+    def record(self, late_s: float, t_s: float) -> int:
+        """One wake-up ``late_s`` after its deadline at ``t_s``; returns the whole periods it missed."""
+        self.histogram.record(late_s)
+        if late_s > self._smallest_s:
+            for i, bound in enumerate(self.bounds):
+                if late_s > bound.bound_s:
+                    self.beyond[i] += 1
+            if len(self.events) < EVENTS_KEPT:
+                self.events.append((t_s, late_s))
+        missed = int(late_s / self.period_s)
+        self.periods_missed += missed
+        return missed
+
+    def figures(self, measured_s: float) -> dict[str, Any]:
+        """The lateness part of the report over ``measured_s`` seconds of measurement."""
+        summary = self.histogram.summary()
+        return {
+            "measured_s": round(measured_s, 3),
+            "period_s": self.period_s,
+            "wakeups": summary.pop("n"),
+            "periods_missed": self.periods_missed,
+            "lateness_us": summary,
+            "late_beyond": [{"name": b.name, "bound_s": b.bound_s, "count": n,
+                             "per_min": rate_per_min(n, measured_s),
+                             "per_min_upper_95": rate_upper_per_min(n, measured_s)}
+                            for b, n in zip(self.bounds, self.beyond)],
+            "late_events": [{"t_s": round(t, 4), "late_ms": round(late * 1e3, 3)} for t, late in self.events],
+        }
+
+
+def measure_lateness(recorder: LatenessRecorder, duration_s: float, *,
+                     progress: Callable[[float], None] | None = None) -> float:
+    """Sleep to absolute deadlines for ``duration_s``, recording every wake-up's lateness; the seconds measured.
+
+    A wake-up late by whole periods skips those deadlines (``periods_missed``), as
+    the daemon's timer loop does.  ``select`` may return a little early (its timeout
+    is in whole microseconds): then it waits again for the rest.
+    """
+    clock, wait, record, period_s = time.perf_counter, select.select, recorder.record, recorder.period_s
+    start = clock()
+    end = start + duration_s
+    deadline = start + period_s
+    next_progress = start
+    while deadline <= end:
+        now = clock()
+        while now < deadline:
+            wait((), (), (), deadline - now)
+            now = clock()
+        missed = record(now - deadline, deadline - start)
+        deadline += (missed + 1) * period_s
+        if progress is not None and now >= next_progress:
+            progress(min(1.0, (now - start) / duration_s))
+            next_progress = now + 0.1
+    if progress is not None:
+        progress(1.0)
+    return clock() - start
+
+
+def rate_per_min(count: int, measured_s: float) -> float | None:
+    """Events per minute over a measurement of ``measured_s`` seconds (None for none)."""
+    return round(count * 60.0 / measured_s, 3) if measured_s > 0 else None
+
+
+def rate_upper_per_min(count: int, measured_s: float, confidence: float = CONFIDENCE) -> float | None:
+    """The one-sided upper confidence bound of a Poisson rate seen ``count`` times in ``measured_s``, per minute.
+
+    The rate at which ``count`` or fewer events in ``measured_s`` had probability
+    ``1 - confidence`` (exact Poisson; for none: -ln(0.05) = 3.0 events, the "rule of three").
+    """
+    if measured_s <= 0:
+        return None
+    alpha = 1.0 - confidence
+    lo, hi = 0.0, count + 10.0 * math.sqrt(count + 1.0) + 10.0
+    for _ in range(60):  # bisection on the mean: P(X <= count; mean) falls as the mean grows
+        mid = 0.5 * (lo + hi)
+        if poisson_cdf(count, mid) > alpha:
+            lo = mid
+        else:
+            hi = mid
+    return round(hi * 60.0 / measured_s, 3)
+
+
+def poisson_cdf(k: int, mean: float) -> float:
+    """P(X <= k) for X Poisson with ``mean`` (terms in log space: no underflow for large means)."""
+    if mean <= 0:
+        return 1.0
+    log_mean = math.log(mean)
+    return min(1.0, math.fsum(math.exp(i * log_mean - mean - math.lgamma(i + 1.0)) for i in range(k + 1)))
+
+
+# --- the round trip -------------------------------------------------------------------------------------------
+
+
+class RoundTripError(RuntimeError):
+    """The round trip could not be measured: the echo process did not come up."""
+
+
+def round_trip_skip_reason(profile: Mapping[str, Any]) -> str | None:
+    """Why a bus profile has no round trip between two processes (None: it has one)."""
+    interface = profile.get("interface")
+    if interface is None:  # python-can's own conventions choose (profile env): ask them as can.Bus would
+        try:
+            interface = can.util.load_config(config=dict(profile)).get("interface")
+        except can.CanInterfaceNotImplementedError:
+            return None  # opening the bus will say what is wrong
+    return IN_PROCESS_INTERFACES.get(interface)
+
+
+class EchoProcess:
+    """The far end of the round trip: a child process on the same bus profile that sends each ping back.
+
+    Started before the measurement, so that its start-up (imports, the bus) does
+    not share the CPUs with it; once its bus is open it applies the daemon's
+    real-time settings itself (as a second daemon-like process would) and then
+    sleeps in ``recv`` until a ping comes.  Raises :class:`RoundTripError` when it
+    does not come up.
+    """
+
+    def __init__(self, profile: Mapping[str, Any], realtime: RealtimeConfig) -> None:
+        self.child = subprocess.Popen(
+            [sys.executable, "-m", "hil.tools.doctor", "echo", json.dumps(dict(profile)), json.dumps(asdict(realtime))],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self._counts: dict[str, Any] | None = None
+        ready, _, _ = select.select([self.child.stdout], (), (), ECHO_READY_TIMEOUT_S)
+        line = self.child.stdout.readline() if ready else ""
+        if line.strip() != "ready":
+            self.child.kill()
+            _, err = self.child.communicate()
+            last = (err or line).strip().splitlines()
+            raise RoundTripError(f"the echo process did not open the bus (exit {self.child.returncode}): "
+                                 f"{last[-1] if last else 'no output'}")
+
+    def stop(self) -> dict[str, Any]:
+        """SIGTERM to the echo process (this one's child, by its PID); what it counted.  Again: the same."""
+        if self._counts is None:
+            child = self.child
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+            try:
+                out, err = child.communicate(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                out, err = child.communicate()
+            try:
+                self._counts = {**json.loads(out.strip().splitlines()[-1]), "exit_status": child.returncode}
+            except (ValueError, IndexError):
+                self._counts = {"received": None, "echoed": None, "exit_status": child.returncode,
+                                "stderr": err.strip()[-2000:]}
+        return self._counts
+
+
+def measure_round_trip(profile: Mapping[str, Any], period_s: float, pings: int, echo_process: EchoProcess, *,
+                       progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Ping ``echo_process`` over the bus profile (:func:`ping`), stop it, add what it counted.
+
+    Raises :class:`hil.transport.bus.BusError` when this side cannot open the bus.
+    """
+    try:
+        bus = open_bus(profile, [(ECHO_ID, False)])
+        try:
+            result = ping(bus, period_s, pings, progress=progress)
+        finally:
+            bus.shutdown()
+    finally:
+        counts = echo_process.stop()
+    result["echo_process"] = counts
+    return result
+
+
+def ping(bus: can.BusABC, period_s: float, pings: int, *,
+         progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Send ``pings`` frames on PING_ID at ``period_s`` (sequence number in the first 4 bytes); time each echo.
+
+    An echo counts once, by its sequence number, if it arrives within ECHO_GRACE_S
+    of the last ping; ``lost`` is what was sent and never came back, so
+    ``pings_sent == echoed + lost`` always.  A ping the bus refused is counted in
+    ``send_errors`` and not as sent; echoes of unknown or repeated numbers in ``stray``.
+    """
+    clock = time.perf_counter
+    sent_at = [0.0] * pings
+    answered = bytearray(pings)
+    rtt = DurationHistogram(max_us=HISTOGRAM_MAX_US)
+    counts = {"sent": 0, "echoed": 0, "stray": 0, "send_errors": 0}
+
+    def receive_until(t_end: float) -> None:
+        while (now := clock()) < t_end:
+            msg = bus.recv(timeout=t_end - now)
+            if msg is None:
+                continue
+            t_rx = clock()
+            seq = int.from_bytes(msg.data[:4], "little") if len(msg.data) >= 4 else -1
+            if 0 <= seq < pings and sent_at[seq] and not answered[seq]:
+                answered[seq] = 1
+                counts["echoed"] += 1
+                rtt.record(t_rx - sent_at[seq])
+            else:
+                counts["stray"] += 1
+
+    start = deadline = clock()
+    for seq in range(pings):
+        receive_until(deadline)
+        msg = can.Message(arbitration_id=PING_ID, is_extended_id=False, data=seq.to_bytes(4, "little") + bytes(4))
+        t_tx = clock()
+        try:
+            bus.send(msg)
+        except can.CanError:
+            counts["send_errors"] += 1
+        else:
+            sent_at[seq] = t_tx
+            counts["sent"] += 1
+        deadline = start + (seq + 1) * period_s
+        if progress is not None and seq % 100 == 0:
+            progress(seq / pings)
+    receive_until(clock() + ECHO_GRACE_S)
+    if progress is not None:
+        progress(1.0)
+    summary = rtt.summary()
+    del summary["n"]
+    return {"measured": True, "pings_sent": counts["sent"], "echoed": counts["echoed"],
+            "lost": counts["sent"] - counts["echoed"], "stray": counts["stray"],
+            "send_errors": counts["send_errors"], "period_s": period_s, "round_trip_us": summary}
+
+
+class _Stopped(Exception):
+    """SIGTERM in the echo process."""
+
+
+def _raise_stopped(_signum: int, _frame: object) -> None:
+    raise _Stopped
+
+
+def echo(profile: Mapping[str, Any], realtime: RealtimeConfig) -> int:
+    """The echo process's main: each ping back at once on ECHO_ID, until SIGTERM.
+
+    Prints ``ready`` once its bus is open and the real-time settings applied,
+    and at the end one JSON line of what it received and sent back.
+    """
+    signal.signal(signal.SIGTERM, _raise_stopped)  # out of the blocking recv at once
+    bus = open_bus(profile, [(PING_ID, False)])
+    received = echoed = 0
+    try:
+        apply_realtime(realtime)
+        freeze_gc(realtime)
+        print("ready", flush=True)
+        while True:
+            msg = bus.recv(timeout=None)
+            if msg is None or msg.arbitration_id != PING_ID:
+                continue
+            received += 1
+            try:
+                bus.send(can.Message(arbitration_id=ECHO_ID, is_extended_id=False, data=msg.data))
+                echoed += 1
+            except can.CanError:
+                pass  # counted: received - echoed
+    except _Stopped:
+        pass
+    finally:
+        bus.shutdown()
+    print(json.dumps({"received": received, "echoed": echoed}), flush=True)
+    return 0
+
+
+# --- the machine ----------------------------------------------------------------------------------------------
+
+
+def machine_facts() -> dict[str, Any]:
+    """What decides how late a loop wakes up on this machine: kernel, isolated CPUs, CPUs, a VM, RT throttling."""
+    uname = os.uname()
+    cmdline = _read("/proc/cmdline") or ""
+    flags = cpu_flags(_read("/proc/cpuinfo") or "")
+    product = _read("/sys/class/dmi/id/product_name")
+    rt_runtime = _read("/proc/sys/kernel/sched_rt_runtime_us")
+    return {
+        "kernel_release": uname.release,
+        "kernel_version": uname.version,
+        "preempt_rt": is_preempt_rt(uname.version, _read("/sys/kernel/realtime")),
+        "isolcpus": cmdline_value(cmdline, "isolcpus"),
+        "nohz_full": cmdline_value(cmdline, "nohz_full"),
+        "cpus": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)),
+        "virtualised": is_virtualised(product, flags),
+        "product_name": product,
+        "hypervisor_flag": "hypervisor" in flags,
+        "sched_rt_runtime_us": int(rt_runtime) if rt_runtime and rt_runtime.lstrip("-").isdigit() else None,
+    }
+
+
+def _read(path: str) -> str | None:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            return fh.read().strip()
+    except OSError:
+        return None
+
+
+def is_preempt_rt(uname_version: str, sys_kernel_realtime: str | None) -> bool:
+    """PREEMPT_RT: ``uname -v`` says so, or /sys/kernel/realtime is 1."""
+    return "PREEMPT_RT" in uname_version or (sys_kernel_realtime or "").strip() == "1"
+
+
+def cmdline_value(cmdline: str, key: str) -> str | None:
+    """The value of ``key=...`` on the kernel command line (before ``--``: the rest is init's), None if absent."""
+    for token in cmdline.split():
+        if token == "--":
+            break
+        name, _, value = token.partition("=")
+        if name == key:
+            return value
+    return None
+
+
+def cpu_list(value: str | None) -> set[int]:
+    """The CPUs of a kernel CPU list such as ``1,3-4`` (flags such as ``domain,managed_irq,`` are skipped)."""
+    cpus: set[int] = set()
+    for part in (value or "").split(","):
+        lo, _, hi = part.partition("-")
+        if lo.isdigit() and (hi.isdigit() or not hi):
+            cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+def cpu_flags(cpuinfo: str) -> set[str]:
+    """The flags of the first CPU in /proc/cpuinfo."""
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()
+
+
+def is_virtualised(product_name: str | None, flags: set[str]) -> bool:
+    """A VM: the CPU's `hypervisor` flag, or a DMI product name of a hypervisor."""
+    return "hypervisor" in flags or any(name.lower() in (product_name or "").lower() for name in VM_PRODUCT_NAMES)
+
+
+# --- the verdict ----------------------------------------------------------------------------------------------
+
+
+def suggested_timeout_s(worst_s: float) -> float:
+    """A bound with margin over the worst lateness seen: twice it, rounded up to the millisecond."""
+    return math.ceil(round(2.0 * worst_s * 1e3, 6)) / 1e3
+
+
+def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str, Any], rt_cfg: RealtimeConfig,
+           round_trip: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The verdict: can this machine hold the config, why not, and which settings it would need.
+
+    It can when no wake-up was late beyond any bound (``lateness["late_beyond"]``)
+    in the measured time.  ``lateness`` is :meth:`LatenessRecorder.figures`,
+    ``machine`` :func:`machine_facts`, ``realtime`` what :func:`hil.realtime.apply_realtime`
+    granted, ``rt_cfg`` what the config asked for, ``round_trip`` :func:`ping`'s figures.
+    """
+    if not lateness["wakeups"]:
+        return {"can_hold": False, "reasons": ["no wake-up was measured (a duration shorter than one period)"],
+                "needs": [], "notes": [], "suggested_stale_timeout_s": None}
+    measured_s = lateness["measured_s"]
+    worst_s = lateness["lateness_us"]["max"] * 1e-6
+    reasons, needs, notes = [], [], []
+    for b in lateness["late_beyond"]:
+        if b["count"]:
+            reasons.append(f"{b['count']} wake-up{'s' if b['count'] != 1 else ''} late beyond {b['name']} "
+                           f"({b['bound_s'] * 1e3:g} ms) in {measured_s:g} s, {b['per_min']:g} per minute; "
+                           f"the worst {worst_s * 1e3:.2f} ms")
+    can_hold = not reasons
+    suggested = None
+    if can_hold:
+        upper = lateness["late_beyond"][0]["per_min_upper_95"]  # none beyond any bound: the same for each
+        notes.append(f"no wake-up late beyond any bound in {measured_s:g} s: at {CONFIDENCE * 100:g} % confidence "
+                     f"fewer than {upper:.3g} per minute beyond each; a longer run narrows it (--duration 600)")
+        if not machine["preempt_rt"]:
+            notes.append("not a PREEMPT_RT kernel: a clean run is evidence, not a bound on the worst case")
+    else:
+        if not machine["preempt_rt"]:
+            needs.append(f"an RT kernel (PREEMPT_RT); this one is {machine['kernel_release']} "
+                         f"({machine['kernel_version']})")
+        isolated = cpu_list(machine["isolcpus"])
+        wanted = set(rt_cfg.cpu_affinity)
+        if not (isolated and wanted and wanted <= isolated):
+            cpu = max(isolated) if isolated else max(0, (machine["cpus"] or 1) - 1)
+            needs.append(f"an isolated CPU for the daemon: isolcpus={cpu} nohz_full={cpu} on the kernel command line "
+                         f"and daemon.realtime.cpu_affinity: [{cpu}]")
+        if not realtime.get("sched_fifo"):
+            needs.append("SCHED_FIFO: daemon.realtime.sched_fifo_priority is 0" if rt_cfg.sched_fifo_priority == 0
+                         else "SCHED_FIFO (refused here): CAP_SYS_NICE or an rtprio limit, as the systemd unit of "
+                              "deploy/ grants")
+        if rt_cfg.lock_memory and not realtime.get("mlockall"):
+            needs.append("locked memory (mlockall refused here): LimitMEMLOCK=infinity, as the systemd unit of "
+                         "deploy/ sets")
+        if machine["virtualised"]:
+            needs.append("a machine that is not a VM, or a VM with dedicated vCPUs: the hypervisor can stall the guest")
+        suggested = suggested_timeout_s(worst_s)
+        longer = [f"{b['name']}: {suggested:g}" for b in lateness["late_beyond"]
+                  if b["count"] and b["name"].startswith("daemon.")]
+        if longer:
+            needs.append("longer timeouts, twice the worst wake-up rounded up to the ms: " + ", ".join(longer))
+        valve_s = next((b["bound_s"] for b in lateness["late_beyond"] if b["name"] == VALVE_BOUND_NAME), math.inf)
+        if suggested > valve_s:
+            needs.append(f"the worst wake-up with that margin exceeds the {VALVE_BOUND_NAME} "
+                         f"({valve_s * 1e3:g} ms, the amplifier's own): no timeout in our config "
+                         f"can hold the loop here; the machine must get faster")
+        needs.append("--lockstep for deterministic runs against the emulator (it waits for each command, so a late "
+                     "wake-up trips nothing; never on a rig)")
+    if round_trip and round_trip.get("measured"):
+        if round_trip["lost"]:
+            notes.append(f"{round_trip['lost']} of {round_trip['pings_sent']} pings lost on the bus: the daemon "
+                         f"counts such losses as missed samples")
+        rtt_max_us = round_trip["round_trip_us"]["max"]
+        stale = lateness["late_beyond"][0]
+        if rtt_max_us is not None and not math.isnan(rtt_max_us) and rtt_max_us * 1e-6 > stale["bound_s"]:
+            notes.append(f"the worst round trip ({rtt_max_us / 1e3:.2f} ms) exceeds {stale['name']} "
+                         f"({stale['bound_s'] * 1e3:g} ms): samples can reach the daemon older than the bound")
+    return {"can_hold": can_hold, "reasons": reasons, "needs": needs, "notes": notes,
+            "suggested_stale_timeout_s": suggested}
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every NaN or infinity as None (strict JSON), tuples as lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+if __name__ == "__main__":  # the echo process of measure_round_trip: python -m hil.tools.doctor echo PROFILE_JSON
+    if len(sys.argv) != 4 or sys.argv[1] != "echo":
+        sys.exit("usage: python -m hil.tools.doctor echo PROFILE_JSON REALTIME_JSON (the far end of hil doctor's round trip)")
+    rt = json.loads(sys.argv[3])
+    try:
+        sys.exit(echo(json.loads(sys.argv[2]), RealtimeConfig(**{**rt, "cpu_affinity": tuple(rt["cpu_affinity"])})))
+    except BusError as exc:
+        sys.exit(str(exc))  # one line on stderr: the parent's reason

@@ -1,0 +1,128 @@
+"""One bus experiment: the plant emulator and the daemon against it as two processes, their summaries.
+
+`hil demo` and `hil bench` both run their closed loops over the bus through
+:func:`run_pair`: start ``plant-emulator`` and wait until its bus is open
+(``--ready-file``), start ``hil run`` for the given duration, wait for it
+(stopping it when the emulator died or a wall-clock limit passed), then stop
+the emulator with SIGTERM and read both JSON summaries and logs from the work
+directory.  The caller is in charge of the network rule: on udp_multicast it
+must already be inside a private network namespace (hil.transport.netns).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class PairSpec:
+    """What to run: the two config files and the options both processes get."""
+
+    config: Path                   # daemon YAML
+    plant_config: Path             # emulator YAML
+    duration_s: float              # closed loop of the daemon (simulated seconds in lock-step)
+    controller: str
+    case: int = 2
+    gains: str | None = None
+    lockstep: bool = False
+    bus: str | None = None         # a bus profile for both (--bus); None: as configured
+    record: Path | None = None     # the daemon's --record
+    wall_limit_s: float | None = None  # stop the daemon (SIGTERM) after this long; None: see limit_s
+    faults: Path | None = None     # a fault scenario for the emulator (--faults)
+
+    @property
+    def limit_s(self) -> float:
+        """Wall-clock limit of the daemon before it is stopped (lock-step may be slow, e.g. in a VM).
+
+        A daemon that latched a fault still ends at its ``--duration`` (closed-loop
+        time keeps counting while latched); this limit is the backstop.
+        """
+        if self.wall_limit_s is not None:
+            return self.wall_limit_s
+        return (60.0 + 40.0 * self.duration_s) if self.lockstep else (30.0 + 2.0 * self.duration_s)
+
+
+@dataclass
+class PairResult:
+    """Both processes' exit status, summary (None when missing) and stderr log."""
+
+    dae_status: int
+    emu_status: int
+    daemon: dict | None
+    emulator: dict | None
+    logs: dict[str, str]
+
+    @property
+    def complete(self) -> bool:
+        return self.daemon is not None and self.emulator is not None
+
+
+def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -> PairResult:
+    """Run the emulator and the daemon of ``spec`` once; files (summaries, logs) go to ``workdir``."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    emu_json, dae_json = workdir / "emulator.json", workdir / "daemon.json"
+    common = (["--lockstep"] if spec.lockstep else []) + (["--bus", spec.bus] if spec.bus else [])
+    ready = workdir / "emulator.ready"
+    ready.unlink(missing_ok=True)
+    emu_cmd = [sys.executable, "-m", "plant_emulator.cli", "--config", str(spec.plant_config),
+               "--case", str(spec.case), "--summary", str(emu_json), "--ready-file", str(ready), *common,
+               *(["--faults", str(spec.faults)] if spec.faults else [])]
+    dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(spec.config),
+               "--duration", str(spec.duration_s), "--summary", str(dae_json), "--controller", spec.controller,
+               *(["--gains", spec.gains] if spec.gains else []),
+               *(["--record", str(spec.record.resolve())] if spec.record else []), *common]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(workdir / "emulator.log", "w") as emu_log, open(workdir / "daemon.log", "w") as dae_log:
+        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=emu_log, env=env)
+        _wait_ready(ready, emu)  # the emulator listens before the daemon's first frame
+        dae = subprocess.Popen(dae_cmd, stdout=subprocess.DEVNULL, stderr=dae_log, env=env)
+        dae_status = _wait(dae, emu, spec.limit_s, spec.duration_s, progress)
+        emu.send_signal(signal.SIGTERM)
+        try:
+            emu_status = emu.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            emu.kill()
+            emu_status = emu.wait()
+    logs = {name: (workdir / f"{name}.log").read_text() for name in ("emulator", "daemon")}
+    daemon = json.loads(dae_json.read_text()) if dae_json.exists() else None
+    emulator = json.loads(emu_json.read_text()) if emu_json.exists() else None
+    return PairResult(dae_status, emu_status, daemon, emulator, logs)
+
+
+def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not ready.exists() and emu.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
+
+
+def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float,
+          progress: Callable[[float], None]) -> int:
+    start = time.monotonic()
+    emulator_gone_s: float | None = None
+    while True:
+        try:
+            status = dae.wait(timeout=0.25)
+            progress(1.0)
+            return status
+        except subprocess.TimeoutExpired:
+            pass
+        elapsed = time.monotonic() - start
+        progress(min(0.99, elapsed / max(duration_s, 1e-3)))
+        if emu.poll() is not None:
+            emulator_gone_s = elapsed if emulator_gone_s is None else emulator_gone_s
+            if elapsed - emulator_gone_s > 1.0:  # its stale watchdog had its time: the fault is in the summary
+                dae.send_signal(signal.SIGTERM)
+        if elapsed > limit_s:
+            dae.send_signal(signal.SIGTERM)
+            try:
+                return dae.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                dae.kill()
+                return dae.wait()

@@ -1,0 +1,109 @@
+"""Offline closed loop: one controller and the plant in one process, no bus (`hil sim`).
+
+This is the one place where a control law and the plant model meet: full-state
+feedback (x, v, p1, p2) as in the paper, controller sampled every period with the
+command held in between, plant integrated by ode3 sub-steps.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from hil.control.cases import disturbance_for_case
+from hil.config import PlantSection, SimSection
+from hil.control import make_controller
+from hil.metrics import STEADY_FROM_S, tracking_metrics
+from hil.control.reference import Reference
+from plant_emulator.physics.plant import Plant
+
+
+@dataclass
+class RunRecord:
+    """Time series of one closed-loop run, SI units, one row per control period."""
+
+    controller: str
+    case: int
+    gains: str
+    period_s: float
+    t_s: list[float] = field(default_factory=list)
+    xd_m: list[float] = field(default_factory=list)
+    x_m: list[float] = field(default_factory=list)
+    u_V: list[float] = field(default_factory=list)
+    p1_Pa: list[float] = field(default_factory=list)
+    p2_Pa: list[float] = field(default_factory=list)
+    theta_hat: list[tuple[float, ...]] = field(default_factory=list)
+    theta_true: tuple[float, ...] = ()
+    delay_periods: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def errors_m(self) -> list[float]:
+        return [x - xd for x, xd in zip(self.x_m, self.xd_m)]
+
+    def summary(self) -> dict:
+        """The JSON object of `hil sim --json` (and the base of `hil demo --json`)."""
+        metrics = tracking_metrics(self.t_s, self.errors_m)
+        return {
+            "controller": self.controller,
+            "case": self.case,
+            "gains": self.gains,
+            "duration_s": round(len(self.t_s) * self.period_s, 9),
+            "delay_s": round(self.delay_periods * self.period_s, 9),
+            "steady": metrics["steady"],
+            "total": metrics["total"],
+            "u_max_V": max((abs(u) for u in self.u_V), default=0.0),
+            "u_max_steady_V": max((abs(u) for t, u in zip(self.t_s, self.u_V) if t >= STEADY_FROM_S), default=0.0),
+            "theta_hat_final": list(self.theta_hat[-1]) if self.theta_hat else [],
+        }
+
+
+def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = None, case: int = 2,
+                gains: str | None = None, duration_s: float = 15.0, delay_periods: int = 0,
+                progress: Callable[[float], None] | None = None) -> RunRecord:
+    """Run one experiment of sec. 4 for ``duration_s`` and return its record.
+
+    ``delay_periods``: the command of step k reaches the valve at step k + delay_periods (zero
+    before the first), a transport delay: how much of it a gain set tolerates is the margin it
+    has for a computer that is late (README, "Beat the paper").  The record keeps the commands
+    as computed.
+    """
+    if delay_periods < 0:
+        raise ValueError(f"delay_periods must be >= 0, got {delay_periods}")
+    controller = make_controller(sim.controller, law=law, gains=gains)
+    disturbance = disturbance_for_case(case, plant_cfg.disturbance)
+    plant = Plant(plant_cfg.plant, disturbance=disturbance)
+    if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
+        raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
+                         f"({sim.controller.period_s}) offline: one plant step per control period")
+    reference = Reference(sim.trajectory, start_m=plant.x_m, ramp_s=0.0)
+    rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
+                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods)
+    in_flight = deque([0.0] * delay_periods)  # commands sent, not yet at the valve
+    dt = sim.controller.period_s
+    steps = int(round(duration_s / dt))
+    report_every = max(1, steps // 50)
+    start = time.perf_counter()
+    for k in range(steps):
+        t = k * dt
+        xd, dxd = reference.sample(t)
+        x, v, p1, p2 = plant.x_m, plant.v_m_s, plant.p1_Pa, plant.p2_Pa
+        u = controller.step(x, v, p1, p2, xd, dxd)
+        rec.t_s.append(t)
+        rec.xd_m.append(xd)
+        rec.x_m.append(x)
+        rec.u_V.append(u)
+        rec.p1_Pa.append(p1)
+        rec.p2_Pa.append(p2)
+        rec.theta_hat.append(controller.theta_hat)
+        if delay_periods:
+            in_flight.append(u)
+            u = in_flight.popleft()
+        plant.step(u)
+        if progress is not None and k % report_every == 0:
+            progress(k / steps)
+    rec.wall_s = time.perf_counter() - start
+    if progress is not None:
+        progress(1.0)
+    return rec
