@@ -23,7 +23,8 @@ from hil.realtime import apply_realtime, freeze_gc
 from hil.schema import ConfigError
 from hil.trace.recorder import TraceRecorder
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
-from plant_emulator.emulator import Emulator, StartupTimeout
+from plant_emulator.emulator import Emulator
+from plant_emulator.loops import StartupTimeout
 from plant_emulator.faults import Scenario, configured_scenario, load_scenario
 
 PROG = "plant-emulator"

@@ -32,7 +32,10 @@ from plant_emulator.cli import main as cli_main
 from plant_emulator.physics.ode3 import ode3_step
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, load_emulator_config
 from hil.transport.bus import open_bus
-from plant_emulator.emulator import BusLink, Emulator, LatencyTracker, PlantCore, RealtimeLoop, StartupTimeout
+from plant_emulator.emulator import Emulator
+from plant_emulator.loops import RealtimeLoop, StartupTimeout
+from plant_emulator.link import BusLink, LatencyTracker
+from plant_emulator.physics.core import PlantCore
 from plant_emulator.physics.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[1]

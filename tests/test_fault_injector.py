@@ -10,7 +10,8 @@ import pytest
 
 from hil.schema import ConfigError
 from plant_emulator.config import load_emulator_config
-from plant_emulator.emulator import BusLink, PlantCore, Received
+from plant_emulator.link import BusLink, Received
+from plant_emulator.physics.core import PlantCore
 from plant_emulator.faults import FAULTS, FaultInjector, configured_scenario, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent

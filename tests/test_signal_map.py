@@ -23,7 +23,7 @@ from hil.daemon.core import DaemonCore
 from hil.schema import ConfigError, load_yaml
 from hil.codec.signals import SignalRef, load_signal_map
 from plant_emulator.config import check_signal_map, load_emulator_config
-from plant_emulator.emulator import BusLink
+from plant_emulator.link import BusLink
 from plant_emulator.physics.valve import ValveAmp
 from tests.procs import demo_json, require_private_netns
 

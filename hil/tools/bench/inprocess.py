@@ -100,7 +100,7 @@ def plant_real_time_factor(emu_cfg, *, duration_s: float = 10.0) -> dict[str, fl
     command (a slow 2 V sine, so the piston moves without reaching an end stop),
     integrate one period (ode3 sub-steps, valve, disturbance) and sample the sensors.
     """
-    from plant_emulator.emulator import PlantCore  # the emulator's own class, not a copy
+    from plant_emulator.physics.core import PlantCore
 
     core = PlantCore(emu_cfg)
     period = core.period_s

@@ -1,0 +1,211 @@
+"""The emulator's two loops over one period of the plant and one bus link.
+
+* :class:`RealtimeLoop` - absolute 1 ms deadlines on ``time.perf_counter_ns``; waiting for commands in
+  ``bus.recv(timeout=remaining)`` is the sleep.
+* :class:`LockstepLoop` - one period per matching ValveCommand; all emulated time is simulated time
+  (steps * period), so runs are reproducible.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+
+from plant_emulator.link import BusLink, Clock
+from plant_emulator.physics.core import PlantCore
+
+log = logging.getLogger(__name__)
+
+
+class StartupTimeout(RuntimeError):
+    """Lock-step: no ControllerStatus frame arrived within ``startup_wait_s``."""
+
+
+@dataclass
+class RunStats:
+    """What a loop counts besides frames."""
+
+    stale_commands: int = 0
+    resends: int = 0
+    late_periods: int = 0
+    max_lateness_ns: int = 0
+    stalls: int = 0  # wake-ups a period or more late (real time), each caught up
+
+
+class RealtimeLoop:
+    """Absolute deadlines every ``encoder_period_s`` on the monotonic clock.
+
+    At each deadline the period that just ended is integrated with the
+    commands that arrived in it, then the new instant is published
+    (CylinderPressures, EncoderPosition, ValveStatus when due).  Between
+    deadlines ``bus.recv(timeout=remaining)`` waits for commands; that is the
+    only sleep.  If the loop wakes more than a period late (its host did not
+    run it: a stall), every missed period is integrated (a real plant does not
+    stop), the frames of the instants it passed are built but not sent (their
+    alive counters advance, as for frames lost on the wire: the daemon sees a
+    counter step of the periods skipped, what a rig shows after lost frames),
+    only the newest instant is published, and the unpublished instants count
+    as late_periods.
+    """
+
+    def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
+                 duration_s: float | None = None, clock: Clock = time.perf_counter_ns) -> None:
+        self.core, self.link, self.stop, self.clock = core, link, stop, clock
+        self.duration_s = duration_s
+        self.stats = RunStats()
+        timing = core.cfg.emulator
+        self._pressure_every = timing.pressure_every
+        self._status_every = timing.status_every
+        self.t0_ns: int | None = None
+
+    def _publish(self) -> None:
+        core, link = self.core, self.link
+        k = core.steps
+        x, p1, p2 = core.sample()
+        if k % self._pressure_every == 0:
+            link.send_pressures(p1, p2)
+        link.send_encoder(x)
+        if k % self._status_every == 0:
+            link.send_status(core.valve)
+
+    def run(self) -> RunStats:
+        core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
+        period_ns = round(core.period_s * 1e9)
+        duration_ns = None if self.duration_s is None else round(self.duration_s * 1e9)
+        t0 = self.t0_ns = clock()
+        self._publish()
+        deadline = t0 + period_ns
+        while not stop.is_set():
+            now = clock()
+            if now < deadline:
+                rx = link.receive((deadline - now) * 1e-9)
+                if rx is not None and rx.name == link.command_message:
+                    enable, u = link.command(rx)
+                    core.command((rx.t_ns - t0) * 1e-9, enable, u)
+                continue
+            late = now - deadline
+            behind = late // period_ns           # further deadlines that passed meanwhile
+            if behind:
+                link.publishing = False
+                try:
+                    for _ in range(behind):
+                        core.advance()
+                        self._publish()
+                finally:
+                    link.publishing = True
+                stats.late_periods += behind
+                stats.stalls += 1
+                log.debug("%d period(s) late at t = %.3f s", behind, core.t_s)
+            core.advance()
+            if late > stats.max_lateness_ns:
+                stats.max_lateness_ns = late
+            self._publish()
+            deadline = t0 + (core.steps + 1) * period_ns
+            if duration_ns is not None and now - t0 >= duration_ns:
+                break
+        return stats
+
+
+class LockstepLoop:
+    """One period per matching ValveCommand; emulated time is simulated time.
+
+    1. Wait (wall time, up to ``startup_wait_s``) for a ControllerStatus frame,
+       then publish instant 0.
+    2. A ValveCommand whose EncoderCounterEcho is the counter of the last
+       EncoderPosition sent is applied at the current instant (Enable 1:
+       command, 0: disable), the plant advances exactly one period, and the new
+       instant is published: ValveStatus when due (every status_period of
+       simulated time), CylinderPressures (when due), EncoderPosition.  Any
+       other echo is a stale command: ignored and counted.  Where the signal
+       map has no echo, every command matches (the daemon sends one per
+       encoder frame; a stale one cannot be told apart).
+    3. No matching command within ``lockstep_resend_s`` of wall time: the
+       current instant is published again (same values, new counters) and
+       counted as a resend.
+    """
+
+    #: longest single wait in recv, so that a stop request is seen promptly
+    WAIT_SLICE_S = 0.05
+
+    def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
+                 duration_s: float | None = None, clock: Clock = time.perf_counter_ns) -> None:
+        self.core, self.link, self.stop, self.clock = core, link, stop, clock
+        timing = core.cfg.emulator
+        self.target_steps = None if duration_s is None else max(0, math.ceil(duration_s / core.period_s - 1e-9))
+        self.stats = RunStats()
+        self._pressure_every = timing.pressure_every
+        self._status_every = timing.status_every
+        self._resend_ns = round(timing.lockstep_resend_s * 1e9)
+        self._startup_ns = round(timing.startup_wait_s * 1e9)
+        self._sample: tuple[float, float, float] | None = None
+        self.controller_seen = False
+
+    def _wait_for_controller(self) -> bool:
+        """True once a ControllerStatus arrived; False when stopped; StartupTimeout after startup_wait_s."""
+        clock, link = self.clock, self.link
+        give_up = clock() + self._startup_ns
+        log.info("lock-step: waiting up to %g s for a %s frame", self.core.cfg.emulator.startup_wait_s,
+                 link.status_message)
+        while not self.stop.is_set():
+            left = give_up - clock()
+            if left <= 0:
+                raise StartupTimeout(
+                    f"lock-step: no {link.status_message} frame from a controller within "
+                    f"{self.core.cfg.emulator.startup_wait_s:g} s (emulator.startup_wait_s); is `hil run` "
+                    f"running on the same bus?")
+            rx = link.receive(min(left * 1e-9, self.WAIT_SLICE_S))
+            if rx is not None and rx.name == link.status_message:
+                self.controller_seen = True
+                log.info("lock-step: controller seen, publishing instant 0")
+                return True
+        return False
+
+    def _publish(self) -> None:
+        core, link = self.core, self.link
+        k = core.steps
+        self._sample = x, p1, p2 = core.sample()
+        if k % self._status_every == 0:
+            link.send_status(core.valve)
+        if k % self._pressure_every == 0:
+            link.send_pressures(p1, p2)
+        link.send_encoder(x)
+
+    def _republish(self) -> None:
+        x, p1, p2 = self._sample
+        self.link.send_pressures(p1, p2)
+        self.link.send_encoder(x)
+
+    def run(self) -> RunStats:
+        core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
+        if self.target_steps == 0 or not self._wait_for_controller():
+            return stats
+        self._publish()
+        last_pub = clock()
+        while not stop.is_set() and (self.target_steps is None or core.steps < self.target_steps):
+            now = clock()
+            resend_at = last_pub + self._resend_ns
+            if now >= resend_at:
+                stats.resends += 1
+                log.warning("lock-step: no matching %s for %g s, publishing instant %d again",
+                            link.command_message, self._resend_ns * 1e-9, core.steps)
+                self._republish()
+                last_pub = clock()
+                continue
+            rx = link.receive(min((resend_at - now) * 1e-9, self.WAIT_SLICE_S))
+            if rx is None or rx.name != link.command_message:
+                continue
+            enable, u = link.command(rx)
+            echo = link.echo(rx.signals)
+            if echo is not None and echo != link.encoder_counter:
+                stats.stale_commands += 1
+                if not enable:  # a disable is honoured whatever instant it answers (safe state first)
+                    core.command(core.t_s, False, 0.0)
+                continue
+            core.command(core.t_s, enable, u)
+            core.advance()
+            self._publish()
+            last_pub = clock()
+        return stats
