@@ -29,7 +29,9 @@ from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
 from hil.trace.reader import FORMATS, TraceError, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
-from hil.trace.replay import compare, compare_live, play_to_bus, replay_settings, result, run_core
+from hil.trace.replay import replay_settings, run_core
+from hil.trace.play import compare_live, play_to_bus
+from hil.trace.compare import compare, result
 from tests.procs import ROOT, hil, require_private_netns
 
 DATA = ROOT / "tests" / "data"

@@ -16,7 +16,9 @@ from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import print_json, results_table
 from hil.control import LAWS
 from hil.trace.reader import FORMATS, TraceError, read_trace
-from hil.trace.replay import (ReplayRun, compare_live, play_to_bus, replay_settings, result, run_core)
+from hil.trace.replay import ReplayRun, replay_settings, run_core
+from hil.trace.play import compare_live, play_to_bus
+from hil.trace.compare import result
 
 EXIT_OK, EXIT_MISMATCH, EXIT_UNREADABLE, EXIT_BUS = 0, 1, 2, 3
 

@@ -12,7 +12,7 @@ from hil.cli.output import print_json
 from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why, say_problems
 from hil.control import LAWS
 from hil.trace.reader import FORMATS
-from hil.trace.replay import result
+from hil.trace.compare import result
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

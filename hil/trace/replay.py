@@ -32,9 +32,6 @@ Which frames the daemon received (the trace's *view*):
 from __future__ import annotations
 
 import hashlib
-import math
-import threading
-import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -146,7 +143,7 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
 
 # -------------------------------------------------------------- which frames
 
-def _controller_keys(core: DaemonCore) -> tuple[tuple[int, bool], tuple[int, bool] | None]:
+def controller_keys(core: DaemonCore) -> tuple[tuple[int, bool], tuple[int, bool] | None]:
     """(ID, extended) of the daemon's command frame and of its status frame (None where the map has none)."""
     codec, status = core.codec, core.status_message_name
     return codec.key(core.command_message), codec.key(status) if status is not None else None
@@ -154,7 +151,7 @@ def _controller_keys(core: DaemonCore) -> tuple[tuple[int, bool], tuple[int, boo
 
 def classify(trace: Trace, core: DaemonCore) -> tuple[str, list[bool]]:
     """(view, received): per frame of the trace, whether the daemon received it (see the module doc)."""
-    cmd_id, status_id = _controller_keys(core)
+    cmd_id, status_id = controller_keys(core)
     ctrl = {cmd_id, status_id}
 
     def key(m: can.Message) -> tuple[int, bool]:
@@ -299,279 +296,9 @@ def drained_samples(frames: list[can.Message], received: list[bool], encoder_key
     return drained if sent_any else set()
 
 
-# --------------------------------------------------------------- comparison
-
-def _decode(core: DaemonCore, data: bytes) -> dict[str, float]:
-    """A command payload's signals (the DBC's names, the CRC left out), or {"error": why}."""
-    crc = core.signals.e2e.get(core.command_message)
-    try:
-        sig = core.codec.message(core.command_message).decode(bytes(data), decode_choices=False)
-    except Exception as exc:  # noqa: BLE001 - a recorded frame may be anything
-        return {"error": str(exc)}
-    return {k: v for k, v in sig.items() if crc is None or k != crc.crc}
 
 
-def _command_V(core: DaemonCore, sig: dict[str, float]) -> float:
-    """The valve command of decoded command signals, in V."""
-    v = core.signals.command.valve_V
-    return v.to_si(sig[v.signal])
 
 
-def _equal_within(core: DaemonCore, a: bytes, b: bytes, tolerance_V: float) -> bool:
-    """Two command payloads alike but for at most ``tolerance_V`` of valve command (enable and echo equal)."""
-    x, y = _decode(core, a), _decode(core, b)
-    if "error" in x or "error" in y:
-        return False
-    flags = [k for k in (core.signals.command.enable, core.signals.command.encoder_counter_echo) if k is not None]
-    return (all(x[f.signal] == y[f.signal] for f in flags)
-            and abs(_command_V(core, x) - _command_V(core, y)) <= tolerance_V + 1e-12)
-
-
-def compare(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
-    """commands_compared, mismatches and first_mismatch of a replay (tolerance 0: payload bytes equal)."""
-    core = run.core
-    frames = run.trace.frames
-    rec, comp = run.recorded, run.computed
-    n = min(len(rec), len(comp))
-    mismatches = 0
-    first: dict[str, Any] | None = None
-    for k in range(max(len(rec), len(comp))):
-        expected = bytes(frames[rec[k]].data) if k < len(rec) else None
-        got = comp[k].data if k < len(comp) else None
-        if expected is not None and got is not None:
-            if expected == got:
-                continue
-            if tolerance_V > 0 and _equal_within(core, expected, got, tolerance_V):
-                continue
-        mismatches += 1
-        if first is None:
-            first = _mismatch(run, k, expected, got)
-    return {"commands_recorded": len(rec), "commands_computed": len(comp), "commands_compared": n,
-            "mismatches": mismatches, "first_mismatch": first, "tolerance_V": tolerance_V}
-
-
-def _mismatch(run: ReplayRun, k: int, expected: bytes | None, got: bytes | None) -> dict[str, Any]:
-    trace, core = run.trace, run.core
-    out: dict[str, Any] = {"command_index": k}
-    if expected is None:
-        out["reason"] = f"the replayed core computed a command the trace does not have (trace has {len(run.recorded)})"
-    elif got is None:
-        out["reason"] = f"the trace has a command the replayed core did not compute (core computed {len(run.computed)})"
-    else:
-        out["reason"] = "payload differs"
-    if expected is not None:
-        index = run.recorded[k]
-        msg = trace.frames[index]
-        out.update({"frame_index": index, "position": trace.where(index), "time_s": msg.timestamp - run.t0,
-                    "expected": {**_decode(core, expected), "data": expected.hex()}})
-    else:
-        out.update({"frame_index": None, "position": None, "expected": None})
-    if got is not None:
-        c = run.computed[k]
-        out["computed"] = {**_decode(core, got), "data": got.hex()}
-        out["computed_by"] = c.source
-        if c.trigger_index is not None:
-            out["trigger_frame_index"] = c.trigger_index
-            out["trigger_position"] = trace.where(c.trigger_index)
-        if c.active_index is not None:
-            out["t_control_s"] = core.t_s[c.active_index]
-        if expected is None:
-            out["time_s"] = c.time_s - run.t0
-    else:
-        out["computed"] = None
-    if expected is not None and got is not None:
-        e, c2 = out["expected"], out["computed"]
-        if "error" not in e and "error" not in c2:
-            out["difference_V"] = _command_V(core, c2) - _command_V(core, e)
-    return out
-
-
-def result(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
-    """The JSON object of `hil replay --json` (without exit_status)."""
-    core, codec, trace = run.core, run.core.codec, run.trace
-    summary = core.summary()
-    summary["gains"] = run.settings.cfg.controller.gains
-    rejected: Counter[str] = Counter()
-    for (_name, reason), count in codec.rejected.items():
-        rejected[reason] += count
-    sha = hashlib.sha256()
-    for c in run.computed:
-        sha.update(c.data)
-    out: dict[str, Any] = {
-        "trace": str(trace.path),
-        "format": trace.suffix,
-        "view": run.view,
-        "settings": run.settings.as_dict(),
-        **frame_counts(trace, codec, run.received),
-        **compare(run, tolerance_V),
-        "rejected": dict(rejected),
-        "rejected_by_message": codec.rejected_counts(),
-        "frames_after_finish": run.frames_after_finish,
-        "timestamps": trace.timestamp_issues(run.received),
-        "commands_sha256": sha.hexdigest(),
-        "read_problems": [p.as_dict() for p in trace.problems],
-        "warnings": list(run.settings.warnings),
-    }
-    for key in ("controller", "gains", "duration_s", "steady", "total", "u_max_V", "u_max_steady_V",
-                "theta_hat_final", "final_state", "faults", "missed_samples"):
-        out[key] = summary[key]
-    recorded = run.settings.meta.get("result")
-    if isinstance(recorded, dict):
-        out["recorded_run"] = {
-            "commands_sha256_equal": recorded.get("commands_sha256") == out["commands_sha256"],
-            "metrics_equal": _bands_equal(recorded.get("steady"), out["steady"])
-            and _bands_equal(recorded.get("total"), out["total"]),
-        }
-    return out
-
-
-def _bands_equal(a: dict | None, b: dict | None) -> bool:
-    if not a or not b:
-        return False
-    for key in ("e_min_mm", "e_max_mm", "e_rms_mm"):
-        x, y = a.get(key), b.get(key)
-        if x is None or y is None:
-            return False
-        if not (x == y or (math.isnan(x) and math.isnan(y))):
-            return False
-    return True
-
-
-# --------------------------------------------------------------- to the bus
-
-def played_frames(trace: Trace, received: list[bool], rate: float = 1.0) -> list[can.Message]:
-    """Copies of the frames the daemon received, to send (error frames cannot be sent and are left out).
-
-    ``rate`` < 1 stretches the recorded time (0.5: half speed).
-    """
-    out = []
-    t0 = None
-    for msg, rx in zip(trace.frames, received):
-        if not rx or msg.is_error_frame:
-            continue
-        t0 = msg.timestamp if t0 is None else t0
-        out.append(can.Message(timestamp=t0 + (msg.timestamp - t0) / rate, arbitration_id=msg.arbitration_id,
-                               is_extended_id=bool(msg.is_extended_id), is_remote_frame=msg.is_remote_frame,
-                               is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
-                               error_state_indicator=msg.error_state_indicator, dlc=msg.dlc,
-                               data=bytes(msg.data) if not msg.is_remote_frame else None, is_rx=False))
-    return out
-
-
-@dataclass
-class PlayResult:
-    sent: int = 0
-    send_errors: int = 0
-    skipped_error_frames: int = 0
-    wall_s: float = 0.0
-    controller_seen: bool = False
-    commands: list[bytes] = field(default_factory=list)   # ValveCommand payloads heard while playing
-
-
-def play_to_bus(trace: Trace, received: list[bool], bus: can.BusABC, core: DaemonCore, *, wait_s: float = 0.0,
-                listen_s: float = 0.5, expected_commands: int | None = None, rate: float = 1.0,
-                stop: threading.Event | None = None) -> PlayResult:
-    """Send the received frames onto ``bus`` in recorded time (``can.MessageSync``), like canplayer.
-
-    Meanwhile a thread collects the command frames a live daemon sends back
-    (``core``, the replayed core, names them); ``wait_s`` > 0 first waits that
-    long for its status frame.
-    After the last frame, listens up to ``listen_s`` more (less once
-    ``expected_commands`` have arrived).
-    """
-    stop = stop or threading.Event()
-    res = PlayResult()
-    res.skipped_error_frames = sum(1 for m, rx in zip(trace.frames, received) if rx and m.is_error_frame)
-    frames = played_frames(trace, received, rate)
-    cmd_key, status_key = _controller_keys(core)
-    seen_status = threading.Event()
-    done = threading.Event()
-
-    def listen() -> None:
-        while not done.is_set():
-            try:
-                msg = bus.recv(timeout=0.05)
-            except (can.CanError, OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if msg is None or msg.is_error_frame:
-                continue
-            key = (msg.arbitration_id, bool(msg.is_extended_id))
-            if key == status_key:
-                seen_status.set()
-            elif key == cmd_key:
-                res.commands.append(bytes(msg.data))
-
-    listener = threading.Thread(target=listen, name="replay-listen", daemon=True)
-    listener.start()
-    try:
-        if wait_s > 0:
-            seen_status.wait(wait_s)
-        res.controller_seen = seen_status.is_set()
-        start = time.perf_counter()
-        for msg in can.MessageSync(frames, timestamps=True, skip=5.0):
-            if stop.is_set():
-                break
-            try:
-                bus.send(msg)
-                res.sent += 1
-            except (can.CanError, OSError, ValueError):
-                res.send_errors += 1
-        res.wall_s = time.perf_counter() - start
-        end = time.monotonic() + listen_s
-        while time.monotonic() < end and not stop.is_set():
-            if expected_commands is not None and len(res.commands) >= expected_commands:
-                time.sleep(0.05)  # a shutdown command may follow
-                break
-            time.sleep(0.01)
-    finally:
-        done.set()
-        listener.join(timeout=1.0)
-    return res
-
-
-def compare_live(run: ReplayRun, heard: list[bytes], tolerance_V: float = 0.0, window: int = 256) -> dict[str, Any]:
-    """The recorded commands against those a live daemon sent, as heard on the bus.
-
-    A listener may miss frames the daemon did send (a full socket buffer):
-    the heard commands are matched, in order, as a subsequence of the
-    recorded ones - a recorded command may go unheard (``not_heard``, at most
-    ``window`` in a row), but every command heard must equal the next
-    recorded one still unmatched, else it is a mismatch.  Any mismatch, or
-    nothing heard, fails the check.
-    """
-    core = run.core
-    frames = run.trace.frames
-    expected = [bytes(frames[i].data) for i in run.recorded]
-
-    def equal(a: bytes, b: bytes) -> bool:
-        return a == b or (tolerance_V > 0 and _equal_within(core, a, b, tolerance_V))
-
-    j = matched = mismatches = 0
-    not_heard = 0
-    first: dict[str, Any] | None = None
-    for k, h in enumerate(heard):
-        hit = next((j + d for d in range(window + 1) if j + d < len(expected) and equal(expected[j + d], h)), None)
-        if hit is not None:
-            not_heard += hit - j
-            matched += 1
-            j = hit + 1
-            continue
-        mismatches += 1
-        if first is None:
-            index = run.recorded[j] if j < len(expected) else None
-            first = {"command_index": j, "heard_index": k,
-                     "reason": "payload differs" if j < len(expected) else "more commands than the recording has",
-                     "frame_index": index, "position": run.trace.where(index) if index is not None else None,
-                     "time_s": frames[index].timestamp - run.t0 if index is not None else None,
-                     "expected": {**_decode(core, expected[j]), "data": expected[j].hex()} if j < len(expected)
-                     else None,
-                     "computed": {**_decode(core, h), "data": h.hex()}}
-        j += 1   # the heard command stands for the recorded one at j
-    not_heard += max(0, len(expected) - j)
-    return {"commands_recorded": len(expected), "commands_heard": len(heard), "commands_compared": matched + mismatches,
-            "not_heard": not_heard, "mismatches": mismatches, "first_mismatch": first, "tolerance_V": tolerance_V}
-
-
-__all__ = ["ReplaySettings", "ReplayRun", "replay_settings", "classify", "frame_counts", "run_core", "compare",
-           "result", "played_frames", "play_to_bus", "compare_live"]
+__all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
+           "run_core", "drained_samples"]
