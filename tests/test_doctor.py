@@ -15,6 +15,8 @@ import can
 import pytest
 
 from hil.tools import doctor
+from hil.tools import round_trip
+from hil.tools import machine
 from hil.transport.bus import open_bus, resolve_profile
 from hil.config import RealtimeConfig
 from hil.process_config import load_daemon_config
@@ -140,17 +142,17 @@ def test_projected_rate():
 
 
 def test_machine_fact_parsers():
-    assert doctor.is_preempt_rt("#1 SMP PREEMPT_RT Tue", None)
-    assert doctor.is_preempt_rt("#1 SMP PREEMPT_DYNAMIC", "1\n")
-    assert not doctor.is_preempt_rt("#1 SMP PREEMPT_DYNAMIC", None)
+    assert machine.is_preempt_rt("#1 SMP PREEMPT_RT Tue", None)
+    assert machine.is_preempt_rt("#1 SMP PREEMPT_DYNAMIC", "1\n")
+    assert not machine.is_preempt_rt("#1 SMP PREEMPT_DYNAMIC", None)
     cmdline = "quiet isolcpus=domain,managed_irq,1,3-4 nohz_full=1 -- isolcpus=7"
-    assert doctor.cmdline_value(cmdline, "isolcpus") == "domain,managed_irq,1,3-4"
-    assert doctor.cmdline_value("quiet -- nohz_full=1", "nohz_full") is None  # init's arguments
-    assert doctor.cpu_list("domain,managed_irq,1,3-4") == {1, 3, 4} and doctor.cpu_list(None) == set()
-    assert doctor.cpu_flags("processor : 0\nflags : fpu sse hypervisor\n") == {"fpu", "sse", "hypervisor"}
-    assert doctor.is_virtualised(None, {"hypervisor"}) and doctor.is_virtualised("KVM", set())
-    assert not doctor.is_virtualised("PowerEdge R640", {"fpu"})
-    facts = doctor.machine_facts()
+    assert machine.cmdline_value(cmdline, "isolcpus") == "domain,managed_irq,1,3-4"
+    assert machine.cmdline_value("quiet -- nohz_full=1", "nohz_full") is None  # init's arguments
+    assert machine.cpu_list("domain,managed_irq,1,3-4") == {1, 3, 4} and machine.cpu_list(None) == set()
+    assert machine.cpu_flags("processor : 0\nflags : fpu sse hypervisor\n") == {"fpu", "sse", "hypervisor"}
+    assert machine.is_virtualised(None, {"hypervisor"}) and machine.is_virtualised("KVM", set())
+    assert not machine.is_virtualised("PowerEdge R640", {"fpu"})
+    facts = machine.machine_facts()
     assert isinstance(facts["preempt_rt"], bool) and facts["cpus"] >= 1
 
 
@@ -161,27 +163,27 @@ def test_json_safe_is_strict_json():
 
 
 def test_the_virtual_profile_has_no_round_trip():
-    assert "cannot cross processes" in doctor.round_trip_skip_reason({"interface": "virtual", "channel": "x"})
-    assert doctor.round_trip_skip_reason(resolve_profile("udp_multicast", "test")) is None
+    assert "cannot cross processes" in round_trip.round_trip_skip_reason({"interface": "virtual", "channel": "x"})
+    assert round_trip.round_trip_skip_reason(resolve_profile("udp_multicast", "test")) is None
 
 
 def test_round_trip_counts_every_ping_sent_as_echoed_or_lost():
     """Over python-can's virtual bus with an echo thread that drops every 5th ping."""
     profile = {"interface": "virtual", "channel": "doctor-test"}
-    far = open_bus(profile, [(doctor.PING_ID, False)])
+    far = open_bus(profile, [(round_trip.PING_ID, False)])
     stop = threading.Event()
 
     def echo() -> None:
         while not stop.is_set():
             msg = far.recv(timeout=0.02)
             if msg is not None and int.from_bytes(msg.data[:4], "little") % 5:
-                far.send(can.Message(arbitration_id=doctor.ECHO_ID, is_extended_id=False, data=msg.data))
+                far.send(can.Message(arbitration_id=round_trip.ECHO_ID, is_extended_id=False, data=msg.data))
 
     thread = threading.Thread(target=echo, daemon=True)
     thread.start()
-    near = open_bus(profile, [(doctor.ECHO_ID, False)])
+    near = open_bus(profile, [(round_trip.ECHO_ID, False)])
     try:
-        result = doctor.ping(near, PERIOD_S, 50)
+        result = round_trip.ping(near, PERIOD_S, 50)
     finally:
         stop.set()
         thread.join()

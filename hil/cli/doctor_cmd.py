@@ -1,6 +1,6 @@
 """`hil doctor`: can this machine hold the daemon's loop?  The check before a computer is trusted with a valve.
 
-Measures (hil/tools/doctor.py) wake-up lateness at the configured period with the
+Measures (hil/tools/doctor.py, round_trip.py, machine.py) wake-up lateness at the configured period with the
 config's own real-time settings, the bus round trip between two processes and the
 machine facts behind both, and says in plain words whether the config's bounds
 hold and what the machine would need otherwise.  On the IP multicast buses
@@ -17,6 +17,8 @@ from typing import Any
 import cantools
 
 from hil.tools import doctor
+from hil.tools import round_trip as rtt
+from hil.tools import machine as host
 from hil.transport.bus import BusError, is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json
 from hil.process_config import load_daemon_config
@@ -43,7 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "and rates beyond daemon.stale_timeout_s, daemon.stall_timeout_s, and "
                     "the valve amplifier's command timeout, daemon.valve_command_timeout_s), then the bus round "
                     "trip to a second process "
-                    f"(pings on 0x{doctor.PING_ID:X}, echoes on 0x{doctor.ECHO_ID:X}; on a rig's bus they go on the "
+                    f"(pings on 0x{rtt.PING_ID:X}, echoes on 0x{rtt.ECHO_ID:X}; on a rig's bus they go on the "
                     "wire), and the machine facts (PREEMPT_RT, isolcpus, nohz_full, SCHED_FIFO and mlockall granted, "
                     "CPUs, a VM). The verdict says whether the config holds and which settings it would need "
                     "otherwise. Exit 0: it holds; 1: it does not (the verdict says why); 2: could not measure or a "
@@ -70,29 +72,29 @@ def run(args: argparse.Namespace) -> int:
     profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
     if is_ip_multicast(profile) and not only_loopback():
         reexec_in_private_netns()  # does not return
-    taken = {m.frame_id for m in cantools.database.load_file(cfg.dbc_path).messages} & {doctor.PING_ID, doctor.ECHO_ID}
+    taken = {m.frame_id for m in cantools.database.load_file(cfg.dbc_path).messages} & {rtt.PING_ID, rtt.ECHO_ID}
     if taken:
         ids = ", ".join(f"0x{i:X}" for i in sorted(taken))
         print(f"hil doctor: the DBC {cfg.dbc_path} uses the round trip's IDs {ids}; cannot ping on this bus "
               f"without disturbing it", file=sys.stderr)
         return 2
     period_s = cfg.controller.period_s
-    machine = doctor.machine_facts()
+    machine = host.machine_facts()
     recorder = doctor.LatenessRecorder(doctor.bounds_of(cfg.daemon), period_s)
-    skip = doctor.round_trip_skip_reason(profile)
+    skip = rtt.round_trip_skip_reason(profile)
     round_trip: dict[str, Any] = {"measured": False, "reason": skip}
     echo = None
     if skip is None:  # before the measurement: its start-up must not share the CPUs with it
         try:
-            echo = doctor.EchoProcess(profile, cfg.daemon.realtime)
-        except doctor.RoundTripError as exc:
+            echo = rtt.EchoProcess(profile, cfg.daemon.realtime)
+        except rtt.RoundTripError as exc:
             round_trip["error"] = str(exc)
     try:
         with realtime_applied(cfg.daemon.realtime) as granted:
             measured_s = doctor.measure_lateness(recorder, args.duration, progress=Progress("hil doctor: wake-ups"))
             if echo is not None:
                 try:
-                    round_trip = doctor.measure_round_trip(profile, period_s, args.pings, echo,
+                    round_trip = rtt.measure_round_trip(profile, period_s, args.pings, echo,
                                                            progress=Progress("hil doctor: round trip"))
                 except BusError as exc:
                     round_trip["error"] = str(exc)
