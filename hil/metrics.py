@@ -121,6 +121,33 @@ class StepStats:
         return {"e_min_mm": self.e_min_m * 1e3, "e_max_mm": self.e_max_m * 1e3, "e_rms_mm": rms * 1e3}
 
 
+class TrackingRecord:
+    """The active phase's tracking figures: the transient (t < STEADY_FROM_S) and steady windows' streaming
+    stats and, only when asked (hil replay and its reports; a live daemon must not grow without bound), every
+    step as (t in s, x in m, x_d in m, u in V) lists."""
+
+    def __init__(self, *, keep_steps: bool = False) -> None:
+        self.transient, self.steady = StepStats(), StepStats()
+        self.keep_steps = keep_steps
+        self.t_s: list[float] = []
+        self.x_m: list[float] = []
+        self.xd_m: list[float] = []
+        self.u_V: list[float] = []
+
+    def add(self, t_s: float, x_m: float, xd_m: float, e_m: float, u_V: float) -> None:
+        """One control step at reference time ``t_s``: position, reference, error e = x - x_d, command."""
+        (self.steady if t_s >= STEADY_FROM_S else self.transient).add(e_m, u_V)
+        if self.keep_steps:
+            self.t_s.append(t_s)
+            self.x_m.append(x_m)
+            self.xd_m.append(xd_m)
+            self.u_V.append(u_V)
+
+    def total(self) -> StepStats:
+        """Both windows merged: the whole active phase."""
+        return self.transient.merged(self.steady)
+
+
 def _exact_partials(values: list[float]) -> list[float]:
     """Floats whose exact sum is the exact sum of ``values`` (few: each is the rounded rest of the ones before).
 

@@ -192,7 +192,7 @@ def test_slew_limit_ramps_the_command_and_faults_only_when_it_holds_on(daemon_cf
         if k < 2:
             assert core.state is State.ACTIVE and sent[-1]["Enable"] == 1
             assert abs(sent[-1]["SpoolCommand"] - before) <= 0.1 * (k + 1) + 1e-3  # 0.001 V steps on the wire
-    assert core.slew_limited_steps == 3
+    assert core.rate_limiter.limited_steps == 3
     assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.COMMAND_SLEW
     assert "engaged 3 steps running" in core.lifecycle.faults[0].reason
     assert sent[-1]["SpoolCommand"] == 0 and sent[-1]["Enable"] == 0

@@ -58,6 +58,16 @@ class StopRamp:
         self.t0_s, self.x0_m, self.v0_m_s, self.duration_s = t0_s, x0_m, v0_m_s, duration_s
         self.rest_m = x0_m + 0.5 * v0_m_s * duration_s
 
+    @classmethod
+    def from_reference(cls, reference: Reference | StopRamp, t_s: float, trajectory: Trajectory, *, duration_s: float,
+                       limits_m: tuple[float, float]) -> StopRamp:
+        """The operator's stop of ``reference`` at ``t_s``: the rest point stays inside the trajectory's own
+        envelope and the soft limits ``limits_m`` (low, high)."""
+        xd, dxd = reference.sample(t_s)
+        lo = max(limits_m[0], min(trajectory.offset_m - trajectory.amplitude_m, xd))
+        hi = min(limits_m[1], max(trajectory.offset_m + trajectory.amplitude_m, xd))
+        return cls(t0_s=t_s, x0_m=xd, v0_m_s=dxd, duration_s=duration_s, lo_m=lo, hi_m=hi)
+
     @property
     def end_s(self) -> float:
         """When the reference is at rest (same time base as ``t0_s``)."""

@@ -1,0 +1,83 @@
+"""What a daemon core shows a person: the status snapshot (`hil ctl status`), the listen-only line, the run's
+summary; read from the core, never changing it."""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from hil.daemon.lifecycle import State
+from hil.units import BAR_Pa
+
+if TYPE_CHECKING:
+    from hil.daemon.core import DaemonCore
+
+__all__ = ["sensor_line", "snapshot", "summary"]
+
+
+def snapshot(core: DaemonCore, now_s: float) -> dict:
+    """The state a person asks for while it runs (`hil ctl status`): lifecycle, sensors, reference, command,
+    counts; rounded for reading (mm, bar, V, ms)."""
+    active = core.lifecycle.state is State.ACTIVE
+    x = core.position_m
+    faults = core.lifecycle.faults
+    stopping = active and math.isfinite(core.stop_at_s)
+    return {
+        "auto_start": core.auto_start,
+        "listen_only": core.cfg.daemon.listen_only,
+        "fault_reason": faults[-1].reason if core.lifecycle.state is State.FAULT else None,
+        "faults": [f.as_dict() for f in faults],
+        "stopping": {"rest_mm": round(core.reference.rest_m * 1e3, 3),
+                     "at_rest_in_s": round(core.stop_at_s - core.samples_active * core.period_s, 4)}
+                    if stopping else None,
+        "sensors": {"fresh": core.sensors_stale(now_s) is None,
+                    "encoder_age_ms": _age_ms(core.encoder_time_s, now_s),
+                    "pressure_age_ms": _age_ms(core.pressure_time_s, now_s), "stale_timeout_ms": core.stale_s * 1e3},
+        "position_mm": None if x is None else round(x * 1e3, 4),
+        "reference_mm": round(core.last_reference_m * 1e3, 4) if active else None,
+        "error_mm": round(core.last_error_m * 1e3, 4) if active else None,
+        "p1_bar": round(core.p1_Pa / BAR_Pa, 3),
+        "p2_bar": round(core.p2_Pa / BAR_Pa, 3),
+        "command_V": round(core.last_command_V, 4) if core.last_command_enabled else 0.0,
+        "enabled": core.last_command_enabled,
+        "spool_feedback_V": core.spool_feedback_V,
+        "uptime_s": round(now_s - core.start_s, 3),
+        "counts": {"received": dict(core.codec.accepted), "rejected": core.codec.rejected_counts(),
+                   "overruns": core.overruns, "missed_samples": core.missed_samples},
+    }
+
+
+def sensor_line(core: DaemonCore) -> str:
+    """The newest sensor values and the frame counts, for a person watching a listen-only run."""
+    x = core.position_m * 1e3 if core.position_m is not None else float("nan")
+    seen = ", ".join(f"{n} {c}" for n, c in sorted(core.codec.accepted.items())) or "no frames yet"
+    return (f"x {x:.3f} mm, p1 {core.p1_Pa / BAR_Pa:.2f} bar, p2 {core.p2_Pa / BAR_Pa:.2f} bar; "
+            f"accepted: {seen}; rejected: {core.rejected_text()}; state {core.lifecycle.state.name.lower()}")
+
+
+def summary(core: DaemonCore) -> dict:
+    steady, total = core.tracking.steady, core.tracking.total()
+    return {
+        "controller": core.controller.name,
+        "gains": None,
+        "duration_s": round(core.last_t_s, 9) if total.n else 0.0,
+        "steady": steady.band_mm(),
+        "total": total.band_mm(),
+        "u_max_V": total.u_max_V,
+        "u_max_steady_V": steady.u_max_V,
+        "theta_hat_final": list(core.controller.theta_hat),
+        "final_state": core.lifecycle.state.name.lower(),
+        "state_at_stop": (core.lifecycle.state if core.state_at_stop is None else core.state_at_stop).name.lower(),
+        "faults": [f.as_dict() for f in core.lifecycle.faults],
+        "missed_samples": core.missed_samples,
+        "slew_limited_steps": core.rate_limiter.limited_steps,
+        "superseded_commands": core.superseded_commands,
+        "gap_rejections": core.supervisor.gap_rejections,
+        "valve_timeouts_seen": core.valve_timeouts_seen,
+        "overruns": core.overruns,
+        "deadline_misses": core.deadline_misses,
+        "late_commands": core.late_commands,
+    }
+
+
+def _age_ms(t_s: float | None, now_s: float) -> float | None:
+    return None if t_s is None else round((now_s - t_s) * 1e3, 3)
