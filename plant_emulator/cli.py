@@ -16,6 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hil import __version__
+from hil.resources import DATA_ROOT
 from hil.transport.bus import BusError, profile_names, resolve_profile
 from hil.control.cases import CASES, disturbance_for_case
 from hil.cli.output import print_json
@@ -55,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.add_argument("--version", action="version", version=f"vccs-hil {__version__} (data: {DATA_ROOT})")
     p.add_argument("--config", type=Path, default=DEFAULT_EMULATOR_CONFIG, metavar="FILE",
                    help="emulator YAML file (default: the shipped config/emulator.yaml)")
     p.add_argument("--lockstep", action="store_true",

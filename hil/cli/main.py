@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
+from hil import __version__
+from hil.resources import DATA_ROOT
 from hil.schema import ConfigError
 
 #: subcommand -> its module in hil.cli, in the order `hil --help` lists them
@@ -32,6 +34,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                "  hil sim --controller ardsc --case 2 --json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"vccs-hil {__version__} (data: {DATA_ROOT})")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _modules([command] if command in SUBCOMMANDS else list(SUBCOMMANDS)):
         module.add_parser(sub)
