@@ -18,6 +18,8 @@ import re
 
 import yaml
 
+from hil.errors import ConfigError, Raw
+
 
 class _SafeLoader(yaml.SafeLoader):
     """yaml.SafeLoader that also reads ``9.0e6`` as a float (YAML 1.1 wants ``9.0e+6``)."""
@@ -30,31 +32,7 @@ _SafeLoader.add_implicit_resolver(
 )
 
 
-class ConfigError(ValueError):
-    """A configuration value that cannot be used; names the file and the dotted key."""
-
-    def __init__(self, file: str | Path, key: str, expected: str, got: Any) -> None:
-        self.file, self.key, self.expected, self.got = str(file), key, expected, got
-        super().__init__(f"{file}: {key}: expected {expected}, got {_show(got)}")
-
-
-class Raw(str):
-    """Text shown as is after "got" (not quoted as a user's string would be)."""
-
-
 NOTHING = Raw("nothing")
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, Raw):
-        return str(value)
-    if isinstance(value, str):
-        return repr(value)
-    if isinstance(value, Mapping):
-        return "a mapping"
-    if isinstance(value, list):
-        return f"a list of {len(value)}"
-    return str(value)
 
 
 Rule = tuple[str, Callable[[Any], bool]]

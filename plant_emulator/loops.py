@@ -16,12 +16,9 @@ from dataclasses import dataclass
 
 from plant_emulator.link import BusLink, Clock
 from plant_emulator.physics.core import PlantCore
+from hil.errors import StartupTimeout
 
 log = logging.getLogger(__name__)
-
-
-class StartupTimeout(RuntimeError):
-    """Lock-step: no ControllerStatus frame arrived within ``startup_wait_s``."""
 
 
 @dataclass

@@ -24,15 +24,12 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from hil.daemon.lifecycle import FaultCode, State
+from hil.errors import Refused
 
 if TYPE_CHECKING:
     from hil.daemon.core import DaemonCore
 
 COMMANDS = ("status", "arm", "start", "stop", "estop", "reset")
-
-
-class Refused(Exception):
-    """A command that cannot be applied in the daemon's present state; the message says why."""
 
 
 class Operator:

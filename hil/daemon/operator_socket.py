@@ -32,6 +32,8 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from hil.errors import ControlError
+
 log = logging.getLogger(__name__)
 
 SOCKET_MODE = 0o660
@@ -39,10 +41,6 @@ SOCKET_MODE = 0o660
 DEFAULT_CONTROL_SOCKET = "/run/vccs-hil/control.sock"
 MAX_REQUEST_BYTES = 4096
 THREAD_STACK_BYTES = 512 * 1024
-
-
-class ControlError(RuntimeError):
-    """The control socket cannot be created (a live daemon holds it, a bad path, permissions)."""
 
 
 class Request:

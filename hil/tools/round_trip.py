@@ -20,6 +20,7 @@ from hil.config import RealtimeConfig
 from hil.metrics import DurationHistogram
 from hil.realtime import apply_realtime, freeze_gc
 from hil.tools.doctor import HISTOGRAM_MAX_US
+from hil.errors import RoundTripError
 
 #: the round trip's frames: standard IDs used by neither dbc/vccs.dbc nor dbc/rig_example.dbc
 PING_ID, ECHO_ID = 0x7A0, 0x7A1
@@ -38,10 +39,6 @@ IN_PROCESS_INTERFACES = {
     "virtual": "the virtual profile is python-can's in-process bus: it cannot cross processes, so there is no "
                "round trip between two processes to measure",
 }
-
-
-class RoundTripError(RuntimeError):
-    """The round trip could not be measured: the echo process did not come up."""
 
 
 def round_trip_skip_reason(profile: Mapping[str, Any]) -> str | None:

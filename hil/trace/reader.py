@@ -44,6 +44,8 @@ from typing import Any
 import can
 from can.io.player import MESSAGE_READERS
 
+from hil.errors import TraceError
+
 #: suffix -> what it is; every one is read and written by python-can (``.mf4`` only with asammdf)
 FORMATS: dict[str, str] = {
     ".log": "candump -L text (can-utils); direction T/R per line",
@@ -93,14 +95,6 @@ def read_meta(trace: str | Path) -> dict[str, Any] | None:
     if not isinstance(meta, dict):
         raise TraceError(path, None, "metadata sidecar is not a JSON object")
     return meta
-
-
-class TraceError(Exception):
-    """A trace that cannot be read at all: message names the file and, where known, the position."""
-
-    def __init__(self, path: str | Path, position: str | None, reason: str) -> None:
-        self.path, self.position, self.reason = str(path), position, reason
-        super().__init__(f"{self.path}: {position}: {reason}" if position else f"{self.path}: {reason}")
 
 
 @dataclass

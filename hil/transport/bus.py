@@ -29,14 +29,11 @@ from hil.transport.udp_multicast import bus as udp_bus
 from hil.resources import CONFIG_DIR
 from hil.schema import ConfigError, Raw, load_yaml
 from hil.transport.udp_multicast.kernel_filter import EXTENDED_MASK, STANDARD_MASK
+from hil.errors import BusError
 
 PROFILE_DIR = CONFIG_DIR / "bus"
 #: The interfaces whose bus is IP multicast on a UDP socket.
 IP_MULTICAST_INTERFACES = frozenset(("udp_multicast", udp_bus.INTERFACE))
-
-
-class BusError(RuntimeError):
-    """The bus cannot be opened or used as configured."""
 
 
 def is_ip_multicast(profile: Mapping[str, Any]) -> bool:

@@ -13,8 +13,10 @@ import logging
 
 import can
 
+from hil.errors import HilError
 
-class MalformedFrame(can.CanOperationError):
+
+class MalformedFrame(HilError, can.CanOperationError):
     """A received unit that is not a CAN frame (the message says what is wrong); the bus itself works."""
 
 
