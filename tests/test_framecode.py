@@ -259,3 +259,42 @@ def test_random_layouts_encode_and_decode_as_the_loops(sigs, byteorder, data):
         assert_same_values(decode(value.to_bytes(8, byteorder)), reference_decode(sigs, value))
     for _ in range(5):
         assert_encode_agrees(encode, by_name, byteorder, data.draw(signal_dicts(by_name)), ("T", "x.dbc"))
+
+
+def test_a_traceback_shows_the_generated_line():
+    """The generated source is in linecache: a traceback through encode shows the line that ran."""
+    import traceback
+
+    codec = Codec(ROOT / "dbc/vccs.dbc")
+    with pytest.raises(TypeError) as err:
+        codec.encode("ValveCommand", {"SpoolCommand": "not a number", "Enable": 1, "EncoderCounterEcho": 0})
+    frames = [f for f in traceback.extract_tb(err.value.__traceback__) if f.filename.startswith("<hil.codec.framecode")]
+    assert frames and frames[0].filename.startswith("<hil.codec.framecode encode ValveCommand ")
+    assert frames[0].line == "value = checked(signals)"
+
+
+def test_a_python_can_with_other_message_slots_gets_its_constructor_and_a_warning():
+    """No ImportError if python-can's Message ever changes its slots: a warning, and frames from can.Message(...)
+    equal to those the slot stores build (a subprocess: the check runs at import)."""
+    import subprocess
+    import sys
+
+    probe = """
+import warnings, can
+class Message(can.Message):
+    __slots__ = ("extra",)
+can.Message = Message
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from hil.codec import framecode, Codec
+assert not framecode.FILL_SLOTS
+assert any("frames are built with can.Message" in str(w.message) for w in caught), [str(w.message) for w in caught]
+msg = Codec("dbc/vccs.dbc").encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1, "EncoderCounterEcho": 3})
+assert type(msg) is Message
+print(msg.arbitration_id, msg.is_extended_id, msg.dlc, bytes(msg.data).hex(), msg.is_fd, msg.is_rx, msg.timestamp)
+"""
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    ours = Codec(ROOT / "dbc/vccs.dbc").encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1, "EncoderCounterEcho": 3})
+    assert out.stdout.split() == [str(ours.arbitration_id), str(ours.is_extended_id), str(ours.dlc),
+                                  bytes(ours.data).hex(), str(ours.is_fd), str(ours.is_rx), str(ours.timestamp)]

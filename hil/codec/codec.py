@@ -100,6 +100,7 @@ import can
 import cantools
 
 from hil.codec.e2e import check_counter_params, frame_crc, frame_crc_chunks
+from hil.codec import plain
 from hil.codec.framecode import Frame, Layout, Seal, bit_limits, make_decoder, make_encoder
 
 __all__ = ["Codec", "REJECT_REASONS"]
@@ -296,8 +297,9 @@ class Codec:
         m.layouts = {lay.name: lay for lay in layouts}
         m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
         frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
-        m.encode = make_encoder(m.name, m.tx_signals, frame, self.dbc_path)
-        m.decode, m.reset_rx = make_decoder(m.name, layouts, frame, self._max_counter_delta)
+        encoder, decoder = (make_encoder, make_decoder) if plain.GENERATED else (plain.make_encoder, plain.make_decoder)
+        m.encode = encoder(m.name, m.tx_signals, frame, self.dbc_path)
+        m.decode, m.reset_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
         return m
 
     @staticmethod

@@ -57,7 +57,8 @@ for any number, and float to float is faster.
 The frame: ``can.Message.__new__`` and the twelve slot stores that
 ``can.Message(arbitration_id=..., is_extended_id=..., dlc=..., data=...,
 is_fd=False, is_rx=False)`` makes (``_MESSAGE_SLOTS``, checked against
-python-can at import) - half the cost of that keyword call, the same object,
+python-can at import: a python-can with other slots gets that keyword call, with a warning) - half the
+cost of that keyword call, the same object,
 a new one per call (callers keep frames: the fault injector delays and
 reorders them, the recorder writes them).  The alive counter of an E2E
 message counts 0, 1, ..., wrapping at its modulus (as
@@ -71,7 +72,10 @@ of a float reads back the same float); any other constant is bound by name.
 from __future__ import annotations
 
 import functools
+import hashlib
+import linecache
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -88,16 +92,30 @@ _EXACT_FLOAT = 2**53
 _COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
 
 #: The slots of ``can.Message`` and the value ``encode`` stores in each, in the order of ``can.Message.__init__``
-#: (``{...}``: a field of the frame).  A python-can with other slots is refused here, at import, rather than
-#: met as an AttributeError on a frame.
+#: (``{...}``: a field of the frame).
 _MESSAGE_SLOTS = {
     "timestamp": "0.0", "arbitration_id": "{frame_id}", "is_extended_id": "{extended}", "is_remote_frame": "False",
     "is_error_frame": "False", "channel": "None", "is_fd": "False", "is_rx": "False", "bitrate_switch": "False",
     "error_state_indicator": "False", "data": "bytearray(value.to_bytes({dlc}, {byteorder!r}))", "dlc": "{dlc}",
 }
-if set(can.Message.__slots__) - {"__weakref__"} != set(_MESSAGE_SLOTS):
-    raise ImportError(f"hil.codec.framecode: python-can {can.__version__}'s Message has the slots "
-                      f"{sorted(set(can.Message.__slots__) - {'__weakref__'})}, encode fills {sorted(_MESSAGE_SLOTS)}")
+#: The same frame by python-can's own constructor: what encode builds when the slots above are not python-can's
+_MESSAGE_CALL = ("Message(arbitration_id={frame_id}, is_extended_id={extended}, dlc={dlc}, "
+                 "data=bytearray(value.to_bytes({dlc}, {byteorder!r})), is_fd=False, is_rx=False)")
+
+
+def _slots_match(message_class: type = can.Message) -> bool:
+    """Whether ``message_class`` has exactly the slots encode fills (python-can 4's Message)."""
+    return set(message_class.__slots__) - {"__weakref__"} == set(_MESSAGE_SLOTS)
+
+
+#: Slot stores (half the cost of the keyword call) where python-can's Message has the expected slots; else
+#: python-can's constructor, with a warning, rather than an AttributeError on a frame
+FILL_SLOTS = _slots_match()
+if not FILL_SLOTS:
+    warnings.warn(f"hil.codec.framecode: python-can {can.__version__}'s Message has the slots "
+                  f"{sorted(set(can.Message.__slots__) - {'__weakref__'})}, not {sorted(_MESSAGE_SLOTS)}: "
+                  "frames are built with can.Message(...) (correct, about twice the cost)", RuntimeWarning,
+                  stacklevel=2)
 
 
 class Layout(NamedTuple):
@@ -200,15 +218,21 @@ class _Source:
         self.lines.append("    " * indent + line)
 
     def build(self, fn_name: str, where: str) -> Callable[..., Any]:
-        """The function ``fn_name`` of the source; ``where`` names it in tracebacks (its file name)."""
+        """The function ``fn_name`` of the source; ``where`` names it in tracebacks (its file name, with a
+        digest of the source: two DBCs' messages of one name differ)."""
         namespace = dict(self.names)
-        exec(_compiled("\n".join(self.lines) + "\n", f"<{where}>"), namespace)  # noqa: S102
+        source = "\n".join(self.lines) + "\n"
+        exec(_compiled(source, f"<hil.codec.framecode {where} {hashlib.sha1(source.encode()).hexdigest()[:10]}>"),
+             namespace)  # noqa: S102
         return namespace[fn_name]
 
 
 @functools.lru_cache(maxsize=256)
 def _compiled(source: str, filename: str) -> Any:
-    """The code object of a generated source: each Codec of a DBC gets new functions, compiled once per process."""
+    """The code object of a generated source: each Codec of a DBC gets new functions, compiled once per process.
+    The source is registered with :mod:`linecache` under ``filename``, so tracebacks, pdb and coverage show the
+    generated lines (an entry without a modification time, which linecache.checkcache keeps)."""
+    linecache.cache[filename] = (len(source), None, source.splitlines(keepends=True), filename)
     return compile(source, filename, "exec")
 
 
@@ -347,9 +371,12 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
         src.add(2, f"value |= c << {seal.counter_shift}")
         crc = _crc(seal, 8 * frame.dlc)
         src.add(2, f"value |= ({crc}) << {seal.crc_shift}" if seal.crc_shift else f"value |= {crc}")
-    src.add(2, "msg = new(Message)")
-    for slot, expr in _MESSAGE_SLOTS.items():
-        src.add(2, f"msg.{slot} = {expr.format(**frame._asdict())}")
+    if FILL_SLOTS:
+        src.add(2, "msg = new(Message)")
+        for slot, expr in _MESSAGE_SLOTS.items():
+            src.add(2, f"msg.{slot} = {expr.format(**frame._asdict())}")
+    else:
+        src.add(2, f"msg = {_MESSAGE_CALL.format(**frame._asdict())}")
     src.add(2, "return msg")
     src.add(1, "return encode")
     checked = functools.partial(pack_checked, layouts, message=name, dbc=dbc)

@@ -1,0 +1,83 @@
+"""The codec's plain reference path: the per-message encode and decode as loops, no generated code.
+
+The same functions as :mod:`hil.codec.framecode` makes, in the plainest form: the signals by
+:func:`~hil.codec.framecode.pack_checked` and a decode loop (shift, mask, sign extension, range check,
+``raw * scale + offset``), the E2E CRC by :func:`hil.codec.e2e.frame_crc` (the byte loop, not the
+look-up tables), the frame by ``can.Message(...)``.  ``VCCS_HIL_FRAMECODE=0`` makes every
+:class:`~hil.codec.Codec` use it, and CI runs the codec's tests so (scripts/test): the two paths answer
+the same tests.  About twice as slow; a way to rule the generated code out when a frame looks wrong.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+
+import can
+
+from hil.codec.e2e import CounterStatus, classify_counter, frame_crc
+from hil.codec.framecode import Frame, Layout, pack_checked
+
+__all__ = ["GENERATED", "make_decoder", "make_encoder"]
+
+#: Whether codecs use the generated code (environment ``VCCS_HIL_FRAMECODE``, default on) or this module.
+GENERATED = os.environ.get("VCCS_HIL_FRAMECODE", "1").strip() not in ("0", "false", "no", "off")
+
+_COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
+
+
+def _payload(value: int, frame: Frame) -> bytearray:
+    return bytearray(value.to_bytes(frame.dlc, frame.byteorder))
+
+
+def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
+                 dbc: str) -> Callable[[Mapping[str, float]], can.Message]:
+    """``encode(signals)`` of message ``name``, as :func:`hil.codec.framecode.make_encoder`'s."""
+    seal = frame.seal
+    counter = 0
+
+    def encode(signals: Mapping[str, float]) -> can.Message:
+        nonlocal counter
+        value = pack_checked(layouts, signals, name, dbc)
+        if seal is not None:
+            value |= counter << seal.counter_shift
+            counter = (counter + 1) & seal.counter_mask
+            crc = frame_crc(frame.frame_id, _payload(value, frame), extended=frame.extended)
+            value |= crc << seal.crc_shift
+        return can.Message(arbitration_id=frame.frame_id, is_extended_id=frame.extended, dlc=frame.dlc,
+                           data=_payload(value, frame), is_fd=False, is_rx=False)
+
+    return encode
+
+
+def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
+                 max_delta: int) -> tuple[Callable[[bytes | bytearray], dict[str, float] | str], Callable[[], None]]:
+    """``(decode, reset)`` of message ``name``, as :func:`hil.codec.framecode.make_decoder`'s: the values in DBC
+    order, or the first reason to reject the payload of "crc", "range", "counter_repeat", "counter_skip"."""
+    seal = frame.seal
+    last: int | None = None
+
+    def decode(data: bytes | bytearray) -> dict[str, float] | str:
+        nonlocal last
+        if seal is not None and data[0] != frame_crc(frame.frame_id, data, extended=frame.extended):
+            return "crc"
+        value = int.from_bytes(data, frame.byteorder)
+        out: dict[str, float] = {}
+        for s in signals:
+            raw = (value >> s.shift) & s.mask
+            if s.signed and raw & (1 << (s.bits - 1)):
+                raw -= 1 << s.bits
+            if raw < s.raw_lo or raw > s.raw_hi:
+                return "range"
+            out[s.name] = raw * s.scale + s.offset
+        if seal is not None:
+            counter = (value >> seal.counter_shift) & seal.counter_mask
+            prev, last = last, counter
+            if prev is not None and not 0 < (counter - prev) & seal.counter_mask <= max_delta:
+                return _COUNTER_REASON[classify_counter(counter, prev, max_delta, seal.counter_mask + 1)]
+        return out
+
+    def reset() -> None:
+        nonlocal last
+        last = None
+
+    return decode, reset
