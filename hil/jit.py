@@ -10,7 +10,7 @@ tests/test_controllers.py check) it costs a few percent of that.
 plain Python on lists (same source, same results, the speed of the earlier
 pure-Python code) and numba is not even imported - for machines where
 importing and compiling is dearer than running, e.g. the TCG virtual machine
-of scripts/with-vcan, where ``import numba`` alone takes about 20 s.
+of scripts/with-vcan, where ``import numba`` alone takes longer than the tests it serves.
 Compiled code is cached beside the sources (``cache=True``; or in
 ``NUMBA_CACHE_DIR``), so only the first process on a machine compiles.
 """

@@ -46,7 +46,7 @@ class StepStats:
 
     __slots__ = ("_n_folded", "_e_min_m", "_e_max_m", "_u_max_V", "_partials", "_e", "_u")
 
-    #: steps per fold: a fold takes ~10 us per 256 steps, and a block is 4 kB
+    #: steps per fold: a block is 4 kB, and folding it costs a small fraction of the steps it holds
     BLOCK = 256
 
     def __init__(self) -> None:

@@ -1,93 +1,13 @@
 """CAN codec for the VCCS bus: DBC signals <-> ``can.Message`` with E2E protection.
 
-One :class:`Codec` serves both sides of the bus (controller and plant
-emulator).  It loads the DBC with cantools once, checks it, and compiles every
-message: each signal into a :class:`~hil.codec.framecode.Layout` (shift, mask,
-scale, raw and physical limits), the message into two functions generated as
-Python source (:mod:`hil.codec.framecode`: ``encode`` and ``decode``, straight-line
-code with the layout's numbers as constants) and, with E2E, the CRC look-up
-tables of its DLC and byte order (:func:`hil.codec.e2e.frame_crc_chunks`).  No
-cantools call on the hot path, and no allocation beyond the result itself
-and a few small ints.  The tests cross-check this path against plain
-cantools, the generated code against the plain loops it stands for, and the
-E2E checks against :mod:`hil.codec.e2e`.
-
-What :meth:`Codec.encode` does per frame: look the message up by name and
-call its generated ``encode``: the physical values into the frame's integer
-(or, for anything unusual - an unknown or E2E signal name, None, a value out
-of range or not a number - :func:`~hil.codec.framecode.pack_checked`, the loop over
-the caller's dict, which does the same arithmetic and raises the error that
-names the signal); with E2E the alive counter and the CRC ORed in (three
-table look-ups on the integer: no byte loop, no slice); ``to_bytes`` into a
-``bytearray``; a new ``can.Message`` filled slot by slot, the object
-``can.Message(...)`` would build, at half the cost.
-
-What :meth:`Codec.decode` does per frame: the frame type and DLC checks
-below (a dict look-up by ID), then the message's generated ``decode``:
-``int.from_bytes``, the CRC by the same look-ups compared with byte 0, the
-signals (sign extension and range check only where a signal needs them), and
-the counter check on the decoder's own state: a step of
-1..``max_counter_delta`` modulo the counter's modulus is OK, anything else is
-named by :func:`~hil.codec.e2e.classify_counter`, so the verdicts are
-:class:`~hil.codec.e2e.CounterMonitor`'s.  It returns the values or the reason,
-which the codec counts.
-
-Supported DBC subset (anything else is refused at construction with a
-``ValueError``): classical CAN messages (DLC <= 8, not FD, not multiplexed,
-not containers) with standard (11-bit) or extended (29-bit) IDs, whose
-signals are integers with linear scaling (any scale and offset, signed or
-unsigned), all signals of one message in one byte order: little endian
-(Intel) or big endian (Motorola).
-
-Bit positions
-    Each signal is compiled to a shift and a mask on one integer per frame:
-    ``int.from_bytes(data, "little")`` for an Intel message, where the DBC
-    start bit is the LSB's position; ``int.from_bytes(data, "big")`` for a
-    Motorola message, where the DBC start bit ``s`` names the MSB in sawtooth
-    numbering (byte ``s // 8``, bit ``s % 8`` counted from that byte's LSB), so
-    the MSB sits at ``(dlc - 1 - s // 8) * 8 + s % 8`` of the big endian
-    integer and the shift is that minus ``length - 1``.
-
-E2E (see :mod:`hil.codec.e2e`)
-    Switchable per message (the ``e2e`` argument).  For a message with E2E on,
-    the sender fills the alive counter signal from a per-message counter and
-    the CRC signal (byte 0) with :func:`~hil.codec.e2e.frame_crc`'s value; values
-    for those two signals passed to :meth:`Codec.encode` are ignored.  The
-    receiver checks the CRC and then the counter, with the semantics of a
-    per-message :class:`~hil.codec.e2e.CounterMonitor`.  The two signals' names are
-    per message (default ``Crc`` and ``Counter``); a message with E2E off
-    needs neither and is decoded as it comes.
-
-Decode checks, in this order (first failure wins; the reason is counted in
-``Codec.rejected[(message name, reason)]``):
-
-==============  ==============================================================
-reason          condition
-==============  ==============================================================
-error_frame     ``msg.is_error_frame`` (always counted under "unknown": the ID
-                of an error frame carries error class bits, not a message ID)
-remote_frame    ``msg.is_remote_frame``
-fd_frame        ``msg.is_fd``
-unknown_id      no message with this ID in the DBC (counted under "unknown")
-id_type         the ID exists but with the other ``is_extended_id`` flag
-dlc             ``msg.dlc`` or ``len(msg.data)`` differs from the DBC length
-crc             E2E CRC mismatch
-range           a decoded physical value is outside the signal's DBC min/max
-counter_repeat  alive counter did not advance
-counter_skip    alive counter advanced by more than ``max_counter_delta``
-internal        any unexpected exception (decode never raises)
-==============  ==============================================================
-
-Frame type rejections (remote/fd) are counted under the message name when
-the ID is known (with either ID type), else under "unknown".  A frame that is
-rejected before the counter check (CRC, range, ...) leaves the counter state
-untouched; a counter_repeat/counter_skip frame resynchronises it, so the next
-good frame is accepted.
-
-Threading: the send side (``encode``) and the receive side (``decode``) use
-separate state, so one thread may encode while another decodes.  Do not call
-``decode`` (or ``reset_counters``) from several threads at once, nor
-``encode`` for the same message.
+One :class:`Codec` serves both sides of the bus (controller and plant emulator).  It loads the DBC
+with cantools once, checks it, and compiles every message: each signal into a
+:class:`~hil.codec.framecode.Layout`, the message into generated ``encode`` and ``decode`` functions
+(:mod:`hil.codec.framecode`) and, with E2E, the CRC look-up tables.  No cantools call on the hot path.
+Decode never raises: it returns the values or counts the reason it rejects a frame
+(:data:`REJECT_REASONS`, in the order they are checked).  The supported DBC subset (classical CAN,
+integer signals with linear scaling, one byte order per message), the bit positions, the E2E
+semantics and the thread rules: docs/codec.md.
 """
 
 from __future__ import annotations

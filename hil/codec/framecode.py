@@ -1,73 +1,12 @@
 """Per-message frame code, generated as Python source from the message's compiled layout.
 
-:class:`hil.codec.Codec` compiles each DBC message into a :class:`Layout` per
-signal and a :class:`Frame` (ID, DLC, byte order, E2E).  This module turns
-them into two plain Python functions per message, once, at construction:
-
-* ``encode(signals) -> can.Message``: the frame's integer from physical
-  values, with E2E the alive counter and the CRC ORed in, the payload, a new
-  ``can.Message``.  The signal part is straight-line code for the common
-  case only - every key one of the message's signals, no value None, all
-  inside the DBC limits; anything else (an unknown or E2E signal name, None,
-  out of range, a value that cannot be compared or rounded) goes to
-  :func:`pack_checked`, the plain loop, which does the same arithmetic and
-  raises the error that names the signal.  So the generated code has no
-  error path of its own.
-* ``decode(data) -> dict | str``: the checks of a payload and its values:
-  ``{signal: physical value}`` in DBC order, or the reason the payload is
-  rejected - "crc", "range", "counter_repeat", "counter_skip" - which the
-  codec counts (it has checked the frame type and DLC before).
-
-Why generate code: with the layout's numbers as constants in straight-line
-code, a signal costs a few operations, against a loop iteration, a tuple
-unpacking of nine numbers and the operations the signal does not need (a
-sign extension of an unsigned signal, a range check that cannot fail, a
-multiplication by 1); the frame part saves a dozen attribute look-ups and
-a call.  With the CRC look-ups and the Message built slot by slot, encode
-takes about half the time it took with the loops and decode 55 %
-(docs/performance.md, "codec").
-
-Exactly the arithmetic of the plain loops - :func:`pack_checked`:
-``round((v - offset) / scale)`` (Python's round-half-even), the clamp to the
-raw limits, mask and shift; and the decode loop: shift and mask, sign
-extension, range check on the raw value, ``raw * scale + offset`` - with only
-these steps left out, each of which cannot change a result (value, type,
-sign of zero):
-
-* ``- offset`` when the offset is 0 (``v - 0 == v``; the value is rounded
-  to an int next, so a sign of zero does not matter);
-* ``/ 1`` for an unscaled signal whose limits lie within +-2**53 (an int
-  there is exact as a float, a float divided by 1 is itself);
-* the clamp where the raw values of the DBC limits lie inside the raw
-  limits (:func:`_clamp_needed`: the arithmetic is monotonic);
-* for a flag (an unscaled bit with the limits [0, 1]) ``round`` and the
-  shift: its bit is set where ``v > 0.5``, which is where ``round(v) == 1``;
-* ``* 1`` and ``+ 0`` of an unscaled signal (an int stays that int), and
-  ``+ 0`` where it changes neither the type nor the sign of a zero
-  (:func:`_adds_nothing`);
-* the sign extension of an unsigned signal, and each side of a range check
-  where the DBC limit holds every value the bits can on that side;
-* a mask where no higher bit can be set: the topmost field of the frame's
-  integer, a raw value that is not negative.
-
-Limits of a scaled signal that are ints are compared as floats where that is
-exact (within +-2**53): comparing with an equal float gives the same answer
-for any number, and float to float is faster.
-
-The frame: ``can.Message.__new__`` and the twelve slot stores that
-``can.Message(arbitration_id=..., is_extended_id=..., dlc=..., data=...,
-is_fd=False, is_rx=False)`` makes (``_MESSAGE_SLOTS``, checked against
-python-can at import: a python-can with other slots gets that keyword call, with a warning) - half the
-cost of that keyword call, the same object,
-a new one per call (callers keep frames: the fault injector delays and
-reorders them, the recorder writes them).  The alive counter of an E2E
-message counts 0, 1, ..., wrapping at its modulus (as
-:class:`hil.codec.e2e.AliveCounter`), in the encoder's closure; the receiver's last
-counter in the decoder's; the CRC is three table look-ups on the frame's
-integer (:func:`hil.codec.e2e.frame_crc_chunks`) on both sides.
-
-Names are written with ``repr``; ints and finite floats as literals (``repr``
-of a float reads back the same float); any other constant is bound by name.
+:class:`hil.codec.Codec` compiles each DBC message into a :class:`Layout` per signal and a
+:class:`Frame` (ID, DLC, byte order, E2E); this module turns them into two plain Python functions
+per message, once: ``encode(signals) -> can.Message`` (straight-line code for the common case,
+anything unusual to :func:`pack_checked`, the loop that names the error) and
+``decode(data) -> dict | str`` (the values, or why the payload is rejected).  Exactly the arithmetic
+of the plain loops (:mod:`hil.codec.plain`), with only steps left out that cannot change a result;
+why each may be left out, and how the frame is built: docs/codec.md, "The generated frame code".
 """
 from __future__ import annotations
 

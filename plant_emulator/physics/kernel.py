@@ -1,10 +1,10 @@
 """The plant's hot loop, compiled (hil.jit, numba): eqs (1)-(5) and the ode3 sub-steps.
 
 Why compiled: the emulator integrates 4 sub-steps of 3 stage evaluations every
-1 ms period; in CPython that is 30-45 us per period, the largest share of the
-emulator's CPU and of the lock-step round trip.  Compiled (``numba.njit``, no
-fastmath, so every operation is the IEEE one CPython does, in the same order),
-one period costs about 2 us and gives bit for bit the state of the pure-Python
+1 ms period; in CPython that is the largest share of the emulator's CPU and of
+the lock-step round trip (the figures: docs/performance.md).  Compiled
+(``numba.njit``, no fastmath, so every operation is the IEEE one CPython does,
+in the same order), it gives bit for bit the state of the pure-Python
 reference (:func:`plant_emulator.physics.ode3.ode3_step` over :func:`derivatives`;
 tests/test_plant.py checks it).
 
