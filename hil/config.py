@@ -16,6 +16,10 @@ from typing import Any, Iterator, Literal
 from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 
+__all__ = ["UNIX_PATH_MAX", "Adaptation", "ControllerConfig", "CylinderGeometry", "DaemonSettings", "Disturbance",
+           "DscGains", "EstimatorConfig", "GainSet", "LimitsConfig", "load_section", "load_sim_config",
+           "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory"]
+
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
 UNIX_PATH_MAX = 107
 

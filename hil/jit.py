@@ -20,6 +20,8 @@ import os
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
+__all__ = ["ENABLED", "F", "array", "kernel"]
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 #: Whether kernels are compiled (environment ``VCCS_HIL_JIT``, default on).

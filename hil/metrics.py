@@ -4,6 +4,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+__all__ = ["STEADY_FROM_S", "DurationHistogram", "error_band_mm", "percentile", "StepStats", "tracking_metrics",
+           "TrackingRecord"]
+
 STEADY_FROM_S = 5.0
 """Start of the steady window: the plant starts at rest while dx_d/dt(0) = 0.377 m/s (eq (35))."""
 

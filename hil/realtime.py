@@ -15,6 +15,8 @@ from contextlib import contextmanager
 
 from hil.config import RealtimeConfig
 
+__all__ = ["MCL_CURRENT", "MCL_FUTURE", "apply_realtime", "freeze_gc", "realtime_applied", "restore_scheduler"]
+
 log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2

@@ -20,6 +20,8 @@ import yaml
 
 from hil.errors import ConfigError, Raw
 
+__all__ = ["NON_NEGATIVE", "NOTHING", "POSITIVE", "between", "build", "check", "load_yaml", "Rule"]
+
 
 class _SafeLoader(yaml.SafeLoader):
     """yaml.SafeLoader that also reads ``9.0e6`` as a float (YAML 1.1 wants ``9.0e+6``)."""

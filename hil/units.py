@@ -1,5 +1,7 @@
 """Unit factors for the edges where people read numbers (SI inside, everywhere else)."""
 
+__all__ = ["BAR_Pa", "ms_beyond"]
+
 BAR_Pa = 1e5
 """Pascal per bar: pressures are Pa inside; bar only in messages, tables and plots for people."""
 

@@ -29,6 +29,9 @@ from plant_emulator.emulator import Emulator
 from plant_emulator.loops import StartupTimeout
 from plant_emulator.faults import Scenario, configured_scenario, load_scenario
 
+__all__ = ["EPILOG", "EXIT_BUS", "EXIT_CONFIG", "EXIT_OK", "EXIT_STARTUP", "PROG", "build_parser", "configure",
+           "main", "scenario"]
+
 PROG = "plant-emulator"
 EXIT_OK, EXIT_CONFIG, EXIT_BUS, EXIT_STARTUP = 0, 2, 3, 4
 

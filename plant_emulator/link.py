@@ -28,6 +28,8 @@ from hil.codec.binding import SignalBinding
 from hil.codec.signals import SignalMap
 from plant_emulator.physics.valve import ValveAmp
 
+__all__ = ["BusLink", "Clock", "LatencyTracker", "Received"]
+
 log = logging.getLogger(__name__)
 
 

@@ -18,6 +18,8 @@ from plant_emulator.link import BusLink, Clock
 from plant_emulator.physics.core import PlantCore
 from hil.errors import StartupTimeout
 
+__all__ = ["LockstepLoop", "RealtimeLoop", "RunStats"]
+
 log = logging.getLogger(__name__)
 
 

@@ -26,6 +26,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.config import load_emulator_config
 
+__all__ = ["add_parser", "emulator_safe_bus", "run"]
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

@@ -14,6 +14,8 @@ from typing import Any
 from hil.daemon.operator_socket import DEFAULT_CONTROL_SOCKET
 from hil.daemon.operator import COMMANDS
 
+__all__ = ["EPILOG", "EXIT_NO_DAEMON", "EXIT_OK", "EXIT_REFUSED", "add_parser", "readable", "request", "run"]
+
 EXIT_OK, EXIT_REFUSED, EXIT_NO_DAEMON = 0, 1, 2
 
 EPILOG = f"""\

@@ -23,6 +23,9 @@ from hil.tools.experiment import PairSpec, run_pair
 from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.faults import load_scenario
 
+__all__ = ["TIMING_FAULTS", "add_parser", "demo_table", "fault_outcome", "merge", "run", "start_monitor",
+           "stop_monitor", "timing_fault_hint"]
+
 #: Fault codes that say the machine did not keep the loop's timing (not the plant or the bus content).
 TIMING_FAULTS = ("stale_encoder", "stale_pressure", "scheduling_stall")
 

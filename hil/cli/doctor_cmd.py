@@ -26,6 +26,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.transport.netns import reexec_in_private_netns
 from hil.realtime import realtime_applied
 
+__all__ = ["add_parser", "run", "text_report"]
+
 
 def _positive(kind: type) -> Any:
     def parse(text: str) -> Any:

@@ -16,6 +16,8 @@ from hil import __version__
 from hil.resources import DATA_ROOT
 from hil.schema import ConfigError
 
+__all__ = ["SUBCOMMANDS", "build_parser", "main"]
+
 #: subcommand -> its module in hil.cli, in the order `hil --help` lists them
 SUBCOMMANDS = {"demo": "demo_cmd", "sim": "sim_cmd", "run": "run_cmd", "ctl": "ctl_cmd", "monitor": "monitor_cmd",
                "bench": "bench_cmd", "doctor": "doctor_cmd", "replay": "replay_cmd", "report": "report_cmd"}

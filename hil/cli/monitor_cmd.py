@@ -26,6 +26,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.tools.monitor import RATE_WINDOW_S, STALE_S, BusWatch
 from hil.schema import ConfigError
 
+__all__ = ["EPILOG", "JSON_EVERY_S", "ONCE_S", "REFRESH_S", "add_parser", "render", "run"]
+
 REFRESH_S = 0.25      # the terminal view
 JSON_EVERY_S = 1.0    # one snapshot a second when not a terminal
 ONCE_S = 1.0          # --once: listen this long, then one snapshot

@@ -5,6 +5,8 @@ import json
 import sys
 from typing import Any, TextIO
 
+__all__ = ["print_json", "Progress", "results_table"]
+
 
 def print_json(obj: Any, stream: TextIO | None = None) -> None:
     """Exactly one JSON object on one line, so `| jq` and `json.loads` both work."""

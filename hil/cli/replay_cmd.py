@@ -20,6 +20,9 @@ from hil.trace.replay import ReplayRun, replay_settings, run_core
 from hil.trace.play import compare_live, play_to_bus
 from hil.trace.compare import result
 
+__all__ = ["EXIT_BUS", "EXIT_MISMATCH", "EXIT_OK", "EXIT_UNREADABLE", "add_parser", "load", "load_or_say_why",
+           "mismatch_text", "run", "say_problems", "text_report"]
+
 EXIT_OK, EXIT_MISMATCH, EXIT_UNREADABLE, EXIT_BUS = 0, 1, 2, 3
 
 

@@ -14,6 +14,8 @@ from hil.control import LAWS
 from hil.trace.reader import FORMATS
 from hil.trace.compare import result
 
+__all__ = ["add_parser", "run"]
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

@@ -19,6 +19,8 @@ from hil.daemon import build
 from hil.realtime import apply_realtime, freeze_gc
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
+__all__ = ["add_daemon_options", "add_parser", "daemon_config", "run"]
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

@@ -11,6 +11,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.control import LAWS
 from hil.tools.sim import RunRecord, run_offline
 
+__all__ = ["add_parser", "run", "write_csv"]
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

@@ -6,6 +6,8 @@ from hil.control.law import Controller
 from hil.control.dsc import DscController
 from hil.control.pid import PidController
 
+__all__ = ["Controller", "DscController", "PidController", "LAWS", "make_controller"]
+
 LAWS = ("pid", "rc", "ardsc")
 
 
@@ -22,4 +24,3 @@ def make_controller(config: ControllerConfig, *, law: str | None = None, gains: 
     raise ValueError(f"unknown control law {law!r}: expected one of {', '.join(LAWS)}")
 
 
-__all__ = ["Controller", "DscController", "PidController", "LAWS", "make_controller"]

@@ -5,6 +5,8 @@ from dataclasses import replace
 
 from hil.config import Disturbance
 
+__all__ = ["CASES", "disturbance_for_case"]
+
 CASES = {
     1: "case 1: no unknown disturbance, f(t) = 0 (sec. 4)",
     2: "case 2: unknown disturbance f(t) = 60 sin(0.8 pi t) N (eq (35))",

@@ -32,6 +32,10 @@ from hil.control.law import Controller
 from hil.control.projection import adapt
 from hil.jit import array, kernel
 
+__all__ = ["C_A1", "C_A2", "C_ADAPTIVE", "C_D", "C_DECAY2", "C_DECAY3", "C_DT", "C_DTH", "C_EPS2", "C_EPS3",
+           "C_GAMMA", "C_HI", "C_K1", "C_K2", "C_K3", "C_LO", "C_OFFSET", "C_PS", "C_TAU2", "C_TAU3", "C_U_MAX",
+           "C_V01", "C_V02", "S_STARTED", "S_X2F", "S_X3F", "DscController"]
+
 # Indices of the state array (estimates theta_1..6, the two filter states, "started").
 S_X2F, S_X3F, S_STARTED = 6, 7, 8
 # Indices of the constant array; 16.. hold dth (6), gamma (6), theta_min (6), theta_max (6).

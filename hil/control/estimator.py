@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from hil.config import ControllerConfig, EstimatorConfig
 
+__all__ = ["VelocityEstimator"]
+
 
 class VelocityEstimator:
     """Steady-state Kalman filter on (x, v) with the pressure force as known input."""

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+__all__ = ["Controller"]
+
 
 class Controller(ABC):
     """A control law: measurement and reference in, valve command (V) out."""

@@ -4,6 +4,8 @@ from __future__ import annotations
 from hil.config import PidGains
 from hil.control.law import Controller
 
+__all__ = ["PidController"]
+
 
 class PidController(Controller):
     """u = kp*e + ki*int(e dt) + kd*(dx_d/dt - v), e = x_d - x.

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from hil.jit import kernel
 
+__all__ = ["adapt", "project"]
+
 
 @kernel
 def project(theta_hat: float, rate: float, theta_min: float, theta_max: float) -> float:

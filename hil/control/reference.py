@@ -5,6 +5,8 @@ import math
 
 from hil.config import Trajectory
 
+__all__ = ["Reference", "StopRamp"]
+
 
 class Reference:
     """x_d(t) and dx_d/dt(t): eq (35) blended in from a start position over ``ramp_s``.

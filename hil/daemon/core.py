@@ -27,6 +27,8 @@ from hil.control.catch_up import step_through_gap
 from hil.control.rate_limit import RateLimiter
 from hil.control.reference import Reference, StopRamp
 
+__all__ = ["WATCHED", "DaemonCore"]
+
 log = logging.getLogger(__name__)
 
 #: the states in which the watchdogs and the sensor checks run (bus open, valve zero or closed loop)

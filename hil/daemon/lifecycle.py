@@ -13,6 +13,8 @@ import logging
 from dataclasses import dataclass
 from enum import IntEnum
 
+__all__ = ["Fault", "FaultCode", "Lifecycle", "State"]
+
 log = logging.getLogger(__name__)
 
 

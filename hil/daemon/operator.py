@@ -29,6 +29,8 @@ from hil.errors import Refused
 if TYPE_CHECKING:
     from hil.daemon.core import DaemonCore
 
+__all__ = ["COMMANDS", "Operator"]
+
 COMMANDS = ("status", "arm", "start", "stop", "estop", "reset")
 
 

@@ -34,6 +34,9 @@ from typing import Any
 
 from hil.errors import ControlError
 
+__all__ = ["DEFAULT_CONTROL_SOCKET", "MAX_REQUEST_BYTES", "SOCKET_MODE", "THREAD_STACK_BYTES", "ControlServer",
+           "Request"]
+
 log = logging.getLogger(__name__)
 
 SOCKET_MODE = 0o660

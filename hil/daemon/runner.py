@@ -53,6 +53,8 @@ from hil.realtime import restore_scheduler
 from hil.trace.recorder import TraceRecorder
 from hil.units import ms_beyond
 
+__all__ = ["DRAIN_MAX", "LINK_GONE", "MAX_FRAME_AGE_S", "BusRunner", "LoopTiming", "rss_kB", "WallToMonotonic"]
+
 log = logging.getLogger(__name__)
 
 #: errno values that mean the interface itself is gone (down, removed), not a full queue

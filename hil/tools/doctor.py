@@ -31,6 +31,10 @@ from hil.config import DaemonSettings, RealtimeConfig
 from hil.metrics import DurationHistogram
 from hil.tools.machine import cpu_list
 
+__all__ = ["CONFIDENCE", "EVENTS_KEPT", "HISTOGRAM_MAX_US", "VALVE_BOUND_NAME", "assess", "Bound", "bounds_of",
+           "json_safe", "LatenessRecorder", "measure_lateness", "poisson_cdf", "rate_per_min",
+           "rate_upper_per_min", "suggested_timeout_s"]
+
 #: The valve amplifier's command timeout (``daemon.valve_command_timeout_s``): no valid ValveCommand this long
 #: and it drives the spool to 0 (plant_emulator.physics.valve.ValveAmpConfig.command_timeout_s models it).
 VALVE_BOUND_NAME = "valve amplifier command timeout"

@@ -20,6 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+__all__ = ["PairResult", "PairSpec", "run_pair"]
+
 
 @dataclass(frozen=True)
 class PairSpec:

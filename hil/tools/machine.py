@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from typing import Any
 
-
+__all__ = ["VM_PRODUCT_NAMES", "cmdline_value", "cpu_flags", "cpu_list", "is_preempt_rt", "is_virtualised",
+           "machine_facts"]
 
 
 #: DMI product names of virtual machines (with the CPU's `hypervisor` flag, the test for a VM)

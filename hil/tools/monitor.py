@@ -30,6 +30,8 @@ from hil.daemon.lifecycle import FaultCode, State
 from hil.codec.signals import SignalMap, SignalRef, StatusSignals, ValveSignals
 from hil.units import BAR_Pa
 
+__all__ = ["RATE_WINDOW_S", "STALE_S", "BusWatch"]
+
 RATE_WINDOW_S = 1.0   # the rate counts the frames received in this recent window
 STALE_S = 1.0         # a message whose last frame is older than this is stale: rate 0
 

@@ -8,6 +8,8 @@ from typing import Any
 
 import matplotlib
 
+__all__ = ["THETA_LABELS", "plot_lateness", "plot_run"]
+
 matplotlib.use("Agg")  # files only; no display on a rig computer or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402

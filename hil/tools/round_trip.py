@@ -22,6 +22,9 @@ from hil.realtime import apply_realtime, freeze_gc
 from hil.tools.doctor import HISTOGRAM_MAX_US
 from hil.errors import RoundTripError
 
+__all__ = ["ECHO_GRACE_S", "ECHO_ID", "ECHO_READY_TIMEOUT_S", "IN_PROCESS_INTERFACES", "PING_ID", "echo",
+           "EchoProcess", "measure_round_trip", "ping", "round_trip_skip_reason"]
+
 #: the round trip's frames: standard IDs used by neither dbc/vccs.dbc nor dbc/rig_example.dbc
 PING_ID, ECHO_ID = 0x7A0, 0x7A1
 

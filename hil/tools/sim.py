@@ -18,6 +18,8 @@ from hil.metrics import STEADY_FROM_S, tracking_metrics
 from hil.control.reference import Reference
 from plant_emulator.physics.plant import Plant
 
+__all__ = ["run_offline", "RunRecord"]
+
 
 @dataclass
 class RunRecord:

@@ -12,6 +12,8 @@ from typing import Any
 from hil.daemon.core import DaemonCore
 from hil.trace.replay import ReplayRun, frame_counts
 
+__all__ = ["compare", "commands_equal_within", "decoded_command", "result"]
+
 
 def decoded_command(core: DaemonCore, data: bytes) -> dict[str, float]:
     """A command payload's signals (the DBC's names, the CRC left out), or {"error": why}."""
@@ -149,4 +151,3 @@ def _bands_equal(a: dict | None, b: dict | None) -> bool:
     return True
 
 
-__all__ = ["compare", "commands_equal_within", "decoded_command", "result"]

@@ -15,6 +15,8 @@ from hil.trace.reader import Trace
 from hil.trace.compare import commands_equal_within, decoded_command
 from hil.trace.replay import ReplayRun, controller_keys
 
+__all__ = ["PlayResult", "compare_live", "play_to_bus", "played_frames"]
+
 
 def played_frames(trace: Trace, received: list[bool], rate: float = 1.0) -> list[can.Message]:
     """Copies of the frames the daemon received, to send (error frames cannot be sent and are left out).
@@ -150,4 +152,3 @@ def compare_live(run: ReplayRun, heard: list[bytes], tolerance_V: float = 0.0, w
             "not_heard": not_heard, "mismatches": mismatches, "first_mismatch": first, "tolerance_V": tolerance_V}
 
 
-__all__ = ["PlayResult", "compare_live", "play_to_bus", "played_frames"]

@@ -46,6 +46,9 @@ from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
 
+__all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "meta_path", "Problem", "read_meta",
+           "read_trace", "Trace"]
+
 #: suffix -> what it is; every one is read and written by python-can (``.mf4`` only with asammdf)
 FORMATS: dict[str, str] = {
     ".log": "candump -L text (can-utils); direction T/R per line",

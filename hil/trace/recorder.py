@@ -16,6 +16,8 @@ from typing import Any
 
 import can
 
+__all__ = ["daemon_run_meta", "TraceRecorder", "write_meta"]
+
 _STOP = object()
 
 

@@ -46,6 +46,9 @@ from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon, daemon_config
 from hil.trace.reader import Trace, read_meta
 
+__all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
+           "run_core", "drained_samples"]
+
 MAX_GAP_TICKS = 200_000  # watchdog ticks simulated across one gap in the trace, at most
 
 
@@ -296,9 +299,3 @@ def drained_samples(frames: list[can.Message], received: list[bool], encoder_key
     return drained if sent_any else set()
 
 
-
-
-
-
-__all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
-           "run_core", "drained_samples"]

@@ -22,6 +22,8 @@ from typing import Any
 
 import matplotlib
 
+__all__ = ["STATE_NAMES", "plot_report", "report_summary", "series"]
+
 matplotlib.use("Agg")  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402

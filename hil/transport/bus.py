@@ -31,6 +31,9 @@ from hil.schema import ConfigError, Raw, load_yaml
 from hil.transport.udp_multicast.kernel_filter import EXTENDED_MASK, STANDARD_MASK
 from hil.errors import BusError
 
+__all__ = ["IP_MULTICAST_INTERFACES", "PROFILE_DIR", "is_ip_multicast", "only_loopback", "open_bus",
+           "profile_names", "resolve_profile"]
+
 PROFILE_DIR = CONFIG_DIR / "bus"
 #: The interfaces whose bus is IP multicast on a UDP socket.
 IP_MULTICAST_INTERFACES = frozenset(("udp_multicast", udp_bus.INTERFACE))

@@ -15,6 +15,8 @@ import can
 
 from hil.errors import HilError
 
+__all__ = ["log_malformed", "MalformedFrame"]
+
 
 class MalformedFrame(HilError, can.CanOperationError):
     """A received unit that is not a CAN frame (the message says what is wrong); the bus itself works."""

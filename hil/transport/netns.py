@@ -16,6 +16,8 @@ from collections.abc import Sequence
 
 from hil.transport.bus import only_loopback
 
+__all__ = ["SETUP", "USAGE", "main", "private_netns_command", "reexec_in_private_netns"]
+
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 
 

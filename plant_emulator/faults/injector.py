@@ -25,9 +25,9 @@ from plant_emulator.faults.scenario import (
     Scenario, Silence, SupplyDrop, UnknownIdFlood, ValveStuck, WrongDlc,
 )
 
-log = logging.getLogger(__name__)
-
 __all__ = ["FaultInjector"]
+
+log = logging.getLogger(__name__)
 
 
 Transmit = Callable[[can.Message], None]

@@ -19,6 +19,8 @@ from plant_emulator.physics.plant import Plant
 from plant_emulator.physics.sensors import SensorModel
 from plant_emulator.physics.valve import ValveAmp
 
+__all__ = ["PlantCore"]
+
 log = logging.getLogger(__name__)
 
 

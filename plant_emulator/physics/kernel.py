@@ -21,6 +21,10 @@ from typing import Any
 from hil.config import Disturbance, PlantParams
 from hil.jit import array, kernel
 
+__all__ = ["C_A1", "C_A2", "C_AMPLITUDE", "C_B", "C_BETA", "C_CI", "C_INV_M", "C_KQ", "C_OFFSET", "C_OMEGA",
+           "C_PHASE", "C_PS", "C_V01", "C_V02", "C_X_MAX", "C_X_MIN", "N_PARAMETERS", "derivatives", "parameters",
+           "substeps"]
+
 # Indices into the parameter array of :func:`parameters`.
 C_PS, C_A1, C_A2, C_V01, C_V02, C_BETA, C_CI, C_INV_M, C_B, C_X_MIN, C_X_MAX, C_KQ = range(12)
 C_AMPLITUDE, C_OMEGA, C_PHASE, C_OFFSET = range(12, 16)

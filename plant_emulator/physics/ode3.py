@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+__all__ = ["Derivative", "ode3_step"]
+
 Derivative = Callable[[float, tuple[float, ...]], Sequence[float]]
 
 

@@ -43,6 +43,8 @@ from hil.config import Disturbance, PlantParams
 from hil.jit import array
 from plant_emulator.physics import kernel
 
+__all__ = ["Plant", "State"]
+
 State = tuple[float, float, float, float]
 
 

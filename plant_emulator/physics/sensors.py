@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 from hil.schema import NON_NEGATIVE, POSITIVE, check
 
+__all__ = ["SensorModel", "SensorModelConfig"]
+
 
 @dataclass(frozen=True)
 class SensorModelConfig:

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 from hil.schema import NON_NEGATIVE, POSITIVE, check
 
+__all__ = ["ValveAmp", "ValveAmpConfig"]
+
 # Tolerance of the watchdog comparison: a command exactly command_timeout_s old is
 # still valid even when the time stamps carry float round-off (1.0 + 20*0.001 - 1.0 > 0.02).
 _TIME_EPS_S = 1e-9

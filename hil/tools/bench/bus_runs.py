@@ -28,6 +28,9 @@ from hil.process_config import load_daemon_config
 from hil.tools.experiment import PairResult, PairSpec, run_pair
 from hil.schema import load_yaml
 
+__all__ = ["REALTIME_OFF", "bus_figures", "derived_config", "Durations", "latency_figures", "lockstep_figures",
+           "loop_figures"]
+
 #: daemon.realtime with every setting off (the "without" side of the loop figure).
 REALTIME_OFF = {"sched_fifo_priority": 0, "lock_memory": False, "cpu_affinity": [], "gc_freeze": False}
 

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import cantools
 
+__all__ = ["BITRATES", "CITATION", "FORMULA", "bus_load", "cyclic_frames", "frame_bits"]
+
 #: Bitrates of the figure (classical CAN).
 BITRATES = (500_000, 1_000_000)
 CITATION = ("Davis, Burns, Bril, Lukkien (2007), Controller Area Network (CAN) schedulability analysis: "

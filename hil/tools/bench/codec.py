@@ -31,6 +31,8 @@ import cantools
 from hil.codec import Codec
 from hil.codec.e2e import AliveCounter, frame_crc
 
+__all__ = ["BATCH", "HOT_MESSAGES", "SAMPLE_SIGNALS", "batch_medians_us", "codec_us"]
+
 #: The messages of every control period (1 ms): the command out, the two sensor frames in.
 HOT_MESSAGES = ("ValveCommand", "EncoderPosition", "CylinderPressures")
 

@@ -23,6 +23,9 @@ from hil.metrics import percentile
 from hil.tools.sim import run_offline
 from hil.units import BAR_Pa
 
+__all__ = ["controller_step_us", "daemon_core_step_us", "machine", "offline_steps_per_s",
+           "plant_real_time_factor", "sched_fifo_allowed"]
+
 
 def sched_fifo_allowed() -> bool:
     """Whether this process may switch to SCHED_FIFO (asked in a forked child, so this one is left as is)."""

@@ -31,6 +31,9 @@ from typing import Any
 
 from hil.transport.netns import reexec_in_private_netns
 
+__all__ = ["BANDS_MM", "BUSY", "condition_summary", "demo_command", "judge", "main", "parse_args", "run_demo",
+           "start_load", "stop_load", "table"]
+
 #: The steady error band each gain set is held to [mm] (paper: sec. 4; tuned: README "Beat the paper").
 BANDS_MM = {"paper": 0.5, "tuned": 0.2}
 BUSY = "while 1: pass"

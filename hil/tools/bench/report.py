@@ -15,6 +15,8 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+__all__ = ["FIGURES", "TARGETS", "assemble", "markdown", "Row", "rows", "table", "targets_met"]
+
 #: Keys of the JSON object, besides "machine".
 FIGURES = ("controller_step_us", "codec_us", "latency_us", "e2e_latency_us", "loop", "cpu_pct",
            "lockstep_steps_per_s", "bus_load_pct")

@@ -38,6 +38,8 @@ from hil.transport.udp_multicast import wire as udp_wire
 from hil.transport.netns import reexec_in_private_netns
 from hil.transport.udp_multicast.bus import INTERFACE, UdpMulticastBus
 
+__all__ = ["BATCH", "FRAME", "GROUP", "OTHER", "PORT", "WANTED", "main", "transport_us"]
+
 GROUP, PORT = "239.74.163.99", 43113
 FRAME = can.Message(arbitration_id=0x110, is_extended_id=False, data=bytes(range(8)))
 WANTED = [{"can_id": FRAME.arbitration_id, "can_mask": 0x7FF, "extended": False}]

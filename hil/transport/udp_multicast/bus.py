@@ -41,6 +41,8 @@ from can.interfaces.udp_multicast import bus as stock
 from hil.transport.udp_multicast import kernel_filter as udp_filter
 from hil.transport.udp_multicast.wire import pack, unpack_any, unpack_canonical
 
+__all__ = ["INTERFACE", "PROFILE_KEYS", "UdpMulticastBus"]
+
 log = logging.getLogger(__name__)
 
 #: The interface name (python-can's own ``udp_multicast`` stays python-can's).

@@ -30,6 +30,9 @@ from typing import Any
 
 from hil.transport.udp_multicast import wire as udp_wire
 
+__all__ = ["EXTENDED_MASK", "SO_ATTACH_FILTER", "SO_DETACH_FILTER", "STANDARD_MASK", "attach", "detach",
+           "exact_pairs", "filter_program"]
+
 SO_ATTACH_FILTER, SO_DETACH_FILTER = 26, 27  # linux/asm-generic/socket.h
 STANDARD_MASK, EXTENDED_MASK = 0x7FF, 0x1FFF_FFFF
 _UDP_HEADER = 8        # a UDP socket filter sees the datagram from its UDP header on

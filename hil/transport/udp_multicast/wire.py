@@ -40,6 +40,9 @@ from can.interfaces.udp_multicast.utils import pack_message
 
 from hil.transport.malformed import MalformedFrame
 
+__all__ = ["CANONICAL", "ENCODINGS", "FLAG_EXT", "FLAG_STD", "HEAD", "ID_AT", "KEY_DATA", "KEY_ID", "KEYS",
+           "MAX_DATA", "MIDDLE", "TAIL", "layout_matches", "unpack_any"]
+
 log = logging.getLogger(__name__)
 
 # the fixed bytes of pack_message's map for a classic data frame (msgpack: 0x8b map of 11, 0xa0|n fixstr,
