@@ -4,7 +4,7 @@ The per-period arithmetic (the plant's ode3 sub-steps, the DSC law) is where
 CPython spends most of a 1 ms period; compiled with ``numba.njit`` (no
 fastmath: the IEEE operations of the Python source in its order, so results
 are bit for bit those of the source, which tests/test_plant.py and
-tests/test_controllers.py check) it costs a few percent of that.
+tests/test_control_laws.py check) it costs a few percent of that.
 
 ``VCCS_HIL_JIT=0`` in the environment turns compiling off: the kernels run as
 plain Python on lists (same source, same results, the speed of the earlier

@@ -45,7 +45,7 @@ Run CMD inside a new private network namespace with loopback alone (multicast on
 224.0.0.0/4): IP multicast sent there never leaves the machine. As root: unshare -n; else unshare -rn.
 
 example:
-  python -m hil.transport.netns python3 -m pytest -m "not vcan" tests/test_udp_bus.py
+  python -m hil.transport.netns python3 -m pytest -m "not vcan" tests/test_udp_multicast.py
 """
 
 
