@@ -299,7 +299,7 @@ class BusLink:
             read += 1
         return read
 
-    def command(self, rx: Received) -> tuple[bool, float]:
+    def command_of(self, rx: Received) -> tuple[bool, float]:
         """(enable, u in V) of a received command frame (enabled when the map has no enable signal)."""
         sig = rx.signals
         key, scale, offset = self._command

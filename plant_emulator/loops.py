@@ -82,8 +82,8 @@ class RealtimeLoop:
             if now < deadline:
                 rx = link.receive((deadline - now) * 1e-9)
                 if rx is not None and rx.name == link.command_message:
-                    enable, u = link.command(rx)
-                    core.command((rx.t_ns - t0) * 1e-9, enable, u)
+                    enable, u = link.command_of(rx)
+                    core.apply_command((rx.t_ns - t0) * 1e-9, enable, u)
                 continue
             late = now - deadline
             behind = late // period_ns           # further deadlines that passed meanwhile
@@ -196,14 +196,14 @@ class LockstepLoop:
             rx = link.receive(min((resend_at - now) * 1e-9, self.WAIT_SLICE_S))
             if rx is None or rx.name != link.command_message:
                 continue
-            enable, u = link.command(rx)
+            enable, u = link.command_of(rx)
             echo = link.echo(rx.signals)
             if echo is not None and echo != link.encoder_counter:
                 stats.stale_commands += 1
                 if not enable:  # a disable is honoured whatever instant it answers (safe state first)
-                    core.command(core.t_s, False, 0.0)
+                    core.apply_command(core.t_s, False, 0.0)
                 continue
-            core.command(core.t_s, enable, u)
+            core.apply_command(core.t_s, enable, u)
             core.advance()
             self._publish()
             last_pub = clock()

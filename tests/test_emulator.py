@@ -250,8 +250,8 @@ def test_inputs_changing_within_a_step_are_the_reference_ode3_sub_steps():
 def test_command_applies_from_the_first_substep_after_its_arrival():
     h = CFG.plant.step_s / CFG.plant.substeps
     core = PlantCore(CFG)
-    core.command(1.2 * h, True, 2.0)          # after sub-step 1 started: applies from sub-step 2
-    core.command(3.5 * h, True, -1.0)         # after the last sub-step started: next period
+    core.apply_command(1.2 * h, True, 2.0)          # after sub-step 1 started: applies from sub-step 2
+    core.apply_command(3.5 * h, True, -1.0)         # after the last sub-step started: next period
     core.advance()
     ref = Plant(CFG.plant, disturbance=CFG.disturbance)
     ref.step_with_inputs(array([0.0, 0.0, 2.0, 2.0]))
@@ -263,13 +263,13 @@ def test_command_applies_from_the_first_substep_after_its_arrival():
 
 def test_valve_watchdog_runs_on_emulator_time():
     core = PlantCore(CFG)
-    core.command(0.0, True, 3.0)
+    core.apply_command(0.0, True, 3.0)
     for _ in range(round(CFG.valve.command_timeout_s / CFG.emulator.encoder_period_s)):  # exactly as old: valid
         core.advance()
     assert core.valve.spool_V == 3.0 and core.valve_timeouts == 0
     core.advance()
     assert core.valve.spool_V == 0.0 and core.valve.timed_out and core.valve_timeouts == 1
-    core.command(core.t_s, True, 1.0)
+    core.apply_command(core.t_s, True, 1.0)
     core.advance()
     assert core.valve.spool_V == 1.0 and not core.valve.timed_out
 

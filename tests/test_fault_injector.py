@@ -102,7 +102,7 @@ class Rig:
             x, p1, p2 = self.core.sample()
             self.link.send_pressures(p1, p2)
             self.link.send_encoder(x)
-            self.core.command(self.core.t_s, True, u_V)
+            self.core.apply_command(self.core.t_s, True, u_V)
             self.core.advance()
             frames = []
             while (msg := self.rx.recv(0)) is not None:
@@ -190,7 +190,7 @@ def test_sensor_faults_alter_the_readings(rig):
     readings = []
     for _ in range(8):
         readings.append(r.core.sample())
-        r.core.command(r.core.t_s, True, 5.0)  # the cylinder moves; the encoder must not
+        r.core.apply_command(r.core.t_s, True, 5.0)  # the cylinder moves; the encoder must not
         r.core.advance()
     x = [s[0] for s in readings]
     assert x[2] == x[3] == x[7] and x[1] != x[2]
@@ -223,7 +223,7 @@ def test_plant_faults_change_and_restore_the_plant(rig):
     assert valve.spool_V == 2.0
     r.core.sample()  # instant 1: the faults start
     assert plant.supply_pressure_Pa == 4.5e6 and plant.disturbance_N(0.625) == pytest.approx(2000.0 + 60.0)
-    r.core.command(r.core.t_s, True, -3.0)
+    r.core.apply_command(r.core.t_s, True, -3.0)
     r.core.advance()
     assert valve.spool_V == 2.0  # stuck: the command changed nothing
     r.publish(2, u_V=-3.0)       # instant 3: over, the spool follows again

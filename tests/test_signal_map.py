@@ -192,16 +192,16 @@ def test_emulator_frames_read_back_by_the_daemon_in_si(name):
             assert msg is not None
             cmd = core.on_frame(msg, 0.0) or cmd
         step_x = ecfg.sensors.encoder_resolution_m
-        assert core._x_m == pytest.approx(x_m, abs=step_x / 2)
+        assert core.position_m == pytest.approx(x_m, abs=step_x / 2)
         assert core.p1_Pa == pytest.approx(p1_Pa, abs=1e-6) and core.p2_Pa == pytest.approx(p2_Pa, abs=1e-6)
         assert core.spool_feedback_V == pytest.approx(valve.spool_V, abs=1e-3)
         assert core.codec.rejected == {}
         # the daemon's answer (inactive: zero, disabled), then a command of 3.21 V as active would send it
         core.lifecycle.activate()
-        core_bus.send(core.command(3.21, 0.0))
+        core_bus.send(core.command_frame(3.21, 0.0))
         rx = link.receive(1.0)
         assert rx is not None and rx.name == link.command_message
-        assert link.command(rx) == (True, pytest.approx(3.21, abs=1e-9))
+        assert link.command_of(rx) == (True, pytest.approx(3.21, abs=1e-9))
         assert link.echo(rx.signals) == link.encoder_counter
         assert link.latency.n == 1
     finally:

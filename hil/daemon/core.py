@@ -125,7 +125,7 @@ class DaemonCore:
         self.last_command_V = 0.0    # u of the last active step, V
         self.last_command_time_s: float | None = None
         self.last_command_enabled = False
-        self._x_m: float | None = None  # the newest encoder position
+        self._position_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
         self._update_periods = 1  # the periods the estimator's last update predicted over
         self._x_hat = self._v_hat = 0.0
@@ -147,7 +147,7 @@ class DaemonCore:
             self.lifecycle.deactivate()
         out: list[can.Message | None] = []
         if self.last_command_enabled or self.last_command_time_s is None:
-            out.append(self.command(0.0, now_s))
+            out.append(self.command_frame(0.0, now_s))
         out.append(self.status_message())
         self.lifecycle.finalize()
         out.append(self.status_message())
@@ -188,7 +188,7 @@ class DaemonCore:
     @property
     def position_m(self) -> float | None:
         """The newest accepted encoder position (None before the first)."""
-        return self._x_m
+        return self._position_m
 
     @property
     def state(self) -> State:
@@ -284,7 +284,7 @@ class DaemonCore:
         self.missed_samples += steps - 1
         self.encoder_time_s = now_s
         self._pending_steps += steps
-        self._x_m = x
+        self._position_m = x
         if self.lifecycle.state in WATCHED:
             valid, error = self._position_valid, self._sensor_error
             status_bad = (valid is not None and not sig[valid]) or (error is not None and bool(sig[error]))
@@ -306,7 +306,7 @@ class DaemonCore:
 
     def control(self, now_s: float, transmit: bool = True) -> can.Message | None:
         """One control step on the newest encoder sample; its command frame, unless ``transmit`` is False."""
-        x = self._x_m
+        x = self._position_m
         if x is None:
             return None
         steps, self._pending_steps = self._pending_steps, 0
@@ -346,13 +346,13 @@ class DaemonCore:
         if not transmit:
             self.superseded_commands += 1
             return None
-        return self.command(u, now_s)
+        return self.command_frame(u, now_s)
 
     def command_now(self, now_s: float) -> can.Message:
         """The command of the last control step (after steps run with ``transmit=False``): u of that step
         while active, else zero and disabled."""
         self.superseded_commands -= 1  # the last of them is sent after all
-        return self.command(self.last_command_V, now_s)
+        return self.command_frame(self.last_command_V, now_s)
 
     def _run_over(self, t_s: float) -> bool:
         """True (and finished) once ``t_s`` of closed loop reached ``duration_s``."""
@@ -377,10 +377,10 @@ class DaemonCore:
                 # no closed-loop samples to count: a run of duration_s ends on the wall clock
                 self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
             if self.last_command_enabled:  # latched between control steps (a rejected frame, a status): zero now
-                return self.command(0.0, now_s)
+                return self.command_frame(0.0, now_s)
             if encoder_silent and (self.last_command_time_s is None
                                    or now_s - self.last_command_time_s >= self.period_s):
-                return self.command(0.0, now_s)
+                return self.command_frame(0.0, now_s)
         return None
 
     def next_tick_s(self, now_s: float) -> float:
@@ -388,7 +388,7 @@ class DaemonCore:
         return now_s + min(self.period_s, self.stale_s)
 
     # ------------------------------------------------------------ frames out
-    def command(self, u_V: float, now_s: float) -> can.Message:
+    def command_frame(self, u_V: float, now_s: float) -> can.Message:
         """The valve command frame: u while active, else zero with the amplifier disabled."""
         active = self.lifecycle.state is State.ACTIVE  # Lifecycle.commanding, without the property call
         self.last_command_time_s = now_s

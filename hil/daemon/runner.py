@@ -318,7 +318,7 @@ class BusRunner:
         reply = self.operator.apply(request.command, now)
         core = self.core
         if core.last_command_enabled and not core.lifecycle.commanding:
-            self._send(core.command(0.0, now), None)
+            self._send(core.command_frame(0.0, now), None)
         request.answer(reply)
 
     def _send(self, msg: can.Message | None, t_rx: float | None) -> None:

@@ -275,13 +275,13 @@ class FaultInjector:
         or disabled command and the first fault code, through the signal map."""
         link, t_ns = self.link, rx.t_ns
         if self.origin_step is None:
-            if rx.name == link.command_message and link.command(rx)[0]:
+            if rx.name == link.command_message and link.command_of(rx)[0]:
                 self._start_clock(self.core.steps)
             return
         if self.first_injection_ns is None:
             return
         if rx.name == link.command_message:
-            enabled, u_V = link.command(rx)
+            enabled, u_V = link.command_of(rx)
             if self.first_zero_command_ns is None and (not enabled or u_V == 0.0):
                 self.first_zero_command_ns, self.first_zero_command_step = t_ns, self.core.steps
         elif self._fault_code is not None and rx.name == self._fault_code.message and self.first_status_fault is None:

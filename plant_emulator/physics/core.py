@@ -60,7 +60,7 @@ class PlantCore:
         """Emulator time of the current instant: ``steps * period_s``."""
         return self.steps * self.period_s
 
-    def command(self, t_s: float, enable: bool, u_V: float) -> None:
+    def apply_command(self, t_s: float, enable: bool, u_V: float) -> None:
         """A valid ValveCommand that arrived at emulator time ``t_s`` (applied by :meth:`advance`)."""
         self._pending.append((t_s, enable, u_V))
 

@@ -108,7 +108,7 @@ def plant_real_time_factor(emu_cfg, *, duration_s: float = 10.0) -> dict[str, fl
     core = PlantCore(emu_cfg)
     period = core.period_s
     steps = max(1, round(duration_s / period))
-    command, advance, sample = core.command, core.advance, core.sample
+    command, advance, sample = core.apply_command, core.advance, core.sample
     sin, w = math.sin, 2.0 * math.pi * 0.2
     t0 = time.perf_counter()
     for k in range(steps):
