@@ -19,6 +19,10 @@ from hil.transport.bus import resolve_profile
 
 __all__ = ["DaemonConfig", "ProcessFiles", "load_daemon_config", "load_process_config"]
 
+#: (DBC path, max counter delta) -> (the signal map, the codec built to check it): handed to the first
+#: make_codec of a config with that very map object (dataclasses.replace keeps it), then gone
+_checked: dict[tuple[str, int], tuple[Any, Codec]] = {}
+
 
 class ProcessFiles:
     """What both processes' config files have: a DBC path relative to the file, the signal map, the file itself."""
@@ -35,12 +39,20 @@ class ProcessFiles:
     #: AUTOSAR E2E MaxDeltaCounter of the frames this process receives (the daemon's is configurable)
     max_counter_delta = 1
 
+    @property
+    def _codec_key(self) -> tuple[str, int]:
+        return str(self.dbc_path), self.max_counter_delta
+
     def make_codec(self) -> Codec:
-        """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`).
+        """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`): the first
+        call of a loaded config takes the codec the load built to check the file, later calls build their own.
 
         A DBC that cantools or the codec refuses is a ConfigError on ``dbc``; a
         map that does not fit the DBC one on the map's key.
         """
+        held = _checked.pop(self._codec_key, None)
+        if held is not None and held[0] is self.signals:
+            return held[1]
         try:
             return self.signals.make_codec(self.dbc_path, max_counter_delta=self.max_counter_delta)
         except ConfigError:
@@ -81,5 +93,7 @@ def load_process_config(cls: type, path: str | Path) -> Any:
     cfg = replace(cfg, source=str(path), bus=resolve_profile(cfg.bus, path), signals=load_signal_map(cfg.signals, path))
     if not cfg.dbc_path.is_file():
         raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
-    cfg.make_codec()  # every name of the map against the DBC, now rather than when the bus is open
+    # every name of the map against the DBC, now rather than when the bus is open; the codec is kept for the
+    # config's first make_codec (a process builds its codec once)
+    _checked[cfg._codec_key] = (cfg.signals, cfg.make_codec())
     return cfg

@@ -104,11 +104,14 @@ class Codec:
         max_counter_delta: int = 1,
         crc_signal: str = "Crc",
         counter_signal: str = "Counter",
+        database: cantools.database.Database | None = None,
     ) -> None:
         if type(max_counter_delta) is not int or max_counter_delta < 1:
             raise ValueError(f"max_counter_delta must be an int >= 1, got {max_counter_delta!r}")
         self.dbc_path = os.fspath(dbc_path)
-        db = cantools.database.load_file(self.dbc_path, database_format="dbc", strict=True)
+        # ``database``: the file already parsed by the caller (the signal map's check), not parsed again
+        db = database if database is not None else cantools.database.load_file(self.dbc_path, database_format="dbc",
+                                                                                 strict=True)
         self._db = db
         self._e2e_default = (crc_signal, counter_signal)
         self._max_counter_delta = max_counter_delta

@@ -204,9 +204,9 @@ class SignalMap:
         self.check(db, dbc_path)
         names = [m.name for m in db.messages]
         try:
-            return Codec(dbc_path, e2e=self.codec_e2e(names), max_counter_delta=max_counter_delta)
+            return Codec(dbc_path, e2e=self.codec_e2e(names), max_counter_delta=max_counter_delta, database=db)
         except ValueError as exc:
-            Codec(dbc_path, e2e=dict.fromkeys(names, False))  # raises if the DBC itself is the trouble
+            Codec(dbc_path, e2e=dict.fromkeys(names, False), database=db)  # raises if the DBC itself is the trouble
             raise ConfigError(self.source, self._key("e2e"), "CRC and alive counter signals the codec can use",
                               Raw(str(exc))) from None
 
