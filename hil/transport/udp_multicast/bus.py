@@ -5,8 +5,11 @@ in pyproject.toml; :func:`hil.transport.bus.open_bus` builds it directly, instal
 not).  It subclasses python-can's :class:`~can.interfaces.udp_multicast.UdpMulticastBus`
 and keeps its socket set-up (group, port, hop limit, SO_TIMESTAMPNS), so it
 interoperates both ways with a stock ``udp_multicast`` peer; what differs is
-the per-frame path, which python-can spends 19 us (receive) and 8 us (send) on
-this machine:
+the per-frame path (python-can's own costs: docs/performance.md).  It overrides
+only python-can's documented hooks (``_recv_internal``, ``_apply_filters``,
+``send``, ``shutdown``, ``_detect_available_configs``); what it reads of the stock
+class's state (the socket, its buffer sizes) python-can has no public name for:
+``scripts/python-can-contract`` runs python-can's own suite against it:
 
 * receive: one ``select`` on the socket's descriptor and one ``recvmsg`` (the
   kernel receive timestamp, wall clock, becomes ``Message.timestamp``, as in
@@ -20,9 +23,6 @@ this machine:
   ``_recv_internal`` says so and python-can skips its filtering in Python.
   Where it is not (masks it cannot express, too many IDs for its jumps, the
   kernel refuses it) the bus fails open: no kernel filter, python-can filters every frame, logged once;
-* :meth:`recv` answers a kernel-filtered frame or a timeout from one
-  ``_recv_internal`` call, without BusABC's loop and its debug log call per
-  frame; everything else goes through ``BusABC.recv``;
 * send: :func:`hil.transport.udp_multicast.wire.pack` (``pack_message``'s bytes) and python-can's ``sendto``.
 """
 from __future__ import annotations
@@ -31,7 +31,6 @@ import logging
 import select
 import socket
 import struct
-import time
 from typing import Any
 
 import can
@@ -149,24 +148,6 @@ class UdpMulticastBus(stock.UdpMulticastBus):
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
             return None, False       # as python-can: FD frames are dropped on a bus without FD
         return msg, False
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """``BusABC.recv``: the next frame that matches the filters, or None after ``timeout`` s (None: wait).
-
-        A frame the kernel filter matched, or the end of the wait, comes from one
-        ``_recv_internal`` call; anything else goes through ``BusABC.recv`` (its
-        loop, the filters in Python) with the time that is left.
-        """
-        start = time.time()
-        msg, filtered = self._recv_internal(timeout)
-        if filtered:
-            return msg
-        if msg is not None and self._matches_filters(msg):
-            return msg
-        if timeout is None:
-            return super().recv(None)
-        left = timeout - (time.time() - start)
-        return super().recv(left) if left > 0 else None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """python-can's send with :func:`hil.transport.udp_multicast.wire.pack` (the same bytes as ``pack_message``)."""
