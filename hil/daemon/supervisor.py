@@ -57,20 +57,14 @@ class Supervisor:
         """The stale watchdog at ``now_s``: a sensor silent beyond the stale timeout, or none at all within
         ``daemon.startup_timeout_s`` of ``start_s``."""
         startup_s = self.daemon.startup_timeout_s
-        if encoder_time_s is None:
-            if now_s - start_s > startup_s:
-                return FaultCode.STALE_ENCODER, f"no {self.encoder_message} frame within {startup_s:g} s of start-up"
-        elif now_s - encoder_time_s > self.stale_s:
-            return FaultCode.STALE_ENCODER, (f"no valid {self.encoder_message} frame arrived for "
-                                             f"{ms_beyond(now_s - encoder_time_s, self.stale_s)} (limit "
-                                             f"{self.stale_s * 1e3:g} ms, {self.stale_key})")
-        elif pressure_time_s is None:
-            if now_s - start_s > startup_s:
-                return FaultCode.STALE_PRESSURE, f"no {self.pressure_names} frame within {startup_s:g} s of start-up"
-        elif now_s - pressure_time_s > self.stale_s:
-            return FaultCode.STALE_PRESSURE, (f"no valid {self.pressure_names} frame arrived for "
-                                              f"{ms_beyond(now_s - pressure_time_s, self.stale_s)} (limit "
-                                              f"{self.stale_s * 1e3:g} ms, {self.stale_key})")
+        for code, name, t in ((FaultCode.STALE_ENCODER, self.encoder_message, encoder_time_s),
+                              (FaultCode.STALE_PRESSURE, self.pressure_names, pressure_time_s)):
+            if t is None:  # none yet: the start-up bound alone (the next sensor is judged once this one spoke)
+                return (code, f"no {name} frame within {startup_s:g} s of start-up") if now_s - start_s > startup_s \
+                    else None
+            if now_s - t > self.stale_s:
+                return code, (f"no valid {name} frame arrived for {ms_beyond(now_s - t, self.stale_s)} (limit "
+                              f"{self.stale_s * 1e3:g} ms, {self.stale_key})")
         return None
 
     # ------------------------------------------------------------- a sample
