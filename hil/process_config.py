@@ -11,8 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from hil.codec import Codec
+from hil.codec.binding import SignalBinding
 from hil.codec.signals import load_signal_map
-from hil.config import ControllerConfig, DaemonSettings, EstimatorConfig, LimitsConfig, Trajectory
+from hil.config import ControllerConfig, DaemonSettings, EstimatorConfig, LimitsConfig, Problems, Trajectory
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.schema import ConfigError, Raw, build, load_yaml
 from hil.transport.bus import resolve_profile
@@ -42,6 +43,10 @@ class ProcessFiles:
     @property
     def _codec_key(self) -> tuple[str, int]:
         return str(self.dbc_path), self.max_counter_delta
+
+    def check_codec(self, codec: Codec) -> Problems:
+        """What the file asks of the DBC beyond the signal map's names (none here; the daemon's: its commands)."""
+        return iter(())
 
     def make_codec(self) -> Codec:
         """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`): the first
@@ -80,6 +85,33 @@ class DaemonConfig(ProcessFiles):
     def max_counter_delta(self) -> int:  # type: ignore[override]
         return self.daemon.e2e_max_counter_delta
 
+    def validate(self) -> Problems:
+        """Settings the loop could not honour safely: soft limits beyond the stroke, a trajectory beyond the soft
+        limits (the reference would drive the cylinder into a limit fault, or an end stop)."""
+        lim, geo, tr = self.limits, self.controller.geometry, self.trajectory
+        if lim.position_min_m < geo.stroke_min_m:
+            yield "limits.position_min_m", f"a soft limit inside the stroke (>= {geo.stroke_min_m:g} m, " \
+                "controller.geometry.stroke_min_m)", lim.position_min_m
+        if lim.position_max_m > geo.stroke_max_m:
+            yield "limits.position_max_m", f"a soft limit inside the stroke (<= {geo.stroke_max_m:g} m, " \
+                "controller.geometry.stroke_max_m)", lim.position_max_m
+        lo, hi = tr.offset_m - tr.amplitude_m, tr.offset_m + tr.amplitude_m
+        if lo < lim.position_min_m or hi > lim.position_max_m:
+            yield "trajectory.amplitude_m", (f"a trajectory inside the soft limits [{lim.position_min_m:g}, "
+                                             f"{lim.position_max_m:g}] m (offset_m +- amplitude_m spans "
+                                             f"[{lo:g}, {hi:g}] m)"), tr.amplitude_m
+
+    def check_codec(self, codec: Codec) -> Problems:
+        """The commands the loop may send within what the command signal carries: controller.u_max_V and
+        limits.command_max_V inside the DBC range of the map's command.valve_V (else encode would refuse a
+        command in the running loop)."""
+        ref = self.signals.command.valve_V
+        lo, hi = SignalBinding.signal_range(codec, ref)
+        for key, u in (("controller.u_max_V", self.controller.u_max_V), ("limits.command_max_V", self.limits.command_max_V)):
+            if -u < lo or u > hi:
+                yield key, (f"a command range within [{lo:g}, {hi:g}] V, what {ref.message}.{ref.signal} carries "
+                            "(its DBC range through the signal map)"), u
+
 
 def load_daemon_config(path: str | Path = DEFAULT_DAEMON_CONFIG) -> DaemonConfig:
     """Load and check the daemon's YAML file: bus profile resolved, DBC present, signal map checked against it."""
@@ -95,5 +127,8 @@ def load_process_config(cls: type, path: str | Path) -> Any:
         raise ConfigError(path, "dbc", "a DBC file (relative to the config file)", str(cfg.dbc_path))
     # every name of the map against the DBC, now rather than when the bus is open; the codec is kept for the
     # config's first make_codec (a process builds its codec once)
-    _checked[cfg._codec_key] = (cfg.signals, cfg.make_codec())
+    codec = cfg.make_codec()
+    for key, expected, got in cfg.check_codec(codec):
+        raise ConfigError(path, key, expected, got)
+    _checked[cfg._codec_key] = (cfg.signals, codec)
     return cfg

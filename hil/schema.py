@@ -8,6 +8,7 @@ rig engineer sees the one line to fix.  Every field's type hint is the schema;
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -130,6 +131,8 @@ def _convert(tp: Any, value: Any, file: str | Path, key: str, meta: Mapping[str,
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(file, key, _expected_number(meta), value)
         value = float(value)
+        if not math.isfinite(value):  # .inf or .nan: no bound, no duration, no gain a loop can honour
+            raise ConfigError(file, key, "a finite number" + _rule_text(meta), given)
     elif tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(file, key, "an integer", value)
@@ -150,3 +153,8 @@ def _convert(tp: Any, value: Any, file: str | Path, key: str, meta: Mapping[str,
 def _expected_number(meta: Mapping[str, Any]) -> str:
     rules = meta.get("rules", ())
     return rules[0][0] if rules else "a number"
+
+
+def _rule_text(meta: Mapping[str, Any]) -> str:
+    rules = meta.get("rules", ())
+    return f" ({rules[0][0]})" if rules else ""

@@ -116,3 +116,43 @@ def test_cli_refuses_to_start_on_bad_config(tmp_path, capsys):
     assert main(["sim", "--config", str(path), "--duration", "0.01"]) == 2
     err = capsys.readouterr().err
     assert f"{path}: controller.u_max_V: expected a positive number, got -3" in err
+
+
+DAEMON_CASES = [
+    ("an infinite timeout", lambda d: d["daemon"].__setitem__("stale_timeout_s", float("inf")),
+     "daemon.stale_timeout_s: expected a finite number (a positive number), got inf"),
+    ("a NaN limit", lambda d: d["limits"].__setitem__("tracking_error_max_m", float("nan")),
+     "limits.tracking_error_max_m: expected a finite number (a positive number), got nan"),
+    ("a soft limit beyond the stroke", lambda d: d["limits"].__setitem__("position_max_m", 5.0),
+     "limits.position_max_m: expected a soft limit inside the stroke (<= 0.32 m, controller.geometry.stroke_max_m), got 5.0"),
+    ("a trajectory beyond the soft limits", lambda d: d["trajectory"].__setitem__("amplitude_m", 5.0),
+     "trajectory.amplitude_m: expected a trajectory inside the soft limits [-0.31, 0.31] m"),
+    ("a command range the DBC signal cannot carry", lambda d: d["controller"].__setitem__("u_max_V", 12.0),
+     "controller.u_max_V: expected a command range within [-10, 10] V, what ValveCommand.SpoolCommand carries"),
+    ("a command limit the DBC signal cannot carry", lambda d: d["limits"].__setitem__("command_max_V", 10.5),
+     "limits.command_max_V: expected a command range within [-10, 10] V"),
+]
+
+
+@pytest.mark.parametrize("what, mutate, message", DAEMON_CASES, ids=[c[0] for c in DAEMON_CASES])
+def test_settings_the_loop_cannot_honour_are_refused_before_it_starts(tmp_path, what, mutate, message):
+    """Bounds that are no bounds, limits beyond the stroke, commands the command signal cannot carry: refused at
+    load with file and key (before, `hil run` started and met them in the loop: a traceback from encode, an end stop)."""
+    from hil.process_config import load_daemon_config
+
+    def with_dbc(d):
+        d["dbc"] = str(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc")
+        mutate(d)
+    path = _write_mutated(tmp_path, DEFAULT_DAEMON_CONFIG, with_dbc)
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(path)
+    assert str(info.value).startswith(f"{path}: ") and message in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("argv", [["run", "--duration", "nan"], ["sim", "--duration", "-5"], ["demo", "--duration", "inf"],
+                                  ["replay", "x.log", "--rate", "0"], ["sim", "--delay-ms", "-1"]])
+def test_a_duration_that_cannot_end_is_refused_by_the_command_line(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert "expected a finite number" in capsys.readouterr().err

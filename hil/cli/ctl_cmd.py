@@ -11,6 +11,7 @@ import socket
 import sys
 from typing import Any
 
+from hil.cli.output import positive
 from hil.daemon.operator_socket import DEFAULT_CONTROL_SOCKET
 from hil.daemon.operator import COMMANDS
 
@@ -47,7 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--socket", default=DEFAULT_CONTROL_SOCKET, metavar="PATH",
                    help="the daemon's control socket (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print the daemon's reply as it came (one JSON object)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="give up after S seconds (default: 5)")
+    p.add_argument("--timeout", type=positive(), default=5.0, metavar="S", help="give up after S seconds (default: 5)")
     p.set_defaults(run=run)
 
 

@@ -20,22 +20,13 @@ from hil.tools import doctor
 from hil.tools import round_trip as rtt
 from hil.tools import machine as host
 from hil.transport.bus import BusError, is_ip_multicast, only_loopback, resolve_profile
-from hil.cli.output import Progress, print_json
+from hil.cli.output import Progress, positive, print_json
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.transport.netns import reexec_in_private_netns
 from hil.realtime import realtime_applied
 
 __all__ = ["add_parser", "run", "text_report"]
-
-
-def _positive(kind: type) -> Any:
-    def parse(text: str) -> Any:
-        value = kind(text)
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return value
-    return parse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -59,10 +50,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil doctor --bus vcan               # the round trip on SocketCAN vcan0",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
-    p.add_argument("--duration", type=_positive(float), default=10.0, metavar="S",
+    p.add_argument("--duration", type=positive(float), default=10.0, metavar="S",
                    help="seconds of wake-up measurement (default 10)")
     p.add_argument("--bus", metavar="PROFILE", help="bus profile of the round trip (default: the config's bus)")
-    p.add_argument("--pings", type=_positive(int), default=1000, metavar="K",
+    p.add_argument("--pings", type=positive(int), default=1000, metavar="K",
                    help="round-trip pings, one per period (default 1000)")
     p.add_argument("--json", action="store_true", help="print one JSON object (strict JSON: null, never NaN)")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw the lateness histogram with the bounds")

@@ -20,11 +20,10 @@ from rich.markup import escape
 from rich.table import Table
 
 from hil.transport.bus import BusError, is_ip_multicast, only_loopback, open_bus, profile_names, resolve_profile
-from hil.cli.output import print_json
+from hil.cli.output import positive, print_json
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.tools.monitor import RATE_WINDOW_S, STALE_S, BusWatch
-from hil.schema import ConfigError
 
 __all__ = ["EPILOG", "JSON_EVERY_S", "ONCE_S", "REFRESH_S", "add_parser", "render", "run"]
 
@@ -60,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG,
                    help="daemon YAML: its DBC and bus profile (default: %(default)s)")
     p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=positive(), metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--once", action="store_true", help=f"listen {ONCE_S:g} s, show one snapshot, exit")
     p.add_argument("--json", action="store_true", help="JSON snapshots instead of the terminal view")
     p.set_defaults(run=run)
@@ -69,8 +68,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_daemon_config(args.config)
     profile = resolve_profile(args.bus, "--bus", "bus") if args.bus else cfg.bus
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError("command line", "--duration", "a positive number of seconds", args.duration)
     duration_s = ONCE_S if args.once else args.duration
     if is_ip_multicast(profile) and not only_loopback():
         print(f"hil monitor: the bus {_bus_label(profile)} is IP multicast, which runs only inside a private "

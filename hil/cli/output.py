@@ -1,8 +1,11 @@
 """What the commands print: the results table, one JSON object, a progress line."""
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import sys
+from collections.abc import Callable
 from typing import Any, TextIO
 
 __all__ = ["print_json", "Progress", "results_table"]
@@ -48,3 +51,28 @@ class Progress:
         if fraction >= 1.0:
             self.stream.write("\n")
         self.stream.flush()
+
+
+def positive(kind: type = float) -> Callable[[str], Any]:
+    """An argparse type: a finite number above 0 (``--duration nan``, ``inf`` and ``-5`` refused by name)."""
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {'number' if kind is float else 'whole number'} > 0, "
+                                             f"got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+        return value
+    return parse
+
+
+def non_negative(text: str) -> float:
+    """An argparse type: a finite number >= 0 (a delay, a tolerance, a wait)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
-from hil.cli.output import print_json, results_table
+from hil.cli.output import non_negative, positive, print_json, results_table
 from hil.control import LAWS
 from hil.trace.reader import FORMATS, TraceError, read_trace
 from hil.trace.replay import ReplayRun, replay_settings, run_core
@@ -48,18 +48,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gains", help="gain set in controller.gain_sets (default: the sidecar's)")
     p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                    help="lock-step stale timeouts (default: the sidecar's)")
-    p.add_argument("--duration", type=float, metavar="S", help="closed-loop seconds of the run (default: the sidecar's)")
+    p.add_argument("--duration", type=positive(), metavar="S", help="closed-loop seconds of the run (default: the sidecar's)")
     p.add_argument("--trigger", choices=("sensor", "timer"), help="control trigger (default: the sidecar's)")
     p.add_argument("--no-meta", action="store_true", help="ignore the sidecar TRACE.meta.json")
-    p.add_argument("--tolerance-V", type=float, default=0.0, metavar="V", dest="tolerance_V",
+    p.add_argument("--tolerance-V", type=non_negative, default=0.0, metavar="V", dest="tolerance_V",
                    help="accept SpoolCommand within V volts (default 0: payload bytes equal)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--to-bus", action="store_true", help="play the received frames onto a bus in recorded time")
     p.add_argument("--bus", metavar="PROFILE",
                    help="bus for --to-bus: " + ", ".join(profile_names()) + ", or a YAML path (default: the config's)")
-    p.add_argument("--wait", type=float, default=0.0, metavar="S",
+    p.add_argument("--wait", type=non_negative, default=0.0, metavar="S",
                    help="--to-bus: first wait up to S seconds for a daemon's ControllerStatus frame")
-    p.add_argument("--rate", type=float, default=1.0, metavar="R",
+    p.add_argument("--rate", type=positive(), default=1.0, metavar="R",
                    help="--to-bus: playback speed, 1 = recorded time (default), 0.5 = half speed (a lock-step "
                         "recording runs as fast as the loop went; a loaded machine may not keep up)")
     p.set_defaults(run=run)

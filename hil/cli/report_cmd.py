@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.cli.output import print_json
+from hil.cli.output import positive, print_json
 from hil.cli.replay_cmd import EXIT_UNREADABLE, load_or_say_why, say_problems
 from hil.control import LAWS
 from hil.trace.reader import FORMATS
@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=LAWS, help="control law (default: the sidecar's)")
     p.add_argument("--gains", help="gain set (default: the sidecar's)")
     p.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None)
-    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--duration", type=positive(), metavar="S")
     p.add_argument("--trigger", choices=("sensor", "timer"))
     p.add_argument("--no-meta", action="store_true", help="ignore the sidecar TRACE.meta.json")
     p.set_defaults(run=run, tolerance_V=0.0)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from hil.transport.bus import BusError, open_bus, profile_names
-from hil.cli.output import print_json, results_table
+from hil.cli.output import positive, print_json, results_table
 from hil.process_config import DaemonConfig
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.control import LAWS
@@ -52,7 +52,8 @@ def add_daemon_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gains", help="gain set in controller.gain_sets (default: controller.gains)")
     p.add_argument("--lockstep", action="store_true", help="lock-step with the emulator (deterministic)")
     p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
-    p.add_argument("--duration", type=float, metavar="S", help="seconds of closed loop, then stop (default: until signalled)")
+    p.add_argument("--duration", type=positive(), metavar="S",
+                   help="seconds of closed loop, then stop (default: until signalled)")
     p.add_argument("--record", type=Path, metavar="FILE", help="record every frame seen or sent (.log .asc .blf .csv ...)")
 
 

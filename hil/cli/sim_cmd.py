@@ -5,7 +5,7 @@ import argparse
 import csv
 from pathlib import Path
 
-from hil.cli.output import Progress, print_json, results_table
+from hil.cli.output import Progress, non_negative, positive, print_json, results_table
 from hil.config import load_sim_config
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.control import LAWS
@@ -27,8 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=LAWS, default=None, help="control law (default: controller.law of the config)")
     p.add_argument("--case", type=int, choices=(1, 2), default=2, help="paper case: 1 no disturbance, 2 f(t) of eq (35)")
     p.add_argument("--gains", default=None, help="gain set name in controller.gain_sets (default: controller.gains)")
-    p.add_argument("--duration", type=float, default=15.0, metavar="S", help="simulated seconds (default 15)")
-    p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+    p.add_argument("--duration", type=positive(), default=15.0, metavar="S", help="simulated seconds (default 15)")
+    p.add_argument("--delay-ms", type=non_negative, default=0.0, metavar="MS",
                    help="transport delay of the command, a whole number of control periods (default 0)")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon config with controller and trajectory")
     p.add_argument("--plant-config", type=Path, default=DEFAULT_EMULATOR_CONFIG,
