@@ -132,6 +132,116 @@ def test_unanswered_requests_are_refused_on_close(tmp_path):
     assert replies == [{"ok": False, "reason": "the daemon is shutting down"}]
 
 
+def _ask(path, line: bytes, timeout_s: float = 5.0) -> dict:
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.settimeout(timeout_s)
+        sock.connect(str(path))
+        stream = sock.makefile("rwb")
+        stream.write(line)
+        stream.flush()
+        return json.loads(stream.readline())
+
+
+def test_a_deeply_nested_line_is_refused_and_the_socket_still_serves(tmp_path):
+    """1000 brackets inside the size limit raised RecursionError in the socket thread and killed it: e-stop over
+    hil ctl was gone for the rest of the run."""
+    import threading
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS)
+    try:
+        reply = _ask(server.path, b"[" * 1000 + b"\n")
+        assert reply["ok"] is False and "nested deeper than" in reply["reason"], reply
+        loop = threading.Thread(target=_serve_one, args=(server, {"ok": True, "cmd": "estop"}))
+        loop.start()
+        assert _ask(server.path, b'{"cmd": "estop"}\n') == {"ok": True, "cmd": "estop"}
+        loop.join()
+    finally:
+        server.close()
+
+
+def test_a_slow_client_costs_only_itself(tmp_path):
+    """A client that sends half a request and then waits held the only serving thread: every other command,
+    e-stop too, waited behind it (up to the 10 s client timeout, and again for each dribbled byte)."""
+    import threading
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, client_timeout_s=30.0)
+    slow = socket.socket(socket.AF_UNIX)
+    try:
+        slow.connect(str(server.path))
+        slow.sendall(b'{"cmd": "sta')  # and nothing more
+        loop = threading.Thread(target=_serve_one, args=(server, {"ok": True, "cmd": "estop"}))
+        loop.start()
+        t0 = time.monotonic()
+        assert _ask(server.path, b'{"cmd": "estop"}\n', timeout_s=5.0) == {"ok": True, "cmd": "estop"}
+        assert time.monotonic() - t0 < 5.0
+        loop.join()
+    finally:
+        slow.close()
+        server.close()
+
+
+def test_a_request_whose_client_stopped_waiting_is_never_applied(tmp_path):
+    """`hil ctl estop` timed out, and the e-stop was applied 11.5 s later (`start`: 21 s later, nobody asking).
+    Now a request the loop has not taken when its wait ends is withdrawn, and the loop drops it."""
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, reply_timeout_s=0.2)
+    try:
+        reply = _ask(server.path, b'{"cmd": "start"}\n')
+        assert reply["ok"] is False and "withdrawn, not applied" in reply["reason"], reply
+        assert len(server.requests) == 1 and server.requests.popleft().take() is False  # the loop's check
+    finally:
+        server.close()
+
+
+def test_a_request_whose_client_hung_up_is_withdrawn_at_once(tmp_path):
+    """A client with a shorter patience than the daemon's reply timeout (`hil ctl --timeout 1`): when it hangs up,
+    its request is withdrawn then, not applied at the daemon's timeout or later."""
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, reply_timeout_s=30.0)
+    try:
+        with socket.socket(socket.AF_UNIX) as sock:
+            sock.connect(str(server.path))
+            sock.sendall(b'{"cmd": "estop"}\n')
+            end = time.monotonic() + 5
+            while not server.requests and time.monotonic() < end:
+                time.sleep(0.001)
+        req = server.requests[0]       # the client is gone; nobody serves the queue
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not req.withdrawn:
+            time.sleep(0.01)
+        assert req.withdrawn and req.take() is False   # long before the 30 s reply timeout
+    finally:
+        server.close()
+
+
+def test_a_request_the_loop_took_is_not_withdrawn():
+    """The other side of the hand-over: once the loop has taken a request, the end of its client's wait does not
+    withdraw it, and the loop's reply is what a waiter gets."""
+    req = Request("arm")
+    assert req.take() is True
+    assert req.wait(0.0) is None     # nothing written yet
+    assert req.take() is True        # still the loop's: not withdrawn
+    req.answer({"ok": True, "cmd": "arm"})
+    assert req.wait(0.0) == {"ok": True, "cmd": "arm"}
+
+
+def test_clients_beyond_the_limit_are_told_so_at_once(tmp_path):
+    from hil.daemon.operator_socket import MAX_CLIENTS
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, client_timeout_s=30.0)
+    idle = []
+    try:
+        for _ in range(MAX_CLIENTS):
+            s = socket.socket(socket.AF_UNIX)
+            s.connect(str(server.path))
+            idle.append(s)
+        time.sleep(0.2)  # all of them accepted and in their own threads
+        reply = request(str(server.path), "status")  # hil ctl's client: it reads the refusal even after EPIPE
+        assert reply["ok"] is False and reply["reason"].startswith(f"busy: {MAX_CLIENTS} clients"), reply
+    finally:
+        for s in idle:
+            s.close()
+        server.close()
+
+
 def test_the_loops_check_of_an_empty_queue_costs_well_under_a_microsecond():
     """The per-iteration cost the control socket adds to the loop (docs/performance.md)."""
     requests = deque()
@@ -254,3 +364,32 @@ def test_a_socket_path_beyond_the_af_unix_limit_is_refused_naming_the_key(tmp_pa
         load_daemon_config(tmp_path / "daemon.yaml")
     assert main(["run", "--control-socket", long_path]) == 2
     assert "--control-socket: expected a path of at most 107 bytes" in capsys.readouterr().err
+
+
+def test_fuzz_the_request_parser_never_raises(tmp_path):
+    """Whatever a line holds (bytes, JSON of any shape, deep nesting, huge numbers), the parser answers with one
+    JSON-able refusal, or queues a known command; it never raises into the client thread."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, reply_timeout_s=0.0)
+    json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(),
+                               lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(), inner, max_size=4),
+                               max_leaves=40)
+    lines = (st.binary(max_size=5000)
+             | json_values.map(lambda v: json.dumps(v).encode())
+             | st.sampled_from(COMMANDS + ("fly", "")).map(lambda c: json.dumps({"cmd": c}).encode())
+             | st.integers(1, 3000).map(lambda n: b"[" * n + b"]" * n))
+
+    @settings(max_examples=400, deadline=None)
+    @given(lines)
+    def check(line):
+        reply = server._handle(line + b"\n")
+        json.dumps(reply)  # answerable
+        assert reply["ok"] is False and isinstance(reply["reason"], str)
+        server.requests.clear()
+
+    try:
+        check()
+    finally:
+        server.close()

@@ -57,7 +57,10 @@ def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout_s)
         sock.connect(path)
-        sock.sendall(json.dumps({"cmd": command}).encode() + b"\n")
+        try:
+            sock.sendall(json.dumps({"cmd": command}).encode() + b"\n")
+        except BrokenPipeError:
+            pass  # refused at once (busy): the daemon's reason is already in this socket's receive buffer
         with sock.makefile("rb") as stream:
             line = stream.readline()
     if not line:
@@ -68,6 +71,14 @@ def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     try:
         reply = request(args.socket, args.cmd, args.timeout)
+    except PermissionError:
+        print(f"hil ctl: permission denied on {args.socket}: the socket is mode 0660, so this user needs to be its "
+              "owner or in its group (deploy/README.md)", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    except TimeoutError:
+        print(f"hil ctl: the daemon at {args.socket} did not answer within {args.timeout:g} s (--timeout); a "
+              "request it had not taken by then is not applied", file=sys.stderr)
+        return EXIT_NO_DAEMON
     except (OSError, ValueError) as exc:
         what = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
         print(f"hil ctl: no daemon answers at {args.socket}: {what} (is `hil run` running with "

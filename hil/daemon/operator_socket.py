@@ -1,14 +1,18 @@
 """The daemon's operator control socket (`hil ctl`): AF_UNIX, mode 0660, one JSON object per line.
 
-Why a thread and a queue: the control loop must not pay for the socket.  A
-small thread blocks in ``accept``/``recv`` (no wake-ups while nobody talks to
-the daemon), parses and checks each request, and appends it to a deque; the
+Why threads and a queue: the control loop must not pay for the socket.  A
+small thread blocks in ``accept`` (no wake-ups while nobody talks to the
+daemon) and gives each client a thread of its own (at most MAX_CLIENTS at once:
+a slow, stuck or flooding client costs only itself), which parses and checks
+each request and appends it to a deque; the
 loop tests that deque once per iteration (an empty-deque truth test, tens of
 nanoseconds) and, when a request is there, applies it between two frames and
 hands the reply back.  So a request takes effect at most one loop iteration
 later (the receive timeout is at most one control period), is applied by the
 one thread that owns the daemon's state (no lock on the per-frame path), and
-its reply tells what the loop really did.
+its reply tells what the loop really did.  A request the loop has not taken
+when its client's wait ends (``reply_timeout_s``) is withdrawn: it is never
+applied later, when nobody is waiting for it.
 
 Protocol: ``{"cmd": "start"}`` in, a JSON object out on one line, e.g.
 ``{"ok": false, "cmd": "start", "state": "inactive", "reason": "not armed: ..."}``.
@@ -24,11 +28,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import select
 import socket
 import stat
 import threading
+import time
 from collections import deque
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -43,26 +49,57 @@ SOCKET_MODE = 0o660
 #: where `hil ctl` looks by default: the systemd unit's RuntimeDirectory (deploy/vccs-hil.service)
 DEFAULT_CONTROL_SOCKET = "/run/vccs-hil/control.sock"
 MAX_REQUEST_BYTES = 4096
+#: JSON nesting a request may have (a request is one flat object: {"cmd": NAME})
+MAX_REQUEST_DEPTH = 8
+#: clients served at once; one more is told so and closed at once
+MAX_CLIENTS = 16
 THREAD_STACK_BYTES = 512 * 1024
 
 
 class Request:
     """One checked request on its way to the control loop, and the loop's reply on its way back."""
 
-    __slots__ = ("command", "reply", "_done")
+    __slots__ = ("command", "reply", "_done", "_lock", "_state")
 
     def __init__(self, command: str) -> None:
         self.command = command
         self.reply: dict[str, Any] | None = None
         self._done = threading.Event()
+        self._lock = threading.Lock()
+        self._state = "queued"  # -> "taken" by the loop, or -> "withdrawn" by its client's thread
+
+    @property
+    def withdrawn(self) -> bool:
+        """Its client stopped waiting before the loop took it."""
+        return self._state == "withdrawn"
+
+    def take(self) -> bool:
+        """Called by the control loop before it applies the request: False when its client stopped waiting
+        (the loop then drops it, unapplied)."""
+        with self._lock:
+            if self._state == "withdrawn":
+                return False
+            self._state = "taken"
+            return True
 
     def answer(self, reply: dict[str, Any]) -> None:
         """Called by the control loop once the request is applied."""
         self.reply = reply
         self._done.set()
 
-    def wait(self, timeout_s: float) -> dict[str, Any] | None:
-        return self.reply if self._done.wait(timeout_s) else None
+    def wait(self, timeout_s: float, gone: Callable[[], bool] = lambda: False,
+             every_s: float = 0.05) -> dict[str, Any] | None:
+        """The reply, or None with the request withdrawn after ``timeout_s``, or as soon as ``gone()`` (asked every
+        ``every_s``) says its client hung up; unless the loop took it in time: then the reply it is writing."""
+        end = time.monotonic() + timeout_s
+        while not self._done.wait(max(0.0, min(every_s, end - time.monotonic()))):
+            if time.monotonic() >= end or gone():
+                with self._lock:
+                    if self._state == "queued":
+                        self._state = "withdrawn"
+                        return None
+                return self.reply if self._done.wait(timeout_s) else None
+        return self.reply
 
 
 class ControlServer:
@@ -79,13 +116,8 @@ class ControlServer:
         self._sock = _listen(self.path)
         self._inode = os.stat(self.path).st_ino
         self._closed = False
-        self._thread = threading.Thread(target=self._accept_loop, name="hil-ctl", daemon=True)
-        # a small stack: under mlockall(MCL_FUTURE) a thread's whole stack is resident (8 MiB by default)
-        previous = threading.stack_size(THREAD_STACK_BYTES)
-        try:
-            self._thread.start()
-        finally:
-            threading.stack_size(previous)
+        self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._thread = _start_thread(self._accept_loop, "hil-ctl")
         log.info("control socket at %s (mode %o)", self.path, SOCKET_MODE)
 
     def close(self) -> None:
@@ -114,12 +146,27 @@ class ControlServer:
                 conn, _ = self._sock.accept()
             except OSError:
                 return  # closed
+            if not self._clients.acquire(blocking=False):
+                _refuse(conn, f"busy: {MAX_CLIENTS} clients are connected; try again")
+                continue
+            try:
+                _start_thread(lambda c=conn: self._client(c), "hil-ctl-client")
+            except RuntimeError as exc:  # no thread to be had: this client is refused, the daemon goes on
+                self._clients.release()
+                _refuse(conn, f"cannot serve a client now: {exc}")
+
+    def _client(self, conn: socket.socket) -> None:
+        """One client's conversation, in its own thread; whatever it sends ends here, never in the daemon."""
+        try:
             with conn:
                 conn.settimeout(self.client_timeout_s)
-                try:
-                    self._converse(conn)
-                except OSError as exc:  # a client that vanished or stalled: its problem, not the daemon's
-                    log.warning("control client: %s", exc)
+                self._converse(conn)
+        except OSError as exc:  # a client that vanished or stalled: its problem, not the daemon's
+            log.warning("control client: %s", exc)
+        except Exception:  # noqa: BLE001 - a bug met by one request must not take the socket away
+            log.exception("control client: unexpected error; the connection is closed, the socket still serves")
+        finally:
+            self._clients.release()
 
     def _converse(self, conn: socket.socket) -> None:
         with conn.makefile("rwb") as stream:
@@ -129,17 +176,20 @@ class ControlServer:
                     return
                 if not line.strip():
                     continue
-                reply = self._handle(line)
+                reply = self._handle(line, lambda: _hung_up(conn))
                 stream.write(json.dumps(reply).encode() + b"\n")
                 stream.flush()
 
-    def _handle(self, line: bytes) -> dict[str, Any]:
+    def _handle(self, line: bytes, gone: Callable[[], bool] = lambda: False) -> dict[str, Any]:
         """Check one request line; queue it for the loop and wait for the reply."""
         if len(line) > MAX_REQUEST_BYTES:
             return {"ok": False, "reason": f"request longer than {MAX_REQUEST_BYTES} bytes"}
+        if _depth(line) > MAX_REQUEST_DEPTH:
+            return {"ok": False, "reason": f"nested deeper than {MAX_REQUEST_DEPTH} levels: send one flat object, "
+                                          'e.g. {"cmd": "status"}'}
         try:
             obj = json.loads(line)
-        except ValueError:
+        except (ValueError, RecursionError):
             return {"ok": False, "reason": 'not JSON: send one object per line, e.g. {"cmd": "status"}'}
         if not isinstance(obj, dict) or set(obj) != {"cmd"}:
             return {"ok": False, "reason": 'expected {"cmd": NAME} with no other key, got ' + json.dumps(obj)[:200]}
@@ -149,12 +199,64 @@ class ControlServer:
                                           + ", ".join(self.commands)}
         request = Request(command)
         self.requests.append(request)
-        reply = request.wait(self.reply_timeout_s)
+        reply = request.wait(self.reply_timeout_s, gone)
         if reply is None:
             return {"ok": False, "cmd": command,
-                    "reason": f"the daemon loop did not answer within {self.reply_timeout_s:g} s "
-                              "(the request may still be applied)"}
+                    "reason": f"the daemon loop did not take it within {self.reply_timeout_s:g} s (or its client hung "
+                              "up): withdrawn, not applied"}
         return reply
+
+
+def _hung_up(conn: socket.socket) -> bool:
+    """Whether the client closed its end (readable, and a peek finds the end of the stream)."""
+    try:
+        if not select.select([conn], (), (), 0)[0]:
+            return False
+        return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+
+
+def _depth(line: bytes) -> int:
+    """The deepest nesting of brackets and braces in a line (outside strings: a crude count is enough to refuse
+    what json.loads would recurse on)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in line.decode("utf-8", "replace"):
+        if in_string:
+            escaped, in_string = (False, in_string) if escaped else (ch == "\\", ch != '"')
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def _refuse(conn: socket.socket, reason: str) -> None:
+    """Tell a client it is not served, and close (never blocks the accepting thread)."""
+    with conn:
+        try:
+            conn.setblocking(False)
+            conn.send(json.dumps({"ok": False, "reason": reason}).encode() + b"\n")
+        except OSError:
+            pass
+
+
+def _start_thread(target: Any, name: str) -> threading.Thread:
+    """A daemon thread with a small stack: under mlockall(MCL_FUTURE) a thread's whole stack is resident (8 MiB
+    by default)."""
+    thread = threading.Thread(target=target, name=name, daemon=True)
+    previous = threading.stack_size(THREAD_STACK_BYTES)
+    try:
+        thread.start()
+    finally:
+        threading.stack_size(previous)
+    return thread
 
 
 def _listen(path: Path) -> socket.socket:

@@ -244,7 +244,9 @@ class BusRunner:
                 if cmd is not None:
                     send(cmd, now)
                 if requests:
-                    self._serve(requests.popleft(), now)
+                    request = requests.popleft()
+                    if request.take():  # else its client stopped waiting: dropped, never applied
+                        self._serve(request, now)
                 if now >= clocks.next_refresh_s:
                     clocks.refresh(now)
                 if now >= next_status:
