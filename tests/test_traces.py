@@ -445,3 +445,25 @@ def test_demo_record_then_replay_gives_the_same_metrics(tmp_path, capsys, suffix
         status, _, err = run_main(capsys, "report", str(trace), "--plot", str(png))
         assert status == 0, err
         assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("key, value, expected", [
+    ("controller", "lqr", "expected one of pid, rc, ardsc"),
+    ("lockstep", "no", "expected true or false"),
+    ("duration_s", "long", "expected a finite number of seconds > 0, or null"),
+    ("trigger", "bogus", "expected sensor or timer"),
+    ("result", "x", "expected the recorded run's summary"),
+    ("config", ["a"], "expected a path"),
+])
+def test_a_malformed_sidecar_is_one_line_naming_the_key(tmp_path, capsys, key, value, expected):
+    """A hand-edited sidecar gave four different tracebacks ('lqr', a list path, a string duration or result) and
+    lockstep "no" meant lock-step; now each is refused with the sidecar, the key and what it should hold."""
+    import shutil
+    trace = tmp_path / "t.log"
+    shutil.copy(DATA / "lockstep_pid_case1.log", trace)
+    meta = json.loads(meta_path(DATA / "lockstep_pid_case1.log").read_text())
+    meta[key] = value
+    meta_path(trace).write_text(json.dumps(meta))
+    assert main(["replay", str(trace)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{meta_path(trace)}: key '{key}': {expected}" in err[0], err

@@ -67,10 +67,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def load(args: argparse.Namespace) -> tuple[ReplayRun | None, int, str | None]:
     """Read and replay the trace: (run, exit status so far, error message)."""
-    if args.tolerance_V < 0:
-        return None, EXIT_UNREADABLE, "--tolerance-V must be >= 0"
-    if getattr(args, "rate", 1.0) <= 0:
-        return None, EXIT_UNREADABLE, "--rate must be > 0"
     try:
         trace = read_trace(args.trace)
         settings = replay_settings(args.trace, config=args.config, controller=args.controller, gains=args.gains,

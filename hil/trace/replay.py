@@ -32,6 +32,8 @@ Which frames the daemon received (the trace's *view*):
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -44,7 +46,9 @@ from hil.process_config import DaemonConfig
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon, daemon_config
-from hil.trace.reader import Trace, read_meta
+from hil.control import LAWS
+from hil.errors import TraceError
+from hil.trace.reader import Trace, meta_path, read_meta
 
 __all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
            "run_core", "drained_samples"]
@@ -79,6 +83,36 @@ def _sha256(path: Path) -> str | None:
         return None
 
 
+def _is_duration(v: Any) -> bool:
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0)
+
+
+#: what each sidecar key replay reads must hold: (test, what a person should have written)
+_META_KEYS: dict[str, tuple[Any, str]] = {
+    "config": (lambda v: isinstance(v, str), "a path"),
+    "config_relative": (lambda v: isinstance(v, str), "a path"),
+    "config_sha256": (lambda v: isinstance(v, str), "a sha256 hex digest"),
+    "controller": (lambda v: v in LAWS, "one of " + ", ".join(LAWS)),
+    "gains": (lambda v: isinstance(v, str), "the name of a gain set"),
+    "lockstep": (lambda v: isinstance(v, bool), "true or false"),
+    "duration_s": (_is_duration, "a finite number of seconds > 0, or null"),
+    "trigger": (lambda v: v in ("sensor", "timer"), "sensor or timer"),
+    "result": (lambda v: isinstance(v, dict) and all(isinstance(v.get(k, {}), dict) for k in ("steady", "total"))
+               and isinstance(v.get("commands_sha256", ""), str), "the recorded run's summary (an object)"),
+}
+
+
+def checked_meta(meta: dict[str, Any], trace_path: Path) -> dict[str, Any]:
+    """``meta`` when every key replay reads holds what `hil run --record` writes; else a TraceError naming the
+    sidecar, the key and what it should hold (a hand-edited or foreign sidecar: one line, not a traceback)."""
+    for key, (ok, expected) in _META_KEYS.items():
+        if key in meta and not ok(meta[key]):
+            got = json.dumps(meta[key])
+            raise TraceError(meta_path(trace_path), f"key {key!r}",
+                             f"expected {expected}, got {got[:60] + '...' if len(got) > 60 else got}")
+    return meta
+
+
 def _meta_config(trace_path: Path, meta: dict[str, Any]) -> Path | None:
     for key, base in (("config_relative", trace_path.resolve().parent), ("config", None)):
         value = meta.get(key)
@@ -99,7 +133,7 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
     """
     trace_path = Path(trace_path)
     meta = read_meta(trace_path) if use_meta else None
-    meta = meta or {}
+    meta = checked_meta(meta, trace_path) if meta else {}
     sources: dict[str, str] = {}
     warnings: list[str] = []
 
