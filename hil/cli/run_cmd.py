@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -64,6 +65,10 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
                                control_socket=getattr(args, "control_socket", None), bus=args.bus)
 
 
+def _already_stopping(signum: int, _frame: object) -> None:
+    logging.getLogger(__name__).debug("%s after the loop ended: the summary follows", signal.Signals(signum).name)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = daemon_config(args)
     quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
@@ -88,6 +93,11 @@ def run(args: argparse.Namespace) -> int:
             control.close()
         return 3
     runner = BusRunner(core, bus, recorder=recorder, realtime=realtime, control=control)
+    # The loop stops on SIGINT/SIGTERM with its own handlers and restores these at its end: a signal while the
+    # valve is already zeroed and the summary is being written (hil demo stops a daemon that is finishing)
+    # must not kill the process before it says how the run went.
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _already_stopping)
     try:
         status = runner.run()
     finally:
