@@ -229,7 +229,7 @@ class RealtimeConfig:
 
     sched_fifo_priority: int = check(between(0, 99), default=80)
     lock_memory: bool = True
-    cpu_affinity: tuple[int, ...] = ()
+    cpu_affinity: tuple[int, ...] = check(NON_NEGATIVE, default=())
     gc_freeze: bool = True
 
 

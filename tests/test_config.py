@@ -156,3 +156,48 @@ def test_a_duration_that_cannot_end_is_refused_by_the_command_line(argv, capsys)
         main(argv)
     assert info.value.code == 2
     assert "expected a finite number" in capsys.readouterr().err
+
+
+def test_a_key_given_twice_is_refused_naming_the_line(tmp_path):
+    """The safe loader kept the last of two equal keys silently (a limit written twice: which one holds?)."""
+    from hil.schema import load_yaml
+    path = tmp_path / "twice.yaml"
+    path.write_text("limits:\n  position_max_m: 0.31\n  position_max_m: 3.1\n")
+    with pytest.raises(ConfigError, match=re.escape(f"{path}: line 3, column 3: expected valid YAML, got "
+                                                    "\"key 'position_max_m' given twice in one mapping\"")):
+        load_yaml(path)
+
+
+def test_a_negative_cpu_number_is_refused():
+    from hil.config import RealtimeConfig
+    from hil.schema import build
+    with pytest.raises(ConfigError, match=r"cpu_affinity\[0\]: expected a number >= 0, got -1"):
+        build(RealtimeConfig, {"cpu_affinity": [-1]}, "daemon.yaml", "daemon.realtime")
+
+
+def test_one_signal_for_two_quantities_is_refused(tmp_path):
+    """`enable` on the spool command's own signal: the valve ran at a constant +1 V while the daemon believed it
+    commanded -1.48 V."""
+    from hil.process_config import load_daemon_config
+
+    def mutate(d):
+        d["dbc"] = str(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc")
+        smap = _load(DEFAULT_DAEMON_CONFIG.parent / "signals" / "vccs.yaml")
+        smap["command"]["enable"] = {"message": "ValveCommand", "signal": "SpoolCommand"}
+        d["signals"] = smap
+    path = _write_mutated(tmp_path, DEFAULT_DAEMON_CONFIG, mutate)
+    with pytest.raises(ConfigError, match=r"signals\.command\.enable: expected a signal no other quantity uses "
+                                          r"\(ValveCommand\.SpoolCommand is already signals\.command\.valve_V\)"):
+        load_daemon_config(path)
+
+
+def test_a_dbc_with_two_messages_on_one_id_is_refused(tmp_path):
+    """cantools warned "Overwriting message" and kept one: the daemon then waited 10 s for a stale fault."""
+    from hil.codec import Codec
+    dbc = (DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc").read_text()
+    twin = dbc.replace("BO_ 272 EncoderPosition:", "BO_ 256 EncoderPosition:")
+    assert twin != dbc
+    path = tmp_path / "twin.dbc"
+    path.write_text(twin)
+    with pytest.raises(ValueError, match="messages ValveCommand and EncoderPosition have the same ID 0x100"):
+        Codec(path)

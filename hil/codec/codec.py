@@ -117,6 +117,11 @@ class Codec:
         self._max_counter_delta = max_counter_delta
 
         by_name_db = {m.name: m for m in db.messages}
+        seen: dict[tuple[int, bool], str] = {}
+        for cm in db.messages:  # cantools keeps one of them by ID and warns; frames would go to the wrong message
+            first = seen.setdefault((cm.frame_id, cm.is_extended_frame), cm.name)
+            if first != cm.name:
+                raise ValueError(f"{self.dbc_path}: messages {first} and {cm.name} have the same ID 0x{cm.frame_id:X}")
         e2e = dict(e2e) if e2e is not None else {}
         for name in e2e:
             if name not in by_name_db:

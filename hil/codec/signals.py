@@ -281,6 +281,14 @@ class SignalMap:
             if signal_of("", echo).length < signal_of("", counter).length:
                 raise ConfigError(self.source, self._key("command.encoder_counter_echo"),
                                   f"a signal at least as wide as {counter.message}.{counter.signal}", echo.signal)
+        used: dict[tuple[str, str], str] = {}
+        for section_name, section in sections.items():
+            for name, ref in _refs(section).items():
+                key = self._key(section_name, name)
+                other = used.setdefault((ref.message, ref.signal), key)
+                if other != key:  # one signal, two meanings: what one side writes the other reads as something else
+                    raise ConfigError(self.source, key, f"a signal no other quantity uses ({ref.message}.{ref.signal} "
+                                      f"is already {other})", ref.signal)
 
     def counter_modulus(self, codec: Codec) -> int | None:
         """Number of values of the encoder's alive counter; None without one."""
