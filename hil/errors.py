@@ -23,16 +23,23 @@ class Raw(str):
     """Text shown as is after "got" (not quoted as a user's string would be)."""
 
 
+#: a bad value is quoted up to this many characters (a 50 MB string must not become a 50 MB error line)
+SHOWN_CHARS = 80
+
+
 def _show(value: Any) -> str:
     if isinstance(value, Raw):
         return str(value)
     if isinstance(value, str):
+        if len(value) > SHOWN_CHARS:
+            return f"{value[:SHOWN_CHARS]!r}... ({len(value)} characters)"
         return repr(value)
     if isinstance(value, Mapping):
         return "a mapping"
     if isinstance(value, list):
         return f"a list of {len(value)}"
-    return str(value)
+    text = str(value)
+    return text if len(text) <= SHOWN_CHARS else f"{text[:SHOWN_CHARS]}... ({len(text)} characters)"
 
 
 class ConfigError(HilError, ValueError):

@@ -21,7 +21,11 @@ import yaml
 
 from hil.errors import ConfigError, Raw
 
-__all__ = ["NON_NEGATIVE", "NOTHING", "POSITIVE", "between", "build", "check", "load_yaml", "Rule"]
+__all__ = ["MAX_YAML_BYTES", "NON_NEGATIVE", "NOTHING", "POSITIVE", "between", "build", "check", "load_yaml", "Rule"]
+
+
+#: the largest config file read (the shipped ones are under 10 KiB)
+MAX_YAML_BYTES = 1024 * 1024
 
 
 class _SafeLoader(yaml.SafeLoader):
@@ -70,11 +74,20 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML file with a safe loader; a missing, unreadable or non-mapping file is a ConfigError."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_YAML_BYTES:  # a config is a few kB; a huge file is a mistake (or an attack), not a config
+            raise ConfigError(path, "(file)", f"a YAML file of at most {MAX_YAML_BYTES // 1024} KiB",
+                              Raw(f"{size} bytes"))
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(path, "(file)", "a readable YAML file", exc.strerror or str(exc)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "(file)", "a UTF-8 text file", Raw(f"byte {exc.start} is not UTF-8")) from None
     try:
         data = yaml.load(text, Loader=_SafeLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise ConfigError(path, "(parse)", "YAML nested a reasonable depth", Raw("nesting beyond Python's stack")) \
+            from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(parse)"

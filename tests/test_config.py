@@ -201,3 +201,30 @@ def test_a_dbc_with_two_messages_on_one_id_is_refused(tmp_path):
     path.write_text(twin)
     with pytest.raises(ValueError, match="messages ValveCommand and EncoderPosition have the same ID 0x100"):
         Codec(path)
+
+
+def test_input_is_bounded_size_depth_and_quote(tmp_path):
+    """A 20 MB list took 238 s and 5.7 GB; 100,000 levels of nesting gave a RecursionError traceback; a 50 MB
+    string gave a 50 MB error line. Now each is a one-line ConfigError."""
+    from hil.schema import MAX_YAML_BYTES, build, load_yaml
+    from hil.config import Trajectory
+    big = tmp_path / "big.yaml"
+    big.write_text("x: [" + "1, " * (MAX_YAML_BYTES // 3) + "1]\n")
+    with pytest.raises(ConfigError, match=r"big\.yaml: \(file\): expected a YAML file of at most 1024 KiB, got \d+ bytes"):
+        load_yaml(big)
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("x: " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError, match=r"deep\.yaml: \(parse\): expected YAML nested a reasonable depth"):
+        load_yaml(deep)
+    with pytest.raises(ConfigError) as info:
+        build(Trajectory, {"amplitude_m": "x" * 1_000_000, "frequency_Hz": 0.2}, "daemon.yaml", "trajectory")
+    assert len(str(info.value)) < 300 and "(1000000 characters)" in str(info.value)
+
+
+def test_an_inline_bus_profile_is_checked_like_any_section(tmp_path):
+    """9 levels of YAML aliases in 6 KB made hil run hang at 3.55 GB: the inline profile went to python-can (and
+    into error messages) unchecked."""
+    from hil.transport.bus import resolve_profile
+    with pytest.raises(ConfigError, match=r"daemon\.yaml: bus\.channel: expected a can\.Bus argument: a number, "
+                                          r"a string \(at most 256 characters\), true, false or null, got a list of 3"):
+        resolve_profile({"interface": "virtual", "channel": [[1] * 10] * 3}, "daemon.yaml")

@@ -62,6 +62,11 @@ def resolve_profile(value: Any, file: str | Path, key: str = "bus") -> dict[str,
         profile, source = dict(value), file
     else:
         raise ConfigError(file, key, "a bus profile name or a mapping of can.Bus arguments", value)
+    for name, arg in profile.items():  # can.Bus takes scalars from a file; a nested value is a mistake (or a bomb)
+        if not isinstance(name, str) or not (arg is None or isinstance(arg, (str, int, float, bool))) \
+                or (isinstance(arg, str) and len(arg) > 256):
+            raise ConfigError(source, f"{key}.{name}", "a can.Bus argument: a number, a string (at most 256 "
+                              "characters), true, false or null", arg)
     interface = profile.get("interface")
     known = can.interfaces.VALID_INTERFACES | {udp_bus.INTERFACE}
     if interface is not None and interface not in known:
