@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import threading
 import time
 
@@ -95,6 +96,10 @@ def test_real_time_paper_gains():
     assert run["latency_us"]["n"] + run["superseded_commands"] + run["missed_samples"] >= 15_000
 
 
+#: Linux's SO_RCVBUFFORCE (asm-generic/socket.h); Python's socket module does not name it
+SO_RCVBUFFORCE = 33
+
+
 class Listener:
     """A passive node on the bus: every frame with its arrival time (monotonic s), decoded."""
 
@@ -102,6 +107,14 @@ class Listener:
         self.codec = Codec(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc")
         self.bus = open_bus(resolve_profile("udp_multicast", "test"),
                             [(self.codec.frame_id(n), False) for n in self.codec.names])
+        # an instrument must not drop what it measures: a socket buffer for seconds of the bus's ~3 kHz of
+        # datagrams, so a loaded machine that holds this thread off for a while loses none (the default ~60 ms
+        # did: a lost tail of commands made the valve's timeout look 4x late)
+        sock = self.bus._sock
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 16 << 20)  # root: beyond net.core.rmem_max
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
         self.frames: list[tuple[float, str, dict]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
