@@ -40,7 +40,7 @@ from can.interfaces.udp_multicast import bus as stock
 from hil.transport.udp_multicast import kernel_filter as udp_filter
 from hil.transport.udp_multicast.wire import pack, unpack_any, unpack_canonical
 
-__all__ = ["INTERFACE", "PROFILE_KEYS", "UdpMulticastBus"]
+__all__ = ["INTERFACE", "RECEIVE_BUFFER_BYTES", "PROFILE_KEYS", "UdpMulticastBus"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,22 @@ INTERFACE = "hil_udp_multicast"
 PROFILE_KEYS = ("channel", "port", "hop_limit", "fd")
 
 _TIMESPEC = struct.Struct("@ll").unpack   # struct timespec of the SO_TIMESTAMPNS control message
+
+
+#: the receive buffer asked for: about a second of the bus's datagrams (the kernel's default holds some 60 ms of
+#: a 1 kHz loop's traffic, so a process held off that long lost frames in its socket, seen as counter skips)
+RECEIVE_BUFFER_BYTES = 4 << 20
+_SO_RCVBUFFORCE = 33  # Linux (asm-generic/socket.h): beyond net.core.rmem_max, for root; the socket module lacks it
+
+
+def _enlarge_receive_buffer(sock: socket.socket) -> None:
+    """Best effort: root gets RECEIVE_BUFFER_BYTES, anyone else what net.core.rmem_max allows."""
+    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
 
 
 class UdpMulticastBus(stock.UdpMulticastBus):
@@ -86,6 +102,7 @@ class UdpMulticastBus(stock.UdpMulticastBus):
             self.shutdown()
             raise can.CanInitializationError(f"{INTERFACE} needs SO_TIMESTAMPNS (Linux); use udp_multicast")
         self._sock = multicast._socket
+        _enlarge_receive_buffer(self._sock)
         self._wait_on = [self._sock.fileno()]
         self._buffer_size = multicast.max_buffer
         self._ancillary_size = multicast.received_ancillary_buffer_size
