@@ -169,9 +169,13 @@ def test_emulator_killed_daemon_faults_within_stale_timeout_and_commands_zero(tm
     dae = start("hil.cli.main", "run", "--summary", str(tmp_path / "daemon.json"))
     assert _kill_then_stop(listener, killed=emu, survivor=dae, after_s=0.5) == 1  # ended in a latched fault
     summary = json.loads((tmp_path / "daemon.json").read_text())
-    assert [f["code"] for f in summary["faults"]] == ["stale_encoder"], summary["faults"]
+    # The emulator sends CylinderPressures, then EncoderPosition, each period: both go silent within
+    # microseconds, and which watchdog fires first depends on where the SIGKILL and the daemon's tick land.
+    silent_first = {"stale_encoder": "EncoderPosition", "stale_pressure": "CylinderPressures"}
+    codes = [f["code"] for f in summary["faults"]]
+    assert len(codes) == 1 and codes[0] in silent_first, summary["faults"]
     assert f"limit {STALE_S * 1e3:g} ms, daemon.stale_timeout_s" in summary["faults"][0]["reason"]
-    last_sample = listener.of("EncoderPosition")[-1][0]
+    last_sample = listener.of(silent_first[codes[0]])[-1][0]
     after = [(t, sig) for t, sig in listener.of("ValveCommand") if t > last_sample]
     assert after, "no command after the emulator died"
     first_zero = next(t for t, sig in after if sig["SpoolCommand"] == 0 and sig["Enable"] == 0)

@@ -65,10 +65,6 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
                                control_socket=getattr(args, "control_socket", None), bus=args.bus)
 
 
-def _already_stopping(signum: int, _frame: object) -> None:
-    logging.getLogger(__name__).debug("%s after the loop ended: the summary follows", signal.Signals(signum).name)
-
-
 def run(args: argparse.Namespace) -> int:
     cfg = daemon_config(args)
     quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
@@ -95,9 +91,11 @@ def run(args: argparse.Namespace) -> int:
     runner = BusRunner(core, bus, recorder=recorder, realtime=realtime, control=control)
     # The loop stops on SIGINT/SIGTERM with its own handlers and restores these at its end: a signal while the
     # valve is already zeroed and the summary is being written (hil demo stops a daemon that is finishing)
-    # must not kill the process before it says how the run went.
+    # must not kill the process before it says how the run went.  SIG_IGN, not a Python handler: the
+    # interpreter's finalization puts Python handlers back to SIG_DFL, so a SIGTERM during a slow exit (a
+    # TCG VM under a frame flood) killed the process with status -15 after its summary was written.
     for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _already_stopping)
+        signal.signal(signum, signal.SIG_IGN)
     try:
         status = runner.run()
     finally:

@@ -108,6 +108,7 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
           progress: Callable[[float], None]) -> int:
     start = time.monotonic()
     emulator_gone_s: float | None = None
+    stop_sent = False
     while True:
         try:
             status = dae.wait(timeout=0.25)
@@ -119,8 +120,11 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
         progress(min(0.99, elapsed / max(duration_s, 1e-3)))
         if emu.poll() is not None:
             emulator_gone_s = elapsed if emulator_gone_s is None else emulator_gone_s
-            if elapsed - emulator_gone_s > 1.0:  # its stale watchdog had its time: the fault is in the summary
+            # its stale watchdog had its time: the fault is in the summary.  One SIGTERM: the daemon may be
+            # writing its summary already, and a stream of them only tests its handlers.
+            if elapsed - emulator_gone_s > 1.0 and not stop_sent:
                 dae.send_signal(signal.SIGTERM)
+                stop_sent = True
         if elapsed > limit_s:
             dae.send_signal(signal.SIGTERM)
             try:
