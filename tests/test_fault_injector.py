@@ -198,6 +198,42 @@ def test_sensor_faults_alter_the_readings(rig):
     assert [s[1] for s in readings[4:6]] == [0.0, 0.0] and readings[6][1] > 0.0
 
 
+def test_pressure_stuck_freezes_one_transducer_at_its_onset_reading_or_a_given_value(rig):
+    r = rig([{"at_s": 0.002, "fault": "pressure_stuck", "sensor": "p2", "duration_s": 0.003},
+             {"at_s": 0.002, "fault": "pressure_stuck", "sensor": "p1", "value_Pa": 4.0e6, "duration_s": 0.001}])
+    readings = []
+    for _ in range(7):
+        readings.append(r.core.sample())
+        r.core.apply_command(r.core.t_s, True, 5.0)  # the pressures move; the stuck ones must not
+        r.core.advance()
+    p1, p2 = [s[1] for s in readings], [s[2] for s in readings]
+    assert p2[2] == p2[3] == p2[4] and p2[1] != p2[2] and p2[5] != p2[4]  # the reading at the onset, then free
+    assert p1[2] == 4.0e6 and p1[3] != 4.0e6                               # the given value, one period
+
+
+def test_stuck_values_out_of_range_are_refused_with_file_and_key():
+    beyond = parse_scenario([{"at_s": 1.0, "fault": "pressure_stuck", "value_Pa": 300e5}], "s.yaml")
+    with pytest.raises(ConfigError, match=r"s.yaml: faults\[0\].value_Pa: expected a reading within the "
+                                          r"transducer's 0..2.5e\+07 Pa, got 30000000.0"):
+        FaultInjector(beyond, codec=CODEC, signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+    valve = parse_scenario([{"at_s": 1.0, "fault": "valve_stuck", "value_V": -12.0}], "s.yaml")
+    injector = FaultInjector(valve, codec=CODEC, signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+    with pytest.raises(ConfigError, match=r"s.yaml: faults\[0\].value_V: expected a spool signal within "
+                                          r"\+-10 V \(valve.u_max_V\), got -12.0"):
+        injector.attach(PlantCore(CFG), None)
+
+
+def test_valve_stuck_at_a_value_holds_the_spool_there(rig):
+    r = rig([{"at_s": 0.001, "fault": "valve_stuck", "value_V": -2.5, "duration_s": 0.002}])
+    valve = r.core.valve
+    r.publish(1, u_V=1.0)
+    assert valve.spool_V == 1.0
+    r.publish(2, u_V=4.0)  # instants 1 and 2: stuck at -2.5 V whatever the command
+    assert valve.spool_V == -2.5
+    r.publish(1, u_V=4.0)  # instant 3: over, the spool follows again
+    assert valve.spool_V == 4.0
+
+
 def test_jump_and_noise_are_seeded(rig):
     entries = [{"at_s": 0.001, "fault": "encoder_jump", "offset_m": 0.005, "duration_s": 0.001},
                {"at_s": 0.003, "fault": "encoder_noise", "std_m": 0.001, "duration_s": 0.002}]

@@ -80,6 +80,9 @@ def _rode_through(run: dict) -> None:
 LOCKSTEP = [
     ("unknown_id_flood", None, None),
     ("pressure_noise", None, None),
+    # p1 frozen at a plausible value for 0.5 s: inside every range check; the position loop absorbs the force
+    # loop's false error (no pressure plausibility check: docs/reliability.md)
+    ("pressure_stuck", None, None),
     ("duplicate", "e2e_errors", 5.0),        # the 5th copy: 4 periods after the first
     ("dlc", "e2e_errors", 5.0),              # CylinderPressures: the encoder frames keep the clock going
     ("encoder_jump", "estimator_disagreement", 1.0),
@@ -90,6 +93,7 @@ LOCKSTEP = [
     # against the limiter 3 steady steps running: command_slew (51 ms sim; bound twice that)
     ("pressure_low", "command_slew", 100.0),
     ("valve_stuck", "valve_feedback", 200.0),
+    ("valve_stuck_open", "valve_feedback", 30.0),  # stuck at +2 V: 2 status frames (10 ms each) and one more
 ]
 
 

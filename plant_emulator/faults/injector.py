@@ -21,7 +21,7 @@ from hil.codec.e2e import frame_crc
 from hil.schema import ConfigError
 from plant_emulator.faults.scenario import (
     CounterRepeat, CounterSkip, CrcCorrupt, Delay, Duplicate, EncoderJump, EncoderNoise, EncoderStuck, Exit,
-    FaultEntry, FrameFault, LoadStep, PressureHigh, PressureLow, PressureNoise, Reorder, SENSOR_FAULTS,
+    FaultEntry, FrameFault, LoadStep, PressureHigh, PressureLow, PressureNoise, PressureStuck, Reorder, SENSOR_FAULTS,
     Scenario, Silence, SupplyDrop, UnknownIdFlood, ValveStuck, WrongDlc,
 )
 
@@ -41,7 +41,7 @@ class _Active:
     def __init__(self, entry: FaultEntry, record: dict[str, Any], end_step: int | None, frame_id: int | None) -> None:
         self.entry, self.record, self.end_step, self.frame_id = entry, record, end_step, frame_id
         self.left = getattr(entry, "count", None)
-        self.value: float | None = getattr(entry, "value_m", None)
+        self.value: float | None = getattr(entry, "value_m", getattr(entry, "value_Pa", None))  # stuck sensors
         self.held: deque[tuple[int, can.Message]] = deque()
         self.owed = 0.0  # flood: frames due but not yet sent (fractions carry over)
 
@@ -75,6 +75,10 @@ class FaultInjector:
             if isinstance(entry, FrameFault) and entry.frame not in sent:
                 raise ConfigError(scenario.source, f"faults[{i}].frame",
                                   f"a frame the emulator sends ({', '.join(sorted(sent))})", entry.frame)
+        for i, entry in enumerate(scenario.entries):
+            if isinstance(entry, PressureStuck) and entry.value_Pa is not None and entry.value_Pa > full_scale_Pa:
+                raise ConfigError(scenario.source, f"faults[{i}].value_Pa",
+                                  f"a reading within the transducer's 0..{full_scale_Pa:g} Pa", entry.value_Pa)
         self.scenario = scenario
         self.period_s = period_s
         self.full_scale_Pa = full_scale_Pa
@@ -113,6 +117,11 @@ class FaultInjector:
 
     def attach(self, core: Any, link: Any) -> None:
         """Hook into a PlantCore (plant_emulator.physics.core) and a BusLink (plant_emulator.link)."""
+        u_max = core.valve.config.u_max_V
+        for i, entry in enumerate(self.scenario.entries):
+            if isinstance(entry, ValveStuck) and entry.value_V is not None and abs(entry.value_V) > u_max:
+                raise ConfigError(self.scenario.source, f"faults[{i}].value_V",
+                                  f"a spool signal within +-{u_max:g} V (valve.u_max_V)", entry.value_V)
         self.core, self.link = core, link
         core.faults = self
         link.observer = self.observe
@@ -140,8 +149,13 @@ class FaultInjector:
             elif isinstance(e, PressureNoise):
                 p1 = min(max(p1 + self._rng.gauss(0.0, e.std_Pa), 0.0), self.full_scale_Pa)
                 p2 = min(max(p2 + self._rng.gauss(0.0, e.std_Pa), 0.0), self.full_scale_Pa)
-            elif isinstance(e, (PressureLow, PressureHigh)):
-                value = 0.0 if isinstance(e, PressureLow) else self.full_scale_Pa
+            elif isinstance(e, (PressureLow, PressureHigh, PressureStuck)):
+                if isinstance(e, PressureStuck):
+                    if a.value is None:
+                        a.value = p1 if e.sensor == "p1" else p2
+                    value = a.value
+                else:
+                    value = 0.0 if isinstance(e, PressureLow) else self.full_scale_Pa
                 p1, p2 = (value, p2) if e.sensor == "p1" else (p1, value)
             else:  # UnknownIdFlood
                 self._flood(a)
@@ -182,7 +196,7 @@ class FaultInjector:
         elif isinstance(e, LoadStep):
             plant.set_load_offset(self._load_offset_N + e.force_N)
         elif isinstance(e, ValveStuck):
-            self.core.valve.hold(True)
+            self.core.valve.hold(True, at_V=e.value_V)
         elif isinstance(e, (FrameFault, Silence)):
             self._frame.append(a)
             self.link.frame_hook = self._on_frame

@@ -35,10 +35,11 @@ encoder_jump       sensor   offset_m
 encoder_noise      sensor   std_m (Gaussian, seeded by the emulator's seed)
 pressure_low       sensor   sensor (p1 or p2): reads 0
 pressure_high      sensor   sensor: reads the transducer full scale
+pressure_stuck     sensor   sensor, value_Pa (the reading at the onset): a plausible value that does not move
 pressure_noise     sensor   std_Pa, on both transducers
 supply_drop        plant    fraction (of the configured supply pressure)
 load_step          plant    force_N (added to f(t) of eq (5))
-valve_stuck        plant    - (spool held where it is, commands ignored)
+valve_stuck        plant    value_V (where the spool is): spool held there, commands ignored
 =================  =======  =====================================================
 
 The injector that applies them is :mod:`plant_emulator.faults.injector`.
@@ -100,7 +101,6 @@ CounterSkip = _plain(FrameFault, "CounterSkip", "The alive counter advancing by 
 WrongDlc = _plain(FrameFault, "WrongDlc", "The last data byte cut off: DLC 7.")
 Silence = _plain(FaultEntry, "Silence", "No frame at all.")
 Exit = _plain(FaultEntry, "Exit", "The emulator process kills itself (SIGKILL).")
-ValveStuck = _plain(FaultEntry, "ValveStuck", "The valve spool held where it is; commands ignored.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -140,6 +140,14 @@ class PressureHigh(FaultEntry):
 
 
 @dataclass(frozen=True, kw_only=True)
+class PressureStuck(FaultEntry):
+    """A transducer frozen at a plausible reading: no range check can see it, only its model of the load can."""
+
+    sensor: Literal["p1", "p2"] = "p1"
+    value_Pa: float | None = check(between(0.0, 1e9), default=None)  # None: the reading at the onset
+
+
+@dataclass(frozen=True, kw_only=True)
 class PressureNoise(FaultEntry):
     std_Pa: float = check(POSITIVE)
 
@@ -154,16 +162,24 @@ class LoadStep(FaultEntry):
     force_N: float = check(between(-1e6, 1e6), default=2000.0)
 
 
+@dataclass(frozen=True, kw_only=True)
+class ValveStuck(FaultEntry):
+    """The spool held at ``value_V`` (None: where it is at the onset); commands, disable and watchdog ignored."""
+
+    value_V: float | None = check(between(-1e3, 1e3), default=None)  # within valve.u_max_V: FaultInjector.attach
+
+
 FAULTS: dict[str, type[FaultEntry]] = {
     "drop": Drop, "delay": Delay, "duplicate": Duplicate, "reorder": Reorder, "crc": CrcCorrupt,
     "counter_repeat": CounterRepeat, "counter_skip": CounterSkip, "dlc": WrongDlc,
     "unknown_id_flood": UnknownIdFlood, "silence": Silence, "exit": Exit,
     "encoder_stuck": EncoderStuck, "encoder_jump": EncoderJump, "encoder_noise": EncoderNoise,
-    "pressure_low": PressureLow, "pressure_high": PressureHigh, "pressure_noise": PressureNoise,
+    "pressure_low": PressureLow, "pressure_high": PressureHigh, "pressure_stuck": PressureStuck,
+    "pressure_noise": PressureNoise,
     "supply_drop": SupplyDrop, "load_step": LoadStep, "valve_stuck": ValveStuck,
 }
 _NAMES = {cls: name for name, cls in FAULTS.items()}
-SENSOR_FAULTS = (EncoderStuck, EncoderJump, EncoderNoise, PressureLow, PressureHigh, PressureNoise)
+SENSOR_FAULTS = (EncoderStuck, EncoderJump, EncoderNoise, PressureLow, PressureHigh, PressureStuck, PressureNoise)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,7 +22,8 @@ Behaviour:
   returns to centre through the same lag.  The next valid command enables again.
   Before the first command the amplifier is disabled (spool 0, watchdog unarmed).
 * ``hold(True)`` (a stuck spool, injected by plant_emulator.faults) freezes the
-  spool where it is: commands, disable and watchdog change nothing until ``hold(False)``.
+  spool where it is, or at ``at_V``: commands, disable and watchdog change nothing
+  until ``hold(False)``.
 """
 from __future__ import annotations
 
@@ -105,9 +106,12 @@ class ValveAmp:
             self._spool_V += self._alpha * (self._target_V - self._spool_V)
         return self._spool_V
 
-    def hold(self, stuck: bool) -> None:
-        """A stuck spool (a fault): while held it stays where it is whatever the commands and the watchdog."""
+    def hold(self, stuck: bool, at_V: float | None = None) -> None:
+        """A stuck spool (a fault): while held it stays where it is (or at ``at_V``, in V) whatever the commands
+        and the watchdog."""
         self._held = stuck
+        if stuck and at_V is not None:
+            self._spool_V = float(at_V)
 
     # -------------------------------------------------------------- flags
     @property
