@@ -387,6 +387,24 @@ def test_counter_resync_after_skip_and_repeat(codec):
     assert codec.rejected == {("ValveCommand", "counter_skip"): 1, ("ValveCommand", "counter_repeat"): 1}
 
 
+@pytest.mark.parametrize("max_delta", [1, 3])
+def test_the_first_good_frame_after_corrupt_ones_is_accepted(max_delta):
+    """AUTOSAR's growing window: k corrupt frames (CRC, range, DLC) cost k rejections, not k + 1 - whatever
+    the configured step; a frame lost unseen still steps beyond max_delta and is a skip."""
+    tx, rx = Codec(DBC), Codec(DBC, max_counter_delta=max_delta)
+    frames = [tx.encode("CylinderPressures", {"P1": 10.0, "P2": 5.0}) for _ in range(12)]
+
+    def corrupt(f: can.Message) -> can.Message:
+        return frame(0x111, bytes([f.data[0] ^ 0x55]) + bytes(f.data[1:]))
+    feed = [frames[0], corrupt(frames[1]), frames[2],                    # one corrupt: the next accepted
+            corrupt(frames[3]), frame(0x111, frames[4].data[:7]), corrupt(frames[5]), frames[6],  # three in a row
+            frames[7], frames[8 + max_delta]]                            # unseen losses beyond max_delta: a skip
+    accepted = [rx.decode(f) is not None for f in feed]
+    assert accepted == [True, False, True, False, False, False, True, True, False]
+    assert rx.rejected == {("CylinderPressures", "crc"): 3, ("CylinderPressures", "dlc"): 1,
+                           ("CylinderPressures", "counter_skip"): 1}
+
+
 _POSITION_ZERO = {"Position": 0.0, "PositionValid": 0, "Referenced": 0, "SensorError": 0}
 _COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
 
@@ -397,15 +415,23 @@ def _codec_with_delta(max_delta: int) -> Codec:
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.integers(1, 15), st.lists(st.one_of(st.integers(0, 15), st.just("reset")), min_size=1, max_size=40))
+@given(st.integers(1, 15), st.lists(st.one_of(st.integers(0, 15), st.sampled_from(["reset", "crc", "dlc"])),
+                                    min_size=1, max_size=40))
 def test_counter_check_is_the_counter_monitor(max_delta, feed):
-    """The codec's inline counter check gives CounterMonitor's verdicts, resets included."""
+    """The codec's inline counter check gives CounterMonitor's verdicts, resets and corrupt frames included."""
     rx, monitor = _codec_with_delta(max_delta), CounterMonitor(max_delta=max_delta)
     rx.reset_counters()
     for item in feed:
         if item == "reset":
             rx.reset_counters()
             monitor.reset()
+            continue
+        if item in ("crc", "dlc"):
+            good = cantools_frame("EncoderPosition", _POSITION_ZERO, counter=7)
+            bad = frame(0x110, bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:])) if item == "crc" \
+                else frame(0x110, good.data[:7])
+            assert rx.decode(bad) is None and rx.last_rejection == ("EncoderPosition", item)
+            monitor.note_lost()
             continue
         before = dict(rx.rejected)
         result = rx.decode(cantools_frame("EncoderPosition", _POSITION_ZERO, counter=item))

@@ -252,7 +252,7 @@ def messages(draw) -> list[Layout]:
 @given(messages(), st.sampled_from(["little", "big"]), st.data())
 def test_random_layouts_encode_and_decode_as_the_loops(sigs, byteorder, data):
     by_name, frame = {s.name: s for s in sigs}, Frame(0x100, False, 8, byteorder, None)
-    decode, _ = make_decoder("T", sigs, frame, max_delta=1)
+    decode, _, _ = make_decoder("T", sigs, frame, max_delta=1)
     encode = make_encoder("T", by_name, frame, "x.dbc")
     for _ in range(5):
         value = data.draw(st.integers(0, 2**64 - 1))

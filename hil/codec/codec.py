@@ -65,6 +65,7 @@ class _Msg:
         "encode",
         "decode",
         "reset_rx",
+        "lost_rx",
         "cantools_message",
         "cycle_time_s",
     )
@@ -227,7 +228,7 @@ class Codec:
         frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
         encoder, decoder = (make_encoder, make_decoder) if plain.GENERATED else (plain.make_encoder, plain.make_decoder)
         m.encode = encoder(m.name, m.tx_signals, frame, self.dbc_path)
-        m.decode, m.reset_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
+        m.decode, m.reset_rx, m.lost_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
         return m
 
     @staticmethod
@@ -344,6 +345,7 @@ class Codec:
             data = msg.data
             dlc = m.dlc
             if msg.dlc != dlc or len(data) != dlc:
+                m.lost_rx()  # its counter unread: the next one may step one more
                 return self._reject(name, "dlc")
             out = m.decode(data)  # CRC, range and counter checks (hil/codec/framecode.py)
             if type(out) is str:

@@ -28,8 +28,11 @@ Where this differs from Profile 1
     uses the same placement of CRC and counter and the same CRC polynomial,
     but the Data ID is the CAN ID and is not configured separately (there is
     no DataIDMode), and the counter uses all 16 values 0..15 (Profile 1
-    reserves 15).  The receiver check is the simple three-way classification
-    below, not the Profile 1 state machine.
+    reserves 15).  The receiver check is the three-way classification below
+    with Profile 1's growing window (a frame rejected before its counter was
+    read lets the next counter step one more, as MaxDeltaCounter grows with
+    each check cycle without valid data), not the whole Profile 1 state
+    machine (no SyncCounter, no NoNewOrRepeatedDataCounter).
 
 Alive counter
     The sender increments the counter by one for every frame it sends and
@@ -45,8 +48,11 @@ Alive counter
 
     With the default ``max_delta=1`` any lost frame is reported.  After a
     repeat or a skip the monitor resynchronises to the received value, so the
-    next correct frame is accepted again.  The first frame after a reset is
-    always accepted.
+    next correct frame is accepted again.  A frame rejected before its counter
+    was read (CRC, range, DLC: :meth:`CounterMonitor.note_lost`) widens the
+    next check by one, so the first good frame after it is accepted: one
+    corrupt frame costs one rejection, not two.  The first frame after a reset
+    is always accepted.
 """
 
 from __future__ import annotations
@@ -289,16 +295,18 @@ class CounterMonitor:
     :func:`classify_counter`) and then remembers it, also after a repeat or a
     skip, so that the following good frame is ``OK`` again.  Feed it only
     frames that passed the CRC and other checks, so that a corrupted frame
-    cannot disturb the state.
+    cannot disturb the state; tell it of each corrupted one with
+    :meth:`note_lost` (the next check allows one more step per such frame).
     """
 
-    __slots__ = ("_last", "_max_delta", "_modulus")
+    __slots__ = ("_last", "_max_delta", "_modulus", "_lost")
 
     def __init__(self, max_delta: int = 1, modulus: int = COUNTER_MODULUS) -> None:
         check_counter_params(max_delta, modulus)
         self._last: int | None = None
         self._max_delta = max_delta
         self._modulus = modulus
+        self._lost = 0
 
     @property
     def last(self) -> int | None:
@@ -309,10 +317,14 @@ class CounterMonitor:
         return self._max_delta
 
     def check(self, received: int) -> CounterStatus:
-        status = classify_counter(received, self._last, self._max_delta, self._modulus)
-        self._last = received
+        status = classify_counter(received, self._last, self._max_delta + self._lost, self._modulus)
+        self._last, self._lost = received, 0
         return status
+
+    def note_lost(self) -> None:
+        """A frame of this stream rejected before its counter was read: the next check allows one step more."""
+        self._lost += 1
 
     def reset(self) -> None:
         """Forget the last counter: the next frame is accepted whatever its value."""
-        self._last = None
+        self._last, self._lost = None, 0

@@ -22,7 +22,7 @@ import can
 
 from hil.codec.e2e import CounterStatus, classify_counter
 
-__all__ = ["Layout", "Frame", "Seal", "bit_limits", "make_encoder", "make_decoder", "pack_checked"]
+__all__ = ["Decoder", "Layout", "Frame", "Seal", "bit_limits", "make_encoder", "make_decoder", "pack_checked"]
 
 #: Integers up to this magnitude are exact as floats.
 _EXACT_FLOAT = 2**53
@@ -175,19 +175,19 @@ def _compiled(source: str, filename: str) -> Any:
     return compile(source, filename, "exec")
 
 
-def _factory(args: str, signature: str, state: tuple[str, str] | None) -> _Source:
-    """Source of ``make(args)`` that defines the function ``signature`` over a closure variable ``state``.
+def _factory(args: str, signature: str, state: Sequence[tuple[str, str]]) -> _Source:
+    """Source of ``make(args)`` that defines the function ``signature`` over the closure variables ``state``.
 
-    ``state``: (name, initial value) of the per-message state the function
-    keeps between calls (an alive counter), or None.  ``make`` is called once
-    per Codec, so each Codec has its own state.
+    ``state``: (name, initial value) of each per-message variable the function
+    keeps between calls (an alive counter), none without E2E.  ``make`` is
+    called once per Codec, so each Codec has its own state.
     """
     src = _Source(f"def make({args}):")
-    if state is not None:
-        src.add(1, f"{state[0]} = {state[1]}")
+    for name, initial in state:
+        src.add(1, f"{name} = {initial}")
     src.add(1, f"def {signature}:")
-    if state is not None:
-        src.add(2, f"nonlocal {state[0]}")
+    if state:
+        src.add(2, f"nonlocal {', '.join(name for name, _ in state)}")
     return src
 
 
@@ -293,7 +293,7 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     """
     given = [s for s in layouts.values() if s is not None]
     seal = frame.seal
-    src = _factory("checked, Defer, new, Message, t0, t1, t2", "encode(signals)", ("counter", "0") if seal else None)
+    src = _factory("checked, Defer, new, Message, t0, t1, t2", "encode(signals)", [("counter", "0")] if seal else [])
     src.add(2, "try:")
     src.add(3, "value = 0")
     src.add(3, f"n = {len(given)}  # signals given")
@@ -336,12 +336,16 @@ def _tables(seal: Seal | None) -> list[bytes | None]:
 
 
 def _no_state() -> None:
-    """The receive state of a message without E2E: none to forget."""
+    """The receive state of a message without E2E: none to forget, no counter to widen."""
 
 
-def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
-                 max_delta: int) -> tuple[Callable[[bytes | bytearray], dict[str, float] | str], Callable[[], None]]:
-    """``(decode, reset)`` of message ``name``: checks and values of a payload, and a reset of its counter state.
+#: ``(decode, reset, lost)`` of one message (see :func:`make_decoder`)
+Decoder = tuple[Callable[[bytes | bytearray], dict[str, float] | str], Callable[[], None], Callable[[], None]]
+
+
+def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: int) -> Decoder:
+    """``(decode, reset, lost)`` of message ``name``: checks and values of a payload, a reset of its counter
+    state, and the note of a frame of it rejected before its payload was read (a wrong DLC).
 
     ``decode(data)`` takes a payload of the DBC length (the codec has checked
     the frame type and DLC) and returns ``{signal: physical value}`` in DBC
@@ -352,13 +356,20 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
     :func:`hil.codec.e2e.classify_counter`, so the verdicts are those of
     :class:`hil.codec.e2e.CounterMonitor`; the state follows every counter that
     gets that far, so the next good frame after a repeat or a skip is OK).
-    ``reset()``: the next counter is OK whatever it is.
+    Each frame rejected before its counter was read ("crc", "range", or a
+    ``lost()`` one) widens the next counter check by one, as AUTOSAR E2E's
+    MaxDeltaCounter grows with every check cycle without valid data: the first
+    good frame after k corrupt ones steps by k + 1 and is accepted, so one
+    error costs one rejection, not two.  ``reset()``: the next counter is OK
+    whatever it is.
     """
     seal, bits = frame.seal, 8 * frame.dlc
-    src = _factory("t0, t1, t2, from_bytes, classify, reasons", "decode(data)", ("last", "None") if seal else None)
+    src = _factory("t0, t1, t2, from_bytes, classify, reasons", "decode(data)",
+                   [("last", "None"), ("lost", "0")] if seal else [])
     src.add(2, f"value = from_bytes(data, {frame.byteorder!r})")
     if seal is not None:
         src.add(2, f"if data[0] != {_crc(seal, bits)}:")
+        src.add(3, "lost += 1")
         src.add(3, "return 'crc'")
     items = []
     for i, s in enumerate(signals):
@@ -373,6 +384,8 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
                 src.add(3, f"r{i} -= {1 << s.bits}")
             if checks:
                 src.add(2, f"if {' or '.join(checks)}:")
+                if seal is not None:
+                    src.add(3, "lost += 1")
                 src.add(3, "return 'range'")
             raw = f"r{i}"
         if _unscaled(s):
@@ -388,15 +401,21 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
         src.add(2, f"counter = {_field(seal.counter_shift, mask.bit_length(), bits)}")
         src.add(2, "prev = last")
         src.add(2, "last = counter")
-        src.add(2, f"if prev is not None and not 0 < (counter - prev) & {mask} <= {max_delta}:")
-        src.add(3, f"return reasons[classify(counter, prev, {max_delta}, {mask + 1})]")
+        src.add(2, f"allowed = {max_delta} + lost")
+        src.add(2, "lost = 0")
+        src.add(2, f"if prev is not None and not 0 < (counter - prev) & {mask} <= allowed:")
+        src.add(3, f"return reasons[classify(counter, prev, allowed, {mask + 1})]")
     src.add(2, "return out")
     if seal is not None:
         src.add(1, "def reset():")
-        src.add(2, "nonlocal last")
+        src.add(2, "nonlocal last, lost")
         src.add(2, "last = None")
-    src.add(1, "return decode, reset" if seal is not None else "return decode, None")
-    decode, reset = src.build("make", f"decode {name}")(*_tables(seal), int.from_bytes, classify_counter,
-                                                       _COUNTER_REASON)
+        src.add(2, "lost = 0")
+        src.add(1, "def note_lost():")
+        src.add(2, "nonlocal lost")
+        src.add(2, "lost += 1")
+    src.add(1, "return decode, reset, note_lost" if seal is not None else "return decode, None, None")
+    decode, reset, lost = src.build("make", f"decode {name}")(*_tables(seal), int.from_bytes, classify_counter,
+                                                             _COUNTER_REASON)
     decode.__qualname__ = f"Codec.decode.{name}"
-    return decode, reset if reset is not None else _no_state
+    return (decode, reset, lost) if reset is not None else (decode, _no_state, _no_state)

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 import can
 
 from hil.codec.e2e import CounterStatus, classify_counter, frame_crc
-from hil.codec.framecode import Frame, Layout, pack_checked
+from hil.codec.framecode import Decoder, Frame, Layout, pack_checked
 
 __all__ = ["GENERATED", "make_decoder", "make_encoder"]
 
@@ -49,16 +49,18 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     return encode
 
 
-def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
-                 max_delta: int) -> tuple[Callable[[bytes | bytearray], dict[str, float] | str], Callable[[], None]]:
-    """``(decode, reset)`` of message ``name``, as :func:`hil.codec.framecode.make_decoder`'s: the values in DBC
-    order, or the first reason to reject the payload of "crc", "range", "counter_repeat", "counter_skip"."""
+def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: int) -> Decoder:
+    """``(decode, reset, lost)`` of message ``name``, as :func:`hil.codec.framecode.make_decoder`'s: the values in
+    DBC order, or the first reason to reject the payload of "crc", "range", "counter_repeat", "counter_skip";
+    each frame rejected before its counter was read widens the next counter check by one."""
     seal = frame.seal
     last: int | None = None
+    lost = 0
 
     def decode(data: bytes | bytearray) -> dict[str, float] | str:
-        nonlocal last
+        nonlocal last, lost
         if seal is not None and data[0] != frame_crc(frame.frame_id, data, extended=frame.extended):
+            lost += 1
             return "crc"
         value = int.from_bytes(data, frame.byteorder)
         out: dict[str, float] = {}
@@ -67,17 +69,23 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame,
             if s.signed and raw & (1 << (s.bits - 1)):
                 raw -= 1 << s.bits
             if raw < s.raw_lo or raw > s.raw_hi:
+                lost += seal is not None
                 return "range"
             out[s.name] = raw * s.scale + s.offset
         if seal is not None:
             counter = (value >> seal.counter_shift) & seal.counter_mask
             prev, last = last, counter
-            if prev is not None and not 0 < (counter - prev) & seal.counter_mask <= max_delta:
-                return _COUNTER_REASON[classify_counter(counter, prev, max_delta, seal.counter_mask + 1)]
+            allowed, lost = max_delta + lost, 0
+            if prev is not None and not 0 < (counter - prev) & seal.counter_mask <= allowed:
+                return _COUNTER_REASON[classify_counter(counter, prev, allowed, seal.counter_mask + 1)]
         return out
 
     def reset() -> None:
-        nonlocal last
-        last = None
+        nonlocal last, lost
+        last, lost = None, 0
 
-    return decode, reset
+    def note_lost() -> None:
+        nonlocal lost
+        lost += seal is not None
+
+    return decode, reset, note_lost
