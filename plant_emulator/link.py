@@ -122,6 +122,8 @@ class BusLink:
         #: but not sent, as frames lost on the wire; counted by message in :attr:`unpublished`
         self.publishing = True
         self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
+        #: the last frame built of each message, as built (before a fault hook): what lock-step sends again
+        self.last_frames: dict[str, can.Message] = {}
         self.malformed = 0  # received units that were no CAN frame (hil.transport.malformed.MalformedFrame)
         self._queue_empty = False  # the last receive found nothing queued (or the bus failed): drain() ends
         self.command_invalid = False
@@ -176,10 +178,17 @@ class BusLink:
 
     def _out(self, name: str, msg: can.Message) -> None:
         """Send frame ``msg`` of message ``name`` and count it, or count it unpublished (catching up)."""
+        self.last_frames[name] = msg
         if not self.publishing:
             self.unpublished[name] += 1
             return
         self._send(msg)
+        self.sent[name] += 1
+
+    def resend(self, name: str) -> None:
+        """Send the last frame of ``name`` again, byte for byte (lock-step asking for the instant's answer again:
+        the same alive counter, so a receiver that had it sees a repeat, one that lost it the frame it missed)."""
+        self._send(self.last_frames[name])
         self.sent[name] += 1
 
     def _send(self, msg: can.Message) -> None:

@@ -122,8 +122,14 @@ class LockstepLoop:
        map has no echo, every command matches (the daemon sends one per
        encoder frame; a stale one cannot be told apart).
     3. No matching command within ``lockstep_resend_s`` of wall time: the
-       current instant is published again (same values, new counters) and
-       counted as a resend.
+       instant's CylinderPressures (when it had them) and EncoderPosition
+       frames are sent again byte for byte (the same alive counters) and
+       counted as a resend.  A daemon that lost a frame gets it now, as if
+       late: simulated time stands still, nothing else changes (the commands
+       are those of a run without the loss); one whose command was lost sees
+       a repeat of the frame it answered and answers it again.  A frame fault
+       acts on the frames sent again as on any (a drop of n frames costs n
+       resends).
     """
 
     #: longest single wait in recv, so that a stop request is seen promptly
@@ -139,7 +145,6 @@ class LockstepLoop:
         self._status_every = timing.status_every
         self._resend_ns = round(timing.lockstep_resend_s * 1e9)
         self._startup_ns = round(timing.startup_wait_s * 1e9)
-        self._sample: tuple[float, float, float] | None = None
         self.controller_seen = False
 
     def _wait_for_controller(self) -> bool:
@@ -165,7 +170,7 @@ class LockstepLoop:
     def _publish(self) -> None:
         core, link = self.core, self.link
         k = core.steps
-        self._sample = x, p1, p2 = core.sample()
+        x, p1, p2 = core.sample()
         if k % self._status_every == 0:
             link.send_status(core.valve)
         if k % self._pressure_every == 0:
@@ -173,9 +178,11 @@ class LockstepLoop:
         link.send_encoder(x)
 
     def _republish(self) -> None:
-        x, p1, p2 = self._sample
-        self.link.send_pressures(p1, p2)
-        self.link.send_encoder(x)
+        link = self.link
+        if self.core.steps % self._pressure_every == 0:
+            for name in link.binding.pressure_messages:
+                link.resend(name)
+        link.resend(link.encoder_message)
 
     def run(self) -> RunStats:
         core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
@@ -188,7 +195,7 @@ class LockstepLoop:
             resend_at = last_pub + self._resend_ns
             if now >= resend_at:
                 stats.resends += 1
-                log.warning("lock-step: no matching %s for %g s, publishing instant %d again",
+                log.warning("lock-step: no matching %s for %g s, sending instant %d again",
                             link.command_message, self._resend_ns * 1e-9, core.steps)
                 self._republish()
                 last_pub = clock()

@@ -165,6 +165,47 @@ def _feed(core, emu, t, x):
     return core.on_frame(emu.encode("EncoderPosition", {"Position": x, "PositionValid": 1}), t)
 
 
+def _lockstep_core(cfg):
+    core, emu, t = _active_core(replace(cfg, lockstep=True))
+    assert core.supervisor.stale_key == "daemon.lockstep_stale_timeout_s"
+    return core, emu, t
+
+
+def test_lockstep_a_frame_sent_again_is_answered_again_not_rejected(daemon_cfg):
+    """The emulator sends an instant again byte for byte when no answer reached it: the command of that
+    instant again (same value, same echo), no second step, no repeat rejection."""
+    core, emu, t = _lockstep_core(daemon_cfg)
+    pressures = emu.encode("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1})
+    encoder = emu.encode("EncoderPosition", {"Position": 0.0002, "PositionValid": 1})
+    assert core.on_frame(pressures, t) is None
+    first = core.on_frame(encoder, t)
+    steps = core.samples_active
+    assert core.on_frame(pressures, t + 10.0) is None
+    again = core.on_frame(encoder, t + 10.0)
+    values = [{k: v for k, v in _command(daemon_cfg, bytes(c.data)).items() if k not in ("Counter", "Crc")}
+              for c in (first, again)]  # the command's own alive counter advances: a new frame
+    assert values[0] == values[1] and values[1]["Enable"] == 1 and values[1]["SpoolCommand"] != 0
+    assert core.samples_active == steps and core.lockstep_repeats == 2 and core.codec.rejected == {}
+    assert _feed(core, emu, t + 10.001, 0.0002) is not None and core.samples_active == steps + 1
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_the_e2e_window_counts_in_the_clock_of_the_run(daemon_cfg, lockstep):
+    """Five corrupt encoder frames 10 s of wall time apart: in lock-step they are one instant sent again
+    (simulated time stands still): e2e_errors at the fifth; in real time they are 40 s apart: no fault."""
+    core, emu, t = (_lockstep_core if lockstep else _active_core)(daemon_cfg)
+    for i in range(daemon_cfg.daemon.e2e_fault_count):
+        bad = emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})
+        bad.data[0] ^= 0xFF
+        core.on_frame(bad, t + 10.0 * i)
+    assert core.codec.rejected == {("EncoderPosition", "crc"): daemon_cfg.daemon.e2e_fault_count}
+    if lockstep:
+        assert core.lifecycle.fault_code is FaultCode.E2E_ERRORS
+        assert "within 1 s of simulated time" in core.lifecycle.faults[0].reason
+    else:
+        assert core.state is State.ACTIVE and core.lifecycle.faults == []
+
+
 @pytest.mark.parametrize("limits, x, code, names", [
     ({"tracking_error_max_m": 0.002}, 0.003, FaultCode.TRACKING_ERROR, "limits.tracking_error_max_m"),
     ({"estimator_disagreement_max_m": 1e-4}, 0.0015, FaultCode.ESTIMATOR_DISAGREEMENT,

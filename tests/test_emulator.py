@@ -353,11 +353,16 @@ def test_lockstep_resends_the_instant_when_no_command_comes():
     with EmulatorRun(emu) as run:
         fake = run.fake
         fake.status()
-        first = fake.instant()["EncoderPosition"]
-        again = fake.instant(timeout=1.0)["EncoderPosition"]
-        assert again[0]["Position"] == first[0]["Position"] and counter(again[0]) == counter(first[0]) + 1
+        first = fake.instant()
+        again: dict[str, bytes] = {}
+        while "EncoderPosition" not in again:  # read raw: the controller's codec would call these repeats
+            msg = fake.bus.recv(1.0)
+            assert msg is not None, f"no resend within 1 s (got {list(again)})"
+            again[fake.codec.name_of(msg.arbitration_id)] = bytes(msg.data)
+        # the sensor frames of instant 0 byte for byte (the same alive counters); the valve status is not resent
+        assert again == {name: first[name][1] for name in ("CylinderPressures", "EncoderPosition")}
         assert emu.core.steps == 0
-        fake.command(1.0, counter(again[0]))
+        fake.command(1.0, counter(first["EncoderPosition"][0]))
         fake.instant()
         assert emu.core.steps == 1
     summary = run.summary

@@ -83,7 +83,11 @@ LOCKSTEP = [
     # p1 frozen at a plausible value for 0.5 s: inside every range check; the position loop absorbs the force
     # loop's false error (no pressure plausibility check: docs/reliability.md)
     ("pressure_stuck", None, None),
-    ("duplicate", "e2e_errors", 5.0),        # the 5th copy: 4 periods after the first
+    # a frame twice in lock-step is the emulator's own way of asking again (plant_emulator.loops): answered
+    # twice, never rejected; a lost frame is sent again and the run goes on as without the loss (below)
+    ("duplicate", None, None),
+    ("drop_one", None, None),
+    ("crc", "e2e_errors", 1.0),              # one instant sent again 5 times: the 5th rejection, 0 ms sim
     ("dlc", "e2e_errors", 5.0),              # CylinderPressures: the encoder frames keep the clock going
     ("encoder_jump", "estimator_disagreement", 1.0),
     ("encoder_noise", "estimator_disagreement", 20.0),
@@ -108,6 +112,15 @@ def test_lockstep_fault(name, code, bound_ms, tmp_path, plant_config):
     assert 0.0 <= run["valve_zero_after_fault_sim_ms"] <= bound_ms, run["valve_zero_after_fault_sim_ms"]
 
 
+def test_lockstep_lost_frame_costs_wall_time_only(tmp_path, plant_config):
+    """drop_one in lock-step: the emulator sends the instant again byte for byte after lockstep_resend_s, the
+    daemon gets the frame it missed, and every command is the one of the clean run (the same hash)."""
+    clean = demo_json("--lockstep", "--duration", "4.0", "--plant-config", str(plant_config), timeout=180)
+    lost = _run("drop_one", tmp_path, plant_config, lockstep=True)
+    assert lost["emulator"]["resends"] == 1 and lost["lockstep_repeats"] == 1  # the pressures: a repeat
+    assert lost["commands_sha256"] == clean["commands_sha256"] and lost["missed_samples"] == 0
+
+
 @pytest.mark.parametrize("name", ["supply_drop", "load_step"])
 def test_lockstep_plant_change_degrades_without_a_fault(name, tmp_path, plant_config):
     run = _run(name, tmp_path, plant_config, lockstep=True)
@@ -129,8 +142,8 @@ E2E_OR_STALE = {"e2e_errors", "stale_encoder"}
 E2E_BOUND_MS = DAEMON.daemon.e2e_fault_count * 3 * PERIOD_MS + SLACK_MS
 
 
-# Real time: the stale timeout is wall time; and a rejected EncoderPosition in lock-step is published again
-# for the same instant, so emulator time would stand still until the lock-step stale timeout (30 s).
+# Real time: the stale timeout is wall time; and in lock-step an instant whose frames were lost is sent again
+# until they pass, so simulated time stands still through a drop or a silence (no stale fault to rehearse).
 @pytest.mark.parametrize("name, codes, bound_ms", [
     ("drop_burst", {"stale_encoder"}, STALE_BOUND_MS),
     # both watchdogs see their frame vanish; the pressure frame of a period goes out first
@@ -138,7 +151,8 @@ E2E_BOUND_MS = DAEMON.daemon.e2e_fault_count * 3 * PERIOD_MS + SLACK_MS
     ("crc", E2E_OR_STALE, E2E_BOUND_MS),
     ("counter_repeat", E2E_OR_STALE, E2E_BOUND_MS),
     ("counter_skip", E2E_OR_STALE, E2E_BOUND_MS),
-], ids=["drop_burst", "silence", "crc", "counter_repeat", "counter_skip"])
+    ("duplicate", E2E_OR_STALE, E2E_BOUND_MS),  # each copy a counter_repeat: the 5th 4 periods after the first
+], ids=["drop_burst", "silence", "crc", "counter_repeat", "counter_skip", "duplicate"])
 def test_realtime_fault_within_its_bound(name, codes, bound_ms, tmp_path, plant_config):
     run = _run(name, tmp_path, plant_config, lockstep=False)
     _faulted(run, codes)

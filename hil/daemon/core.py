@@ -55,6 +55,11 @@ class DaemonCore:
         self._real_time = not cfg.lockstep
         self.rate_limiter = RateLimiter(cfg.limits.command_slew_V_per_s, self.period_s)
         self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
+        #: lock-step: sensor frames that came again byte for byte (the emulator asking for the instant's answer
+        #: again, hil.daemon docs): answered, never decoded twice
+        self.lockstep_repeats = 0
+        #: lock-step only: {(ID, extended): the payload of the last accepted frame} of each sensor message
+        self._last_payload: dict[tuple[int, bool], bytearray] | None = None if self._real_time else {}
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
@@ -79,6 +84,7 @@ class DaemonCore:
         self.deadline_misses = 0  # timer trigger: deadlines that passed without their control step
         self.late_commands = 0    # commands sent more than a period after the frame that triggered them
         self.missed_samples = 0
+        self.sample_periods = 0  # encoder periods by the counter since the first sample: lock-step's clock
         self.spool_feedback_V = 0.0
         self._u_sent_V = 0.0  # the last command sent, V
         self._u_window_V = self.supervisor.u_window_V  # widened by every command sent (the valve check's window)
@@ -99,6 +105,7 @@ class DaemonCore:
         flags = [f"{k} = {v}" for k, v in ((self._position_valid, 0), (self._sensor_error, 1)) if k]
         self._encoder_status_text = f"{self.encoder_message}: {' or '.join(flags)}"
         self._counter, self._counter_modulus = b.encoder_counter, b.counter_modulus
+        self._encoder_key = codec.key(self.encoder_message)
         self._pressure_frames = b.pressure_frames
         self._pressure_names = "/".join(self._pressure_frames)
         self._feedback = (b.spool_feedback[0], *b.spool_feedback[1]) if b.spool_feedback else None
@@ -202,12 +209,26 @@ class DaemonCore:
         """A received frame that arrived at ``now_s``; returns the command frame to send when it triggered a
         control step.  ``transmit=False``: the step runs (the law's state follows every sample), but no
         frame is built - the caller is draining a queue and sends, with :meth:`command_now`, only the
-        command of the newest sample (a frame built and dropped would advance the E2E counter)."""
+        command of the newest sample (a frame built and dropped would advance the E2E counter).
+
+        Lock-step: a sensor frame byte for byte the last accepted one of its message is the emulator sending
+        the instant again (no answer reached it): not decoded twice (no step, no repeat rejection); the
+        encoder's is answered with the command of that instant again."""
+        payloads = self._last_payload
+        if payloads is not None:
+            key = (msg.arbitration_id, bool(msg.is_extended_id))
+            if not msg.is_error_frame and payloads.get(key) == msg.data:
+                self.lockstep_repeats += 1
+                if key != self._encoder_key or not transmit:
+                    return None
+                return self.command_frame(self.last_command_V, now_s)
         decoded = self.codec.decode(msg)
         if decoded is None:
             if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
                 self._e2e_reject(now_s)
             return None
+        if payloads is not None and key in self.sensor_keys:
+            payloads[key] = msg.data
         name, sig = decoded
         chambers = self._pressure_frames.get(name)
         if chambers is not None:
@@ -248,8 +269,14 @@ class DaemonCore:
 
     def _e2e_reject(self, now_s: float) -> None:
         """A sensor frame the codec rejected (or the counter check below): to the supervisor's E2E window, with
-        when the last frame of that message arrived (a gap may explain a counter step)."""
+        when the last frame of that message arrived (a gap may explain a counter step).  The window counts in
+        the run's clock: the arrival time in real time, the sample clock in lock-step (where a rejected frame
+        is sent again for the same instant, so wall time between rejections is the emulator's resend wait)."""
         name, reason = self.codec.last_rejection
+        if not self._real_time:
+            self._latch(now_s, self.supervisor.e2e_reject(self.sample_periods * self.period_s, reason, None,
+                                                          self.rejected_text))
+            return
         if name == self.encoder_message:
             last = self.encoder_time_s
         else:
@@ -282,6 +309,7 @@ class DaemonCore:
         if counter is not None:
             self.last_counter = counter
         self.missed_samples += steps - 1
+        self.sample_periods += steps
         self.encoder_time_s = now_s
         self._pending_steps += steps
         self._position_m = x

@@ -45,6 +45,7 @@ class Supervisor:
         self.explained_gap_s = math.inf if lockstep else (daemon.e2e_max_counter_delta + 0.5) * period_s
         self.gap_rejections = 0
         self._e2e_rejects: deque[float] = deque()
+        self._e2e_clock = " of simulated time" if lockstep else ""
         self._gap_accel_m_s2 = GAP_ACCEL_SIGMAS * accel_noise_m_s2
         self.spool_off_frames = 0
         #: [lowest, highest] command sent since the previous valve status frame (and the last one before), V;
@@ -143,10 +144,11 @@ class Supervisor:
     # ------------------------------------------------------ a rejected frame
     def e2e_reject(self, now_s: float, reason: str, last_arrival_s: float | None,
                    summary: Callable[[], str]) -> Fault | None:
-        """A sensor frame the codec rejected for ``reason`` at ``now_s``, the last frame of its message having
-        arrived at ``last_arrival_s``: a counter step the gap explains (more frames lost than
-        e2e_max_counter_delta accepts, while nothing of it arrived) is counted apart; e2e_fault_count others
-        within e2e_fault_window_s are a fault (``summary``: the rejections so far, for its reason)."""
+        """A sensor frame the codec rejected for ``reason`` at ``now_s`` (the run's clock: simulated time in
+        lock-step), the last frame of its message having arrived at ``last_arrival_s``: a counter step the gap
+        explains (more frames lost than e2e_max_counter_delta accepts, while nothing of it arrived) is counted
+        apart; e2e_fault_count others within e2e_fault_window_s are a fault (``summary``: the rejections so far,
+        for its reason)."""
         if reason in COUNTER_REASONS and last_arrival_s is not None and now_s - last_arrival_s >= self.explained_gap_s:
             self.gap_rejections += 1
             return None
@@ -156,6 +158,6 @@ class Supervisor:
         while window and window[0] < now_s - d.e2e_fault_window_s:
             window.popleft()
         if len(window) >= d.e2e_fault_count:
-            return FaultCode.E2E_ERRORS, (f"{len(window)} sensor frames rejected within {d.e2e_fault_window_s:g} s "
-                                          f"(limit {d.e2e_fault_count}): {summary()}")
+            return FaultCode.E2E_ERRORS, (f"{len(window)} sensor frames rejected within {d.e2e_fault_window_s:g} s"
+                                          f"{self._e2e_clock} (limit {d.e2e_fault_count}): {summary()}")
         return None

@@ -69,6 +69,7 @@ def summary(core: DaemonCore) -> dict:
         "state_at_stop": (core.lifecycle.state if core.state_at_stop is None else core.state_at_stop).name.lower(),
         "faults": [f.as_dict() for f in core.lifecycle.faults],
         "missed_samples": core.missed_samples,
+        "lockstep_repeats": core.lockstep_repeats,
         "slew_limited_steps": core.rate_limiter.limited_steps,
         "superseded_commands": core.superseded_commands,
         "gap_rejections": core.supervisor.gap_rejections,
