@@ -287,6 +287,74 @@ def test_damaged_text_trace(tmp_path, capsys, suffix, damage):
     assert f"{path}: line {i + 1}" in err
 
 
+# candump -L error frames (linux/can/error.h: CAN_ERR_FLAG | class, 8 hex digits, no direction), placed after
+# these 0-based lines of the golden trace; the classes 0x100 and 0x110 are the IDs of ValveCommand and EncoderPosition
+CANDUMP_ERRORS = {
+    10: ("20000080", "0000000000000000"),    # bus error: the one class python-can reads as an error frame
+    1000: ("20000100", "0000000000000000"),  # controller restarted
+    1001: ("20000110", "0004000000000000"),  # ACK | transceiver
+    5000: ("20000004", "0010000000000000"),  # controller problem: error passive
+}
+
+
+@pytest.mark.parametrize("direction", [True, False], ids=["T-R", "candump-without-direction"])
+def test_candump_error_frames_are_counted_as_error_frames(tmp_path, capsys, direction):
+    """python-can 4.6 read 20000100# and 20000110# as extended data frames of 0x100 and 0x110 (counted as
+    ValveCommand / EncoderPosition with the wrong ID type) and 20000080# without its class and data."""
+    src = DATA / "lockstep_rc_case2.log"
+    lines = src.read_text().splitlines()
+    if not direction:
+        lines = [line[:-2] for line in lines]    # candump -L as can-utils writes it: no T/R
+    for i in sorted(CANDUMP_ERRORS, reverse=True):
+        can_id, data = CANDUMP_ERRORS[i]
+        lines.insert(i + 1, f"{lines[i].split()[0]} vcan0 {can_id}#{data}")
+    path = tmp_path / "errors.log"
+    path.write_text("\n".join(lines) + "\n")
+    copy_meta(src, path)
+    trace = read_trace(path)
+    assert trace.problems == []
+    errors = [(m.arbitration_id, m.data.hex().upper(), m.is_rx, m.is_extended_id)
+              for m in trace.frames if m.is_error_frame]
+    assert errors == [(int(i, 16) & 0x1FFFFFFF, d, True, False) for i, d in CANDUMP_ERRORS.values()]
+    assert not any(m.is_extended_id for m in trace.frames)
+    n = len(CANDUMP_ERRORS)
+    for command in ("replay", "report"):
+        extra = ("--plot", str(tmp_path / "r.png")) if command == "report" else ()
+        status, stdout, err = run_main(capsys, command, str(path), "--json", *extra)
+        out = json.loads(stdout)
+        assert status == 0, err
+        assert out["rejected"] == {"error_frame": n}, command
+        assert out["frame_kinds"] == {"error": n, "remote": 0, "fd": 0, "extended": 0}, command
+        assert out["frames"]["unknown"] == n, command
+        assert out["frames"]["ValveCommand"] == out["frames"]["EncoderPosition"] == COMMANDS, command
+        assert (out["commands_compared"], out["mismatches"]) == (COMMANDS, 0), command
+
+
+@pytest.mark.parametrize("cut", [
+    "(1700000000.123456) vcan0 10",                      # in the ID: python-can raises
+    "(1797188056.007273) vcan0 110#723E",                # in the data: python-can reads a 2-byte frame
+    "(1797188056.007273) vcan0 110#723E120000000000",    # before the direction: a received frame
+    "(1797188056.007273) vcan0 110#723E120000000000 R",  # just before the newline
+])
+def test_a_cut_last_line_gives_replay_and_report_the_same_exit_status(tmp_path, capsys, cut):
+    """`hil replay` exited 1 (a short trace: mismatch) and `hil report` 0 on a last line cut where python-can
+    still parses it: that was a note.  Both: exit 2, one line naming the file and the line, what came before read."""
+    path = tmp_path / "cut.log"
+    kept = (DATA / "lockstep_ardsc_case2.log").read_text().splitlines(keepends=True)[:400]
+    path.write_text("".join(kept) + cut)
+    statuses = []
+    for command in ("replay", "report"):
+        extra = ("--plot", str(tmp_path / "r.png")) if command == "report" else ()
+        status, stdout, err = run_main(capsys, command, str(path), "--json", "--no-meta", "--lockstep", *extra)
+        out = json.loads(stdout)
+        statuses.append((status, out["exit_status"]))
+        said = [line for line in err.splitlines() if "line 401" in line]
+        assert len(said) == 1 and said[0].startswith(f"hil {command}: {path}: line 401: truncated: "), err
+        assert [(p["kind"], p["position"]) for p in out["read_problems"]] == [("truncated", "line 401")]
+        assert sum(out["frames"].values()) == len(kept), command   # every frame before the cut, none from it
+    assert statuses == [(2, 2), (2, 2)]
+
+
 @pytest.mark.parametrize("damage", ["cut", "flipped bytes", "unfinished header"])
 def test_damaged_blf(tmp_path, capsys, damage):
     data = bytearray(REFERENCE.read_bytes())

@@ -2,7 +2,10 @@
 
 Exit status: 0 every command equal (and at least one compared), 1 a mismatch
 (or nothing to compare), 2 an unreadable or damaged trace (or a bad config),
-3 the bus cannot be opened (--to-bus).
+3 the bus cannot be opened (--to-bus).  Damage wins over a mismatch: a trace
+cut short mismatches at its end, and the cut, not the core, is why; what was
+read before the damage is still replayed and reported.  `hil report` exits 2
+on the same damage (:mod:`hil.cli.report_cmd`).
 """
 from __future__ import annotations
 
@@ -40,7 +43,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil replay run.log --json | jq .first_mismatch\n"
                "  hil replay run.asc --gains tuned          # what would the tuned gains have commanded?\n"
                "  hil replay run.log --to-bus --bus vcan --wait 10   # against a live `hil run --bus vcan`\n\n"
-               "exit status: 0 all commands equal, 1 mismatch, 2 unreadable trace or bad config, 3 bus error",
+               "exit status:\n"
+               "  0  every command equal (at least one compared)\n"
+               "  1  a mismatch, or no command to compare\n"
+               "  2  unreadable or damaged trace (e.g. its last line cut: one line on stderr names the file and\n"
+               "     the line; what was read before it is still replayed), or a bad config; wins over 1\n"
+               "  3  the bus cannot be opened (--to-bus)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("trace", type=Path, metavar="TRACE", help="recorded trace (" + " ".join(FORMATS) + ")")
     p.add_argument("--config", type=Path, metavar="FILE", help="daemon YAML (default: the sidecar's, else the shipped one)")

@@ -1,7 +1,9 @@
 """`hil report`: a recorded CAN trace as a picture (Fig. 4 panels, lifecycle, loop period, latency).
 
 Exit status: 0 picture written, 2 unreadable or damaged trace (a damaged
-trace still gets the picture of what could be read) or bad config.
+trace still gets the picture of what could be read) or bad config.  A damaged
+trace is 2 here as in `hil replay`, so both agree on the same file; a mismatch
+is not (the picture shows it; `hil replay` is the check that exits 1).
 """
 from __future__ import annotations
 
@@ -25,7 +27,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "controller's lifecycle state, and histograms of the loop period (encoder frame "
                     "inter-arrival, ms) and of frame-to-command latency (us). The reference comes from replaying "
                     "the trace through the daemon core (see `hil replay`); settings from the sidecar, flags override.",
-        epilog="example:\n  hil report tests/data/lockstep_ardsc_case2.blf --plot ardsc.png --json",
+        epilog="example:\n  hil report tests/data/lockstep_ardsc_case2.blf --plot ardsc.png --json\n\n"
+               "exit status:\n"
+               "  0  picture written (mismatches too: they are drawn; `hil replay` exits 1 on them)\n"
+               "  2  unreadable or damaged trace (e.g. its last line cut: one line on stderr names the file and\n"
+               "     the line; the picture of what was read before it is still written), or a bad config;\n"
+               "     `hil replay` exits 2 on the same file",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("trace", type=Path, metavar="TRACE", help="recorded trace")
     p.add_argument("--plot", type=Path, metavar="FILE.png", required=True, help="write the picture here")

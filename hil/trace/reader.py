@@ -7,6 +7,8 @@ with a damaged file differs by format, so every reader is wrapped:
 
 * ``.log`` (candump -L) and ``.csv``: python-can raises on the first line it
   cannot parse; reported as ``garbled`` with that line number, reading stops.
+  A candump ID with CAN_ERR_FLAG (0x20000000) is an error frame whatever its
+  error class; python-can reads only the bus-error class as one (:func:`_candump_error_frame`).
 * ``.asc`` and ``.trc``: python-can skips lines it cannot parse, silently
   (ASC) or with a log warning (TRC).  The wrapper counts the lines each reader
   takes from the file, so every consumed line that gave no frame and is not a
@@ -19,8 +21,9 @@ with a damaged file differs by format, so every reader is wrapped:
 * ``.db`` (python-can's SQLite log) and ``.mf4`` (needs the optional
   ``asammdf`` package): reader errors are reported at the frame index reached.
 
-A missing last newline on a line that does not parse, or an ASC file without
-its ``End TriggerBlock``, is ``truncated``.  Frames python-can reads fine but
+A last line without its newline (the file was cut in that line; a frame python-can
+still makes of the part is not used), or an ASC file without its
+``End TriggerBlock``, is ``truncated``.  Frames python-can reads fine but
 the daemon would not accept (unknown IDs, error, remote and CAN FD frames,
 extended IDs) are not problems of the file: the replay counts them.
 Timestamps that repeat or run backwards within one direction are counted
@@ -60,6 +63,8 @@ FORMATS: dict[str, str] = {
     ".mf4": "ASAM MDF 4 (needs the asammdf package: pip install 'python-can[mf4]')",
 }
 MAX_PROBLEMS = 20  # listed one by one; the rest are counted
+CAN_ERR_FLAG = 0x20000000  # linux/can.h: this ID is an error frame ...
+CAN_ERR_MASK = 0x1FFFFFFF  # ... and these bits of it are the error class (linux/can/error.h)
 TEXT_FORMATS = (".log", ".asc", ".csv", ".trc")
 #: formats that store whether a frame was received or sent
 DIRECTION_FORMATS = (".log", ".asc", ".blf", ".trc", ".mf4")
@@ -318,15 +323,19 @@ def _read_text(trace: Trace, gz: bool) -> None:
                     asc_blocks["end"] += 1
             if ignorable.match(stripped):
                 continue
-            cut = not text.endswith("\n")
-            garbled.append(Problem("truncated" if cut else "garbled", f"line {number}",
-                                   ("incomplete last line " if cut else "not a frame line: ") + repr(stripped[:80])))
+            garbled.append(_cut_line(number, text) if not text.endswith("\n") else
+                           Problem("garbled", f"line {number}", f"not a frame line: {stripped[:80]!r}"))
 
     try:
         for msg in reader:
             taken = lines.take()
             check_skipped(taken[:-1])
             number, text = taken[-1] if taken else (lines.line, "")
+            if text and not text.endswith("\n"):  # a frame python-can made of a part of a line
+                garbled.append(_cut_line(number, text))
+                continue
+            if suffix == ".log" and (msg.is_extended_id or msg.is_error_frame):  # the only ones it can be
+                msg = _candump_error_frame(msg, text)
             if not _finite(msg.timestamp):
                 garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
                 continue
@@ -340,12 +349,11 @@ def _read_text(trace: Trace, gz: bool) -> None:
         if isinstance(exc, (EOFError, gzip.BadGzipFile, zlib.error)) or (isinstance(exc, OSError) and gz):
             garbled.append(Problem("truncated" if isinstance(exc, EOFError) else "garbled", f"line {number}",
                                    f"compressed stream broken: {_reason(exc)}; reading stopped there"))
+        elif text and not text.endswith("\n"):
+            garbled.append(_cut_line(number, text))
         else:
-            cut = bool(text) and not text.endswith("\n")
-            kind = "truncated" if cut else "garbled"
-            what = "incomplete last line" if cut else "cannot parse line"
-            garbled.append(Problem(kind, f"line {number}",
-                                   f"{what} {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there"))
+            garbled.append(Problem("garbled", f"line {number}",
+                                   f"cannot parse line {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there"))
         if not trace.frames and number <= 1 + (suffix == ".csv"):
             lines.close()
             raise TraceError(path, f"line {number}", f"not a {suffix} trace: {garbled[-1].message}") from None
@@ -364,6 +372,36 @@ def _read_text(trace: Trace, gz: bool) -> None:
         rest = garbled[MAX_PROBLEMS:]
         trace.problems.append(Problem(rest[0].kind, f"{rest[0].position} to {rest[-1].position}",
                                       f"{len(rest)} more lines like the above"))
+
+
+def _cut_line(number: int, text: str) -> Problem:
+    """The file's last line without its newline: every writer ends its lines, so the file was cut in this one."""
+    return Problem("truncated", f"line {number}",
+                   f"incomplete last line {text.strip()[:80]!r} (no newline: the file was cut in it); not used")
+
+
+def _candump_error_frame(msg: can.Message, line: str) -> can.Message:
+    """``msg`` as python-can read the candump -L ``line``, or the error frame the line is.
+
+    can-utils writes an error frame's ID as CAN_ERR_FLAG | error class in 8 hex digits (a 29-bit data
+    frame's ID never has that bit).  python-can 4.6 takes only CAN_ERR_FLAG | CAN_ERR_BUSERROR for an error
+    frame (the one ID its writer writes), and drops its class, data and direction; any other class became an
+    extended data frame with the class as its ID (20000100#: controller restarted, read as 0x100, a DBC ID),
+    miscounted as that message.  Here every ID with CAN_ERR_FLAG is an error frame, ``arbitration_id`` the
+    class, data and direction kept.  The line has parsed already: 3 or 4 fields, ``ID#data`` the third.
+    """
+    fields = line.split()
+    can_id, data = fields[2].split("#", 1)
+    if len(can_id) != 8 or not int(can_id, 16) & CAN_ERR_FLAG:
+        return msg
+    try:
+        payload = bytes.fromhex(data)
+    except ValueError:
+        raise ValueError(f"error frame {fields[2]!r}: expected its data as hex bytes") from None
+    channel = fields[1]
+    return can.Message(timestamp=msg.timestamp, arbitration_id=int(can_id, 16) & CAN_ERR_MASK, is_extended_id=False,
+                       is_error_frame=True, is_rx=not (len(fields) == 4 and fields[3].lower() == "t"),
+                       channel=int(channel) if channel.isdigit() else channel, dlc=len(payload), data=payload)
 
 
 def _finite(t: Any) -> bool:
