@@ -277,3 +277,38 @@ def test_bench_refuses_a_rig_bus(capsys):
     assert not bench_cmd.emulator_safe_bus({})
     args = build_parser().parse_args(["bench", "--quick", "--bus", "can0"])
     assert args.run(args) == 2 and "never a rig's bus" in capsys.readouterr().err
+
+
+# ------------------------------------------- e-stop beside hostile socket clients
+
+def test_operator_socket_bench_accounts_for_every_estop(capsys):
+    """`hil bench operator-socket` with small numbers (20 hostile clients, 5 e-stops a phase): the JSON's shape,
+    and every e-stop answered or counted as refused; whether the target is met is a figure, not asserted."""
+    from hil.daemon.operator_socket import MAX_CLIENTS
+    from hil.tools.bench import operator_socket as bench_ctl
+
+    with pytest.raises(SystemExit):
+        build_parser("bench").parse_args(["bench", "operator-socket", "--help"])
+    assert "hil bench operator-socket --clients 20" in capsys.readouterr().out   # the help has its examples
+    args = build_parser("bench").parse_args(["bench", "operator-socket", "--clients", "20", "--estops", "5",
+                                             "--interval-s", "0.02", "--settle-s", "0.3", "--no-reconnect", "--json"])
+    status = args.run(args)
+    result = json.loads(capsys.readouterr().out)
+    assert status == (0 if result["target"]["met"] else 1)
+    assert result["max_clients"] == MAX_CLIENTS and result["estops_per_phase"] == 5
+    assert {k: result["clients"][k] for k in ("total", *bench_ctl.KINDS)} == {"total": 20, "idle": 7, "dribble": 7,
+                                                                             "flood": 6}
+    for phase in ("quiet", "hostile"):
+        e, daemon = result[phase]["estop"], result[phase]["daemon"]
+        assert e["sent"] == len(e["outcomes"]) == 5
+        assert e["answered"] + e["refused_busy"] + e["refused_other"] == 5 and e["no_answer"] == 0, e
+        assert e["answered_ms"]["n"] == e["answered"] and e["all_ms"]["n"] == 5
+        assert e["refused_ms"]["n"] == e["refused_busy"] + e["refused_other"]
+        assert daemon["served"].get("estop", 0) == e["answered"]   # a refused e-stop never reached the loop
+        assert daemon["iterations"] > 0 and 0 <= daemon["slots_in_use"]["max"] <= MAX_CLIENTS
+    assert result["quiet"]["estop"]["answered"] == 5                  # nobody else connected
+    hostile = result["hostile"]["clients"]["per_kind"]
+    assert sum(k["connects"] for k in hostile.values()) >= 20
+    e = result["hostile"]["estop"]
+    assert result["target"]["met"] == (e["answered"] == 5 and e["answered_ms"]["max"] <= bench_ctl.TARGET_MS)
+    assert "verdict: e-stop beside 20 hostile clients" in bench_ctl.table(result)

@@ -17,16 +17,19 @@ from hil.tools.bench import busload as bench_busload
 
 from hil.tools.bench import codec as bench_codec
 
+from hil.tools.bench import operator_socket as bench_operator_socket
+
 from hil.tools.bench import report as bench_report
 from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
-from hil.cli.output import Progress, print_json
+from hil.cli.ctl_cmd import request as ctl_request
+from hil.cli.output import Progress, positive, print_json
 from hil.config import load_sim_config
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.config import load_emulator_config
 
-__all__ = ["add_parser", "emulator_safe_bus", "run"]
+__all__ = ["add_parser", "emulator_safe_bus", "run", "run_operator_socket"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "targets count as not met).",
         epilog="examples:\n  hil bench\n  hil bench --quick --json --out bench.json\n"
                "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0\n"
-               "  hil bench --bus udp_multicast_stock   # python-can's own udp_multicast, for comparison",
+               "  hil bench --bus udp_multicast_stock   # python-can's own udp_multicast, for comparison\n"
+               "  hil bench operator-socket    # one benchmark alone: e-stop beside 200 hostile socket clients\n"
+               "  hil bench operator-socket --help",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="short runs (5 s instead of 30 s; CI smoke run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -56,6 +61,58 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "never a rig's bus (the emulator runs on it)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep the derived configs, summaries and logs in DIR")
     p.set_defaults(run=run)
+    single = p.add_subparsers(dest="bench", metavar="BENCHMARK", title="one benchmark alone (its own options after "
+                                                                        "its name)")
+    op = single.add_parser(
+        "operator-socket", help="e-stop over the control socket beside N hostile clients (issue 18: 200 clients, "
+                                "within 100 ms)",
+        description="E-stop latency over the daemon's operator socket (the real control-socket server, an emulated "
+                    "1 kHz loop, in a process of its own) while N hostile clients (idle, dribbling one byte every "
+                    "few seconds, flooding garbage lines; from another process) connect at once: per e-stop, sent "
+                    "with the client of `hil ctl`, the wall time from connect to reply and its outcome (answered, "
+                    "refused busy, refused, no answer); p50/p95/max, without and with the hostile clients; the "
+                    "serving slots in use; a verdict against the 100 ms target. About 15 s with the defaults; "
+                    "timings on a shared machine are noisy.",
+        epilog="examples:\n"
+               "  hil bench operator-socket                  # 200 hostile clients, 50 e-stops, a table\n"
+               "  hil bench operator-socket --json | jq .hostile.estop\n"
+               "  hil bench operator-socket --clients 20 --estops 5 --no-reconnect\n"
+               "  hil bench operator-socket --clients 12     # fewer than MAX_CLIENTS: room for the e-stop\n\n"
+               "exit status: 0 every e-stop beside the hostile clients answered within 100 ms, 1 not (a refusal "
+               "counts as a miss),\n2 bad arguments",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    op.add_argument("--clients", type=int, default=200, metavar="N",
+                    help="hostile clients, idle, dribbling and flooding in turn (default %(default)s)")
+    op.add_argument("--estops", type=positive(int), default=50, metavar="N",
+                    help="e-stops per phase (default %(default)s)")
+    op.add_argument("--interval-s", type=positive(), default=0.1, metavar="S",
+                    help="from one e-stop's start to the next one's (default %(default)s)")
+    op.add_argument("--dribble-s", type=positive(), default=3.0, metavar="S",
+                    help="a dribbling client sends one byte every S seconds (default %(default)s)")
+    op.add_argument("--reconnect-s", type=positive(), default=1.0, metavar="S",
+                    help="a hostile client refused or dropped comes back after about S seconds (default %(default)s)")
+    op.add_argument("--no-reconnect", action="store_true", help="a hostile client refused or dropped stays away")
+    op.add_argument("--settle-s", type=positive(), default=1.0, metavar="S",
+                    help="wait after every hostile client has connected once (default %(default)s)")
+    op.add_argument("--timeout", type=positive(), default=5.0, metavar="S",
+                    help="the operator's client gives up after S seconds, as `hil ctl --timeout` (default 5)")
+    op.add_argument("--json", action="store_true", help="print one JSON object")
+    op.set_defaults(run=run_operator_socket)
+
+
+def run_operator_socket(args: argparse.Namespace) -> int:
+    """`hil bench operator-socket`: the e-stops sent with hil ctl's own client."""
+    if args.clients < 0:
+        print("hil bench operator-socket: --clients: expected 0 or more", file=sys.stderr)
+        return 2
+    result = bench_operator_socket.measure(
+        ctl_request, clients=args.clients, estops=args.estops, interval_s=args.interval_s, dribble_s=args.dribble_s,
+        reconnect_s=None if args.no_reconnect else args.reconnect_s, settle_s=args.settle_s, timeout_s=args.timeout)
+    if args.json:
+        print_json(result)
+    else:
+        print(bench_operator_socket.table(result))
+    return 0 if result["target"]["met"] else 1
 
 
 def emulator_safe_bus(profile: dict) -> bool:
