@@ -223,22 +223,79 @@ def test_a_request_the_loop_took_is_not_withdrawn():
     assert req.wait(0.0) == {"ok": True, "cmd": "arm"}
 
 
-def test_clients_beyond_the_limit_are_told_so_at_once(tmp_path):
-    from hil.daemon.operator_socket import MAX_CLIENTS
+def test_a_full_socket_gives_the_newcomer_the_slot_of_the_longest_idle_client(tmp_path):
+    """16 idle or dribbling clients held every slot for good (a byte every few seconds restarted the per-read
+    timeout) and each e-stop after them was refused "busy" (hil bench operator-socket: 0 of 50 answered beside
+    200 hostile clients).  Now the newcomer takes the slot of the client idle longest, which is told so."""
+    import threading
+
+    from hil.daemon.operator_socket import EVICT_AFTER_S, MAX_CLIENTS
 
     server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, client_timeout_s=30.0)
     idle = []
     try:
-        for _ in range(MAX_CLIENTS):
+        for i in range(MAX_CLIENTS):
             s = socket.socket(socket.AF_UNIX)
             s.connect(str(server.path))
+            s.sendall(b'{"cmd": "st' if i % 2 else b"")  # half of them dribbling
             idle.append(s)
-        time.sleep(0.2)  # all of them accepted and in their own threads
-        reply = request(str(server.path), "status")  # hil ctl's client: it reads the refusal even after EPIPE
-        assert reply["ok"] is False and reply["reason"].startswith(f"busy: {MAX_CLIENTS} clients"), reply
+        time.sleep(EVICT_AFTER_S + 0.2)  # all of them accepted, and idle long enough to give way
+        loop = threading.Thread(target=_serve_one, args=(server, {"ok": True, "cmd": "estop"}))
+        loop.start()
+        assert request(str(server.path), "estop") == {"ok": True, "cmd": "estop"}
+        loop.join()
+        assert server.evicted == 1
+        idle[0].settimeout(2.0)
+        told = json.loads(idle[0].makefile("rb").readline())  # the first connected: the longest idle
+        assert told["ok"] is False and told["reason"].startswith("closed: the socket is full"), told
     finally:
         for s in idle:
             s.close()
+        server.close()
+
+
+def test_clients_beyond_the_limit_with_requests_in_flight_are_told_so_at_once(tmp_path):
+    from hil.daemon.operator_socket import MAX_CLIENTS
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, client_timeout_s=30.0, reply_timeout_s=30.0)
+    busy = []
+    try:
+        for _ in range(MAX_CLIENTS):  # each waits for a reply nobody writes: in flight, not to be evicted
+            s = socket.socket(socket.AF_UNIX)
+            s.connect(str(server.path))
+            s.sendall(b'{"cmd": "status"}\n')
+            busy.append(s)
+        end = time.monotonic() + 5
+        while len(server.requests) < MAX_CLIENTS and time.monotonic() < end:
+            time.sleep(0.01)
+        reply = request(str(server.path), "status")  # hil ctl's client: it reads the refusal even after EPIPE
+        assert reply["ok"] is False and reply["reason"].startswith(f"busy: {MAX_CLIENTS} clients"), reply
+    finally:
+        for s in busy:
+            s.close()
+        server.close()
+
+
+def test_a_dribbling_client_is_closed_at_its_line_deadline_and_a_flood_after_its_bad_lines(tmp_path):
+    from hil.daemon.operator_socket import MAX_BAD_LINES
+
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, client_timeout_s=0.5)
+    try:
+        with socket.socket(socket.AF_UNIX) as drip:
+            drip.connect(str(server.path))
+            t0 = time.monotonic()
+            for byte in b'{"c':  # one byte every 0.1 s: each read in time, the line not
+                drip.sendall(bytes([byte]))
+                time.sleep(0.1)
+            drip.settimeout(5.0)
+            assert drip.recv(100) == b"" and time.monotonic() - t0 < 1.5  # closed at 0.5 s, not kept alive
+        with socket.socket(socket.AF_UNIX) as flood:
+            flood.connect(str(server.path))
+            flood.sendall(b"garbage\n" * (MAX_BAD_LINES + 5))
+            flood.settimeout(5.0)
+            lines = flood.makefile("rb").read().splitlines()
+            assert len(lines) == MAX_BAD_LINES + 1 and b"refused lines in a row" in lines[-1], lines[-2:]
+    finally:
         server.close()
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import time
 import sys
 from typing import Any
 
@@ -54,9 +55,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
     """Send one command to the daemon at ``path``; its reply. OSError when nobody listens or answers."""
+    end = time.monotonic() + timeout_s
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout_s)
-        sock.connect(path)
+        while True:  # a full listen backlog fails a timed connect at once (EAGAIN): try again until the timeout
+            try:
+                sock.connect(path)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= end:
+                    raise TimeoutError("the daemon's listen backlog stayed full") from None
+                time.sleep(0.005)
         try:
             sock.sendall(json.dumps({"cmd": command}).encode() + b"\n")
         except BrokenPipeError:

@@ -4,7 +4,13 @@ Why threads and a queue: the control loop must not pay for the socket.  A
 small thread blocks in ``accept`` (no wake-ups while nobody talks to the
 daemon) and gives each client a thread of its own (at most MAX_CLIENTS at once:
 a slow, stuck or flooding client costs only itself), which parses and checks
-each request and appends it to a deque; the
+each request and appends it to a deque.  A client has ``client_timeout_s`` for
+each whole request line (from its connect or its last reply; a byte now and
+then does not keep it), MAX_BAD_LINES refused lines in a row close it, and when
+every slot is taken a newcomer takes the slot of the client that has gone
+longest without a request in flight (idle or dribbling for at least
+EVICT_AFTER_S): so hostile clients, however many, cannot keep `hil ctl estop`
+out.  The
 loop tests that deque once per iteration (an empty-deque truth test, tens of
 nanoseconds) and, when a request is there, applies it between two frames and
 hands the reply back.  So a request takes effect at most one loop iteration
@@ -40,8 +46,8 @@ from typing import Any
 
 from hil.errors import ControlError
 
-__all__ = ["DEFAULT_CONTROL_SOCKET", "MAX_REQUEST_BYTES", "SOCKET_MODE", "THREAD_STACK_BYTES", "ControlServer",
-           "Request"]
+__all__ = ["DEFAULT_CONTROL_SOCKET", "EVICT_AFTER_S", "MAX_BAD_LINES", "MAX_CLIENTS", "MAX_REQUEST_BYTES",
+           "SOCKET_MODE", "THREAD_STACK_BYTES", "ControlServer", "Request"]
 
 log = logging.getLogger(__name__)
 
@@ -51,8 +57,15 @@ DEFAULT_CONTROL_SOCKET = "/run/vccs-hil/control.sock"
 MAX_REQUEST_BYTES = 4096
 #: JSON nesting a request may have (a request is one flat object: {"cmd": NAME})
 MAX_REQUEST_DEPTH = 8
-#: clients served at once; one more is told so and closed at once
+#: clients served at once; beyond, a newcomer takes the slot of the client longest without a request in flight
 MAX_CLIENTS = 16
+#: a client idle (or dribbling) at least this long may lose its slot to a newcomer when all are taken (a
+#: client that means it sends its request at once: hil ctl within microseconds of its connect)
+EVICT_AFTER_S = 0.02
+#: refused request lines in a row (not JSON, unknown command, ...) before the connection is closed
+MAX_BAD_LINES = 8
+#: the listen backlog: connects beyond it fail at once (EAGAIN) instead of waiting for accept
+LISTEN_BACKLOG = socket.SOMAXCONN
 THREAD_STACK_BYTES = 512 * 1024
 
 
@@ -102,6 +115,15 @@ class Request:
         return self.reply
 
 
+class _Client:
+    """One connection's slot: since when it has had no request in flight, and whether one is in flight now."""
+
+    __slots__ = ("conn", "idle_since", "in_flight")
+
+    def __init__(self, conn: socket.socket) -> None:
+        self.conn, self.idle_since, self.in_flight = conn, time.monotonic(), False
+
+
 class ControlServer:
     """Listens on ``path``; the control loop pops ``requests`` and answers each one."""
 
@@ -116,7 +138,10 @@ class ControlServer:
         self._sock = _listen(self.path)
         self._inode = os.stat(self.path).st_ino
         self._closed = False
-        self._clients = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._clients: set[_Client] = set()
+        self._clients_lock = threading.Lock()
+        #: connections closed to make room for a newcomer (the socket was full)
+        self.evicted = 0
         self._thread = _start_thread(self._accept_loop, "hil-ctl")
         log.info("control socket at %s (mode %o)", self.path, SOCKET_MODE)
 
@@ -146,39 +171,72 @@ class ControlServer:
                 conn, _ = self._sock.accept()
             except OSError:
                 return  # closed
-            if not self._clients.acquire(blocking=False):
-                _refuse(conn, f"busy: {MAX_CLIENTS} clients are connected; try again")
+            client = self._admit(conn)
+            if client is None:
+                _refuse(conn, f"busy: {MAX_CLIENTS} clients are connected, each with a request in flight or "
+                              f"new within {EVICT_AFTER_S:g} s; try again")
                 continue
             try:
-                _start_thread(lambda c=conn: self._client(c), "hil-ctl-client")
+                _start_thread(lambda c=client: self._client(c), "hil-ctl-client")
             except RuntimeError as exc:  # no thread to be had: this client is refused, the daemon goes on
-                self._clients.release()
+                self._leave(client)
                 _refuse(conn, f"cannot serve a client now: {exc}")
 
-    def _client(self, conn: socket.socket) -> None:
+    def _admit(self, conn: socket.socket) -> _Client | None:
+        """A slot for ``conn``: a free one, or the one of the client longest without a request in flight (idle
+        or dribbling at least EVICT_AFTER_S), whose connection is shut down; None when every client is busy or
+        new."""
+        with self._clients_lock:
+            if len(self._clients) >= MAX_CLIENTS:
+                now = time.monotonic()
+                idle = [c for c in self._clients if not c.in_flight and now - c.idle_since >= EVICT_AFTER_S]
+                if not idle:
+                    return None
+                oldest = min(idle, key=lambda c: c.idle_since)
+                self._clients.discard(oldest)
+                self.evicted += 1
+                _evict(oldest.conn, f"closed: the socket is full and this connection sent no whole request for "
+                                    f"{now - oldest.idle_since:.1f} s")
+            client = _Client(conn)
+            self._clients.add(client)
+            return client
+
+    def _leave(self, client: _Client) -> None:
+        with self._clients_lock:
+            self._clients.discard(client)
+
+    def _client(self, client: _Client) -> None:
         """One client's conversation, in its own thread; whatever it sends ends here, never in the daemon."""
         try:
-            with conn:
-                conn.settimeout(self.client_timeout_s)
-                self._converse(conn)
-        except OSError as exc:  # a client that vanished or stalled: its problem, not the daemon's
-            log.warning("control client: %s", exc)
+            with client.conn:
+                self._converse(client)
+        except OSError as exc:  # a client that vanished, stalled or was evicted: its problem, not the daemon's
+            log.info("control client: %s", exc)
         except Exception:  # noqa: BLE001 - a bug met by one request must not take the socket away
             log.exception("control client: unexpected error; the connection is closed, the socket still serves")
         finally:
-            self._clients.release()
+            self._leave(client)
 
-    def _converse(self, conn: socket.socket) -> None:
-        with conn.makefile("rwb") as stream:
-            while True:
-                line = stream.readline(MAX_REQUEST_BYTES + 1)
-                if not line:
-                    return
-                if not line.strip():
-                    continue
-                reply = self._handle(line, lambda: _hung_up(conn))
-                stream.write(json.dumps(reply).encode() + b"\n")
-                stream.flush()
+    def _converse(self, client: _Client) -> None:
+        """Request lines, each whole within client_timeout_s of the connect or the last reply, until the client
+        hangs up, sends MAX_BAD_LINES refused lines in a row, or sends a line longer than MAX_REQUEST_BYTES."""
+        conn, pending, bad = client.conn, b"", 0
+        while True:
+            line, pending = _read_line(conn, pending, client.idle_since + self.client_timeout_s)
+            if line is None:
+                return
+            if not line.strip():
+                continue
+            client.in_flight = True
+            reply = self._handle(line, lambda: _hung_up(conn))
+            conn.sendall(json.dumps(reply).encode() + b"\n")
+            client.idle_since, client.in_flight = time.monotonic(), False
+            bad = bad + 1 if "cmd" not in reply else 0
+            if bad >= MAX_BAD_LINES or len(line) > MAX_REQUEST_BYTES:
+                conn.sendall(json.dumps({"ok": False, "reason": f"closed: {bad} refused lines in a row" if bad >=
+                                         MAX_BAD_LINES else "closed: a line too long to find the next"}).encode()
+                             + b"\n")
+                return
 
     def _handle(self, line: bytes, gone: Callable[[], bool] = lambda: False) -> dict[str, Any]:
         """Check one request line; queue it for the loop and wait for the reply."""
@@ -205,6 +263,22 @@ class ControlServer:
                     "reason": f"the daemon loop did not take it within {self.reply_timeout_s:g} s (or its client hung "
                               "up): withdrawn, not applied"}
         return reply
+
+
+def _read_line(conn: socket.socket, pending: bytes, deadline: float) -> tuple[bytes | None, bytes]:
+    """The next line from ``conn`` (with its newline; at most MAX_REQUEST_BYTES + 1 bytes: longer is cut there)
+    and what came after it; (None, b"") when the client hung up.  TimeoutError at ``deadline`` (monotonic)."""
+    while b"\n" not in pending and len(pending) <= MAX_REQUEST_BYTES:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("no whole request line within the client timeout")
+        conn.settimeout(left)
+        chunk = conn.recv(MAX_REQUEST_BYTES + 1 - len(pending))
+        if not chunk:
+            return None, b""
+        pending += chunk
+    end = pending.find(b"\n") + 1 or MAX_REQUEST_BYTES + 1
+    return pending[:end], pending[end:]
 
 
 def _hung_up(conn: socket.socket) -> bool:
@@ -247,6 +321,19 @@ def _refuse(conn: socket.socket, reason: str) -> None:
             pass
 
 
+def _evict(conn: socket.socket, reason: str) -> None:
+    """Tell a client it lost its slot and shut its connection down: its own thread, woken in recv, closes it
+    (closing here could let a new connection reuse the descriptor under that thread)."""
+    try:
+        conn.send(json.dumps({"ok": False, "reason": reason}).encode() + b"\n", socket.MSG_DONTWAIT)
+    except OSError:
+        pass
+    try:
+        conn.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+
+
 def _start_thread(target: Any, name: str) -> threading.Thread:
     """A daemon thread with a small stack: under mlockall(MCL_FUTURE) a thread's whole stack is resident (8 MiB
     by default)."""
@@ -280,7 +367,7 @@ def _listen(path: Path) -> socket.socket:
     try:
         sock.bind(str(path))
         os.chmod(path, SOCKET_MODE)
-        sock.listen(4)
+        sock.listen(LISTEN_BACKLOG)
     except OSError as exc:
         sock.close()
         raise ControlError(f"control socket {path}: cannot create it: {exc.strerror or exc}") from exc
