@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import yaml
 from hil.transport.bus import open_bus
 from hil.cli.main import main
 from hil.codec import Codec
+from hil.schema import load_yaml
 from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
@@ -244,14 +246,63 @@ def test_odd_frames_and_timestamps_are_counted(tmp_path, suffix):
     err, rtr, fd, _direction = KEEPS[suffix]
     assert out["mismatches"] == 0 and out["commands_compared"] == COMMANDS, out["first_mismatch"]
     assert out["view"] == ("daemon" if _direction else "ids")
-    rejected = out["rejected"]
-    assert rejected.get("error_frame", 0) == err and rejected.get("remote_frame", 0) == rtr
-    assert rejected.get("fd_frame", 0) == (fd == "fd")
-    assert rejected["id_type"] == 1 and rejected["unknown_id"] == 1 + (fd == "classic")
+    # the live receive filters pass the daemon's IDs (a remote frame on one too) and error frames: the codec
+    # sees those; the unknown ID, the FD frame on an unknown ID and the extended 0x110 never reach the core
+    assert out["rejected"] == {k: n for k, n in (("error_frame", err), ("remote_frame", rtr)) if n}, out["rejected"]
+    assert out["filtered"] == 1 + (fd != "dropped") + 1
     # unknown: the unknown ID, the error frame, the FD frame (an unknown ID too) and the extended 0x110
     assert out["frame_kinds"]["extended"] == 1 and out["frames"]["unknown"] == 1 + err + (fd != "dropped") + 1
     ts = out["timestamps"]["received"]
     assert ts["duplicated"] >= 1 and ts["backwards"] == 1
+
+
+def _still_cylinder(n: int, period_s: float = 0.001) -> list[can.Message]:
+    """A real-time recording of the sensors alone (no direction: the ids view): a cylinder at rest, 1 kHz."""
+    codec, frames = Codec(ROOT / "dbc" / "vccs.dbc"), []
+    for k in range(n):
+        for name, values in (("CylinderPressures", {"P1": 29.593, "P2": 60.407, "P1Valid": 1, "P2Valid": 1}),
+                             ("EncoderPosition", {"Position": 0.0, "PositionValid": 1, "Referenced": 1})):
+            msg = codec.encode(name, values)
+            msg.timestamp, msg.is_rx = 1000.0 + k * period_s, True
+            frames.append(msg)
+    return frames
+
+
+def _replay_frames(tmp_path: Path, frames: list[can.Message]) -> dict:
+    path = tmp_path / "rt.log"
+    write_trace(path, frames)
+    return replay_file(path, lockstep=False, duration_s=None)
+
+
+def test_a_foreign_frame_the_live_filters_drop_does_not_reach_the_core(tmp_path):
+    """A frame on an ID the daemon does not receive, stamped beyond the stale timeout ahead of the sensors:
+    the replayed core latched stale_encoder on it, though the live daemon's receive filters never pass it."""
+    stale_s = read_config_stale_s()
+    frames = _still_cylinder(500)
+    ahead = can.Message(timestamp=frames[500].timestamp + stale_s + 0.010, arbitration_id=0x7AB,
+                        is_extended_id=False, data=bytes(8))
+    out = _replay_frames(tmp_path, frames[:501] + [ahead] + frames[501:])
+    assert out["view"] == "ids" and out["frames_received"]["EncoderPosition"] == 500
+    assert out["faults"] == [] and out["filtered"] == 1 and out["rejected"] == {}, out["faults"]
+    assert out["gaps"] == {"count": 0, "skipped_s": 0.0}
+
+
+def test_gaps_in_a_recording_are_jumped_not_computed_period_by_period(tmp_path):
+    """30 one-hour gaps in an 11 KB trace made replay compute 5 million commands (1.22 GB, 22 s): now the
+    watchdog runs the stale timeout and two ticks into each gap (the live daemon's fault is latched there
+    too) and jumps to the next frame."""
+    frames = _still_cylinder(300)
+    for m in frames:  # an hour of silence after every 20 instants
+        m.timestamp += 3600.0 * (round((m.timestamp - 1000.0) * 1000) // 20)
+    t0 = time.monotonic()
+    out = _replay_frames(tmp_path, frames)
+    assert out["gaps"]["count"] == 14 and out["gaps"]["skipped_s"] > 14 * 3599, out["gaps"]
+    assert [f["code"] for f in out["faults"]] == ["stale_encoder"]  # at the first gap, latched
+    assert out["commands_computed"] < 2 * len(frames) and time.monotonic() - t0 < 30
+
+
+def read_config_stale_s() -> float:
+    return load_yaml(ROOT / "config" / "daemon.yaml")["daemon"]["stale_timeout_s"]
 
 
 def _text_trace(tmp_path: Path, suffix: str, n: int = 400) -> tuple[Path, list[str]]:

@@ -190,6 +190,11 @@ def text_report(out: dict[str, Any]) -> str:
     rejected = ", ".join(f"{k} {v}" for k, v in out["rejected"].items())
     if rejected:
         lines.append(f"rejected by the codec: {rejected}")
+    if out["filtered"]:
+        lines.append(f"not passed to the core: {out['filtered']} received frames the live receive filters drop")
+    if out["gaps"]["count"]:
+        lines.append(f"gaps in the recording: {out['gaps']['count']} (no frame for longer than the stale timeout; "
+                     f"{out['gaps']['skipped_s']:g} s the watchdog clock jumped)")
     verdict = "bit-exact" if out["tolerance_V"] == 0 else f"within {out['tolerance_V']:g} V"
     lines.append(f"commands: {out['commands_recorded']} recorded, {out['commands_computed']} computed, "
                  f"{out['commands_compared']} compared, {out['mismatches']} mismatches"

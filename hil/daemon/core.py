@@ -71,11 +71,12 @@ class DaemonCore:
                                      encoder_message=self.encoder_message, pressure_names=self._pressure_names,
                                      encoder_status_text=self._encoder_status_text)
         self.stale_s = self.supervisor.stale_s
-        self.timebase = EncoderTimebase(self.period_s, self._counter_modulus, ahead_s=d.stall_detect_s,
-                                        predicted_m=self.estimator.predicted_m,
-                                        fault_bound_m=self.supervisor.disagreement_bound_m)
         #: a gap longer than the stale timeout: the estimator starts again from the sample
         self._reacquire_periods = max(1, int(self.stale_s / self.period_s))
+        self.timebase = EncoderTimebase(self.period_s, self._counter_modulus, ahead_s=d.stall_detect_s,
+                                        predicted_m=self.estimator.predicted_m,
+                                        fault_bound_m=self.supervisor.disagreement_bound_m,
+                                        reacquire_periods=self._reacquire_periods)
         self.start_s = 0.0
         self.finished = False
         #: go active by itself once the sensors are fresh; an operator command (hil ctl) turns this off for good

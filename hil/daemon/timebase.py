@@ -25,8 +25,11 @@ class EncoderTimebase:
     """The counter against the arrival clock, for one run (real time only)."""
 
     def __init__(self, period_s: float, modulus: int | None, *, ahead_s: float, predicted_m: Callable[[int], float],
-                 fault_bound_m: Callable[[int], float]) -> None:
+                 fault_bound_m: Callable[[int], float], reacquire_periods: int) -> None:
         self.period_s, self.modulus = period_s, modulus
+        #: a gap longer than this (the stale timeout) restarts the estimate: its prediction cannot pick a turn
+        #: there, and trying every turn of an hour's gap cost a prediction per turn (seconds, in the loop)
+        self.reacquire_periods = reacquire_periods
         #: an encoder counter that runs ahead of the arrival clock by more than this is implausible
         #: (daemon.stall_detect_s)
         self.ahead_s = ahead_s
@@ -44,7 +47,8 @@ class EncoderTimebase:
         last frame; a turn needs all but a quarter of it in the gap beyond the step.  After: the most the
         arrival clock allows (the frame's instant no later than the baseline says, within
         ``daemon.stall_detect_s``), anchored, so no error carries over to the next frame; then every step with
-        fewer turns is tried against the estimator's prediction, and the best is taken when it predicts the
+        fewer turns (unless the clock's pick is beyond ``reacquire_periods``: the estimate restarts there) is
+        tried against the estimator's prediction, and the best is taken when it predicts the
         sample clearly better (TURN_ERROR_RATIO, TURN_ERROR_FLOOR_M) or the clock's pick disagrees beyond the
         fault bound: a frame its sender sent late (its host stalled between building and sending it) looks a
         turn later than it is, but the cylinder did not move 16 periods' worth."""
@@ -58,7 +62,7 @@ class EncoderTimebase:
         if first > most:
             return steps  # ahead of the clock: plausible() judges it
         chosen = first + (most - first) // modulus * modulus
-        if chosen == first:
+        if chosen == first or chosen > self.reacquire_periods:
             return chosen
         predicted = self.predicted_m
         error = abs(x_m - predicted(chosen))

@@ -121,6 +121,8 @@ def result(run: ReplayRun, tolerance_V: float = 0.0) -> dict[str, Any]:
         "rejected": dict(rejected),
         "rejected_by_message": codec.rejected_counts(),
         "frames_after_finish": run.frames_after_finish,
+        "filtered": run.filtered,
+        "gaps": {"count": run.gaps, "skipped_s": round(run.gap_s, 6)},
         "timestamps": trace.timestamp_issues(run.received),
         "commands_sha256": sha.hexdigest(),
         "read_problems": [p.as_dict() for p in trace.problems],

@@ -1,11 +1,17 @@
 """Replay a recorded CAN trace through a fresh DaemonCore and compare its commands with the recorded ones.
 
 No bus, no clock: the frames the daemon received, in recorded order, go to
-``DaemonCore.on_frame`` with their recorded timestamps as ``now_s``; the
-watchdog ``on_tick`` runs after every frame and, across gaps in the trace,
-every ``min(period, stale timeout)`` as the bus runner's receive timeout would
-wake it; at the end the runner's shutdown (zero, disabled command when the
-run did not finish by itself) is applied.  Each command the core computes is
+``DaemonCore.on_frame`` with their recorded timestamps as ``now_s`` - only
+those its live receive filters pass (its receive IDs, and error frames):
+others are counted as ``filtered``; the watchdog ``on_tick`` runs after every
+frame and, between received frames, every ``min(period, stale timeout)`` as
+the bus runner's receive timeout would wake it, while the trace shows time
+passing: up to the stale timeout plus two ticks after the latest frame of
+any direction.  A longer stretch without any frame is a *gap* in the
+recording (the recorder or its machine stopped): the watchdog clock jumps
+over it to the next frame, without computing the periods in between
+(counted in ``gaps``, ``gap_s``).  At the end the runner's shutdown (zero,
+disabled command when the run did not finish by itself) is applied.  Each command the core computes is
 compared, in order, with the recorded ValveCommand frames: payload bytes
 equal (bit-exact) by default, or SpoolCommand within a tolerance (Enable and
 EncoderCounterEcho still equal).
@@ -53,7 +59,8 @@ from hil.trace.reader import Trace, meta_path, read_meta
 __all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
            "run_core", "drained_samples"]
 
-MAX_GAP_TICKS = 200_000  # watchdog ticks simulated across one gap in the trace, at most
+#: ticks of the watchdog past the latest frame of any direction before a silent stretch is a gap in the recording
+GAP_TICKS = 2
 
 
 # ------------------------------------------------------------------ settings
@@ -249,6 +256,9 @@ class ReplayRun:
     samples: list[tuple[int, int, int]]  # accepted encoder frames: (trace index, index into core.t_s or -1, state)
     frames_after_finish: int
     t0: float                           # first timestamp of the trace (time origin of reports)
+    filtered: int = 0                   # received frames the live receive filters would not have passed
+    gaps: int = 0                       # silent stretches the watchdog clock jumped (see the module doc)
+    gap_s: float = 0.0                  # their time beyond the stale timeout and GAP_TICKS ticks, s
 
 
 def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
@@ -277,21 +287,34 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
         if cmd is not None:
             computed.append(Computed(bytes(cmd.data), now, index, source, len(core.t_s) - 1 if grew else None))
 
-    last = core.start_s
+    passes = set(core.receive_ids)
+    filtered = gaps = 0
+    gap_s = 0.0
+    horizon = core.stale_s + GAP_TICKS * tick
+    last = seen = core.start_s  # the latest received frame (the ticks count from it); the latest of any kind
+    next_tick = last + tick
     for i, msg in enumerate(frames):
-        if not received[i]:
-            continue
         if core.finished:
-            after_finish += 1
+            after_finish += received[i]
             continue
         now = msg.timestamp
-        if now - last > tick:  # the runner's receive timeout wakes on_tick across a silent gap
-            t = last + tick
-            for _ in range(MAX_GAP_TICKS):
-                if t >= now or core.finished:
-                    break
-                emit(core.on_tick(t), t, None, "tick", False)
-                t += tick
+        if not received[i] or (not msg.is_error_frame
+                               and (msg.arbitration_id, bool(msg.is_extended_id)) not in passes):
+            # a frame the daemon sent, or one its live receive filters drop before it reaches the process (no
+            # wake-up there): it only shows that the recording went on
+            filtered += received[i]
+            seen = max(seen, now)
+            continue
+        if next_tick < now:  # the runner's receive timeout wakes on_tick while nothing arrives ...
+            end = min(now, seen + horizon)
+            while next_tick < end and not core.finished:
+                emit(core.on_tick(next_tick), next_tick, None, "tick", False)
+                next_tick += tick
+            if next_tick < now:  # ... but beyond the horizon of the latest frame the recording has a gap
+                gaps += 1
+                gap_s += now - next_tick
+                next_tick += math.ceil((now - next_tick) / tick) * tick
+        seen = max(seen, now)
         while timer and next_deadline < len(deadlines) and deadlines[next_deadline] <= now:
             d = deadlines[next_deadline]
             next_deadline += 1
@@ -304,11 +327,13 @@ def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
         if accepted.get(core.encoder_message, 0) > n_enc:
             samples.append((i, len(core.t_s) - 1 if grew else -1, int(core.state)))
         emit(core.on_tick(now), now, None, "tick", False)
-        last = max(last, now)
+        if now >= last:
+            last, next_tick = now, now + tick
     for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
         if (msg.arbitration_id, bool(msg.is_extended_id)) == cmd_key:
             emit(msg, last, None, "shutdown", False)
-    return ReplayRun(trace, settings, core, view, received, computed, recorded, samples, after_finish, t0)
+    return ReplayRun(trace, settings, core, view, received, computed, recorded, samples, after_finish, t0,
+                     filtered, gaps, gap_s)
 
 
 def drained_samples(frames: list[can.Message], received: list[bool], encoder_key: tuple[int, bool],
