@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import signal
 import sys
@@ -16,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hil import jsonout
 from hil import __version__
 from hil.resources import DATA_ROOT
 from hil.transport.bus import BusError, profile_names, resolve_profile
@@ -135,7 +135,7 @@ class _StopOnSignal:
 def _write_summary(summary: dict[str, Any], args: argparse.Namespace) -> None:
     if args.summary is not None:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
+        args.summary.write_text(jsonout.dumps(summary, indent=2) + "\n")
     if args.json:
         print_json(summary)
 

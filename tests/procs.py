@@ -52,7 +52,14 @@ def demo_json(*args: str, timeout: float = 300.0) -> dict:
     assert proc.returncode == 0, f"hil demo {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}"
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stdout
-    return json.loads(lines[0])
+    return strict_json(lines[0])
+
+
+def strict_json(text: str) -> dict:
+    """``json.loads`` that refuses NaN and Infinity, as every strict parser (jq, a browser) does."""
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"not JSON: {constant} in {text[:200]}...")
+    return json.loads(text, parse_constant=refuse)
 
 
 def start(module: str, *args: str, stderr=subprocess.PIPE) -> subprocess.Popen:

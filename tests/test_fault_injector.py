@@ -165,8 +165,9 @@ def test_duplicate_reorder_and_mangling_as_the_daemon_codec_sees_them(rig):
     rejected = {reason: n for (name, reason), n in daemon.rejected.items() if name == "EncoderPosition"}
     # counters 0..11 as sent: 0 1 1 2 | 4 3 5 | crc 7 dlc | 7 9 | 11 11
     # duplicate: 1 repeat; reorder: 4, 3 and 5 skip; crc and dlc rejected before the counter check (the
-    # monitor stays at 5); the repeated 7 then skips from 5, 9 skips; the skipped 11, and 11 again repeats
-    assert rejected == {"counter_repeat": 2, "counter_skip": 6, "crc": 1, "dlc": 1}, rejected
+    # monitor stays at 5 and widens its next step by 2, as AUTOSAR's window: hil.codec.e2e); the repeated 7 is
+    # then a step of 2 from 5 and accepted, 9 skips; the skipped 11, and 11 again repeats
+    assert rejected == {"counter_repeat": 2, "counter_skip": 5, "crc": 1, "dlc": 1}, rejected
 
 
 def test_silence_sends_nothing_then_frames_resume(rig):

@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: (layer, its packages or modules), lowest first: the table of docs/architecture.md
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("hil", "hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors")),
+    ("base", ("hil", "hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors",
+              "hil.jsonout")),
     ("config", ("hil.config",)),
     ("parts", ("hil.codec", "hil.transport", "hil.control", "hil.realtime")),
     ("process config", ("hil.process_config",)),
@@ -28,7 +29,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
 #: packages of one layer that stay independent of each other (the steps of the data path)
 INDEPENDENT = ("hil.codec", "hil.transport", "hil.control", "hil.realtime")
 #: what may not import python-can or cantools (the laws are plain arithmetic; config loads without a bus)
-NO_CAN = ("hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors", "hil.config",
+NO_CAN = ("hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors", "hil.jsonout",
+          "hil.config",
           "hil.control", "plant_emulator.physics")
 CAN_PACKAGES = ("can", "cantools")
 

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from hil import jsonout
 from hil.tools.bench import inprocess as bench
 
 from hil.tools.bench import bus_runs as bench_bus
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                                    wall_s=round(time.monotonic() - start, 1),
                                    loadavg_at_end=[round(x, 2) for x in os.getloadavg()])
     if args.out:
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        args.out.write_text(jsonout.dumps(result, indent=2) + "\n")
     if args.json:
         print_json(result)
     elif args.markdown:

@@ -12,6 +12,7 @@ import time
 import sys
 from typing import Any
 
+from hil import jsonout
 from hil.cli.output import positive
 from hil.daemon.operator_socket import DEFAULT_CONTROL_SOCKET
 from hil.daemon.operator import COMMANDS
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
               f"--control-socket {args.socket} or daemon.control_socket set?)", file=sys.stderr)
         return EXIT_NO_DAEMON
     if args.json:
-        print(json.dumps(reply))
+        print(jsonout.dumps(reply))
     else:
         print(readable(reply))
     if not reply.get("ok"):

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
+from hil import jsonout
 from collections.abc import Callable
 from typing import Any, TextIO
 
@@ -14,7 +14,7 @@ __all__ = ["print_json", "Progress", "results_table"]
 def print_json(obj: Any, stream: TextIO | None = None) -> None:
     """Exactly one JSON object on one line, so `| jq` and `json.loads` both work."""
     stream = stream or sys.stdout
-    stream.write(json.dumps(obj, allow_nan=True) + "\n")
+    stream.write(jsonout.dumps(obj) + "\n")
     stream.flush()
 
 
@@ -28,11 +28,18 @@ def results_table(summary: dict[str, Any]) -> str:
     ]
     for key, label in (("steady", "steady (t >= 5 s)"), ("total", "total")):
         band = summary[key]
-        lines.append(f"{label:<20}{band['e_min_mm']:>12.4f}{band['e_max_mm']:>12.4f}{band['e_rms_mm']:>12.4f}")
-    lines.append(f"peak |u|: {summary['u_max_V']:.3f} V (steady window: {summary['u_max_steady_V']:.3f} V)")
+        lines.append(f"{label:<20}" + "".join(f"{_figure(band[k], '.4f'):>12}" for k in ("e_min_mm", "e_max_mm",
+                                                                                      "e_rms_mm")))
+    lines.append(f"peak |u|: {_figure(summary['u_max_V'], '.3f')} V (steady window: "
+                 f"{_figure(summary['u_max_steady_V'], '.3f')} V)")
     if summary.get("theta_hat_final"):
         lines.append("theta_hat final: " + ", ".join(f"{v:.6g}" for v in summary["theta_hat_final"]))
     return "\n".join(lines)
+
+
+def _figure(value: float | None, spec: str) -> str:
+    """A figure for a person: ``-`` where it does not exist (nan inside, null in a JSON summary)."""
+    return "-" if value is None or value != value else format(value, spec)
 
 
 class Progress:

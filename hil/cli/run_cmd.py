@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
 from pathlib import Path
 
+from hil import jsonout
 from hil.transport.bus import BusError, open_bus, profile_names
 from hil.cli.output import positive, print_json, results_table
 from hil.process_config import DaemonConfig
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         write_meta(args.record, daemon_run_meta(cfg, config_path=args.config, duration_s=args.duration,
                                                 summary=summary, frames=recorder.frames))
     if args.summary:
-        args.summary.write_text(json.dumps(summary) + "\n")
+        args.summary.write_text(jsonout.dumps(summary) + "\n")
     if args.json:
         print_json(summary)
     elif not args.summary:

@@ -145,9 +145,9 @@ def _bands_equal(a: dict | None, b: dict | None) -> bool:
     if not a or not b:
         return False
     for key in ("e_min_mm", "e_max_mm", "e_rms_mm"):
-        x, y = a.get(key), b.get(key)
-        if x is None or y is None:
+        if key not in a or key not in b:
             return False
+        x, y = (math.nan if v is None else v for v in (a[key], b[key]))  # a figure that does not exist: null
         if not (x == y or (math.isnan(x) and math.isnan(y))):
             return False
     return True

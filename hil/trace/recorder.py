@@ -6,7 +6,6 @@ happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
 
-import json
 import os
 import queue
 import threading
@@ -15,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from hil import jsonout
 
 __all__ = ["daemon_run_meta", "TraceRecorder", "write_meta"]
 
@@ -86,7 +86,7 @@ def write_meta(trace: str | Path, meta: dict[str, Any]) -> Path:
         meta["config"] = str(config)
         meta["config_relative"] = os.path.relpath(config, trace.resolve().parent)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, allow_nan=True) + "\n")
+    tmp.write_text(jsonout.dumps(meta, indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     return path
 

@@ -29,6 +29,7 @@ import time
 from collections import Counter
 from typing import Any
 
+from hil import jsonout
 from hil.transport.netns import reexec_in_private_netns
 
 __all__ = ["BANDS_MM", "BUSY", "condition_summary", "demo_command", "judge", "main", "parse_args", "run_demo",
@@ -199,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
               "cpu_count": cores, "loadavg_at_end": [round(x, 2) for x in os.getloadavg()],
               "wall_s": round(time.monotonic() - start, 1), "conditions": conditions}
     if args.json:
-        print(json.dumps(result, allow_nan=True))
+        print(jsonout.dumps(result))
     else:
         print(table(result))
     return 0

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import socket
 import statistics
 import sys
@@ -34,6 +33,7 @@ import can
 from can.interfaces.udp_multicast import UdpMulticastBus as StockBus
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
+from hil import jsonout
 from hil.transport.udp_multicast import wire as udp_wire
 from hil.transport.netns import reexec_in_private_netns
 from hil.transport.udp_multicast.bus import INTERFACE, UdpMulticastBus
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     reexec_in_private_netns()
     figures = transport_us(args.calls)
     if args.json:
-        print(json.dumps({"calls": args.calls, "us": figures}))
+        print(jsonout.dumps({"calls": args.calls, "us": figures}))
         return 0
     print(f"median us per call over {args.calls} calls")
     print(f"{'':20s} {'recv':>7s} {'send':>7s} {'unpack':>7s} {'pack':>7s}")

@@ -1,0 +1,49 @@
+"""Strict JSON at every edge (hil.jsonout): a figure that does not exist is null, never NaN."""
+from __future__ import annotations
+
+import io
+import json
+import math
+
+import pytest
+
+from hil import jsonout
+from hil.cli.output import print_json, results_table
+from hil.trace.recorder import write_meta
+from tests.procs import strict_json
+
+
+def test_non_finite_floats_become_null_at_any_depth():
+    obj = {"steady": {"e_min_mm": math.nan, "e_max_mm": 1.5}, "u": [math.inf, -math.inf, 2, (math.nan, "x")],
+           "n": 3, "ok": True, "none": None}
+    assert strict_json(jsonout.dumps(obj)) == {"steady": {"e_min_mm": None, "e_max_mm": 1.5},
+                                               "u": [None, None, 2, [None, "x"]], "n": 3, "ok": True, "none": None}
+    with pytest.raises(TypeError):
+        jsonout.dumps({"not json": object()})
+
+
+def test_print_json_and_the_sidecar_are_strict(tmp_path):
+    """The steady band of a run shorter than its transient window has no samples: `hil demo --json` printed
+    bare NaN there, and the sidecars carried it."""
+    summary = {"steady": {"e_min_mm": math.nan, "e_max_mm": math.nan, "e_rms_mm": math.nan}}
+    out = io.StringIO()
+    print_json(summary, out)
+    assert strict_json(out.getvalue())["steady"]["e_rms_mm"] is None
+    trace = tmp_path / "run.log"
+    write_meta(trace, {"result": summary})
+    assert strict_json((tmp_path / "run.log.meta.json").read_text())["result"]["steady"]["e_min_mm"] is None
+
+
+def test_a_person_reads_a_dash_where_a_figure_does_not_exist():
+    band = {"e_min_mm": None, "e_max_mm": None, "e_rms_mm": None}
+    text = results_table({"controller": "ardsc", "case": 2, "gains": "paper", "duration_s": 2.0, "steady": band,
+                          "total": {"e_min_mm": -0.4, "e_max_mm": 0.6, "e_rms_mm": 0.3}, "u_max_V": 1.0,
+                          "u_max_steady_V": None})
+    assert "  -" in text and "-0.4000" in text and "steady window: - V" in text
+
+
+def test_the_golden_sidecars_are_strict_json():
+    from tests.procs import ROOT
+    for path in sorted((ROOT / "tests" / "data").glob("*.meta.json")):
+        strict_json(path.read_text())
+        assert "NaN" not in path.read_text() and json.loads(path.read_text())["result"]
