@@ -49,7 +49,7 @@ from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
 
-__all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "meta_path", "Problem", "read_meta",
+__all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
            "read_trace", "Trace"]
 
 #: suffix -> what it is; every one is read and written by python-can (``.mf4`` only with asammdf)
@@ -230,41 +230,73 @@ def _supported() -> str:
     return ", ".join(FORMATS) + " (any of them may be gzipped: .log.gz ...)"
 
 
+class TraceStream:
+    """The frames of one file read as they come, once: ``for msg, position in stream`` (position: line number or
+    frame index).  Memory does not grow with the file; what was wrong with it collects in :attr:`problems` as
+    the reading reaches it (complete once the iteration ended).  :func:`read_trace` keeps them all instead."""
+
+    def __init__(self, path: str | Path, *, require_frames: bool = True) -> None:
+        path = Path(path)
+        suffix, self._gz = _suffix(path)
+        if suffix not in FORMATS or suffix not in MESSAGE_READERS:
+            raise TraceError(path, None, f"unknown trace format {''.join(path.suffixes) or '(no suffix)'!r}: "
+                                         f"expected {_supported()}")
+        if not path.is_file():
+            raise TraceError(path, None, "no such file" if not path.exists() else "not a regular file")
+        self.path, self.suffix, self.require_frames = path, suffix, require_frames
+        self.position_unit = "line" if suffix in TEXT_FORMATS else "frame"
+        self.problems: list[Problem] = []
+        self.count = 0                    # frames yielded so far
+        self.last_position: int | None = None
+        self._started = False
+
+    @property
+    def fatal_problems(self) -> list[Problem]:
+        return [p for p in self.problems if p.fatal]
+
+    def __iter__(self) -> Iterator[tuple[can.Message, int]]:
+        """Raises :class:`TraceError` when nothing can be read (missing file, wrong format, an empty trace when
+        ``require_frames``); damage after the first frames is reported in :attr:`problems` instead."""
+        if self._started:
+            raise RuntimeError(f"{self.path}: a TraceStream is read once")
+        self._started = True
+        path, suffix = self.path, self.suffix
+        try:
+            with _QuietCanLogs():
+                for msg, position in (_text_frames if suffix in TEXT_FORMATS else _binary_frames)(self, self._gz):
+                    self.count += 1
+                    self.last_position = position
+                    yield msg, position
+        except TraceError:
+            raise
+        except NotImplementedError as exc:  # python-can: the optional dependency (asammdf) is missing
+            raise TraceError(path, None, f"cannot read {suffix} here: {exc}") from None
+        except (OSError, EOFError, ValueError, struct.error, zlib.error) as exc:
+            where = f"{self.position_unit} {self.last_position + 1}" if self.last_position is not None else None
+            if not self.count:
+                raise TraceError(path, where, f"not a readable {suffix} trace: {_reason(exc)}") from None
+            self.problems.append(Problem("garbled", where or "start", f"{_reason(exc)}; reading stopped there"))
+        if self.require_frames and not self.count:
+            if self.fatal_problems:
+                raise TraceError(path, self.fatal_problems[0].position, self.fatal_problems[0].message)
+            raise TraceError(path, None, "no CAN frames in this file")
+
+
 def read_trace(path: str | Path, *, require_frames: bool = True) -> Trace:
-    """Every frame of ``path`` with python-can's reader for its suffix.
+    """Every frame of ``path`` with python-can's reader for its suffix, kept in memory (:class:`TraceStream`
+    reads them as they come).
 
     Raises :class:`TraceError` when nothing can be read (missing file, unknown
     suffix, wrong format, an empty trace when ``require_frames``); damage
     after the first frames is reported in :attr:`Trace.problems` instead.
     """
-    path = Path(path)
-    suffix, gz = _suffix(path)
-    if suffix not in FORMATS or suffix not in MESSAGE_READERS:
-        raise TraceError(path, None, f"unknown trace format {''.join(path.suffixes) or '(no suffix)'!r}: "
-                                     f"expected {_supported()}")
-    if not path.is_file():
-        raise TraceError(path, None, "no such file" if not path.exists() else "not a regular file")
-    trace = Trace(path=path, suffix=suffix, position_unit="line" if suffix in TEXT_FORMATS else "frame")
-    quiet = _QuietCanLogs()
-    try:
-        with quiet:
-            if suffix in TEXT_FORMATS:
-                _read_text(trace, gz)
-            else:
-                _read_binary(trace, gz)
-    except TraceError:
-        raise
-    except NotImplementedError as exc:  # python-can: the optional dependency (asammdf) is missing
-        raise TraceError(path, None, f"cannot read {suffix} here: {exc}") from None
-    except (OSError, EOFError, ValueError, struct.error, zlib.error) as exc:
-        where = f"{trace.position_unit} {trace.positions[-1] + 1}" if trace.positions else None
-        if not trace.frames:
-            raise TraceError(path, where, f"not a readable {suffix} trace: {_reason(exc)}") from None
-        trace.problems.append(Problem("garbled", where or "start", f"{_reason(exc)}; reading stopped there"))
-    if require_frames and not trace.frames:
-        if trace.fatal_problems:
-            raise TraceError(path, trace.fatal_problems[0].position, trace.fatal_problems[0].message)
-        raise TraceError(path, None, "no CAN frames in this file")
+    stream = TraceStream(path, require_frames=require_frames)
+    trace = Trace(path=stream.path, suffix=stream.suffix, position_unit=stream.position_unit,
+                  problems=stream.problems)
+    frames, positions = trace.frames, trace.positions
+    for msg, position in stream:
+        frames.append(msg)
+        positions.append(position)
     return trace
 
 
@@ -302,7 +334,7 @@ class _QuietCanLogs(logging.Handler):
             logger.propagate = propagate
 
 
-def _read_text(trace: Trace, gz: bool) -> None:
+def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
     path, suffix = trace.path, trace.suffix
     raw = gzip.open(path, "rt", encoding="utf-8", errors="replace") if gz else \
         open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 - the reader closes it
@@ -339,8 +371,7 @@ def _read_text(trace: Trace, gz: bool) -> None:
             if not _finite(msg.timestamp):
                 garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
                 continue
-            trace.frames.append(msg)
-            trace.positions.append(number)
+            yield msg, number
     except (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeError, EOFError, OSError,
             zlib.error, gzip.BadGzipFile) as exc:
         taken = lines.take()
@@ -354,7 +385,7 @@ def _read_text(trace: Trace, gz: bool) -> None:
         else:
             garbled.append(Problem("garbled", f"line {number}",
                                    f"cannot parse line {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there"))
-        if not trace.frames and number <= 1 + (suffix == ".csv"):
+        if not trace.count and number <= 1 + (suffix == ".csv"):
             lines.close()
             raise TraceError(path, f"line {number}", f"not a {suffix} trace: {garbled[-1].message}") from None
     else:
@@ -408,11 +439,11 @@ def _finite(t: Any) -> bool:
     return isinstance(t, (int, float)) and math.isfinite(t)
 
 
-def _read_binary(trace: Trace, gz: bool) -> None:
+def _binary_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
     path, suffix = trace.path, trace.suffix
     cls = MESSAGE_READERS[suffix]
     if suffix == ".blf":
-        _read_blf(trace, gz)
+        yield from _blf_frames(trace, gz)
         return
     if gz:
         raise TraceError(path, None, f"gzipped {suffix} is not supported; unpack it first")
@@ -423,23 +454,21 @@ def _read_binary(trace: Trace, gz: bool) -> None:
             frames: Iterator[can.Message] = iter(reader)
             index = 0
             for msg in frames:
-                trace.frames.append(msg)
-                trace.positions.append(index)
+                yield msg, index
                 index += 1
             reader.stop()
         except sqlite3.Error as exc:
-            if not trace.frames:
+            if not trace.count:
                 raise TraceError(path, None, f"not a readable python-can SQLite trace: {exc}") from None
-            trace.problems.append(Problem("garbled", f"frame {len(trace.frames)}", f"{exc}; reading stopped there"))
+            trace.problems.append(Problem("garbled", f"frame {trace.count}", f"{exc}; reading stopped there"))
         return
     reader = cls(str(path))
     for index, msg in enumerate(reader):
-        trace.frames.append(msg)
-        trace.positions.append(index)
+        yield msg, index
     reader.stop()
 
 
-def _read_blf(trace: Trace, gz: bool) -> None:
+def _blf_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
     from can.io.blf import FILE_HEADER_SIZE, BLFParseError
 
     path = trace.path
@@ -453,8 +482,7 @@ def _read_blf(trace: Trace, gz: bool) -> None:
         index = 0
         try:
             for msg in reader:
-                trace.frames.append(msg)
-                trace.positions.append(index)
+                yield msg, index
                 index += 1
         except (BLFParseError, zlib.error, struct.error, EOFError, OSError, ValueError) as exc:
             offset = raw.tell() if not raw.closed else "?"
