@@ -132,6 +132,7 @@ class TrackingRecord:
     def __init__(self, *, keep_steps: bool = False) -> None:
         self.transient, self.steady = StepStats(), StepStats()
         self.keep_steps = keep_steps
+        self.n = 0  # steps added
         self.t_s: list[float] = []
         self.x_m: list[float] = []
         self.xd_m: list[float] = []
@@ -140,6 +141,7 @@ class TrackingRecord:
     def add(self, t_s: float, x_m: float, xd_m: float, e_m: float, u_V: float) -> None:
         """One control step at reference time ``t_s``: position, reference, error e = x - x_d, command."""
         (self.steady if t_s >= STEADY_FROM_S else self.transient).add(e_m, u_V)
+        self.n += 1
         if self.keep_steps:
             self.t_s.append(t_s)
             self.x_m.append(x_m)

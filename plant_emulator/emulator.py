@@ -129,6 +129,7 @@ class Emulator:
             "frames_read_at_stop": drained,  # queued when the loop stopped (BusLink.drain), in frames' counts
             "stale_commands": stats.stale_commands,
             "resends": stats.resends,
+            "command_retransmissions": self.link.command_retransmissions,
             "late_periods": stats.late_periods,
             "stalls": {"count": stats.stalls, "longest_ms": round(stats.max_lateness_ns * 1e-6, 3) if stats.stalls else None},
             "max_lateness_us": round(stats.max_lateness_ns / 1000.0, 1),

@@ -124,6 +124,10 @@ class BusLink:
         self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
         #: the last frame built of each message, as built (before a fault hook): what lock-step sends again
         self.last_frames: dict[str, can.Message] = {}
+        #: command frames byte for byte the last accepted one: a lock-step controller answering an instant
+        #: sent again retransmits its answer (hil.daemon.core); not decoded twice, never a rejection
+        self.command_retransmissions = 0
+        self._last_command_data: bytearray | None = None
         self.malformed = 0  # received units that were no CAN frame (hil.transport.malformed.MalformedFrame)
         self._queue_empty = False  # the last receive found nothing queued (or the bus failed): drain() ends
         self.command_invalid = False
@@ -275,14 +279,19 @@ class BusLink:
         t_ns = self.clock()
         if self.recorder is not None:
             self.recorder.rx(msg)
+        is_command = (msg.arbitration_id, bool(msg.is_extended_id)) == self._cmd_key
+        if is_command and msg.data == self._last_command_data and not msg.is_error_frame:
+            self.command_retransmissions += 1
+            return None
         decoded = self.codec.decode(msg)
         if decoded is None:
-            if (msg.arbitration_id, bool(msg.is_extended_id)) == self._cmd_key:
+            if is_command:
                 self.commands_rejected += 1
                 self.command_invalid = True
             return None
         name, signals = decoded
         if name == self.command_message:
+            self._last_command_data = msg.data
             echo = self.echo(signals)
             self.latency.answered(self.encoder_counter if echo is None else echo, t_ns)
         rx = Received(name, signals, t_ns)

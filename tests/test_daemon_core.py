@@ -182,9 +182,11 @@ def test_lockstep_a_frame_sent_again_is_answered_again_not_rejected(daemon_cfg):
     steps = core.samples_active
     assert core.on_frame(pressures, t + 10.0) is None
     again = core.on_frame(encoder, t + 10.0)
-    values = [{k: v for k, v in _command(daemon_cfg, bytes(c.data)).items() if k not in ("Counter", "Crc")}
-              for c in (first, again)]  # the command's own alive counter advances: a new frame
-    assert values[0] == values[1] and values[1]["Enable"] == 1 and values[1]["SpoolCommand"] != 0
+    # the same frame, its alive counter too: a retransmission (the emulator takes it once, the runner hashes
+    # it once)
+    assert again is first and core.retransmitted is again
+    assert _command(daemon_cfg, bytes(again.data))["Enable"] == 1 and _command(daemon_cfg, bytes(again.data))[
+        "SpoolCommand"] != 0
     assert core.samples_active == steps and core.lockstep_repeats == 2 and core.codec.rejected == {}
     assert _feed(core, emu, t + 10.001, 0.0002) is not None and core.samples_active == steps + 1
 

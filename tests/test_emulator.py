@@ -369,6 +369,27 @@ def test_lockstep_resends_the_instant_when_no_command_comes():
     assert summary["resends"] >= 1
 
 
+def test_a_command_sent_again_byte_for_byte_is_taken_once_not_rejected():
+    """A lock-step daemon answers an instant sent again with the same command frame (hil.daemon.core): the
+    emulator, which had it, counts a retransmission; its codec would have called it a repeat (CommandInvalid)."""
+    cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 30.0})
+    emu = Emulator(cfg)
+    with EmulatorRun(emu) as run:
+        fake = run.fake
+        fake.status()
+        inst = fake.instant()
+        cmd = fake.codec.encode("ValveCommand", {"SpoolCommand": 1.0, "Enable": 1,
+                                                 "EncoderCounterEcho": counter(inst["EncoderPosition"][0])})
+        fake.bus.send(cmd)
+        fake.instant()
+        fake.bus.send(cmd)  # the same frame again
+        end = time.monotonic() + 5
+        while emu.link.command_retransmissions == 0 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert emu.core.steps == 1
+    assert run.summary["command_retransmissions"] == 1 and emu.link.commands_rejected == 0
+
+
 def test_rejected_command_sets_command_invalid_until_the_next_status():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 30.0})
     emu = Emulator(cfg)

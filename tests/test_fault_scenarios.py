@@ -15,7 +15,7 @@ import yaml
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.schema import load_yaml
-from tests.procs import ROOT, demo_json, longest_stall_ms, require_private_netns
+from tests.procs import ROOT, demo_json, golden_lockstep, longest_stall_ms, require_private_netns
 
 pytestmark = pytest.mark.netns
 
@@ -119,6 +119,23 @@ def test_lockstep_lost_frame_costs_wall_time_only(tmp_path, plant_config):
     lost = _run("drop_one", tmp_path, plant_config, lockstep=True)
     assert lost["emulator"]["resends"] == 1 and lost["lockstep_repeats"] == 1  # the pressures: a repeat
     assert lost["commands_sha256"] == clean["commands_sha256"] and lost["missed_samples"] == 0
+
+
+def test_lockstep_resends_change_no_command(tmp_path):
+    """An emulator that sends each instant again after 0.3 ms without an answer (every slow answer of the daemon
+    then crosses a resend): the daemon answers a repeat with the same frame, the emulator takes it once, and the
+    commands are the golden trace's bit for bit - a stall of a loaded machine longer than lockstep_resend_s
+    changed them (CI: the flood demo in the TCG VM)."""
+    data = load_yaml(ROOT / "config" / "emulator.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    data["emulator"]["lockstep_resend_s"] = 0.0003
+    config = tmp_path / "emulator.yaml"
+    config.write_text(yaml.safe_dump(data))
+    golden, args = golden_lockstep()
+    run = demo_json(*args, "--plant-config", str(config), timeout=180)
+    assert run["faults"] == [] and run["frames"]["rejected"] == {} and run["emulator"]["frames"]["rejected"] == {}
+    assert run["emulator"]["resends"] > 0 and run["emulator"]["command_retransmissions"] > 0, run["emulator"]
+    assert run["commands_sha256"] == golden["result"]["commands_sha256"]
 
 
 @pytest.mark.parametrize("name", ["supply_drop", "load_step"])

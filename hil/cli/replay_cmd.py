@@ -18,7 +18,7 @@ from typing import Any
 from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import non_negative, positive, print_json, results_table
 from hil.control import LAWS
-from hil.trace.reader import FORMATS, TraceError, read_trace
+from hil.trace.reader import FORMATS, TraceError, TraceStream, read_trace
 from hil.trace.replay import ReplayRun, replay_settings, run_core
 from hil.trace.play import compare_live, play_to_bus
 from hil.trace.compare import result
@@ -73,23 +73,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def load(args: argparse.Namespace) -> tuple[ReplayRun | None, int, str | None]:
-    """Read and replay the trace: (run, exit status so far, error message)."""
+def load(args: argparse.Namespace, keep: bool) -> tuple[ReplayRun | None, int, str | None]:
+    """Read and replay the trace: (run, exit status so far, error message).  ``keep``: the whole trace and
+    every command in memory (the report draws them, --to-bus plays them); else streamed, in bounded memory."""
     try:
-        trace = read_trace(args.trace)
         settings = replay_settings(args.trace, config=args.config, controller=args.controller, gains=args.gains,
                                    lockstep=args.lockstep, duration_s=args.duration, trigger=args.trigger,
                                    use_meta=not args.no_meta)
+        source = read_trace(args.trace) if keep else TraceStream(args.trace)
+        return run_core(source, settings, tolerance_V=args.tolerance_V, keep=keep), EXIT_OK, None
     except TraceError as exc:
         return None, EXIT_UNREADABLE, str(exc)
-    return run_core(trace, settings), EXIT_OK, None
 
 
-def load_or_say_why(args: argparse.Namespace, prog: str):
+def load_or_say_why(args: argparse.Namespace, prog: str, keep: bool):
     """The replayed trace, or (None, exit status) after telling the user why it could not be read."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format=f"{prog}: %(levelname)s %(name)s (replayed core): %(message)s")
-    replay, status, error = load(args)
+    replay, status, error = load(args, keep)
     if replay is None:
         if args.json:
             print_json({"trace": str(args.trace), "error": error, "exit_status": status})
@@ -106,7 +107,7 @@ def say_problems(replay, out: dict, prog: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    replay, status = load_or_say_why(args, "hil replay")
+    replay, status = load_or_say_why(args, "hil replay", keep=args.to_bus)
     if replay is None:
         return status
     out = result(replay, args.tolerance_V)

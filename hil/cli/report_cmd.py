@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil.trace.report import plot_report, report_summary, series
 
-    replay, status = load_or_say_why(args, "hil report")
+    replay, status = load_or_say_why(args, "hil report", keep=True)
     if replay is None:
         return status
     out = result(replay, 0.0)

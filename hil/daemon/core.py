@@ -58,6 +58,10 @@ class DaemonCore:
         #: lock-step: sensor frames that came again byte for byte (the emulator asking for the instant's answer
         #: again, hil.daemon docs): answered, never decoded twice
         self.lockstep_repeats = 0
+        self.last_command: can.Message | None = None  # the last command frame built
+        #: the command frame answered again to a repeat (lock-step), identical to one sent before: a runner
+        #: sends it but counts it apart (not in commands_sha256), as replay does
+        self.retransmitted: can.Message | None = None
         #: lock-step only: {(ID, extended): the payload of the last accepted frame} of each sensor message
         self._last_payload: dict[tuple[int, bool], bytearray] | None = None if self._real_time else {}
         self.superseded_commands = 0  # control steps run on queued samples whose command was not sent (a stall)
@@ -214,15 +218,17 @@ class DaemonCore:
 
         Lock-step: a sensor frame byte for byte the last accepted one of its message is the emulator sending
         the instant again (no answer reached it): not decoded twice (no step, no repeat rejection); the
-        encoder's is answered with the command of that instant again."""
+        encoder's is answered with the command frame of that instant again, the same frame (its alive counter
+        too: a retransmission, which the emulator takes once; :attr:`retransmitted` is that frame)."""
         payloads = self._last_payload
         if payloads is not None:
             key = (msg.arbitration_id, bool(msg.is_extended_id))
             if not msg.is_error_frame and payloads.get(key) == msg.data:
                 self.lockstep_repeats += 1
-                if key != self._encoder_key or not transmit:
+                if key != self._encoder_key or not transmit or self.last_command is None:
                     return None
-                return self.command_frame(self.last_command_V, now_s)
+                self.retransmitted = self.last_command
+                return self.last_command
         decoded = self.codec.decode(msg)
         if decoded is None:
             if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
@@ -436,7 +442,8 @@ class DaemonCore:
             values[self._enable] = 1 if active else 0
         if self._echo is not None:
             values[self._echo] = self.last_counter or 0
-        return self.codec.encode(self.command_message, values)
+        self.last_command = self.codec.encode(self.command_message, values)
+        return self.last_command
 
     def status_message(self) -> can.Message | None:
         """The controller status frame; None when the signal map has no status message."""

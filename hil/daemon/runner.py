@@ -349,7 +349,10 @@ class BusRunner:
         name = self.core.codec.name_of(msg.arbitration_id, msg.is_extended_id)
         self.sent[name] += 1
         if name == self.core.command_message:
-            self.commands.update(msg.data)
+            if msg is self.core.retransmitted:  # a lock-step answer sent again: the same command, hashed once
+                self.core.retransmitted = None
+            else:
+                self.commands.update(msg.data)
             if t_rx is not None:
                 dt = t_sent - t_rx
                 self.latency.record(dt)

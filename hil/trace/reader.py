@@ -7,8 +7,9 @@ with a damaged file differs by format, so every reader is wrapped:
 
 * ``.log`` (candump -L) and ``.csv``: python-can raises on the first line it
   cannot parse; reported as ``garbled`` with that line number, reading stops.
-  A candump ID with CAN_ERR_FLAG (0x20000000) is an error frame whatever its
-  error class; python-can reads only the bus-error class as one (:func:`_candump_error_frame`).
+  ``.log`` is read by :mod:`hil.trace.candump` (python-can's parser, faster, and
+  every ID with CAN_ERR_FLAG an error frame: python-can reads only the bus-error
+  class as one).
 * ``.asc`` and ``.trc``: python-can skips lines it cannot parse, silently
   (ASC) or with a log warning (TRC).  The wrapper counts the lines each reader
   takes from the file, so every consumed line that gave no frame and is not a
@@ -27,7 +28,7 @@ still makes of the part is not used), or an ASC file without its
 the daemon would not accept (unknown IDs, error, remote and CAN FD frames,
 extended IDs) are not problems of the file: the replay counts them.
 Timestamps that repeat or run backwards within one direction are counted
-(:attr:`Trace.timestamp_issues`), not refused.
+(:class:`hil.trace.replay.FrameTally`), not refused.
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ import can
 from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
+from hil.trace.candump import candump_frames
 
 __all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
            "read_trace", "Trace"]
@@ -63,8 +65,6 @@ FORMATS: dict[str, str] = {
     ".mf4": "ASAM MDF 4 (needs the asammdf package: pip install 'python-can[mf4]')",
 }
 MAX_PROBLEMS = 20  # listed one by one; the rest are counted
-CAN_ERR_FLAG = 0x20000000  # linux/can.h: this ID is an error frame ...
-CAN_ERR_MASK = 0x1FFFFFFF  # ... and these bits of it are the error class (linux/can/error.h)
 TEXT_FORMATS = (".log", ".asc", ".csv", ".trc")
 #: formats that store whether a frame was received or sent
 DIRECTION_FORMATS = (".log", ".asc", ".blf", ".trc", ".mf4")
@@ -151,31 +151,6 @@ class Trace:
     def problem_messages(self) -> list[str]:
         return [f"{self.path}: {p}" for p in self.problems]
 
-    def timestamp_issues(self, received: list[bool] | None = None) -> dict[str, Any]:
-        """Per direction: timestamps equal to (``duplicated``) or below (``backwards``) the one before.
-
-        ``received``: per frame, whether it counts as received (default: ``msg.is_rx``).
-        """
-        out: dict[str, Any] = {}
-        for direction in ("received", "sent"):
-            last = None
-            dup = back = 0
-            first: str | None = None
-            for i, msg in enumerate(self.frames):
-                rx = msg.is_rx if received is None else received[i]
-                if rx != (direction == "received"):
-                    continue
-                t = msg.timestamp
-                if last is not None and t <= last:
-                    if t == last:
-                        dup += 1
-                    else:
-                        back += 1
-                        first = first or self.where(i)
-                last = t if last is None or t > last else last
-            out[direction] = {"duplicated": dup, "backwards": back, "first_backwards": first}
-        return out
-
 
 class _Lines:
     """A text file handed to a python-can reader, counting the lines the reader takes.
@@ -253,6 +228,9 @@ class TraceStream:
     @property
     def fatal_problems(self) -> list[Problem]:
         return [p for p in self.problems if p.fatal]
+
+    def problem_messages(self) -> list[str]:
+        return [f"{self.path}: {p}" for p in self.problems]
 
     def __iter__(self) -> Iterator[tuple[can.Message, int]]:
         """Raises :class:`TraceError` when nothing can be read (missing file, wrong format, an empty trace when
@@ -340,7 +318,7 @@ def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, in
         open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 - the reader closes it
     lines = _Lines(raw, str(path))
     ignorable = _IGNORABLE[suffix]
-    reader = MESSAGE_READERS[suffix](lines)
+    reader = candump_frames(lines) if suffix == ".log" else MESSAGE_READERS[suffix](lines)
     garbled: list[Problem] = []
     asc_blocks = {"begin": 0, "end": 0}
 
@@ -366,8 +344,6 @@ def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, in
             if text and not text.endswith("\n"):  # a frame python-can made of a part of a line
                 garbled.append(_cut_line(number, text))
                 continue
-            if suffix == ".log" and (msg.is_extended_id or msg.is_error_frame):  # the only ones it can be
-                msg = _candump_error_frame(msg, text)
             if not _finite(msg.timestamp):
                 garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
                 continue
@@ -409,30 +385,6 @@ def _cut_line(number: int, text: str) -> Problem:
     """The file's last line without its newline: every writer ends its lines, so the file was cut in this one."""
     return Problem("truncated", f"line {number}",
                    f"incomplete last line {text.strip()[:80]!r} (no newline: the file was cut in it); not used")
-
-
-def _candump_error_frame(msg: can.Message, line: str) -> can.Message:
-    """``msg`` as python-can read the candump -L ``line``, or the error frame the line is.
-
-    can-utils writes an error frame's ID as CAN_ERR_FLAG | error class in 8 hex digits (a 29-bit data
-    frame's ID never has that bit).  python-can 4.6 takes only CAN_ERR_FLAG | CAN_ERR_BUSERROR for an error
-    frame (the one ID its writer writes), and drops its class, data and direction; any other class became an
-    extended data frame with the class as its ID (20000100#: controller restarted, read as 0x100, a DBC ID),
-    miscounted as that message.  Here every ID with CAN_ERR_FLAG is an error frame, ``arbitration_id`` the
-    class, data and direction kept.  The line has parsed already: 3 or 4 fields, ``ID#data`` the third.
-    """
-    fields = line.split()
-    can_id, data = fields[2].split("#", 1)
-    if len(can_id) != 8 or not int(can_id, 16) & CAN_ERR_FLAG:
-        return msg
-    try:
-        payload = bytes.fromhex(data)
-    except ValueError:
-        raise ValueError(f"error frame {fields[2]!r}: expected its data as hex bytes") from None
-    channel = fields[1]
-    return can.Message(timestamp=msg.timestamp, arbitration_id=int(can_id, 16) & CAN_ERR_MASK, is_extended_id=False,
-                       is_error_frame=True, is_rx=not (len(fields) == 4 and fields[3].lower() == "t"),
-                       channel=int(channel) if channel.isdigit() else channel, dlc=len(payload), data=payload)
 
 
 def _finite(t: Any) -> bool:

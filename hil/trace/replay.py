@@ -38,9 +38,12 @@ Which frames the daemon received (the trace's *view*):
 from __future__ import annotations
 
 import hashlib
+import heapq
+import itertools
 import json
 import math
 from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -54,10 +57,11 @@ from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon, daemon_config
 from hil.control import LAWS
 from hil.errors import TraceError
-from hil.trace.reader import Trace, meta_path, read_meta
+from hil.trace.matching import CommandMatch, Computed, Recorded
+from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream, meta_path, read_meta
 
-__all__ = ["ReplaySettings", "ReplayRun", "Computed", "replay_settings", "classify", "controller_keys", "frame_counts",
-           "run_core", "drained_samples"]
+__all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplaySettings", "ReplayRun", "controller_keys", "received_by_daemon",
+           "replay_settings", "run_core", "view_of"]
 
 #: ticks of the watchdog past the latest frame of any direction before a silent stretch is a gap in the recording
 GAP_TICKS = 2
@@ -187,174 +191,257 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
 
 # -------------------------------------------------------------- which frames
 
+#: frames read ahead of a streamed trace to tell who recorded it (its view) before the first is replayed
+LOOKAHEAD_FRAMES = 10_000
+
+
 def controller_keys(core: DaemonCore) -> tuple[tuple[int, bool], tuple[int, bool] | None]:
     """(ID, extended) of the daemon's command frame and of its status frame (None where the map has none)."""
     codec, status = core.codec, core.status_message_name
     return codec.key(core.command_message), codec.key(status) if status is not None else None
 
 
-def classify(trace: Trace, core: DaemonCore) -> tuple[str, list[bool]]:
-    """(view, received): per frame of the trace, whether the daemon received it (see the module doc)."""
+def _key(m: can.Message) -> tuple[int, bool]:
+    return m.arbitration_id, bool(m.is_extended_id)
+
+
+def view_of(frames: Sequence[can.Message], has_direction: bool, core: DaemonCore) -> str:
+    """The view of a trace (see the module doc) from ``frames``: all of an in-memory trace, the first
+    LOOKAHEAD_FRAMES of a stream."""
     cmd_id, status_id = controller_keys(core)
     ctrl = {cmd_id, status_id}
-
-    def key(m: can.Message) -> tuple[int, bool]:
-        return m.arbitration_id, bool(m.is_extended_id)
-
-    frames = trace.frames
-    if trace.has_direction:
-        commands = [m for m in frames if not m.is_error_frame and key(m) == cmd_id]
-        others_sent = any(not m.is_rx for m in frames if not m.is_error_frame and key(m) not in ctrl)
-        if commands and all(m.is_rx for m in commands) and others_sent:
-            return "emulator", [not m.is_rx for m in frames]
-        return "daemon", [bool(m.is_rx) for m in frames]
-    return "ids", [m.is_error_frame or key(m) not in ctrl for m in frames]
+    if has_direction:
+        commands = [m for m in frames if not m.is_error_frame and _key(m) == cmd_id]
+        others_sent = any(not m.is_rx for m in frames if not m.is_error_frame and _key(m) not in ctrl)
+        return "emulator" if commands and all(m.is_rx for m in commands) and others_sent else "daemon"
+    return "ids"
 
 
-def frame_counts(trace: Trace, codec: Codec, received: list[bool]) -> dict[str, Any]:
-    """Frames per message name (+ "unknown"), per direction, and the frame kinds the daemon refuses."""
-    total: Counter[str] = Counter({n: 0 for n in codec.names})
-    total["unknown"] = 0
-    by_dir: dict[str, Counter[str]] = {"received": Counter(), "sent": Counter()}
-    kinds: Counter[str] = Counter({"error": 0, "remote": 0, "fd": 0, "extended": 0})
-    for msg, rx in zip(trace.frames, received):
-        name = "unknown" if msg.is_error_frame else codec.name_of(msg.arbitration_id, bool(msg.is_extended_id))
-        total[name] += 1
-        by_dir["received" if rx else "sent"][name] += 1
-        kinds["error"] += msg.is_error_frame
-        kinds["remote"] += msg.is_remote_frame
-        kinds["fd"] += msg.is_fd
-        kinds["extended"] += bool(msg.is_extended_id) and not msg.is_error_frame
-    return {"frames": dict(total), "frames_received": dict(by_dir["received"]), "frames_sent": dict(by_dir["sent"]),
-            "frame_kinds": dict(kinds)}
+def received_by_daemon(view: str, core: DaemonCore) -> Callable[[can.Message], bool]:
+    """Whether the daemon received a frame, in ``view``."""
+    if view == "daemon":
+        return lambda m: bool(m.is_rx)
+    if view == "emulator":
+        return lambda m: not m.is_rx
+    ctrl = set(controller_keys(core))
+    return lambda m: m.is_error_frame or _key(m) not in ctrl
+
+
+class FrameTally:
+    """Frames per message name (+ "unknown"), per direction, the frame kinds the daemon refuses, and per
+    direction the timestamps equal to (``duplicated``) or below (``backwards``) the one before; counted as the
+    frames come."""
+
+    def __init__(self, codec: Codec) -> None:
+        self._name_of = codec.name_of
+        self.total: Counter[str] = Counter({n: 0 for n in codec.names})
+        self.total["unknown"] = 0
+        self.by_dir: dict[bool, Counter[str]] = {True: Counter(), False: Counter()}
+        self.kinds: Counter[str] = Counter({"error": 0, "remote": 0, "fd": 0, "extended": 0})
+        self._last: dict[bool, float | None] = {True: None, False: None}
+        self._dup = {True: 0, False: 0}
+        self._back = {True: 0, False: 0}
+        self._first_back: dict[bool, str | None] = {True: None, False: None}
+
+    def add(self, msg: can.Message, rx: bool, unit: str, position: int) -> None:
+        """One frame, ``rx`` whether the daemon received it, at ``unit position`` ("line 17") of its file."""
+        error = msg.is_error_frame
+        name = "unknown" if error else self._name_of(msg.arbitration_id, bool(msg.is_extended_id))
+        self.total[name] += 1
+        self.by_dir[rx][name] += 1
+        if error or msg.is_remote_frame or msg.is_fd or msg.is_extended_id:
+            kinds = self.kinds
+            kinds["error"] += error
+            kinds["remote"] += msg.is_remote_frame
+            kinds["fd"] += msg.is_fd
+            kinds["extended"] += bool(msg.is_extended_id) and not error
+        t, last = msg.timestamp, self._last[rx]
+        if last is not None and t <= last:
+            if t == last:
+                self._dup[rx] += 1
+            else:
+                self._back[rx] += 1
+                self._first_back[rx] = self._first_back[rx] or f"{unit} {position}"
+        if last is None or t > last:
+            self._last[rx] = t
+
+    def counts(self) -> dict[str, Any]:
+        return {"frames": dict(self.total), "frames_received": dict(self.by_dir[True]),
+                "frames_sent": dict(self.by_dir[False]), "frame_kinds": dict(self.kinds)}
+
+    def timestamps(self) -> dict[str, Any]:
+        return {direction: {"duplicated": self._dup[rx], "backwards": self._back[rx],
+                            "first_backwards": self._first_back[rx]}
+                for direction, rx in (("received", True), ("sent", False))}
 
 
 # ------------------------------------------------------------------- replay
 
 @dataclass
-class Computed:
-    """One command the replayed core produced."""
-
-    data: bytes
-    time_s: float                 # now_s given to the core (recorded timestamp)
-    trigger_index: int | None     # trace index of the frame that triggered it (None: tick/shutdown)
-    source: str                   # "frame", "tick", "deadline", "shutdown"
-    active_index: int | None      # index into core.t_s of its control step, when active
-
-
-@dataclass
 class ReplayRun:
-    """The replayed core and everything a comparison or a report needs."""
+    """The replayed core and everything a comparison or a report needs.
 
-    trace: Trace
+    A streamed replay (``keep=False``) holds the counts and the comparison only; a kept one also every frame's
+    direction, every command and every accepted sample (the report draws them)."""
+
+    trace: Trace | TraceStream
     settings: ReplaySettings
     core: DaemonCore
     view: str
-    received: list[bool]
-    computed: list[Computed]
-    recorded: list[int]                 # trace indices of recorded ValveCommand frames (sent)
-    samples: list[tuple[int, int, int]]  # accepted encoder frames: (trace index, index into core.t_s or -1, state)
+    match: CommandMatch
+    tally: FrameTally
     frames_after_finish: int
     t0: float                           # first timestamp of the trace (time origin of reports)
     filtered: int = 0                   # received frames the live receive filters would not have passed
     gaps: int = 0                       # silent stretches the watchdog clock jumped (see the module doc)
     gap_s: float = 0.0                  # their time beyond the stale timeout and GAP_TICKS ticks, s
+    kept: bool = False
+    received: list[bool] = field(default_factory=list)
+    computed: list[Computed] = field(default_factory=list)
+    recorded: list[int] = field(default_factory=list)    # trace indices of recorded ValveCommand frames (sent)
+    samples: list[tuple[int, int, int]] = field(default_factory=list)  # accepted encoder frames: (trace index,
+    #                                                                     index into core.t_s or -1, state)
+    _summary: dict[str, Any] | None = None
+
+    def comparison(self) -> dict[str, Any]:
+        """commands_recorded/computed/compared, mismatches, first_mismatch, tolerance_V (of run_core's)."""
+        if self._summary is None:
+            self._summary = self.match.summary()
+        return self._summary
 
 
-def run_core(trace: Trace, settings: ReplaySettings) -> ReplayRun:
-    """Feed the trace's received frames to a fresh DaemonCore built as `hil run` builds it."""
+def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance_V: float = 0.0,
+             keep: bool = True) -> ReplayRun:
+    """Feed the received frames of ``source`` to a fresh DaemonCore built as `hil run` builds it, and compare its
+    commands with the recorded ones (within ``tolerance_V``) as they come.  ``keep``: also keep every command,
+    sample and direction (:class:`ReplayRun`); without it memory does not grow with the trace."""
     cfg = settings.cfg
-    core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=True)
+    core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=keep)
     codec = core.codec
-    timer = core.trigger == "timer"
-    view, received = classify(trace, core)
-    cmd_key = codec.key(core.command_message)
-    recorded = [i for i, (m, rx) in enumerate(zip(trace.frames, received))
-                if not rx and not m.is_error_frame and (m.arbitration_id, bool(m.is_extended_id)) == cmd_key]
-    frames = trace.frames
-    t0 = min((m.timestamp for m in frames), default=0.0)
-    core.start(frames[0].timestamp if frames else 0.0)
+    frames_in: Iterator[tuple[can.Message, int]]
+    if isinstance(source, Trace):
+        ahead, has_direction = source.frames, source.has_direction
+        frames_in = zip(source.frames, source.positions)
+    else:
+        frames_in = iter(source)
+        buffered = list(itertools.islice(frames_in, LOOKAHEAD_FRAMES))
+        ahead = [m for m, _ in buffered]
+        has_direction = source.suffix in DIRECTION_FORMATS and any(not m.is_rx for m in ahead)
+        frames_in = itertools.chain(buffered, frames_in)
+    view = view_of(ahead, has_direction, core)
+    is_received = received_by_daemon(view, core)
+    unit = source.position_unit
+    t0 = min((m.timestamp for m in ahead), default=0.0)
+    core.start(ahead[0].timestamp if ahead else 0.0)
+    cmd_key, enc_key = codec.key(core.command_message), codec.key(core.encoder_message)
+    drain_check = view == "daemon" and any(not m.is_rx and not m.is_error_frame and _key(m) == cmd_key
+                                           for m in ahead)
+    del ahead
+    match = CommandMatch(core, tolerance_V, t0, unit)
+    tally = FrameTally(codec)
+    run = ReplayRun(source, settings, core, view, match, tally, 0, t0, kept=keep)
     tick = min(core.period_s, core.stale_s)
-    computed: list[Computed] = []
-    samples: list[tuple[int, int, int]] = []
-    accepted = codec.accepted
-    deadlines = sorted(frames[i].timestamp for i in recorded) if timer else []
-    next_deadline = 0
-    after_finish = 0
-    drained = drained_samples(frames, received, codec.key(core.encoder_message), cmd_key) if view == "daemon" else set()
-
-    def emit(cmd: can.Message | None, now: float, index: int | None, source: str, grew: bool) -> None:
-        if cmd is not None:
-            computed.append(Computed(bytes(cmd.data), now, index, source, len(core.t_s) - 1 if grew else None))
-
+    timer = core.trigger == "timer"
+    deadlines: list[float] = []  # recorded command times not yet reached: the timer trigger's deadlines
     passes = set(core.receive_ids)
-    filtered = gaps = 0
-    gap_s = 0.0
     horizon = core.stale_s + GAP_TICKS * tick
-    last = seen = core.start_s  # the latest received frame (the ticks count from it); the latest of any kind
+    accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
+    last = seen = core.start_s  # the latest received frame fed (the ticks count from it); the latest of any kind
     next_tick = last + tick
-    for i, msg in enumerate(frames):
+
+    def emit(cmd: can.Message | None, now: float, index: int | None, position: int | None, source_: str,
+             grew: bool) -> None:
+        if cmd is not None:
+            c = Computed(bytes(cmd.data), now, index, position, source_, core.last_t_s if grew else None)
+            again = cmd is core.retransmitted
+            if again:
+                core.retransmitted = None
+            match.computed(c, again)
+            if keep:
+                run.computed.append(c)
+
+    def feed(i: int, msg: can.Message, position: int, transmit: bool) -> None:
+        """One received frame the live filters pass: the watchdog up to it, the timer's deadlines, the frame."""
+        nonlocal last, seen, next_tick
         if core.finished:
-            after_finish += received[i]
-            continue
+            run.frames_after_finish += 1  # the live loop stopped here too
+            return
         now = msg.timestamp
-        if not received[i] or (not msg.is_error_frame
-                               and (msg.arbitration_id, bool(msg.is_extended_id)) not in passes):
-            # a frame the daemon sent, or one its live receive filters drop before it reaches the process (no
-            # wake-up there): it only shows that the recording went on
-            filtered += received[i]
-            seen = max(seen, now)
-            continue
         if next_tick < now:  # the runner's receive timeout wakes on_tick while nothing arrives ...
             end = min(now, seen + horizon)
             while next_tick < end and not core.finished:
-                emit(core.on_tick(next_tick), next_tick, None, "tick", False)
+                emit(core.on_tick(next_tick), next_tick, None, None, "tick", False)
                 next_tick += tick
             if next_tick < now:  # ... but beyond the horizon of the latest frame the recording has a gap
-                gaps += 1
-                gap_s += now - next_tick
+                run.gaps += 1
+                run.gap_s += now - next_tick
                 next_tick += math.ceil((now - next_tick) / tick) * tick
-        seen = max(seen, now)
-        while timer and next_deadline < len(deadlines) and deadlines[next_deadline] <= now:
-            d = deadlines[next_deadline]
-            next_deadline += 1
-            n = len(core.t_s)
-            emit(core.on_deadline(d), d, None, "deadline", len(core.t_s) > n)
-        n_enc, n_steps = accepted.get(core.encoder_message, 0), len(core.t_s)
-        cmd = core.on_frame(msg, now, i not in drained)
-        grew = len(core.t_s) > n_steps
-        emit(cmd, now, i, "frame", grew)
-        if accepted.get(core.encoder_message, 0) > n_enc:
-            samples.append((i, len(core.t_s) - 1 if grew else -1, int(core.state)))
-        emit(core.on_tick(now), now, None, "tick", False)
+        if now > seen:
+            seen = now
+        while deadlines and deadlines[0] <= now:
+            d = heapq.heappop(deadlines)
+            n = tracking.n
+            emit(core.on_deadline(d), d, None, None, "deadline", tracking.n > n)
+        n_enc, n_steps = accepted.get(encoder_message, 0), tracking.n
+        cmd = core.on_frame(msg, now, transmit)
+        grew = tracking.n > n_steps
+        if cmd is not None:
+            emit(cmd, now, i, position, "frame", grew)
+        if keep and accepted.get(encoder_message, 0) > n_enc:
+            run.samples.append((i, len(t_s) - 1 if grew else -1, int(core.state)))
+        cmd = core.on_tick(now)
+        if cmd is not None:
+            emit(cmd, now, None, None, "tick", False)
         if now >= last:
             last, next_tick = now, now + tick
-    for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
-        if (msg.arbitration_id, bool(msg.is_extended_id)) == cmd_key:
-            emit(msg, last, None, "shutdown", False)
-    return ReplayRun(trace, settings, core, view, received, computed, recorded, samples, after_finish, t0,
-                     filtered, gaps, gap_s)
 
+    # a received encoder frame waits here until it is known whether the live daemon answered it (a sent command
+    # came first) or drained it from its socket with the next one (another received encoder frame came first);
+    # the frames after it wait with it, so the core sees them in recorded order
+    held: list[tuple[int, can.Message, int]] = []
 
-def drained_samples(frames: list[can.Message], received: list[bool], encoder_key: tuple[int, bool],
-                    command_key: tuple[int, bool]) -> set[int]:
-    """Trace indices of received encoder frames whose command the live daemon superseded: the next received
-    encoder frame came before any sent command (it drained them from its socket after a stall).  Empty for a
-    trace without sent commands (listen-only, or no directions)."""
-    drained: set[int] = set()
-    pending: int | None = None
-    sent_any = False
-    for i, msg in enumerate(frames):
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:  # no data frame of the DBC's (the codec's view)
+    def release(drained: bool) -> None:
+        for j, (i, msg, position) in enumerate(held):
+            feed(i, msg, position, not (drained and j == 0))
+        held.clear()
+
+    add = tally.add
+    for i, (msg, position) in enumerate(frames_in):
+        rx = is_received(msg)
+        add(msg, rx, unit, position)
+        if keep:
+            run.received.append(rx)
+        now, key = msg.timestamp, (msg.arbitration_id, bool(msg.is_extended_id))
+        if not rx:
+            if key == cmd_key and not msg.is_error_frame:
+                if held:
+                    release(False)
+                match.recorded(Recorded(bytes(msg.data), i, position, now))
+                if keep:
+                    run.recorded.append(i)
+                if timer:
+                    heapq.heappush(deadlines, now)
+            if now > seen:
+                seen = now
             continue
-        key = (msg.arbitration_id, bool(msg.is_extended_id))
-        if not received[i]:
-            if key == command_key:
-                pending, sent_any = None, True
-        elif key == encoder_key:
-            if pending is not None:
-                drained.add(pending)
-            pending = i
-    return drained if sent_any else set()
-
-
+        if core.finished and not held:
+            run.frames_after_finish += 1  # the live loop stopped here too
+            continue
+        if key not in passes and not msg.is_error_frame:
+            run.filtered += 1  # the live daemon's receive filters drop it before it reaches the process
+            if now > seen:
+                seen = now
+            continue
+        encoder = drain_check and key == enc_key and not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd)
+        if encoder and held:
+            release(True)
+        if encoder or held:
+            held.append((i, msg, position))
+            continue
+        feed(i, msg, position, True)
+    if held:
+        release(False)
+    for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
+        if _key(msg) == cmd_key:
+            emit(msg, last, None, None, "shutdown", False)
+    return run
