@@ -41,6 +41,9 @@ REJECT_REASONS: tuple[str, ...] = (
 )
 
 _UNKNOWN = "unknown"
+#: Whether codecs use the generated code of hil.codec.framecode (environment ``VCCS_HIL_FRAMECODE``, default on)
+#: or the plain reference path of hil.codec.plain (``VCCS_HIL_FRAMECODE=0``: CI runs the codec's tests so)
+GENERATED = os.environ.get("VCCS_HIL_FRAMECODE", "1").strip() not in ("0", "false", "no", "off")
 _from_bytes = int.from_bytes  # bound once: ``int.from_bytes`` looks the classmethod up on every call
 
 # Relative tolerance (in raw steps) when turning DBC physical limits into raw
@@ -226,7 +229,7 @@ class Codec:
         m.layouts = {lay.name: lay for lay in layouts}
         m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
         frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
-        encoder, decoder = (make_encoder, make_decoder) if plain.GENERATED else (plain.make_encoder, plain.make_decoder)
+        encoder, decoder = (make_encoder, make_decoder) if GENERATED else (plain.make_encoder, plain.make_decoder)
         m.encode = encoder(m.name, m.tx_signals, frame, self.dbc_path)
         m.decode, m.reset_rx, m.lost_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
         return m

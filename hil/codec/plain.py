@@ -4,12 +4,12 @@ The same functions as :mod:`hil.codec.framecode` makes, in the plainest form: th
 :func:`~hil.codec.framecode.pack_checked` and a decode loop (shift, mask, sign extension, range check,
 ``raw * scale + offset``), the E2E CRC by :func:`hil.codec.e2e.frame_crc` (the byte loop, not the
 look-up tables), the frame by ``can.Message(...)``.  ``VCCS_HIL_FRAMECODE=0`` makes every
-:class:`~hil.codec.Codec` use it, and CI runs the codec's tests so (scripts/test): the two paths answer
-the same tests.  About twice as slow; a way to rule the generated code out when a frame looks wrong.
+:class:`~hil.codec.Codec` use it (``hil.codec.codec.GENERATED``), and CI runs the codec's tests so
+(scripts/test): the two paths answer the same tests.  About twice as slow; a way to rule the generated code
+out when a frame looks wrong.
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Mapping, Sequence
 
 import can
@@ -17,10 +17,7 @@ import can
 from hil.codec.e2e import CounterStatus, classify_counter, frame_crc
 from hil.codec.framecode import Decoder, Frame, Layout, pack_checked
 
-__all__ = ["GENERATED", "make_decoder", "make_encoder"]
-
-#: Whether codecs use the generated code (environment ``VCCS_HIL_FRAMECODE``, default on) or this module.
-GENERATED = os.environ.get("VCCS_HIL_FRAMECODE", "1").strip() not in ("0", "false", "no", "off")
+__all__ = ["make_decoder", "make_encoder"]
 
 _COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPPED: "counter_skip"}
 
