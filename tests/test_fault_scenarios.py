@@ -117,7 +117,9 @@ def test_lockstep_lost_frame_costs_wall_time_only(tmp_path, plant_config):
     daemon gets the frame it missed, and every command is the one of the clean run (the same hash)."""
     clean = demo_json("--lockstep", "--duration", "4.0", "--plant-config", str(plant_config), timeout=180)
     lost = _run("drop_one", tmp_path, plant_config, lockstep=True)
-    assert lost["emulator"]["resends"] == 1 and lost["lockstep_repeats"] == 1  # the pressures: a repeat
+    # one resend at least (more when the daemon was slower than the 0.2 s resend: those are answered with the
+    # same frame, taken once), the pressures of it a repeat
+    assert lost["emulator"]["resends"] >= 1 and lost["lockstep_repeats"] >= 1, lost["emulator"]
     assert lost["commands_sha256"] == clean["commands_sha256"] and lost["missed_samples"] == 0
 
 

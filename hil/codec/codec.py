@@ -296,6 +296,14 @@ class Codec:
             raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
         return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
 
+    def counter_in(self, msg: can.Message) -> int | None:
+        """The alive counter where a frame of an E2E message carries it, whatever else is wrong with the frame
+        (a rejected one too); None when the frame is of no E2E message of this codec or too short for it."""
+        m = (self._ext if msg.is_extended_id else self._std).get(msg.arbitration_id)
+        if m is None or not m.e2e or msg.is_error_frame or msg.is_remote_frame or len(msg.data) != m.dlc:
+            return None
+        return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
+
     # ------------------------------------------------------------ statistics
 
     def rejected_total(self) -> int:

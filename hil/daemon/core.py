@@ -233,6 +233,9 @@ class DaemonCore:
         if decoded is None:
             if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
                 self._e2e_reject(now_s)
+                if payloads is not None and transmit and self.lifecycle.state is State.FAULT \
+                        and key == self._encoder_key:
+                    return self._answer_rejected(msg, now_s)
             return None
         if payloads is not None and key in self.sensor_keys:
             payloads[key] = msg.data
@@ -254,6 +257,19 @@ class DaemonCore:
             elif self.lifecycle.state is State.ACTIVE:
                 self._latch(now_s, self.supervisor.valve(name, self.spool_feedback_V, self._u_sent_V))
         return None
+
+    def _answer_rejected(self, msg: can.Message, now_s: float) -> can.Message | None:
+        """Lock-step, latched: a rejected encoder frame is answered all the same, zero and disabled, echoing the
+        counter it carries, so that simulated time goes on (the emulator sends a rejected instant again until
+        answered: a counter stuck for 0.5 s of simulated time held the run for the wall-clock stale timeout).
+        The valve is in its safe state whatever the frame said; an echo that matches nothing is ignored."""
+        counter = self.codec.counter_in(msg) if self._counter is not None else None
+        if counter is None:
+            return None
+        self.last_counter = counter
+        self.samples_active += 1  # the run's clock goes on with the emulator's: it still ends at duration_s
+        self._run_over(self.samples_active * self.period_s)
+        return self.command_frame(0.0, now_s)
 
     def _pressures(self, name: str, chambers: tuple, sig: dict[str, float], now_s: float) -> None:
         """A pressure frame (one chamber or both): values in Pa, validity, and when both were last fresh."""
