@@ -204,6 +204,13 @@ def test_the_e2e_window_counts_in_the_clock_of_the_run(daemon_cfg, lockstep):
     if lockstep:
         assert core.lifecycle.fault_code is FaultCode.E2E_ERRORS
         assert "within 1 s of simulated time" in core.lifecycle.faults[0].reason
+        # latched: a rejected encoder frame is answered too (zero, disabled, its counter echoed), so that the
+        # emulator's simulated time goes on
+        bad = emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1})
+        bad.data[0] ^= 0xFF
+        answer = _command(daemon_cfg, bytes(core.on_frame(bad, t + 60.0).data))
+        assert (answer["Enable"], answer["SpoolCommand"]) == (0, 0)
+        assert answer["EncoderCounterEcho"] == bad.data[1] & 0x0F
     else:
         assert core.state is State.ACTIVE and core.lifecycle.faults == []
 
