@@ -35,3 +35,19 @@ def test_hint_only_for_timing_faults():
         assert hint and "hil doctor --config config/daemon.yaml" in hint and code in hint
     assert timing_fault_hint(_summary(faults=[{"code": "encoder_jump", "t_s": 1.0, "reason": "r"}]), cfg) is None
     assert timing_fault_hint(_summary(), cfg) is None
+
+
+def test_a_daemon_stopped_at_the_wall_limit_is_reported_as_cut(tmp_path):
+    """A lock-step run too slow for its wall-clock limit: SIGTERM stops the daemon cleanly (exit 0, no fault), so
+    the summary looked like a whole run of fewer commands (the VM's flood demo: a commands_sha256 that differed
+    for no visible reason).  Now the pair says it was cut."""
+    import pytest
+
+    from hil.tools.experiment import PairSpec, run_pair
+    from tests.procs import ROOT, require_private_netns
+    require_private_netns()
+    spec = PairSpec(config=ROOT / "config" / "daemon.yaml", plant_config=ROOT / "config" / "emulator.yaml",
+                    duration_s=60.0, controller="pid", case=1, gains=None, lockstep=True, wall_limit_s=4.0)
+    pair = run_pair(spec, tmp_path, lambda _f: None)
+    assert pair.cut_at_s == pytest.approx(4.0) and pair.dae_status == 0
+    assert pair.daemon is not None and pair.daemon["duration_s"] < 60.0

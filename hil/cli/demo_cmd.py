@@ -44,7 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil demo --bus udp_multicast_stock --lockstep   # python-can's own udp_multicast interface\n"
                "  hil demo --faults config/faults/encoder_jump.yaml --lockstep --duration 4 --json\n"
                "  hil demo --monitor                 # the live view of hil monitor while it runs, then the table\n"
-               "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band",
+               "  hil demo --duration 600 --json      # soak: RSS growth, lost/rejected frames, overruns, band\n\n"
+               "exit status: 0 both processes ran the experiment and stopped cleanly (a fault scenario: its fault "
+               "latched),\n1 otherwise: a fault, a process without its summary, or a daemon stopped at the "
+               "wall-clock limit\n(lock-step: 120 s + 120 s per second of --duration) before its duration",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_daemon_options(p)
     p.set_defaults(duration=15.0, controller="ardsc")
@@ -96,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
                     encoder_message=cfg.signals.encoder_message)
     if scenario is not None:
         summary.update(fault_outcome(pair.daemon, pair.emulator))
+    summary["cut_at_wall_limit_s"] = pair.cut_at_s
     if args.json:
         print_json(summary)
     else:
@@ -107,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
     hint = None if scenario is not None else timing_fault_hint(summary, args.config)  # a scenario asks for its fault
     if hint:
         print(hint, file=sys.stderr)
+    if pair.cut_at_s is not None:  # a stop that looks clean (exit 0) but is not the run that was asked for
+        print(f"hil demo: the daemon was stopped after {pair.cut_at_s:g} s of wall time, at {summary['duration_s']:g} "
+              f"of {args.duration:g} s of closed loop: this machine ran the experiment too slowly", file=sys.stderr)
+        return 1
     if scenario is not None:  # a latched fault (daemon exit 1) is the expected end of a fault scenario
         return 0 if dae_status in (0, 1) and emu_status == 0 else 1
     return 0 if dae_status == 0 and emu_status == 0 else 1

@@ -48,7 +48,8 @@ class PairSpec:
         """
         if self.wall_limit_s is not None:
             return self.wall_limit_s
-        return (60.0 + 40.0 * self.duration_s) if self.lockstep else (30.0 + 2.0 * self.duration_s)
+        # lock-step: a TCG VM under a frame flood on a busy 2-core host ran 2.5 s in 346 s (60 + 40 s per s cut it)
+        return (120.0 + 120.0 * self.duration_s) if self.lockstep else (30.0 + 2.0 * self.duration_s)
 
 
 @dataclass
@@ -60,6 +61,8 @@ class PairResult:
     daemon: dict | None
     emulator: dict | None
     logs: dict[str, str]
+    #: the daemon was stopped at the wall-clock limit (s) before its --duration: the run is cut short
+    cut_at_s: float | None = None
 
     @property
     def complete(self) -> bool:
@@ -85,7 +88,7 @@ def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -
         emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=emu_log, env=env)
         _wait_ready(ready, emu)  # the emulator listens before the daemon's first frame
         dae = subprocess.Popen(dae_cmd, stdout=subprocess.DEVNULL, stderr=dae_log, env=env)
-        dae_status = _wait(dae, emu, spec.limit_s, spec.duration_s, progress)
+        dae_status, cut = _wait(dae, emu, spec.limit_s, spec.duration_s, progress)
         emu.send_signal(signal.SIGTERM)
         try:
             emu_status = emu.wait(timeout=20)
@@ -95,7 +98,7 @@ def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -
     logs = {name: (workdir / f"{name}.log").read_text() for name in ("emulator", "daemon")}
     daemon = json.loads(dae_json.read_text()) if dae_json.exists() else None
     emulator = json.loads(emu_json.read_text()) if emu_json.exists() else None
-    return PairResult(dae_status, emu_status, daemon, emulator, logs)
+    return PairResult(dae_status, emu_status, daemon, emulator, logs, spec.limit_s if cut else None)
 
 
 def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) -> None:
@@ -105,7 +108,8 @@ def _wait_ready(ready: Path, emu: subprocess.Popen, timeout_s: float = 120.0) ->
 
 
 def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration_s: float,
-          progress: Callable[[float], None]) -> int:
+          progress: Callable[[float], None]) -> tuple[int, bool]:
+    """The daemon's exit status, and whether it was stopped at ``limit_s`` of wall time."""
     start = time.monotonic()
     emulator_gone_s: float | None = None
     stop_sent = False
@@ -113,7 +117,7 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
         try:
             status = dae.wait(timeout=0.25)
             progress(1.0)
-            return status
+            return status, False
         except subprocess.TimeoutExpired:
             pass
         elapsed = time.monotonic() - start
@@ -128,7 +132,7 @@ def _wait(dae: subprocess.Popen, emu: subprocess.Popen, limit_s: float, duration
         if elapsed > limit_s:
             dae.send_signal(signal.SIGTERM)
             try:
-                return dae.wait(timeout=10)
+                return dae.wait(timeout=10), True
             except subprocess.TimeoutExpired:
                 dae.kill()
-                return dae.wait()
+                return dae.wait(), True
