@@ -10,16 +10,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from typing import Any
 
 __all__ = ["dumps", "strict"]
 
 
 def strict(obj: Any) -> Any:
-    """``obj`` with every non-finite float (in dicts, lists and tuples, at any depth) replaced by None."""
+    """``obj`` with every non-finite float (in mappings, lists and tuples, at any depth) replaced by None,
+    tuples as lists."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
+    if isinstance(obj, Mapping):
         return {k: strict(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [strict(v) for v in obj]

@@ -156,12 +156,6 @@ def test_machine_fact_parsers():
     assert isinstance(facts["preempt_rt"], bool) and facts["cpus"] >= 1
 
 
-def test_json_safe_is_strict_json():
-    safe = doctor.json_safe({"a": math.nan, "b": [1.0, math.inf, (2, math.nan)], "c": "x"})
-    assert safe == {"a": None, "b": [1.0, None, [2, None]], "c": "x"}
-    json.dumps(safe, allow_nan=False)
-
-
 def test_the_virtual_profile_has_no_round_trip():
     assert "cannot cross processes" in round_trip.round_trip_skip_reason({"interface": "virtual", "channel": "x"})
     assert round_trip.round_trip_skip_reason(resolve_profile("udp_multicast", "test")) is None

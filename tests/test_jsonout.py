@@ -18,6 +18,8 @@ def test_non_finite_floats_become_null_at_any_depth():
            "n": 3, "ok": True, "none": None}
     assert strict_json(jsonout.dumps(obj)) == {"steady": {"e_min_mm": None, "e_max_mm": 1.5},
                                                "u": [None, None, 2, [None, "x"]], "n": 3, "ok": True, "none": None}
+    assert jsonout.strict({"a": math.nan, "b": [1.0, math.inf, (2, math.nan)], "c": "x"}) == {
+        "a": None, "b": [1.0, None, [2, None]], "c": "x"}  # hil doctor's report, as its own helper had it
     with pytest.raises(TypeError):
         jsonout.dumps({"not json": object()})
 

@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         report["plot"] = str(plot_lateness(recorder.histogram, recorder.bounds, args.plot,
                                            title=f"wake-up lateness at {period_s * 1e3:g} ms, {measured_s:.0f} s"))
     if args.json:
-        print_json(doctor.json_safe(report))
+        print_json(report)  # strict JSON: hil.jsonout, as every --json
     else:
         print(text_report(report))
     return status

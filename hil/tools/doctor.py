@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import select
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +32,7 @@ from hil.metrics import DurationHistogram
 from hil.tools.machine import cpu_list
 
 __all__ = ["CONFIDENCE", "EVENTS_KEPT", "HISTOGRAM_MAX_US", "VALVE_BOUND_NAME", "assess", "Bound", "bounds_of",
-           "json_safe", "LatenessRecorder", "measure_lateness", "poisson_cdf", "rate_per_min",
+           "LatenessRecorder", "measure_lateness", "poisson_cdf", "rate_per_min",
            "rate_upper_per_min", "suggested_timeout_s"]
 
 #: The valve amplifier's command timeout (``daemon.valve_command_timeout_s``): no valid ValveCommand this long
@@ -251,14 +251,3 @@ def assess(lateness: dict[str, Any], machine: dict[str, Any], realtime: dict[str
                          f"({stale['bound_s'] * 1e3:g} ms): samples can reach the daemon older than the bound")
     return {"can_hold": can_hold, "reasons": reasons, "needs": needs, "notes": notes,
             "suggested_stale_timeout_s": suggested}
-
-
-def json_safe(obj: Any) -> Any:
-    """``obj`` with every NaN or infinity as None (strict JSON), tuples as lists."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    return obj
