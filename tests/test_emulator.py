@@ -75,9 +75,11 @@ class FakeController:
     def status(self) -> None:
         self.bus.send(self.codec.encode("ControllerStatus", {"LifecycleState": 1}))
 
-    def command(self, u: float, echo: int, enable: int = 1) -> None:
-        self.bus.send(self.codec.encode("ValveCommand", {"SpoolCommand": u, "Enable": enable,
-                                                         "EncoderCounterEcho": echo}))
+    def command(self, u: float, echo: int, enable: int = 1) -> can.Message:
+        """Send a ValveCommand; the frame sent (to send it again)."""
+        msg = self.codec.encode("ValveCommand", {"SpoolCommand": u, "Enable": enable, "EncoderCounterEcho": echo})
+        self.bus.send(msg)
+        return msg
 
     def recv(self, timeout: float):
         """(name, signals, payload bytes) of the next frame, or None."""
@@ -377,10 +379,7 @@ def test_a_command_sent_again_byte_for_byte_is_taken_once_not_rejected():
     with EmulatorRun(emu) as run:
         fake = run.fake
         fake.status()
-        inst = fake.instant()
-        cmd = fake.codec.encode("ValveCommand", {"SpoolCommand": 1.0, "Enable": 1,
-                                                 "EncoderCounterEcho": counter(inst["EncoderPosition"][0])})
-        fake.bus.send(cmd)
+        cmd = fake.command(1.0, counter(fake.instant()["EncoderPosition"][0]))
         fake.instant()
         fake.bus.send(cmd)  # the same frame again
         end = time.monotonic() + 5
