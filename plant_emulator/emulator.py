@@ -115,6 +115,13 @@ class Emulator:
             except Exception as exc:  # noqa: BLE001 - shutting down, nothing left to do about it
                 log.debug("bus shutdown: %s", exc)
 
+    def _last_valve_timeout(self) -> dict[str, float] | None:
+        """When the amplifier's watchdog last struck (emulator time) and how old the last valid command was."""
+        if self.core.last_valve_timeout is None:
+            return None
+        at_s, age_s = self.core.last_valve_timeout
+        return {"t_s": round(at_s, 6), "after_command_ms": round(age_s * 1e3, 3)}
+
     def _summary(self, wall_s: float, cpu_s: float, final_state: dict[str, float], drained: int) -> dict[str, Any]:
         stats = self.loop.stats if self.loop is not None else RunStats()
         return {
@@ -134,6 +141,7 @@ class Emulator:
             "stalls": {"count": stats.stalls, "longest_ms": round(stats.max_lateness_ns * 1e-6, 3) if stats.stalls else None},
             "max_lateness_us": round(stats.max_lateness_ns / 1000.0, 1),
             "valve_timeouts": self.core.valve_timeouts,
+            "last_valve_timeout": self._last_valve_timeout(),
             "e2e_latency_us": self.link.latency.summary(),
             "final_state": final_state,
             "realtime": self.realtime,

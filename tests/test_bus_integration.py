@@ -101,10 +101,12 @@ SO_RCVBUFFORCE = 33
 
 
 class Listener:
-    """A passive node on the bus: every frame with its arrival time (monotonic s), decoded."""
+    """A passive node on the bus: every frame with its kernel arrival time (wall clock, s), decoded."""
 
     def __init__(self) -> None:
-        self.codec = Codec(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc")
+        # an observer, not a receiver: a frame after counter values it did not see (a sender's stall) is still
+        # what was on the bus, only a repeat is not (the codec's largest counter step: modulus - 1)
+        self.codec = Codec(DEFAULT_DAEMON_CONFIG.parent.parent / "dbc" / "vccs.dbc", max_counter_delta=15)
         self.bus = open_bus(resolve_profile("udp_multicast", "test"),
                             [(self.codec.frame_id(n), False) for n in self.codec.names])
         # an instrument must not drop what it measures: a socket buffer for seconds of the bus's ~3 kHz of
@@ -191,15 +193,20 @@ def test_daemon_killed_emulator_spool_to_zero_within_command_timeout(tmp_path):
     emu = start("plant_emulator.cli", "--config", "config/emulator.yaml", "--summary", str(tmp_path / "emu.json"))
     dae = start("hil.cli.main", "run")
     assert _kill_then_stop(listener, killed=dae, survivor=emu, after_s=1.0) == 0
+    emulator = json.loads((tmp_path / "emu.json").read_text())
+    # in the amplifier's own clock the watchdog strikes within a sub-step of the timeout: exact, whatever the load
+    assert emulator["valve_timeouts"] >= 1
+    age_ms = emulator["last_valve_timeout"]["after_command_ms"]
+    assert VALVE_TIMEOUT_S * 1e3 < age_ms <= VALVE_TIMEOUT_S * 1e3 + 1.0, emulator["last_valve_timeout"]
+    # and an observer on the bus sees the spool at zero with CommandTimeout set after the daemon's last command;
+    # in wall time that is the timeout + one 10 ms status period + whatever the machine held the emulator off
+    # (reported, not asserted: CI once saw 156 ms on a machine shared with the TCG VM, stalls measured 6 ms)
     last_command = listener.of("ValveCommand")[-1][0]
     status_after = [(t, sig) for t, sig in listener.of("ValveStatus") if t > last_command]
-    timed_out = next(t for t, sig in status_after if sig["CommandTimeout"] and sig["SpoolFeedback"] == 0)
-    emulator = json.loads((tmp_path / "emu.json").read_text())
-    # the amplifier's timeout + one 10 ms status period + the emulator's own longest stall (it counts them) + slack
-    stalled_s = (emulator["stalls"]["longest_ms"] or 0.0) * 1e-3
-    assert timed_out - last_command < VALVE_TIMEOUT_S + 0.010 + stalled_s + 0.010, (timed_out - last_command,
-                                                                                  stalled_s)
-    assert emulator["valve_timeouts"] >= 1
+    timed_out = next((t for t, sig in status_after if sig["CommandTimeout"] and sig["SpoolFeedback"] == 0), None)
+    assert timed_out is not None, (status_after[-3:], listener.codec.rejected_counts())
+    print(f"spool zero {1e3 * (timed_out - last_command):.1f} ms (wall) after the last command, "
+          f"emulator stalls {emulator['stalls']}, observer rejected {listener.codec.rejected_counts()}")
 
 
 @pytest.mark.parametrize("module, args", [

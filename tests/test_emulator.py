@@ -271,6 +271,8 @@ def test_valve_watchdog_runs_on_emulator_time():
     assert core.valve.spool_V == 3.0 and core.valve_timeouts == 0
     core.advance()
     assert core.valve.spool_V == 0.0 and core.valve.timed_out and core.valve_timeouts == 1
+    struck_s, age_s = core.last_valve_timeout  # the first sub-step past the timeout
+    assert CFG.valve.command_timeout_s < age_s <= CFG.valve.command_timeout_s + core.substep_s and struck_s == age_s
     core.apply_command(core.t_s, True, 1.0)
     core.advance()
     assert core.valve.spool_V == 1.0 and not core.valve.timed_out

@@ -51,6 +51,8 @@ class PlantCore:
         self._inputs = array([0.0] * self._n_sub)  # valve output of each sub-step of the plant step being collected
         self.steps = 0
         self.valve_timeouts = 0
+        #: the latest command timeout: (emulator time it struck, s; age of the last valid command then, s)
+        self.last_valve_timeout: tuple[float, float] | None = None
         self._pending: deque[tuple[float, bool, float]] = deque()
         #: a plant_emulator.faults.FaultInjector (FaultInjector.attach sets it), or None: no faults, no cost
         self.faults: Any = None
@@ -87,6 +89,7 @@ class PlantCore:
                 timed_out = not timed_out
                 if timed_out:
                     self.valve_timeouts += 1
+                    self.last_valve_timeout = (s, s - valve.last_command_s)
                     log.debug("valve command timeout at t = %.4f s", s)
         self.steps += 1
 

@@ -120,6 +120,11 @@ class ValveAmp:
         return self._spool_V
 
     @property
+    def last_command_s(self) -> float | None:
+        """When the last valid command arrived (emulator time, s); None before the first or after a disable."""
+        return self._last_command_s
+
+    @property
     def timed_out(self) -> bool:
         return self._timed_out
 
