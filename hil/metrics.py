@@ -212,6 +212,15 @@ class DurationHistogram:
                 return i / self._per_us if i < self._last else self.max_us
         return self.max_us
 
+    def filled_bins(self) -> tuple[list[float], list[int]]:
+        """(lower edge in us, count) of every bin that holds durations; the overflow bin at the exact maximum."""
+        edges, counts = [], []
+        for i, count in enumerate(self.hist):
+            if count:
+                edges.append(i / self._per_us if i < self._last else self.max_us)
+                counts.append(count)
+        return edges, counts
+
     def summary(self) -> dict[str, float]:
         """p50, p99, p99.9, max and mean in us (nan without samples), and the count n."""
         n = self.n

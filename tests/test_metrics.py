@@ -1,6 +1,7 @@
 """Streaming tracking metrics (hil.metrics.StepStats) against the list-based figures, and the latency histogram."""
 import math
 
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from hil.metrics import DurationHistogram, StepStats, error_band_mm
@@ -54,3 +55,11 @@ def test_duration_histogram_percentiles_at_bin_resolution():
     s = h.summary()
     assert s["n"] == 101 and s["max"] == 500000.0
     assert 49 <= s["p50"] <= 51 and s["p99.9"] == 500000.0
+
+
+def test_filled_bins_give_every_duration_once_and_the_overflow_at_the_maximum():
+    h = DurationHistogram(max_us=100, resolution_us=0.5)
+    for us in (1.2, 1.3, 7.0, 250.0, 400.0):
+        h.record(us * 1e-6)
+    edges, counts = h.filled_bins()
+    assert edges == [1.0, 7.0, pytest.approx(400.0)] and counts == [2, 1, 2] and sum(counts) == h.n

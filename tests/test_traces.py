@@ -586,3 +586,29 @@ def test_a_malformed_sidecar_is_one_line_naming_the_key(tmp_path, capsys, key, v
     assert main(["replay", str(trace)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{meta_path(trace)}: key '{key}': {expected}" in err[0], err
+
+
+# ------------------------------------------------------------ bounded memory
+
+def test_commands_without_an_answer_are_given_up_on_in_order_and_counted():
+    from hil.trace.matching import CommandMatch, Computed, Recorded
+    core = run_core(read_trace(REFERENCE), replay_settings(REFERENCE), keep=False).core
+    match = CommandMatch(core, 0.0, 0.0, "frame", max_waiting=3)
+    for k in range(10):  # a trace without commands: the core's pile up
+        match.computed(Computed(bytes([k]), float(k), None, None, "frame", None))
+    assert len(match._computed) == 3 and match.mismatches == 7 and match.unpaired == 7
+    assert match.first["command_index"] == 0 and match.first["computed"]["data"] == "00"
+    match.recorded(Recorded(bytes([7]), 0, 1, 7.0))  # pairs with the oldest still waiting, as in order
+    out = match.summary()
+    assert (out["commands_compared"], out["mismatches"], out["commands_computed"]) == (1, 9, 10)
+
+
+def test_a_trace_without_commands_replays_streamed_with_every_command_a_mismatch(tmp_path):
+    from hil.trace.reader import TraceStream
+    frames = [m for m in read_trace(DATA / "lockstep_rc_case2.log").frames if m.is_rx]
+    path = tmp_path / "sensors_only.log"
+    write_trace(path, frames)
+    copy_meta(DATA / "lockstep_rc_case2.log", path)
+    out = result(run_core(TraceStream(path), replay_settings(path), keep=False))
+    assert out["commands_recorded"] == 0 and out["commands_computed"] >= COMMANDS
+    assert out["mismatches"] == out["commands_computed"] and out["first_mismatch"]["command_index"] == 0

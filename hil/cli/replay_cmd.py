@@ -19,7 +19,7 @@ from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import non_negative, positive, print_json, results_table
 from hil.control import LAWS
 from hil.trace.reader import FORMATS, TraceError, TraceStream, read_trace
-from hil.trace.replay import ReplayRun, replay_settings, run_core
+from hil.trace.replay import ReplayObserver, ReplayRun, replay_settings, run_core
 from hil.trace.play import compare_live, play_to_bus
 from hil.trace.compare import result
 
@@ -73,24 +73,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def load(args: argparse.Namespace, keep: bool) -> tuple[ReplayRun | None, int, str | None]:
+def load(args: argparse.Namespace, keep: bool,
+         observer: ReplayObserver | None = None) -> tuple[ReplayRun | None, int, str | None]:
     """Read and replay the trace: (run, exit status so far, error message).  ``keep``: the whole trace and
-    every command in memory (the report draws them, --to-bus plays them); else streamed, in bounded memory."""
+    every command in memory (--to-bus plays them); else streamed, in bounded memory, ``observer`` (the report's
+    series) told of every frame as it passes."""
     try:
         settings = replay_settings(args.trace, config=args.config, controller=args.controller, gains=args.gains,
                                    lockstep=args.lockstep, duration_s=args.duration, trigger=args.trigger,
                                    use_meta=not args.no_meta)
         source = read_trace(args.trace) if keep else TraceStream(args.trace)
-        return run_core(source, settings, tolerance_V=args.tolerance_V, keep=keep), EXIT_OK, None
+        return run_core(source, settings, tolerance_V=args.tolerance_V, keep=keep, observer=observer), EXIT_OK, None
     except TraceError as exc:
         return None, EXIT_UNREADABLE, str(exc)
 
 
-def load_or_say_why(args: argparse.Namespace, prog: str, keep: bool):
+def load_or_say_why(args: argparse.Namespace, prog: str, keep: bool, observer: ReplayObserver | None = None):
     """The replayed trace, or (None, exit status) after telling the user why it could not be read."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format=f"{prog}: %(levelname)s %(name)s (replayed core): %(message)s")
-    replay, status, error = load(args, keep)
+    replay, status, error = load(args, keep, observer)
     if replay is None:
         if args.json:
             print_json({"trace": str(args.trace), "error": error, "exit_status": status})

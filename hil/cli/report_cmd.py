@@ -48,15 +48,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.trace.report import plot_report, report_summary, series
+    from hil.trace.report import plot_report, report_summary
+    from hil.trace.report_data import ReportSeries
 
-    replay, status = load_or_say_why(args, "hil report", keep=True)
+    gathered = ReportSeries()
+    replay, status = load_or_say_why(args, "hil report", keep=False, observer=gathered)
     if replay is None:
         return status
     out = result(replay, 0.0)
-    data = series(replay)
+    data = gathered.finish()
     path = plot_report(replay, out, args.plot, data)
-    summary = report_summary(replay, data, out)
+    summary = report_summary(data, out)
     summary["plot"] = str(path)
     status = EXIT_UNREADABLE if replay.trace.fatal_problems else 0
     summary["exit_status"] = status

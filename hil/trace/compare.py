@@ -23,7 +23,7 @@ def compare(run: ReplayRun, tolerance_V: float | None = None) -> dict[str, Any]:
         raise ValueError(f"a streamed replay was compared within {run.match.tolerance_V:g} V as it ran; "
                          f"run_core(..., tolerance_V={tolerance_V:g}) to compare within {tolerance_V:g} V")
     frames, positions = run.trace.frames, run.trace.positions
-    match = CommandMatch(run.core, tolerance_V, run.t0, run.trace.position_unit)
+    match = CommandMatch(run.core, tolerance_V, run.t0, run.trace.position_unit, max_waiting=None)
     for i in run.recorded:
         match.recorded(Recorded(bytes(frames[i].data), i, positions[i], frames[i].timestamp))
     for c in run.computed:

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import hashlib
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from hil.daemon.core import DaemonCore
 
-__all__ = ["CommandMatch", "Computed", "Recorded", "commands_equal_within", "decoded_command"]
+__all__ = ["MAX_WAITING", "CommandMatch", "Computed", "Recorded", "commands_equal_within", "decoded_command"]
 
 
 @dataclass(slots=True)
@@ -67,12 +68,21 @@ def commands_equal_within(core: DaemonCore, a: bytes, b: bytes, tolerance_V: flo
             and abs(_command_V(core, x) - _command_V(core, y)) <= tolerance_V + 1e-12)
 
 
+#: commands of one side that wait for the other's before the oldest is given up on (a streamed replay)
+MAX_WAITING = 10_000
+
+
 class CommandMatch:
     """Command k of the trace against command k of the core, for every k, fed in any interleaving."""
 
-    def __init__(self, core: DaemonCore, tolerance_V: float, t0: float, unit: str) -> None:
+    def __init__(self, core: DaemonCore, tolerance_V: float, t0: float, unit: str,
+                 on_pair: Callable[[Recorded, Computed, bool], None] | None = None,
+                 max_waiting: int | None = MAX_WAITING) -> None:
         self.core, self.tolerance_V, self.t0, self.unit = core, tolerance_V, t0, unit  # unit: "line" or "frame"
+        self.on_pair = on_pair  # told of every pair compared: (recorded, computed, equal)
+        self.max_waiting = max_waiting  # None: all of one side may come before the other (a kept replay)
         self.n_recorded = self.n_computed = self.compared = self.mismatches = 0
+        self.unpaired = 0  # commands of one side given up on while the other had none (counted as mismatches)
         self.first: dict[str, Any] | None = None
         self.sha256 = hashlib.sha256()  # of every computed payload, in order (a run's commands_sha256)
         self._recorded: deque[Recorded] = deque()
@@ -84,6 +94,8 @@ class CommandMatch:
             self._pair(r, self._computed.popleft())
         else:
             self._recorded.append(r)
+            if self.max_waiting is not None and len(self._recorded) > self.max_waiting:
+                self._give_up(self._recorded.popleft(), None)
 
     def computed(self, c: Computed, retransmitted: bool = False) -> None:
         """Command ``c`` of the core; ``retransmitted``: a lock-step answer sent again (compared, as the trace
@@ -95,14 +107,24 @@ class CommandMatch:
             self._pair(self._recorded.popleft(), c)
         else:
             self._computed.append(c)
+            if self.max_waiting is not None and len(self._computed) > self.max_waiting:
+                self._give_up(None, self._computed.popleft())
+
+    def _give_up(self, r: Recorded | None, c: Computed | None) -> None:
+        """A command the other side has had no answer to for max_waiting commands: a mismatch now, so that a
+        trace without commands (or a core stopped early) costs no memory; the pairs after it keep their order."""
+        self._mismatch(self.compared + self.unpaired, r, c)
+        self.unpaired += 1
 
     def _pair(self, r: Recorded, c: Computed) -> None:
         k = self.compared
         self.compared += 1
-        if r.data == c.data or (self.tolerance_V > 0
-                                and commands_equal_within(self.core, r.data, c.data, self.tolerance_V)):
-            return
-        self._mismatch(k, r, c)
+        equal = r.data == c.data or (self.tolerance_V > 0
+                                     and commands_equal_within(self.core, r.data, c.data, self.tolerance_V))
+        if self.on_pair is not None:
+            self.on_pair(r, c, equal)
+        if not equal:
+            self._mismatch(k, r, c)
 
     def _mismatch(self, k: int, r: Recorded | None, c: Computed | None) -> None:
         self.mismatches += 1
@@ -111,7 +133,7 @@ class CommandMatch:
 
     def summary(self) -> dict[str, Any]:
         """The counts and the first mismatch; the commands one side has and the other not count as mismatches."""
-        k = self.compared
+        k = self.compared + self.unpaired
         for r in self._recorded:
             self._mismatch(k, r, None)
             k += 1

@@ -46,7 +46,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import can
 
@@ -60,8 +60,8 @@ from hil.errors import TraceError
 from hil.trace.matching import CommandMatch, Computed, Recorded
 from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream, meta_path, read_meta
 
-__all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplaySettings", "ReplayRun", "controller_keys", "received_by_daemon",
-           "replay_settings", "run_core", "view_of"]
+__all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplayObserver", "ReplaySettings", "ReplayRun", "controller_keys",
+           "received_by_daemon", "replay_settings", "run_core", "view_of"]
 
 #: ticks of the watchdog past the latest frame of any direction before a silent stretch is a gap in the recording
 GAP_TICKS = 2
@@ -310,13 +310,32 @@ class ReplayRun:
         return self._summary
 
 
+class ReplayObserver(Protocol):
+    """What rides along a replay (e.g. the report's series, :mod:`hil.trace.report_data`), told as it goes."""
+
+    def begin(self, core: DaemonCore) -> None:
+        """The core is built, before the first frame."""
+
+    def frame(self, msg: can.Message, rx: bool) -> None:
+        """Every frame of the trace, in recorded order; ``rx``: the daemon received it."""
+
+    def sample(self, msg: can.Message, stepped: bool) -> None:
+        """An encoder frame the core accepted; ``stepped``: an active control step ran on it."""
+
+    def pair(self, r: Recorded, c: Computed, equal: bool) -> None:
+        """Recorded command k and computed command k were compared."""
+
+
 def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance_V: float = 0.0,
-             keep: bool = True) -> ReplayRun:
+             keep: bool = True, observer: ReplayObserver | None = None) -> ReplayRun:
     """Feed the received frames of ``source`` to a fresh DaemonCore built as `hil run` builds it, and compare its
     commands with the recorded ones (within ``tolerance_V``) as they come.  ``keep``: also keep every command,
-    sample and direction (:class:`ReplayRun`); without it memory does not grow with the trace."""
+    sample and direction (:class:`ReplayRun`); without it memory does not grow with the trace (an ``observer``
+    sees it all as it passes)."""
     cfg = settings.cfg
     core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=keep)
+    if observer is not None:
+        observer.begin(core)
     codec = core.codec
     frames_in: Iterator[tuple[can.Message, int]]
     if isinstance(source, Trace):
@@ -337,7 +356,7 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
     drain_check = view == "daemon" and any(not m.is_rx and not m.is_error_frame and _key(m) == cmd_key
                                            for m in ahead)
     del ahead
-    match = CommandMatch(core, tolerance_V, t0, unit)
+    match = CommandMatch(core, tolerance_V, t0, unit, observer.pair if observer is not None else None)
     tally = FrameTally(codec)
     run = ReplayRun(source, settings, core, view, match, tally, 0, t0, kept=keep)
     tick = min(core.period_s, core.stale_s)
@@ -346,6 +365,7 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
     passes = set(core.receive_ids)
     horizon = core.stale_s + GAP_TICKS * tick
     accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
+    on_sample = observer.sample if observer is not None else None
     last = seen = core.start_s  # the latest received frame fed (the ticks count from it); the latest of any kind
     next_tick = last + tick
 
@@ -387,8 +407,11 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
         grew = tracking.n > n_steps
         if cmd is not None:
             emit(cmd, now, i, position, "frame", grew)
-        if keep and accepted.get(encoder_message, 0) > n_enc:
-            run.samples.append((i, len(t_s) - 1 if grew else -1, int(core.state)))
+        if (keep or on_sample is not None) and accepted.get(encoder_message, 0) > n_enc:
+            if keep:
+                run.samples.append((i, len(t_s) - 1 if grew else -1, int(core.state)))
+            if on_sample is not None:
+                on_sample(msg, grew)
         cmd = core.on_tick(now)
         if cmd is not None:
             emit(cmd, now, None, None, "tick", False)
@@ -406,9 +429,12 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
         held.clear()
 
     add = tally.add
+    on_frame = observer.frame if observer is not None else None
     for i, (msg, position) in enumerate(frames_in):
         rx = is_received(msg)
         add(msg, rx, unit, position)
+        if on_frame is not None:
+            on_frame(msg, rx)
         if keep:
             run.received.append(rx)
         now, key = msg.timestamp, (msg.arbitration_id, bool(msg.is_extended_id))

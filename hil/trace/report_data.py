@@ -1,0 +1,260 @@
+"""What `hil report` draws, gathered while the trace replays: memory independent of the trace's length.
+
+A :class:`ReportSeries` rides along :func:`hil.trace.replay.run_core` (its
+``observer``): every frame, every sample the core accepted and every pair of
+recorded and computed commands passes it once, in recorded order, and it
+keeps only :class:`~hil.trace.envelope.Envelope` s (each signal's lowest and
+highest value per span of the recording's clock), two
+:class:`~hil.metrics.DurationHistogram` s (loop period, frame-to-command
+latency; to 0.1 us, their worst cases exact) and a bounded set of time
+knots.  :meth:`ReportSeries.finish` puts every series on the control time
+base: encoder samples since activation x period (as `hil sim --plot`),
+before activation counted back from the first active sample, mapped from
+the recording's clock through knots of (timestamp, control time) kept at a
+stride that doubles as the trace grows.
+
+Positions are the values the core accepted (the live daemon's decode);
+pressures, recorded commands and status frames are decoded from the trace's
+frames with cantools.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.daemon.core import DaemonCore
+from hil.metrics import DurationHistogram
+from hil.trace.envelope import Envelope
+from hil.trace.matching import Computed, Recorded
+from hil.units import BAR_Pa
+
+__all__ = ["HISTOGRAM_RESOLUTION_US", "KNOTS", "LATENCY_HISTOGRAM_MAX_US", "LOOP_HISTOGRAM_MAX_US", "ReportSeries"]
+
+#: most (timestamp, control time) knots kept: the stride between kept ones doubles when there are more
+KNOTS = 8192
+#: loop periods (encoder inter-arrival) from this on share the last bin (their worst case stays exact), us
+LOOP_HISTOGRAM_MAX_US = 100_000
+#: frame-to-command latencies from this on share the last bin, us
+LATENCY_HISTOGRAM_MAX_US = 20_000
+#: both histograms' bin, us (a trace's timestamps are to 1 us or 1 ns)
+HISTOGRAM_RESOLUTION_US = 0.1
+
+
+class _Knots:
+    """(timestamp, accepted-sample index, control time or NaN) of every stride-th sample, at most KNOTS."""
+
+    def __init__(self) -> None:
+        self.ts: list[float] = []
+        self.k: list[int] = []
+        self.t: list[float] = []
+        self._stride = 1
+
+    def add(self, ts: float, k: int, t: float) -> None:
+        if k % self._stride:
+            return
+        self.ts.append(ts)
+        self.k.append(k)
+        self.t.append(t)
+        if len(self.ts) >= KNOTS:
+            self._stride *= 2
+            keep = [j for j, kk in enumerate(self.k) if kk % self._stride == 0]
+            self.ts, self.k, self.t = ([seq[j] for j in keep] for seq in (self.ts, self.k, self.t))
+
+
+class ReportSeries:
+    """The picture's series and the report's timing figures, one frame at a time (see the module docstring)."""
+
+    def __init__(self) -> None:
+        names = ("x", "xd", "err_mm", "states", "p1", "p2", "u", "u_comp", "u_diff_mV", "s_state")
+        self.envelopes = {n: Envelope() for n in names}
+        self.loop = DurationHistogram(max_us=LOOP_HISTOGRAM_MAX_US, resolution_us=HISTOGRAM_RESOLUTION_US)
+        self.latency = DurationHistogram(max_us=LATENCY_HISTOGRAM_MAX_US, resolution_us=HISTOGRAM_RESOLUTION_US)
+        self.backwards_intervals = 0  # encoder inter-arrivals below 0 (a clock going backwards), drawn as 0
+        self.lifecycle: dict[int, None] = {}  # status states in order of appearance
+        self._knots = _Knots()
+        self._samples = 0
+        self._first_active: tuple[int, float] | None = None  # (sample index, control time)
+        self._last_active: tuple[int, float] | None = None
+        self._prev_ts: float | None = None
+        self._echoed: dict[int, float] = {}  # encoder alive counter -> timestamp of the latest received frame
+        self._events: list[tuple[float, int, int]] = []  # (timestamp, 0 frame / 1 command, counter), a heap
+        self._newest_ts = -math.inf
+        self.core: DaemonCore | None = None
+
+    # ------------------------------------------------------------ run_core's hooks
+    def begin(self, core: DaemonCore) -> None:
+        """The replayed core is built: the signal map's frames and decoders."""
+        self.core = core
+        smap, codec = core.signals, core.codec
+        self._sensors, self._command, self._status = smap.sensors, smap.command, smap.status
+        self._pressure_names = set(smap.pressure_messages)
+        self._kinds = {codec.key(n): n for n in (smap.command_message, smap.status_message, *smap.pressure_messages)
+                       if n is not None}
+        self._decoders = {n: codec.message(n).decode for n in self._kinds.values()}
+        self._command_name, self._status_name = smap.command_message, smap.status_message
+        self._counts_latency = smap.sensors.encoder_counter is not None and \
+            smap.command.encoder_counter_echo is not None
+        self._encoder_key = codec.key(smap.encoder_message)
+        counter, e2e = smap.sensors.encoder_counter, smap.e2e.get(smap.encoder_message)
+        if counter is not None and e2e is not None and counter.signal == e2e.counter:
+            self._counter_of = codec.counter_in  # the alive counter's bits, no decode
+        elif counter is not None:
+            decode = codec.message(smap.encoder_message).decode
+            self._counter_of = lambda msg: int(counter.to_si(decode(bytes(msg.data), decode_choices=False)
+                                                              [counter.signal]))
+        modulus = smap.counter_modulus(codec) or 1
+        self._horizon_s = modulus * core.period_s * 4  # an echo older than this is not of the frame it answers
+
+    def _decode(self, name: str, data: bytes | bytearray) -> dict[str, float] | None:
+        try:
+            return self._decoders[name](bytes(data), decode_choices=False)
+        except Exception:  # noqa: BLE001 - a damaged frame is simply not drawn
+            return None
+
+    def frame(self, msg: can.Message, rx: bool) -> None:
+        """Every frame of the trace; ``rx``: the daemon received it."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            return
+        key = (msg.arbitration_id, bool(msg.is_extended_id))
+        if rx and key == self._encoder_key:
+            if self._counts_latency:  # the frame a command will echo (the core may see it later: drain check)
+                try:
+                    counter = self._counter_of(msg)
+                except Exception:  # noqa: BLE001 - a damaged frame echoes nothing
+                    counter = None
+                if counter is not None:
+                    self._timing_event(msg.timestamp, 0, counter)
+            return
+        name = self._kinds.get(key)
+        if name is None:
+            return
+        if rx:
+            if name in self._pressure_names:
+                sig = self._decode(name, msg.data)
+                if sig:
+                    for chamber in ("p1", "p2"):
+                        ref = getattr(self._sensors, f"{chamber}_Pa")
+                        if ref.message == name and ref.signal in sig:
+                            self.envelopes[chamber].add(msg.timestamp, ref.to_si(sig[ref.signal]) / BAR_Pa)
+            return
+        if name == self._command_name:
+            sig = self._decode(name, msg.data)
+            if sig:
+                self.envelopes["u"].add(msg.timestamp, self._command_V(sig))
+                echo = self._command.encoder_counter_echo
+                if self._counts_latency and echo.signal in sig:
+                    self._timing_event(msg.timestamp, 1, int(sig[echo.signal]))
+        elif name == self._status_name:
+            sig = self._decode(name, msg.data)
+            ref = self._status.lifecycle_state
+            if sig and ref is not None and ref.signal in sig:
+                state = int(ref.to_si(sig[ref.signal]))
+                self.envelopes["s_state"].add(msg.timestamp, state)
+                self.lifecycle.setdefault(state, None)
+
+    def _timing_event(self, ts: float, is_command: int, counter: int) -> None:
+        """A received encoder frame (0) or a sent command (1) with its counter or echo, paired in timestamp
+        order: a recorder may write a received frame after the command it caused (`hil run` writes it once
+        handled), so events wait in a heap until they are older than the pairing horizon."""
+        heap = self._events
+        heapq.heappush(heap, (ts, is_command, counter))
+        if ts > self._newest_ts:
+            self._newest_ts = ts
+        while heap and heap[0][0] < self._newest_ts - self._horizon_s:
+            self._pair_timing(*heapq.heappop(heap))
+
+    def _pair_timing(self, ts: float, is_command: int, counter: int) -> None:
+        if not is_command:
+            self._echoed[counter] = ts
+            return
+        sent = self._echoed.pop(counter, None)
+        if sent is not None and 0.0 <= ts - sent <= self._horizon_s:
+            self.latency.record(ts - sent)
+
+    def sample(self, msg: can.Message, stepped: bool) -> None:
+        """An encoder frame the core accepted; ``stepped``: an active control step ran on it."""
+        core, ts, k = self.core, msg.timestamp, self._samples
+        self._samples += 1
+        x = core.position_m
+        env = self.envelopes
+        env["x"].add(ts, x)
+        env["states"].add(ts, int(core.state))
+        t = math.nan
+        if stepped:
+            t, xd = core.last_t_s, core.last_reference_m
+            env["xd"].add(ts, xd)
+            env["err_mm"].add(ts, (x - xd) * 1e3)
+            if self._first_active is None:
+                self._first_active = (k, t)
+            self._last_active = (k, t)
+        self._knots.add(ts, k, t)
+        if self._prev_ts is not None:
+            dt = ts - self._prev_ts
+            if dt < 0.0:
+                self.backwards_intervals += 1
+            self.loop.record(max(dt, 0.0))
+        self._prev_ts = ts
+
+    def pair(self, r: Recorded, c: Computed, equal: bool) -> None:
+        """Recorded command k against computed command k: their difference, and the computed one where it differs."""
+        if equal:
+            self.envelopes["u_diff_mV"].add(r.time_s, 0.0)
+            return
+        rec, comp = self._decode(self._command_name, r.data), self._decode(self._command_name, c.data)
+        if rec and comp:
+            self.envelopes["u_diff_mV"].add(r.time_s, (self._command_V(comp) - self._command_V(rec)) * 1e3)
+        if comp and c.trigger_index is not None:
+            self.envelopes["u_comp"].add(c.time_s, self._command_V(comp))
+
+    def _command_V(self, sig: dict[str, float]) -> float:
+        enable, valve = self._command.enable, self._command.valve_V
+        if enable is not None and enable.signal in sig and not sig[enable.signal]:
+            return 0.0
+        return valve.to_si(sig[valve.signal]) if valve.signal in sig else math.nan
+
+    # ------------------------------------------------------------------ the end
+    def activated(self) -> bool:
+        return self._first_active is not None
+
+    def to_control_time(self) -> tuple[np.ndarray, np.ndarray]:
+        """The knots (recording timestamps, control times), sorted by timestamp: samples before the first active
+        step counted back from it, after the last one on from it, all of them from 0 without activation."""
+        period = self.core.period_s
+        kn = self._knots
+        ts, k, t = (np.asarray(v, dtype=float) for v in (kn.ts, kn.k, kn.t))
+        if self._first_active is None:
+            t = k * period
+        else:
+            (k0, t0), (k1, t1) = self._first_active, self._last_active
+            before, after = k < k0, (k > k1) & ~np.isfinite(t)
+            t[before] = t0 - (k0 - k[before]) * period
+            t[after] = t1 + (k[after] - k1) * period
+        good = np.isfinite(t)
+        order = np.argsort(ts[good], kind="stable")
+        return ts[good][order], t[good][order]
+
+    def finish(self) -> dict[str, Any]:
+        """Every series as (control time in s, values), the histograms, and what the summary needs."""
+        while self._events:
+            self._pair_timing(*heapq.heappop(self._events))
+        knots_ts, knots_t = self.to_control_time()
+
+        def mapped(name: str, breaks: bool = False) -> tuple[np.ndarray, np.ndarray]:
+            t, y = self.envelopes[name].line(breaks)
+            if len(knots_ts) < 2:
+                return np.full(len(t), np.nan), y
+            return np.interp(t, knots_ts, knots_t), y
+
+        data: dict[str, Any] = {name: mapped(name) for name in self.envelopes if name != "u_comp"}
+        data["u_comp"] = mapped("u_comp", breaks=True)
+        data["activated"] = self.activated()
+        data["loop_ms"] = self.loop
+        data["latency_us"] = self.latency
+        data["backwards_intervals"] = self.backwards_intervals
+        data["lifecycle"] = list(self.lifecycle)
+        data["samples"] = self._samples
+        return data
