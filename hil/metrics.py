@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections.abc import Sequence
+from itertools import accumulate
 
 __all__ = ["STEADY_FROM_S", "DurationHistogram", "error_band_mm", "percentile", "StepStats", "tracking_metrics",
            "TrackingRecord"]
@@ -205,21 +207,14 @@ class DurationHistogram:
         if self.n == 0:
             return math.nan
         rank = max(1, math.ceil(q * self.n / 100.0 - 1e-9))
-        seen = 0
-        for i, count in enumerate(self.hist):
-            seen += count
-            if seen >= rank:
-                return i / self._per_us if i < self._last else self.max_us
-        return self.max_us
+        i = bisect_left(list(accumulate(self.hist)), rank)  # the first bin whose cumulative count reaches rank
+        return i / self._per_us if i < self._last else self.max_us
 
     def filled_bins(self) -> tuple[list[float], list[int]]:
         """(lower edge in us, count) of every bin that holds durations; the overflow bin at the exact maximum."""
-        edges, counts = [], []
-        for i, count in enumerate(self.hist):
-            if count:
-                edges.append(i / self._per_us if i < self._last else self.max_us)
-                counts.append(count)
-        return edges, counts
+        filled = [(i, count) for i, count in enumerate(self.hist) if count]
+        return ([i / self._per_us if i < self._last else self.max_us for i, _ in filled],
+                [count for _, count in filled])
 
     def summary(self) -> dict[str, float]:
         """p50, p99, p99.9, max and mean in us (nan without samples), and the count n."""

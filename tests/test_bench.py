@@ -312,3 +312,20 @@ def test_operator_socket_bench_accounts_for_every_estop(capsys):
     e = result["hostile"]["estop"]
     assert result["target"]["met"] == (e["answered"] == 5 and e["answered_ms"]["max"] <= bench_ctl.TARGET_MS)
     assert "verdict: e-stop beside 20 hostile clients" in bench_ctl.table(result)
+
+
+def test_a_synthesized_trace_replays_bit_exact_as_the_run_recorded_it(tmp_path):
+    from hil.tools.bench.replay import measure, synthesize
+    from hil.trace.compare import result
+    from hil.trace.reader import TraceStream
+    from hil.trace.replay import replay_settings, run_core
+    path = tmp_path / "synthetic.log"
+    made = synthesize(path, 1.2)
+    assert made["frames"] > 3 * 1200
+    out = result(run_core(TraceStream(path), replay_settings(path), keep=False))
+    assert out["mismatches"] == 0 and out["commands_compared"] > 1200 and out["view"] == "daemon"
+    assert out["recorded_run"] == {"commands_sha256_equal": True, "metrics_equal": True}
+    assert out["gaps"]["count"] == 0 and out["faults"] == []
+    # the child's figures as the bench prints them: its own wall clock and peak memory, its JSON
+    m = measure(["replay", str(path), "--json"])
+    assert m["exit_status"] == 0 and m["peak_rss_MB"] > 10 and m["result"]["commands_compared"] == out["commands_compared"]

@@ -612,3 +612,25 @@ def test_a_trace_without_commands_replays_streamed_with_every_command_a_mismatch
     out = result(run_core(TraceStream(path), replay_settings(path), keep=False))
     assert out["commands_recorded"] == 0 and out["commands_computed"] >= COMMANDS
     assert out["mismatches"] == out["commands_computed"] and out["first_mismatch"]["command_index"] == 0
+
+
+def test_candump_lines_give_the_frames_python_can_reads_field_by_field(tmp_path):
+    """hil.trace.candump builds its frames positionally (fast): every field as python-can's own reader has it,
+    for each kind of line it reads the same way (error frames differ on purpose: see the module)."""
+    from hil.trace.candump import candump_frames
+    lines = ["(1700000000.000001) vcan0 110#0011223344556677 R\n",
+             "(1700000000.000002) can1 12345678#DEAD T\n",
+             "(1700000000.000003) vcan0 123#R\n",
+             "(1700000000.000004) vcan0 124#R5\n",
+             "(1700000000.000005) vcan0 125##3" + "AB" * 12 + "\n",
+             "(1700000000.000006) 0 126#\n",
+             "(1700000000.000007) vcan0 127#0102\n"]
+    path = tmp_path / "kinds.log"
+    path.write_text("".join(lines))
+    ours = list(candump_frames(lines))
+    theirs = list(can.io.CanutilsLogReader(str(path)))
+    fields = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc",
+              "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    assert len(ours) == len(theirs) == len(lines)
+    for a, b in zip(ours, theirs):
+        assert {f: getattr(a, f) for f in fields} == {f: getattr(b, f) for f in fields}, (a, b)

@@ -57,6 +57,10 @@ class Supervisor:
               pressure_time_s: float | None) -> Fault | None:
         """The stale watchdog at ``now_s``: a sensor silent beyond the stale timeout, or none at all within
         ``daemon.startup_timeout_s`` of ``start_s``."""
+        stale_s = self.stale_s
+        if encoder_time_s is not None and pressure_time_s is not None and now_s - encoder_time_s <= stale_s \
+                and now_s - pressure_time_s <= stale_s:
+            return None  # the common case, without building the loop below (on_tick runs after every frame)
         startup_s = self.daemon.startup_timeout_s
         for code, name, t in ((FaultCode.STALE_ENCODER, self.encoder_message, encoder_time_s),
                               (FaultCode.STALE_PRESSURE, self.pressure_names, pressure_time_s)):

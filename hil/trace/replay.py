@@ -37,6 +37,7 @@ Which frames the daemon received (the trace's *view*):
 """
 from __future__ import annotations
 
+import gc
 import hashlib
 import heapq
 import itertools
@@ -44,6 +45,7 @@ import json
 import math
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -230,13 +232,11 @@ def received_by_daemon(view: str, core: DaemonCore) -> Callable[[can.Message], b
 class FrameTally:
     """Frames per message name (+ "unknown"), per direction, the frame kinds the daemon refuses, and per
     direction the timestamps equal to (``duplicated``) or below (``backwards``) the one before; counted as the
-    frames come."""
+    frames come (by ID and direction, one dict entry a frame: the names are looked up once, in :meth:`counts`)."""
 
     def __init__(self, codec: Codec) -> None:
-        self._name_of = codec.name_of
-        self.total: Counter[str] = Counter({n: 0 for n in codec.names})
-        self.total["unknown"] = 0
-        self.by_dir: dict[bool, Counter[str]] = {True: Counter(), False: Counter()}
+        self._codec = codec
+        self._by_key: dict[tuple[int, bool, bool], int] = {}  # (ID or -1 for an error frame, extended, rx) -> n
         self.kinds: Counter[str] = Counter({"error": 0, "remote": 0, "fd": 0, "extended": 0})
         self._last: dict[bool, float | None] = {True: None, False: None}
         self._dup = {True: 0, False: 0}
@@ -246,15 +246,16 @@ class FrameTally:
     def add(self, msg: can.Message, rx: bool, unit: str, position: int) -> None:
         """One frame, ``rx`` whether the daemon received it, at ``unit position`` ("line 17") of its file."""
         error = msg.is_error_frame
-        name = "unknown" if error else self._name_of(msg.arbitration_id, bool(msg.is_extended_id))
-        self.total[name] += 1
-        self.by_dir[rx][name] += 1
-        if error or msg.is_remote_frame or msg.is_fd or msg.is_extended_id:
+        extended = msg.is_extended_id
+        key = (-1, False, rx) if error else (msg.arbitration_id, bool(extended), rx)
+        by_key = self._by_key
+        by_key[key] = by_key.get(key, 0) + 1
+        if error or extended or msg.is_remote_frame or msg.is_fd:
             kinds = self.kinds
             kinds["error"] += error
             kinds["remote"] += msg.is_remote_frame
             kinds["fd"] += msg.is_fd
-            kinds["extended"] += bool(msg.is_extended_id) and not error
+            kinds["extended"] += bool(extended) and not error
         t, last = msg.timestamp, self._last[rx]
         if last is not None and t <= last:
             if t == last:
@@ -262,12 +263,23 @@ class FrameTally:
             else:
                 self._back[rx] += 1
                 self._first_back[rx] = self._first_back[rx] or f"{unit} {position}"
-        if last is None or t > last:
+        else:
             self._last[rx] = t
 
+    def _named(self, rx: bool | None) -> dict[str, int]:
+        """Frames per message name (all of them, or of one direction), every message of the DBC listed."""
+        out = dict.fromkeys(self._codec.names, 0)
+        out["unknown"] = 0
+        for (frame_id, extended, direction), n in self._by_key.items():
+            if rx is None or direction == rx:
+                name = "unknown" if frame_id < 0 else self._codec.name_of(frame_id, extended)
+                out[name] += n
+        return out
+
     def counts(self) -> dict[str, Any]:
-        return {"frames": dict(self.total), "frames_received": dict(self.by_dir[True]),
-                "frames_sent": dict(self.by_dir[False]), "frame_kinds": dict(self.kinds)}
+        named = {rx: {k: v for k, v in self._named(rx).items() if v} for rx in (True, False)}
+        return {"frames": self._named(None), "frames_received": named[True], "frames_sent": named[False],
+                "frame_kinds": dict(self.kinds)}
 
     def timestamps(self) -> dict[str, Any]:
         return {direction: {"duplicated": self._dup[rx], "backwards": self._back[rx],
@@ -326,12 +338,42 @@ class ReplayObserver(Protocol):
         """Recorded command k and computed command k were compared."""
 
 
+#: frames between two collections of cyclic garbage while a replay runs (see :func:`_cyclic_gc_paused`)
+GC_EVERY_FRAMES = 1 << 16
+
+
+@contextmanager
+def _cyclic_gc_paused() -> Iterator[None]:
+    """A replay allocates and frees a few objects per frame (frames, payloads, tuples), none of them in
+    reference cycles: reference counting frees them.  Python's cyclic collector still walks its young
+    generations every 700 allocations and, now and then, every object of the process (numpy, numba,
+    cantools: hundreds of thousands): 20 % of a replay's time.  So the objects alive before the replay are
+    frozen (never walked again) and the collector runs explicitly, every GC_EVERY_FRAMES frames, over what
+    the replay allocated (a few microseconds); both are restored afterwards."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
+
+
 def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance_V: float = 0.0,
              keep: bool = True, observer: ReplayObserver | None = None) -> ReplayRun:
     """Feed the received frames of ``source`` to a fresh DaemonCore built as `hil run` builds it, and compare its
     commands with the recorded ones (within ``tolerance_V``) as they come.  ``keep``: also keep every command,
     sample and direction (:class:`ReplayRun`); without it memory does not grow with the trace (an ``observer``
     sees it all as it passes)."""
+    with _cyclic_gc_paused():
+        return _run_core(source, settings, tolerance_V, keep, observer)
+
+
+def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V: float, keep: bool,
+              observer: ReplayObserver | None) -> ReplayRun:
     cfg = settings.cfg
     core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=keep)
     if observer is not None:
@@ -366,6 +408,7 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
     horizon = core.stale_s + GAP_TICKS * tick
     accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
     on_sample = observer.sample if observer is not None else None
+    watch_samples = keep or on_sample is not None  # who needs to know which frames were accepted samples
     last = seen = core.start_s  # the latest received frame fed (the ticks count from it); the latest of any kind
     next_tick = last + tick
 
@@ -402,12 +445,14 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
             d = heapq.heappop(deadlines)
             n = tracking.n
             emit(core.on_deadline(d), d, None, None, "deadline", tracking.n > n)
-        n_enc, n_steps = accepted.get(encoder_message, 0), tracking.n
+        n_steps = tracking.n
+        if watch_samples:
+            n_enc = accepted[encoder_message]
         cmd = core.on_frame(msg, now, transmit)
         grew = tracking.n > n_steps
         if cmd is not None:
             emit(cmd, now, i, position, "frame", grew)
-        if (keep or on_sample is not None) and accepted.get(encoder_message, 0) > n_enc:
+        if watch_samples and accepted[encoder_message] > n_enc:
             if keep:
                 run.samples.append((i, len(t_s) - 1 if grew else -1, int(core.state)))
             if on_sample is not None:
@@ -430,8 +475,11 @@ def run_core(source: Trace | TraceStream, settings: ReplaySettings, *, tolerance
 
     add = tally.add
     on_frame = observer.frame if observer is not None else None
+    daemon_view = view == "daemon"  # the frame's own direction: no call
     for i, (msg, position) in enumerate(frames_in):
-        rx = is_received(msg)
+        if not i % GC_EVERY_FRAMES:
+            gc.collect()
+        rx = msg.is_rx if daemon_view else is_received(msg)
         add(msg, rx, unit, position)
         if on_frame is not None:
             on_frame(msg, rx)

@@ -6,16 +6,17 @@ recorded and computed commands passes it once, in recorded order, and it
 keeps only :class:`~hil.trace.envelope.Envelope` s (each signal's lowest and
 highest value per span of the recording's clock), two
 :class:`~hil.metrics.DurationHistogram` s (loop period, frame-to-command
-latency; to 0.1 us, their worst cases exact) and a bounded set of time
+latency; to 1 and 0.1 us, their worst cases exact) and a bounded set of time
 knots.  :meth:`ReportSeries.finish` puts every series on the control time
 base: encoder samples since activation x period (as `hil sim --plot`),
 before activation counted back from the first active sample, mapped from
 the recording's clock through knots of (timestamp, control time) kept at a
 stride that doubles as the trace grows.
 
-Positions are the values the core accepted (the live daemon's decode);
-pressures, recorded commands and status frames are decoded from the trace's
-frames with cantools.
+Position and pressures are the values the core held at each encoder sample it
+accepted (the live daemon's decode, what its law stepped on); recorded
+commands and status frames are decoded from the trace's frames by a codec of
+the report's own (E2E off: the core's counters stay its own).
 """
 from __future__ import annotations
 
@@ -26,22 +27,24 @@ from typing import Any
 import can
 import numpy as np
 
+from hil.codec import Codec
 from hil.daemon.core import DaemonCore
 from hil.metrics import DurationHistogram
 from hil.trace.envelope import Envelope
 from hil.trace.matching import Computed, Recorded
 from hil.units import BAR_Pa
 
-__all__ = ["HISTOGRAM_RESOLUTION_US", "KNOTS", "LATENCY_HISTOGRAM_MAX_US", "LOOP_HISTOGRAM_MAX_US", "ReportSeries"]
+__all__ = ["KNOTS", "LATENCY_HISTOGRAM_MAX_US", "LATENCY_RESOLUTION_US", "LOOP_HISTOGRAM_MAX_US", "LOOP_RESOLUTION_US",
+           "ReportSeries"]
 
 #: most (timestamp, control time) knots kept: the stride between kept ones doubles when there are more
 KNOTS = 8192
-#: loop periods (encoder inter-arrival) from this on share the last bin (their worst case stays exact), us
-LOOP_HISTOGRAM_MAX_US = 100_000
-#: frame-to-command latencies from this on share the last bin, us
-LATENCY_HISTOGRAM_MAX_US = 20_000
-#: both histograms' bin, us (a trace's timestamps are to 1 us or 1 ns)
-HISTOGRAM_RESOLUTION_US = 0.1
+#: loop periods (encoder inter-arrival) from this on share the last bin (their worst case stays exact), and
+#: their bin, us (1 kHz: a thousandth of the period)
+LOOP_HISTOGRAM_MAX_US, LOOP_RESOLUTION_US = 100_000, 1.0
+#: frame-to-command latencies from this on share the last bin, and their bin, us (a trace's timestamps are
+#: to 1 us or 1 ns)
+LATENCY_HISTOGRAM_MAX_US, LATENCY_RESOLUTION_US = 20_000, 0.1
 
 
 class _Knots:
@@ -68,11 +71,17 @@ class _Knots:
 class ReportSeries:
     """The picture's series and the report's timing figures, one frame at a time (see the module docstring)."""
 
+    #: the series sampled with each accepted encoder frame, in the columns of one envelope
+    SAMPLE_COLUMNS = ("x", "xd", "err_mm", "states", "p1", "p2")
+
     def __init__(self) -> None:
-        names = ("x", "xd", "err_mm", "states", "p1", "p2", "u", "u_comp", "u_diff_mV", "s_state")
-        self.envelopes = {n: Envelope() for n in names}
-        self.loop = DurationHistogram(max_us=LOOP_HISTOGRAM_MAX_US, resolution_us=HISTOGRAM_RESOLUTION_US)
-        self.latency = DurationHistogram(max_us=LATENCY_HISTOGRAM_MAX_US, resolution_us=HISTOGRAM_RESOLUTION_US)
+        self.samples = Envelope(columns=len(self.SAMPLE_COLUMNS))
+        self.commands = Envelope()     # recorded command [V]
+        self.computed = Envelope()     # replayed core's command where it differs [V]
+        self.differences = Envelope()  # replayed - recorded [mV], per pair
+        self.states = Envelope()       # recorded status frames' lifecycle state
+        self.loop = DurationHistogram(max_us=LOOP_HISTOGRAM_MAX_US, resolution_us=LOOP_RESOLUTION_US)
+        self.latency = DurationHistogram(max_us=LATENCY_HISTOGRAM_MAX_US, resolution_us=LATENCY_RESOLUTION_US)
         self.backwards_intervals = 0  # encoder inter-arrivals below 0 (a clock going backwards), drawn as 0
         self.lifecycle: dict[int, None] = {}  # status states in order of appearance
         self._knots = _Knots()
@@ -90,11 +99,12 @@ class ReportSeries:
         """The replayed core is built: the signal map's frames and decoders."""
         self.core = core
         smap, codec = core.signals, core.codec
-        self._sensors, self._command, self._status = smap.sensors, smap.command, smap.status
-        self._pressure_names = set(smap.pressure_messages)
-        self._kinds = {codec.key(n): n for n in (smap.command_message, smap.status_message, *smap.pressure_messages)
-                       if n is not None}
-        self._decoders = {n: codec.message(n).decode for n in self._kinds.values()}
+        self._command, self._status = smap.command, smap.status
+        self._kinds = {codec.key(n): n for n in (smap.command_message, smap.status_message) if n is not None}
+        # the trace's frames decoded by a codec of their own, E2E off: the core's counters and counts stay its own,
+        # and a frame the core would reject for its counter is still what was on the bus
+        self._frames = Codec(codec.dbc_path, e2e=dict.fromkeys(codec.names, False)).decode
+        self._decoders = {n: codec.message(n).decode for n in self._kinds.values()}  # payloads of a mismatch
         self._command_name, self._status_name = smap.command_message, smap.status_message
         self._counts_latency = smap.sensors.encoder_counter is not None and \
             smap.command.encoder_counter_echo is not None
@@ -129,31 +139,24 @@ class ReportSeries:
                 if counter is not None:
                     self._timing_event(msg.timestamp, 0, counter)
             return
-        name = self._kinds.get(key)
+        name = None if rx else self._kinds.get(key)  # of the received frames, the core's view is drawn
         if name is None:
             return
-        if rx:
-            if name in self._pressure_names:
-                sig = self._decode(name, msg.data)
-                if sig:
-                    for chamber in ("p1", "p2"):
-                        ref = getattr(self._sensors, f"{chamber}_Pa")
-                        if ref.message == name and ref.signal in sig:
-                            self.envelopes[chamber].add(msg.timestamp, ref.to_si(sig[ref.signal]) / BAR_Pa)
+        decoded = self._frames(msg)
+        if decoded is None:  # a damaged frame is simply not drawn
             return
+        sig = decoded[1]
         if name == self._command_name:
-            sig = self._decode(name, msg.data)
             if sig:
-                self.envelopes["u"].add(msg.timestamp, self._command_V(sig))
+                self.commands.add((msg.timestamp, self._command_V(sig)))
                 echo = self._command.encoder_counter_echo
                 if self._counts_latency and echo.signal in sig:
                     self._timing_event(msg.timestamp, 1, int(sig[echo.signal]))
         elif name == self._status_name:
-            sig = self._decode(name, msg.data)
             ref = self._status.lifecycle_state
             if sig and ref is not None and ref.signal in sig:
                 state = int(ref.to_si(sig[ref.signal]))
-                self.envelopes["s_state"].add(msg.timestamp, state)
+                self.states.add((msg.timestamp, state))
                 self.lifecycle.setdefault(state, None)
 
     def _timing_event(self, ts: float, is_command: int, counter: int) -> None:
@@ -180,17 +183,13 @@ class ReportSeries:
         core, ts, k = self.core, msg.timestamp, self._samples
         self._samples += 1
         x = core.position_m
-        env = self.envelopes
-        env["x"].add(ts, x)
-        env["states"].add(ts, int(core.state))
-        t = math.nan
+        t = xd = math.nan
         if stepped:
             t, xd = core.last_t_s, core.last_reference_m
-            env["xd"].add(ts, xd)
-            env["err_mm"].add(ts, (x - xd) * 1e3)
             if self._first_active is None:
                 self._first_active = (k, t)
             self._last_active = (k, t)
+        self.samples.add((ts, x, xd, (x - xd) * 1e3, int(core.state), core.p1_Pa / BAR_Pa, core.p2_Pa / BAR_Pa))
         self._knots.add(ts, k, t)
         if self._prev_ts is not None:
             dt = ts - self._prev_ts
@@ -202,13 +201,13 @@ class ReportSeries:
     def pair(self, r: Recorded, c: Computed, equal: bool) -> None:
         """Recorded command k against computed command k: their difference, and the computed one where it differs."""
         if equal:
-            self.envelopes["u_diff_mV"].add(r.time_s, 0.0)
+            self.differences.add((r.time_s, 0.0))
             return
         rec, comp = self._decode(self._command_name, r.data), self._decode(self._command_name, c.data)
         if rec and comp:
-            self.envelopes["u_diff_mV"].add(r.time_s, (self._command_V(comp) - self._command_V(rec)) * 1e3)
+            self.differences.add((r.time_s, (self._command_V(comp) - self._command_V(rec)) * 1e3))
         if comp and c.trigger_index is not None:
-            self.envelopes["u_comp"].add(c.time_s, self._command_V(comp))
+            self.computed.add((c.time_s, self._command_V(comp)))
 
     def _command_V(self, sig: dict[str, float]) -> float:
         enable, valve = self._command.enable, self._command.valve_V
@@ -243,14 +242,15 @@ class ReportSeries:
             self._pair_timing(*heapq.heappop(self._events))
         knots_ts, knots_t = self.to_control_time()
 
-        def mapped(name: str, breaks: bool = False) -> tuple[np.ndarray, np.ndarray]:
-            t, y = self.envelopes[name].line(breaks)
+        def mapped(env: Envelope, column: int = 0, breaks: bool = False) -> tuple[np.ndarray, np.ndarray]:
+            t, y = env.line(column, breaks)
             if len(knots_ts) < 2:
                 return np.full(len(t), np.nan), y
             return np.interp(t, knots_ts, knots_t), y
 
-        data: dict[str, Any] = {name: mapped(name) for name in self.envelopes if name != "u_comp"}
-        data["u_comp"] = mapped("u_comp", breaks=True)
+        data: dict[str, Any] = {name: mapped(self.samples, c) for c, name in enumerate(self.SAMPLE_COLUMNS)}
+        data.update(u=mapped(self.commands), u_comp=mapped(self.computed, breaks=True),
+                    u_diff_mV=mapped(self.differences), s_state=mapped(self.states))
         data["activated"] = self.activated()
         data["loop_ms"] = self.loop
         data["latency_us"] = self.latency
