@@ -133,7 +133,10 @@ class BusLink:
         self.command_invalid = False
         #: sequence number (alive counter) of the last encoder frame sent (None before the first)
         self.encoder_counter: int | None = None
+        #: the last encoder frame put on the bus, as a fault hook left it (its counter may not be encoder_counter)
+        self.wire_encoder: can.Message | None = None
         self._cmd_key = codec.key(self.command_message)
+        self._encoder_key = codec.key(self.encoder_message)
         self._limits = {name: {s.name: codec.signal_range(name, s.name) for s in codec.message(name).signals}
                         for name in tx}
         # encoder frame: position, fixed status flags, the counter (codec, here, or off the wire)
@@ -208,8 +211,24 @@ class BusLink:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             raise BusError(f"cannot send on the CAN bus: {exc}") from exc
+        if (msg.arbitration_id, bool(msg.is_extended_id)) == self._encoder_key and not msg.is_error_frame:
+            self.wire_encoder = msg
         if self.recorder is not None:
             self.recorder.tx(msg)
+
+    def wire_counter(self) -> int | None:
+        """The counter the last encoder frame on the bus carried (a fault may have changed it: a daemon that
+        answers what it received echoes this one); None without one or with no counter in the map."""
+        msg = self.wire_encoder
+        if msg is None or (not self._codec_counter and self._counter_key is None):
+            return None
+        if self._codec_counter:
+            return self.codec.counter_in(msg)
+        try:
+            sig = self.codec.message(self.encoder_message).decode(bytes(msg.data), decode_choices=False)
+        except Exception:  # noqa: BLE001 - a frame a fault cut short carries no counter
+            return None
+        return int(sig[self._counter_key]) if self._counter_key in sig else None
 
     # ------------------------------------------------------------------ send
 

@@ -117,8 +117,11 @@ class LockstepLoop:
        EncoderPosition sent is applied at the current instant (Enable 1:
        command, 0: disable), the plant advances exactly one period, and the new
        instant is published: ValveStatus when due (every status_period of
-       simulated time), CylinderPressures (when due), EncoderPosition.  Any
-       other echo is a stale command: ignored and counted.  Where the signal
+       simulated time), CylinderPressures (when due), EncoderPosition.  An
+       echo of the counter the frame carried on the wire matches too: a
+       fault that changed it (counter_repeat, counter_skip) leaves the
+       daemon to answer what it received (latched, with zero and disabled).
+       Any other echo is a stale command: ignored and counted.  Where the signal
        map has no echo, every command matches (the daemon sends one per
        encoder frame; a stale one cannot be told apart).
     3. No matching command within ``lockstep_resend_s`` of wall time: the
@@ -205,7 +208,7 @@ class LockstepLoop:
                 continue
             enable, u = link.command_of(rx)
             echo = link.echo(rx.signals)
-            if echo is not None and echo != link.encoder_counter:
+            if echo is not None and echo != link.encoder_counter and echo != link.wire_counter():
                 stats.stale_commands += 1
                 if not enable:  # a disable is honoured whatever instant it answers (safe state first)
                     core.apply_command(core.t_s, False, 0.0)

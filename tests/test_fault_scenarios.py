@@ -88,6 +88,10 @@ LOCKSTEP = [
     ("duplicate", None, None),
     ("drop_one", None, None),
     ("crc", "e2e_errors", 1.0),              # one instant sent again 5 times: the 5th rejection, 0 ms sim
+    # the same for a repeated counter; latched, the daemon answers the frames it rejects with zero, echoing the
+    # counter they carry, and the emulator takes that echo of what it put on the wire: the run goes on in
+    # simulated time (it waited for the 30 s wall-clock stale timeout)
+    ("counter_repeat", "e2e_errors", 1.0),
     ("dlc", "e2e_errors", 5.0),              # CylinderPressures: the encoder frames keep the clock going
     ("encoder_jump", "estimator_disagreement", 1.0),
     ("encoder_noise", "estimator_disagreement", 20.0),
