@@ -12,11 +12,11 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from hil import __version__
+from hil import __version__, jit
 from hil.resources import DATA_ROOT
 from hil.schema import ConfigError
 
-__all__ = ["SUBCOMMANDS", "build_parser", "main"]
+__all__ = ["PLAIN_KERNELS", "SUBCOMMANDS", "build_parser", "main"]
 
 #: subcommand -> its module in hil.cli, in the order `hil --help` lists them
 SUBCOMMANDS = {"demo": "demo_cmd", "sim": "sim_cmd", "run": "run_cmd", "ctl": "ctl_cmd", "monitor": "monitor_cmd",
@@ -43,8 +43,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+#: subcommands that run the kernels too little to pay for compiling them (hil.jit.prefer_plain)
+PLAIN_KERNELS = ("replay", "report")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PLAIN_KERNELS:
+        jit.prefer_plain()  # before the subcommand's module makes its kernels
     args = build_parser(argv[0] if argv else None).parse_args(argv)
     try:
         return int(args.run(args) or 0)

@@ -89,7 +89,9 @@ class DaemonCore:
         self.deadline_misses = 0  # timer trigger: deadlines that passed without their control step
         self.late_commands = 0    # commands sent more than a period after the frame that triggered them
         self.missed_samples = 0
-        self.sample_periods = 0  # encoder periods by the counter since the first sample: lock-step's clock
+        #: encoder periods by the counter since the first sample: lock-step's clock, and the count real time's
+        #: timebase holds the counter against
+        self.sample_periods = 0
         self.spool_feedback_V = 0.0
         self._u_sent_V = 0.0  # the last command sent, V
         self._u_window_V = self.supervisor.u_window_V  # widened by every command sent (the valve check's window)
@@ -322,8 +324,8 @@ class DaemonCore:
             # 0: a whole turn (the codec rejected the repeat in between) or, without E2E, a repeated frame
             steps = (counter - self.last_counter) % self._counter_modulus
             if self._real_time:  # encoder_time_s is set wherever last_counter is
-                steps = self.timebase.unwrapped(steps, x, now_s, self.encoder_time_s)
-                if not self.timebase.plausible(steps, now_s, self.encoder_time_s):
+                steps = self.timebase.unwrapped(steps, x, now_s, self.encoder_time_s, self.sample_periods)
+                if not self.timebase.plausible(steps, now_s, self.encoder_time_s, self.sample_periods):
                     # ignored as if lost: the next frame's counter step counts from the last accepted one
                     self.codec.reject(self.encoder_message, "counter_ahead")
                     self._e2e_reject(now_s)

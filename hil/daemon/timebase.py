@@ -35,13 +35,13 @@ class EncoderTimebase:
         self.ahead_s = ahead_s
         #: the estimator's predicted position after k periods, and the disagreement fault bound over k periods
         self.predicted_m, self.fault_bound_m = predicted_m, fault_bound_m
-        self._sample_periods = 0            # encoder periods by the counter since the first frame
         self._offset_base_s: float | None = None  # arrival minus counter time of the fastest frames: the baseline
         self._offset_frames = 0
 
-    def unwrapped(self, steps: int, x_m: float, now_s: float, last_arrival_s: float) -> int:
+    def unwrapped(self, steps: int, x_m: float, now_s: float, last_arrival_s: float, sample_periods: int) -> int:
         """The periods since the last accepted sample, from a counter step of ``steps`` modulo the counter's
-        range (real time): which whole turns the step hides.
+        range (real time): which whole turns the step hides.  ``sample_periods``: the encoder periods the
+        counter has counted since the first sample (the core's DaemonCore.sample_periods).
 
         Before the transport baseline is known (the first CLOCK_LEARN_FRAMES frames): the arrival gap since the
         last frame; a turn needs all but a quarter of it in the gap beyond the step.  After: the most the
@@ -57,7 +57,7 @@ class EncoderTimebase:
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
             turns = int(((now_s - last_arrival_s) / period - steps) / modulus + 0.25)
             return steps + turns * modulus if turns > 0 else steps
-        most = int((now_s + self.ahead_s - base) / period) - self._sample_periods
+        most = int((now_s + self.ahead_s - base) / period) - sample_periods
         first = steps or modulus
         if first > most:
             return steps  # ahead of the clock: plausible() judges it
@@ -76,13 +76,13 @@ class EncoderTimebase:
             return best
         return chosen
 
-    def plausible(self, steps: int, now_s: float, last_arrival_s: float) -> bool:
+    def plausible(self, steps: int, now_s: float, last_arrival_s: float, sample_periods: int) -> bool:
         """The counter against the clock (real time): the periods the counter claims, against the arrival
         time, may fall behind (a frame sent late) but not run ahead of the transport baseline by more than
         ``daemon.stall_detect_s`` (a counter skipping on its own: frames arrive 1 ms apart and claim 2).  The
         baseline is the arrival minus the counter time of the first frames' fastest, then follows at most
         CLOCK_FOLLOW_RATE (a sensor clock's drift)."""
-        claimed = self._sample_periods + (steps or 1)
+        claimed = sample_periods + (steps or 1)
         offset = now_s - claimed * self.period_s
         base = self._offset_base_s
         if base is None or self._offset_frames < CLOCK_LEARN_FRAMES:
@@ -93,5 +93,4 @@ class EncoderTimebase:
         else:
             most = CLOCK_FOLLOW_RATE * (now_s - last_arrival_s)
             self._offset_base_s = base + max(-most, min(most, offset - base))
-        self._sample_periods = claimed
         return True
