@@ -148,6 +148,7 @@ def measure(argv: list[str], *, tree: Path = ROOT) -> dict[str, Any]:
 def _snapshot(rev: str, into: Path) -> Path:
     """A source tree of revision ``rev`` of this repository (git archive), for a side-by-side figure."""
     archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
+    into.mkdir(parents=True)
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     return into
 
@@ -156,12 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m hil.tools.bench.replay", description=__doc__.split("\n\n")[0],
         epilog="examples:\n  python -m hil.tools.bench.replay --synthesize 3600 --trace /tmp/hour.log\n"
-               "  python -m hil.tools.bench.replay --trace run.log --report --baseline-rev 63bc26c",
+               "  python -m hil.tools.bench.replay --trace run.log --report --rev HEAD --baseline-rev 648b670",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--trace", type=Path, required=True, metavar="FILE", help="the trace to replay (.log to synthesize)")
     p.add_argument("--synthesize", type=float, metavar="S", help="first write S seconds of closed loop to --trace")
     p.add_argument("--report", action="store_true", help="measure `hil report` too")
     p.add_argument("--baseline-rev", metavar="REV", help="measure a snapshot of this git revision side by side")
+    p.add_argument("--rev", metavar="REV", help="measure a snapshot of this git revision instead of the working tree "
+                                                "(a figure of a commit, whatever is being edited)")
     p.add_argument("--runs", type=int, default=1, help="runs of each measurement (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
@@ -175,9 +178,9 @@ def main(argv: list[str] | None = None) -> int:
         png = Path(tempfile.gettempdir()) / f"bench-report-{os.getpid()}.png"
         commands["report"] = ["report", str(args.trace.resolve()), "--plot", str(png), "--json"]
     with tempfile.TemporaryDirectory() as tmp:
-        trees = {"this tree": ROOT}
+        trees = {"this tree": ROOT} if not args.rev else {args.rev: _snapshot(args.rev, Path(tmp) / "rev")}
         if args.baseline_rev:
-            trees[f"baseline {args.baseline_rev}"] = _snapshot(args.baseline_rev, Path(tmp))
+            trees[f"baseline {args.baseline_rev}"] = _snapshot(args.baseline_rev, Path(tmp) / "baseline")
         for name, argv_ in commands.items():
             for run in range(args.runs):
                 for label, tree in trees.items():
