@@ -33,6 +33,16 @@ def longest_stall_ms(run: dict) -> float:
     return max(daemon, emulator)
 
 
+def assert_rejections_explained(run: dict) -> None:
+    """A real-time run's counter rejections: those the arrival gap explains are counted apart (gap_rejections,
+    docs/reliability.md); beyond them at most one per stall of the emulator (a frame it sent late, then one on
+    time: the counter stepped further than the arrival gap shows), and none without a stall."""
+    rejected = sum(run["frames"]["rejected"].values())
+    unexplained = rejected - run["gap_rejections"]
+    stalls = run["emulator"]["stalls"]["count"]
+    assert 0 <= unexplained <= stalls, (run["frames"]["rejected"], run["gap_rejections"], run["emulator"]["stalls"])
+
+
 def require_private_netns() -> None:
     """IP multicast (udp_multicast profiles) tests must run inside a private network namespace (network rule):
     fail loudly otherwise."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.procs import demo_json, require_private_netns
+from tests.procs import assert_rejections_explained, demo_json, require_private_netns
 
 pytestmark = pytest.mark.netns
 
@@ -24,11 +24,12 @@ def test_sixty_second_real_time_soak_loses_nothing_and_does_not_grow():
     assert run["faults"] == [] and run["state_at_stop"] == "inactive", run["faults"]  # closed loop throughout
     assert run["duration_s"] == pytest.approx(DURATION_S)
     # nothing lost between the processes; samples missed only where the emulator was late and skipped them
-    # (it catches up), and counter rejections only where that gap explains them (docs/reliability.md)
+    # (it catches up), and counter rejections only where that gap or a stall of the emulator explains them
+    # (docs/reliability.md)
     lost = run["frames_lost"]
     assert (lost["ValveCommand"], lost["ControllerStatus"]) == (0, 0), lost
     assert lost["EncoderPosition"] <= run["emulator"]["late_periods"], (lost, run["emulator"]["late_periods"])
-    assert sum(run["frames"]["rejected"].values()) == run["gap_rejections"], run["frames"]["rejected"]
+    assert_rejections_explained(run)
     assert run["emulator"]["frames"]["rejected"] == {}
     # every period stepped: a command sent, or superseded in a stall, or a sample the emulator skipped
     assert run["latency_us"]["n"] + run["superseded_commands"] + run["missed_samples"] >= DURATION_S * 1000

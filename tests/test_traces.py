@@ -636,16 +636,22 @@ def test_candump_lines_give_the_frames_python_can_reads_field_by_field(tmp_path)
         assert {f: getattr(a, f) for f in fields} == {f: getattr(b, f) for f in fields}, (a, b)
 
 
-@pytest.mark.parametrize("jit", [None, "1"], ids=["default-plain", "compiled"])
-def test_replay_runs_the_kernels_plain_unless_asked_and_gets_the_same_bits(jit):
-    """hil replay prefers the plain-Python kernels (hil.jit.prefer_plain: numba's 70 MB for a law stepped once
-    per sample); VCCS_HIL_JIT=1 compiles them; the commands are the golden ones either way."""
+@pytest.mark.parametrize("command, jit, compiled", [("report", None, False), ("report", "1", True),
+                                                     ("replay", None, True), ("replay", "0", False)],
+                         ids=["report", "report-compiled", "replay", "replay-plain"])
+def test_report_runs_the_kernels_plain_unless_asked_and_gets_the_same_bits(command, jit, compiled, tmp_path):
+    """hil report prefers the plain-Python kernels (hil.jit.prefer_plain: numba's 70 MB for a law stepped once
+    per sample), hil replay compiles them; VCCS_HIL_JIT decides where it is set; the commands are the golden
+    ones either way."""
     env = {k: v for k, v in os.environ.items() if k != "VCCS_HIL_JIT"} | ({"VCCS_HIL_JIT": jit} if jit else {})
-    code = ("import json, sys; from hil.cli.main import main; status = main(['replay', sys.argv[1], '--json']); "
+    extra = ["--plot", str(tmp_path / "r.png")] if command == "report" else []
+    code = ("import json, sys; from hil.cli.main import main; status = main(sys.argv[1:] + ['--json']); "
             "print(json.dumps({'numba': 'numba' in sys.modules, 'status': status}))")
-    proc = subprocess.run([sys.executable, "-c", code, str(REFERENCE)], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code, command, str(REFERENCE), *extra], capture_output=True,
+                          text=True, env=env, cwd=ROOT, timeout=300)
     out, tail = proc.stdout.strip().rsplit("\n", 1)
     replayed, process = json.loads(out), json.loads(tail)
-    assert process == {"numba": jit == "1", "status": 0}, proc.stderr
-    assert replayed["recorded_run"]["commands_sha256_equal"] and replayed["mismatches"] == 0
+    assert process == {"numba": compiled, "status": 0}, proc.stderr
+    assert replayed["mismatches"] == 0 and replayed["commands_compared"] == COMMANDS
+    if command == "replay":
+        assert replayed["recorded_run"]["commands_sha256_equal"]

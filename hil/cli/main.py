@@ -43,8 +43,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-#: subcommands that run the kernels too little to pay for compiling them (hil.jit.prefer_plain)
-PLAIN_KERNELS = ("replay", "report")
+#: subcommands that run the kernels too little to pay for compiling them (hil.jit.prefer_plain): the report
+#: steps the law once per sample and draws; numba and its cache would take 70 of its 110 MB (`hil replay`
+#: keeps them: a tenth faster on a long trace, within its 200 MB)
+PLAIN_KERNELS = ("report",)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
