@@ -31,10 +31,10 @@ _used = False  # a kernel or an array was made: ENABLED is fixed from then on (t
 
 
 def prefer_plain() -> None:
-    """For a process that runs the kernels too little to pay for numba - `hil report` steps the daemon's law
-    once per sample (1.1 us compiled, 8 us plain), but numba and its cache take 70 MB and its import a second
-    or two: the plain Python of the same source (the same bits), unless ``VCCS_HIL_JIT`` says otherwise or a
-    kernel was already made (in-process callers, e.g. the tests, keep what they have)."""
+    """For a process that runs the kernels too little to pay for numba - `hil replay` and `hil report` step the
+    daemon's law once per sample (1.1 us compiled, 8 us plain), but numba and its cache take 70 MB and its
+    import a second or two: the plain Python of the same source (the same bits), unless ``VCCS_HIL_JIT`` says
+    otherwise or a kernel was already made (in-process callers, e.g. the tests, keep what they have)."""
     global ENABLED
     if not _ASKED and not _used:
         ENABLED = False

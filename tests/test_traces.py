@@ -637,12 +637,11 @@ def test_candump_lines_give_the_frames_python_can_reads_field_by_field(tmp_path)
 
 
 @pytest.mark.parametrize("command, jit, compiled", [("report", None, False), ("report", "1", True),
-                                                     ("replay", None, True), ("replay", "0", False)],
-                         ids=["report", "report-compiled", "replay", "replay-plain"])
-def test_report_runs_the_kernels_plain_unless_asked_and_gets_the_same_bits(command, jit, compiled, tmp_path):
-    """hil report prefers the plain-Python kernels (hil.jit.prefer_plain: numba's 70 MB for a law stepped once
-    per sample), hil replay compiles them; VCCS_HIL_JIT decides where it is set; the commands are the golden
-    ones either way."""
+                                                     ("replay", None, False), ("replay", "1", True)],
+                         ids=["report", "report-compiled", "replay", "replay-compiled"])
+def test_replay_runs_the_kernels_plain_unless_asked_and_gets_the_same_bits(command, jit, compiled, tmp_path):
+    """hil replay and hil report prefer the plain-Python kernels (hil.jit.prefer_plain: numba's 70 MB for a law
+    stepped once per sample); VCCS_HIL_JIT=1 compiles them; the commands are the golden ones either way."""
     env = {k: v for k, v in os.environ.items() if k != "VCCS_HIL_JIT"} | ({"VCCS_HIL_JIT": jit} if jit else {})
     extra = ["--plot", str(tmp_path / "r.png")] if command == "report" else []
     code = ("import json, sys; from hil.cli.main import main; status = main(sys.argv[1:] + ['--json']); "

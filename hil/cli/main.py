@@ -43,10 +43,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-#: subcommands that run the kernels too little to pay for compiling them (hil.jit.prefer_plain): the report
-#: steps the law once per sample and draws; numba and its cache would take 70 of its 110 MB (`hil replay`
-#: keeps them: a tenth faster on a long trace, within its 200 MB)
-PLAIN_KERNELS = ("report",)
+#: subcommands that run the kernels too little to pay for compiling them (hil.jit.prefer_plain): they step the
+#: law once per sample; numba and its cache would take 70 of their 110 MB, and its import more time than the
+#: compiled law saves (a 200,000-frame replay: 11.2 s CPU plain, 11.9 s compiled, in paired runs)
+PLAIN_KERNELS = ("replay", "report")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,7 +4,8 @@ Each command runs as a child process of its own, measured from outside (wall
 clock; peak resident memory from the kernel's rusage of that child), on the
 tree it is run from and, with ``--baseline-rev REV``, side by side on a
 snapshot of another revision (``git archive``), alternating, so both see the
-same machine.  ``--synthesize S`` first writes a trace of S seconds of
+same machine; each tree replays its golden trace once, unmeasured, first (a
+snapshot's numba cache is empty).  ``--synthesize S`` first writes a trace of S seconds of
 closed loop without a bus: the real emulator (plant_emulator.emulator, lock-step)
 and the real daemon core answering each of its frames at once, recorded from
 the daemon's side as `hil run --record` records (candump -L and its sidecar):
@@ -181,6 +182,11 @@ def main(argv: list[str] | None = None) -> int:
         trees = {"this tree": ROOT} if not args.rev else {args.rev: _snapshot(args.rev, Path(tmp) / "rev")}
         if args.baseline_rev:
             trees[f"baseline {args.baseline_rev}"] = _snapshot(args.baseline_rev, Path(tmp) / "baseline")
+        for label, tree in trees.items():  # once unmeasured: numba's cache beside a snapshot's sources filled
+            golden = tree / "tests" / "data" / "lockstep_ardsc_case2.blf"
+            if golden.is_file():
+                print(f"warming up {label} ...", file=sys.stderr, flush=True)
+                measure(["replay", str(golden)], tree=tree)
         for name, argv_ in commands.items():
             for run in range(args.runs):
                 for label, tree in trees.items():
