@@ -1,7 +1,7 @@
 """Replay and report of a long trace: wall time and peak memory of `hil replay` and `hil report`.
 
 Each command runs as a child process of its own, measured from outside (wall
-clock; peak resident memory from the kernel's rusage of that child), on the
+clock, CPU time) and by itself (its peak resident memory, VmHWM), on the
 tree it is run from and, with ``--baseline-rev REV``, side by side on a
 snapshot of another revision (``git archive``), alternating, so both see the
 same machine; each tree replays its golden trace once, unmeasured, first (a
@@ -127,23 +127,36 @@ def synthesize(path: Path, duration_s: float, *, controller: str = "ardsc", case
             "wall_s": round(time.perf_counter() - wall0, 1), "steady": summary["steady"]}
 
 
+#: run as the measured child: `hil ARGV`, then its own peak resident memory (VmHWM: the high-water mark of its
+#: memory since exec) to the file ``sys.argv[1]``.  Measured from outside, a child's rusage counts what it
+#: held as a fork of the parent before exec (this benchmark's numba and all: 176 MB for a 41 MB replay)
+_CHILD = ("import atexit, runpy, sys; out = sys.argv.pop(1); "
+          "atexit.register(lambda: open(out, 'w').write(next(line for line in open('/proc/self/status') "
+          "if line.startswith('VmHWM')))); "
+          "sys.argv[0] = 'hil'; runpy.run_module('hil.cli.main', run_name='__main__')")
+
+
 def measure(argv: list[str], *, tree: Path = ROOT) -> dict[str, Any]:
-    """Run ``python -m hil.cli.main ARGV`` on the source tree ``tree``: wall and CPU s (the CPU time is the
-    steadier figure on a shared machine), peak RSS MB, exit status, its JSON."""
+    """Run ``hil ARGV`` on the source tree ``tree``: wall and CPU s (the CPU time is the steadier figure on a
+    shared machine), peak RSS MB (the child's own high-water mark), exit status, its JSON."""
     env = dict(os.environ, PYTHONPATH=str(tree))
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli.main", *argv], cwd=tree, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    out = proc.stdout.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    with tempfile.NamedTemporaryFile("r", suffix=".hwm") as hwm:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-c", _CHILD, hwm.name, *argv], cwd=tree, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        out = proc.stdout.read()
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        line = hwm.read()
+    peak_kB = int(line.split()[1]) if line.startswith("VmHWM") else None
     try:
         result = json.loads(out)
     except ValueError:
         result = None
     return {"wall_s": round(wall, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
-            "peak_rss_MB": round(usage.ru_maxrss / 1024, 1), "exit_status": proc.returncode, "result": result}
+            "peak_rss_MB": round(peak_kB / 1024, 1) if peak_kB is not None else None,
+            "exit_status": proc.returncode, "result": result}
 
 
 def _snapshot(rev: str, into: Path) -> Path:
