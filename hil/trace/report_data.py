@@ -82,7 +82,6 @@ class ReportSeries:
         self.states = Envelope()       # recorded status frames' lifecycle state
         self.loop = DurationHistogram(max_us=LOOP_HISTOGRAM_MAX_US, resolution_us=LOOP_RESOLUTION_US)
         self.latency = DurationHistogram(max_us=LATENCY_HISTOGRAM_MAX_US, resolution_us=LATENCY_RESOLUTION_US)
-        self.backwards_intervals = 0  # encoder inter-arrivals below 0 (a clock going backwards), drawn as 0
         self.lifecycle: dict[int, None] = {}  # status states in order of appearance
         self._knots = _Knots()
         self._samples = 0
@@ -191,11 +190,8 @@ class ReportSeries:
             self._last_active = (k, t)
         self.samples.add((ts, x, xd, (x - xd) * 1e3, int(core.state), core.p1_Pa / BAR_Pa, core.p2_Pa / BAR_Pa))
         self._knots.add(ts, k, t)
-        if self._prev_ts is not None:
-            dt = ts - self._prev_ts
-            if dt < 0.0:
-                self.backwards_intervals += 1
-            self.loop.record(max(dt, 0.0))
+        if self._prev_ts is not None:  # a clock going backwards (counted by the replay's tally) draws as 0
+            self.loop.record(max(ts - self._prev_ts, 0.0))
         self._prev_ts = ts
 
     def pair(self, r: Recorded, c: Computed, equal: bool) -> None:
@@ -254,7 +250,5 @@ class ReportSeries:
         data["activated"] = self.activated()
         data["loop_ms"] = self.loop
         data["latency_us"] = self.latency
-        data["backwards_intervals"] = self.backwards_intervals
         data["lifecycle"] = list(self.lifecycle)
-        data["samples"] = self._samples
         return data
