@@ -49,7 +49,7 @@ import can
 from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
-from hil.trace.candump import candump_line
+from hil.trace.candump import candump_frames
 
 __all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
            "read_trace", "Trace"]
@@ -312,71 +312,13 @@ class _QuietCanLogs(logging.Handler):
             logger.propagate = propagate
 
 
-#: what reading a text trace may raise: a line that is no frame, or a file that cannot be read on
-_TEXT_ERRORS = (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeError, EOFError, OSError, zlib.error,
-                gzip.BadGzipFile)
-
-
-def _stopped_at(exc: BaseException, number: int, text: str, gz: bool) -> Problem:
-    """The problem that ended the reading of a text trace at line ``number`` (``text``)."""
-    if isinstance(exc, (EOFError, gzip.BadGzipFile, zlib.error)) or (isinstance(exc, OSError) and gz):
-        return Problem("truncated" if isinstance(exc, EOFError) else "garbled", f"line {number}",
-                       f"compressed stream broken: {_reason(exc)}; reading stopped there")
-    if text and not text.endswith("\n"):
-        return _cut_line(number, text)
-    return Problem("garbled", f"line {number}",
-                   f"cannot parse line {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there")
-
-
-def _keep_problems(trace: TraceStream, garbled: list[Problem]) -> None:
-    """The problems of a text trace into ``trace.problems``: the first MAX_PROBLEMS, then one line for the rest."""
-    trace.problems.extend(garbled[:MAX_PROBLEMS])
-    if len(garbled) > MAX_PROBLEMS:
-        rest = garbled[MAX_PROBLEMS:]
-        trace.problems.append(Problem(rest[0].kind, f"{rest[0].position} to {rest[-1].position}",
-                                      f"{len(rest)} more lines like the above"))
-
-
-def _candump_file_frames(trace: TraceStream, raw: Any, gz: bool) -> Iterator[tuple[can.Message, int]]:
-    """candump -L, a line at a time without python-can's reader (hil.trace.candump): the problems those of
-    any text trace (:func:`_text_frames`), a third of the time per line."""
-    garbled: list[Problem] = []
-    number, text, finite, parse = 0, "", math.isfinite, candump_line
-    try:
-        for number, text in enumerate(raw, 1):
-            msg = parse(text)
-            if msg is None:
-                continue  # blank
-            if text[-1:] != "\n":  # a frame python-can would make of a part of a line
-                garbled.append(_cut_line(number, text))
-                continue
-            if not finite(msg.timestamp):
-                garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
-                continue
-            yield msg, number
-    except _TEXT_ERRORS as exc:  # at the line parsed, or (the file) after the last line read: as python-can's
-        garbled.append(_stopped_at(exc, number, text, gz))
-        if not trace.count and number <= 1:
-            raw.close()
-            raise TraceError(trace.path, f"line {number}", f"not a .log trace: {garbled[-1].message}") from None
-    else:
-        if text and not text.endswith("\n") and not any(p.fatal for p in garbled):
-            garbled.append(Problem("note", f"line {number}", "last line has no newline: the file may have been cut there"))
-    finally:
-        raw.close()
-    _keep_problems(trace, garbled)
-
-
 def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
     path, suffix = trace.path, trace.suffix
     raw = gzip.open(path, "rt", encoding="utf-8", errors="replace") if gz else \
         open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 - the reader closes it
-    if suffix == ".log":
-        yield from _candump_file_frames(trace, raw, gz)
-        return
     lines = _Lines(raw, str(path))
     ignorable = _IGNORABLE[suffix]
-    reader = MESSAGE_READERS[suffix](lines)
+    reader = candump_frames(lines) if suffix == ".log" else MESSAGE_READERS[suffix](lines)
     garbled: list[Problem] = []
     asc_blocks = {"begin": 0, "end": 0}
 
@@ -406,11 +348,19 @@ def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, in
                 garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
                 continue
             yield msg, number
-    except _TEXT_ERRORS as exc:
+    except (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeError, EOFError, OSError,
+            zlib.error, gzip.BadGzipFile) as exc:
         taken = lines.take()
         check_skipped(taken[:-1])
         number, text = taken[-1] if taken else (lines.line, lines.last_text)
-        garbled.append(_stopped_at(exc, number, text, gz))
+        if isinstance(exc, (EOFError, gzip.BadGzipFile, zlib.error)) or (isinstance(exc, OSError) and gz):
+            garbled.append(Problem("truncated" if isinstance(exc, EOFError) else "garbled", f"line {number}",
+                                   f"compressed stream broken: {_reason(exc)}; reading stopped there"))
+        elif text and not text.endswith("\n"):
+            garbled.append(_cut_line(number, text))
+        else:
+            garbled.append(Problem("garbled", f"line {number}",
+                                   f"cannot parse line {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there"))
         if not trace.count and number <= 1 + (suffix == ".csv"):
             lines.close()
             raise TraceError(path, f"line {number}", f"not a {suffix} trace: {garbled[-1].message}") from None
@@ -424,7 +374,11 @@ def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, in
     if suffix == ".asc" and asc_blocks["begin"] > asc_blocks["end"] and not any(p.fatal for p in garbled):
         garbled.append(Problem("truncated", "end of file",
                                "no 'End TriggerBlock': the recording was cut off (writer never stopped)"))
-    _keep_problems(trace, garbled)
+    trace.problems.extend(garbled[:MAX_PROBLEMS])
+    if len(garbled) > MAX_PROBLEMS:
+        rest = garbled[MAX_PROBLEMS:]
+        trace.problems.append(Problem(rest[0].kind, f"{rest[0].position} to {rest[-1].position}",
+                                      f"{len(rest)} more lines like the above"))
 
 
 def _cut_line(number: int, text: str) -> Problem:
