@@ -253,6 +253,7 @@ class BusLink:
             counter = self.codec.sent_counter(msg)
         if self.publishing:  # a frame built while catching up is never answered: no latency slot for it
             self.latency.sent(counter, self.clock())
+        self.wire_encoder = None  # this instant's frame, once on the wire (a fault may drop it): not the last one
         self._out(name, msg)
         self.encoder_counter = counter
         return counter

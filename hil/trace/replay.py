@@ -347,9 +347,9 @@ def _cyclic_gc_paused() -> Iterator[None]:
     """A replay allocates and frees a few objects per frame (frames, payloads, tuples), none of them in
     reference cycles: reference counting frees them.  Python's cyclic collector still walks its young
     generations every 700 allocations and, now and then, every object of the process (numpy, numba,
-    cantools: hundreds of thousands): 20 % of a replay's time.  So the objects alive before the replay are
-    frozen (never walked again) and the collector runs explicitly, every GC_EVERY_FRAMES frames, over what
-    the replay allocated (a few microseconds); both are restored afterwards."""
+    cantools: hundreds of thousands): about a seventh of a replay's time, in paired runs.  So the objects
+    alive before the replay are frozen (never walked again) and the collector runs explicitly, every
+    GC_EVERY_FRAMES frames, over what the replay allocated (a few microseconds); both are restored afterwards."""
     was_enabled = gc.isenabled()
     gc.collect()
     gc.freeze()
