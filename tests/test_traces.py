@@ -29,10 +29,10 @@ from hil.schema import load_yaml
 from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
-from hil.trace.reader import FORMATS, TraceError, meta_path, read_meta, read_trace
+from hil.trace.reader import FORMATS, TraceError, TraceStream, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
 from hil.trace.replay import replay_settings, run_core
-from hil.trace.play import compare_live, play_to_bus
+from hil.trace.play import live_match, play_to_bus, recorded_commands
 from hil.trace.compare import compare, result
 from tests.procs import ROOT, hil, require_private_netns
 
@@ -448,9 +448,8 @@ def test_missing_file_and_unknown_format(tmp_path, capsys):
 
 def test_to_bus_virtual_live_daemon_in_process(tmp_path):
     """The recorded sensor frames played onto a virtual bus in real time: the live daemon commands the same."""
-    trace = read_trace(REFERENCE)
     settings = replay_settings(REFERENCE)
-    replayed = run_core(trace, settings)
+    replayed = run_core(TraceStream(REFERENCE), settings, keep=False)  # the player and the match read it again
     profile = {"interface": "virtual", "channel": f"hil-traces-{os.getpid()}"}
     cfg = replace(settings.cfg, bus=profile)
     core = DaemonCore(cfg, Codec(cfg.dbc_path), make_controller(cfg.controller), duration_s=settings.duration_s)
@@ -458,8 +457,8 @@ def test_to_bus_virtual_live_daemon_in_process(tmp_path):
     player_bus = open_bus(profile, [(codec.frame_id(n), False) for n in ("ValveCommand", "ControllerStatus")])
     runner = BusRunner(core, open_bus(profile, core.receive_ids), recorder=TraceRecorder(tmp_path / "live.blf"))
     played = {}
-    player = threading.Thread(target=lambda: played.update(res=play_to_bus(
-        trace, replayed.received, player_bus, replayed.core, wait_s=10.0, expected_commands=len(replayed.recorded))))
+    match = live_match(replayed)
+    player = threading.Thread(target=lambda: played.update(res=play_to_bus(replayed, player_bus, match, wait_s=10.0)))
     player.start()
     try:
         assert runner.run() == 0       # main thread: the runner installs signal handlers
@@ -467,23 +466,39 @@ def test_to_bus_virtual_live_daemon_in_process(tmp_path):
         player.join(timeout=30)
         player_bus.shutdown()
     res = played["res"]
-    assert res.controller_seen and res.send_errors == 0
-    live = compare_live(replayed, res.commands)
+    assert res.controller_seen and res.send_errors == 0 and res.sent == sum(replayed.tally.counts()["frames_received"].values())
+    live = match.summary()
     assert (live["commands_compared"], live["mismatches"], live["not_heard"]) == (COMMANDS, 0, 0), live["first_mismatch"]
     assert runner.summary()["commands_sha256"] == read_meta(REFERENCE)["result"]["commands_sha256"]
+
+
+def _heard(replayed, heard, window=256):
+    match = live_match(replayed, window=window)
+    for data in heard:
+        match.hear(data)
+    return match.summary()
 
 
 def test_live_comparison_tolerates_unheard_commands_not_wrong_ones():
     replayed = run_core(read_trace(REFERENCE), replay_settings(REFERENCE))
     recorded = [bytes(replayed.trace.frames[i].data) for i in replayed.recorded]
+    assert [r.data for r in recorded_commands(replayed)] == recorded
     heard = [d for k, d in enumerate(recorded) if k % 7 != 3]           # a listener that missed some
-    live = compare_live(replayed, heard)
-    assert (live["mismatches"], live["not_heard"]) == (0, len(recorded) - len(heard))
+    live = _heard(replayed, heard)
+    assert (live["mismatches"], live["not_heard"], live["commands_recorded"]) == \
+        (0, len(recorded) - len(heard), len(recorded))
     wrong = list(heard)
     wrong[500] = bytes(8)
-    live = compare_live(replayed, wrong)
+    live = _heard(replayed, wrong)
     assert live["mismatches"] == 1 and live["first_mismatch"]["heard_index"] == 500
-    assert compare_live(replayed, [])["commands_compared"] == 0
+    k = live["first_mismatch"]["command_index"]
+    assert live["first_mismatch"]["frame_index"] == replayed.recorded[k]
+    assert live["first_mismatch"]["position"] == replayed.trace.where(replayed.recorded[k])
+    assert _heard(replayed, [])["commands_compared"] == 0
+    gap = recorded[:100] + recorded[120:]                             # 20 unheard in a row: beyond a window of 10
+    assert _heard(replayed, gap, window=10)["mismatches"] > 0 and _heard(replayed, gap)["mismatches"] == 0
+    extra = _heard(replayed, recorded + recorded[-1:])
+    assert extra["mismatches"] == 1 and extra["first_mismatch"]["reason"] == "more commands than the recording has"
 
 
 # --------------------------------------------------- processes (netns)
@@ -604,7 +619,6 @@ def test_commands_without_an_answer_are_given_up_on_in_order_and_counted():
 
 
 def test_a_trace_without_commands_replays_streamed_with_every_command_a_mismatch(tmp_path):
-    from hil.trace.reader import TraceStream
     frames = [m for m in read_trace(DATA / "lockstep_rc_case2.log").frames if m.is_rx]
     path = tmp_path / "sensors_only.log"
     write_trace(path, frames)

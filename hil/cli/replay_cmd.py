@@ -18,9 +18,9 @@ from typing import Any
 from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import non_negative, positive, print_json, results_table
 from hil.control import LAWS
-from hil.trace.reader import FORMATS, TraceError, TraceStream, read_trace
+from hil.trace.reader import FORMATS, TraceError, TraceStream
 from hil.trace.replay import ReplayObserver, ReplayRun, replay_settings, run_core
-from hil.trace.play import compare_live, play_to_bus
+from hil.trace.play import live_match, play_to_bus
 from hil.trace.compare import result
 
 __all__ = ["EXIT_BUS", "EXIT_MISMATCH", "EXIT_OK", "EXIT_UNREADABLE", "add_parser", "load", "load_or_say_why",
@@ -73,26 +73,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def load(args: argparse.Namespace, keep: bool,
+def load(args: argparse.Namespace,
          observer: ReplayObserver | None = None) -> tuple[ReplayRun | None, int, str | None]:
-    """Read and replay the trace: (run, exit status so far, error message).  ``keep``: the whole trace and
-    every command in memory (--to-bus plays them); else streamed, in bounded memory, ``observer`` (the report's
-    series) told of every frame as it passes."""
+    """Read and replay the trace, streamed in bounded memory: (run, exit status so far, error message);
+    ``observer`` (the report's series) is told of every frame as it passes."""
     try:
         settings = replay_settings(args.trace, config=args.config, controller=args.controller, gains=args.gains,
                                    lockstep=args.lockstep, duration_s=args.duration, trigger=args.trigger,
                                    use_meta=not args.no_meta)
-        source = read_trace(args.trace) if keep else TraceStream(args.trace)
-        return run_core(source, settings, tolerance_V=args.tolerance_V, keep=keep, observer=observer), EXIT_OK, None
+        return run_core(TraceStream(args.trace), settings, tolerance_V=args.tolerance_V, keep=False,
+                        observer=observer), EXIT_OK, None
     except TraceError as exc:
         return None, EXIT_UNREADABLE, str(exc)
 
 
-def load_or_say_why(args: argparse.Namespace, prog: str, keep: bool, observer: ReplayObserver | None = None):
+def load_or_say_why(args: argparse.Namespace, prog: str, observer: ReplayObserver | None = None):
     """The replayed trace, or (None, exit status) after telling the user why it could not be read."""
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format=f"{prog}: %(levelname)s %(name)s (replayed core): %(message)s")
-    replay, status, error = load(args, keep, observer)
+    replay, status, error = load(args, observer)
     if replay is None:
         if args.json:
             print_json({"trace": str(args.trace), "error": error, "exit_status": status})
@@ -109,7 +108,7 @@ def say_problems(replay, out: dict, prog: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    replay, status = load_or_say_why(args, "hil replay", keep=args.to_bus)
+    replay, status = load_or_say_why(args, "hil replay")
     if replay is None:
         return status
     out = result(replay, args.tolerance_V)
@@ -141,11 +140,11 @@ def _to_bus(args: argparse.Namespace, replay: ReplayRun, out: dict[str, Any]) ->
         print(f"hil replay: {exc}", file=sys.stderr)
         return EXIT_BUS
     try:
-        played = play_to_bus(replay.trace, replay.received, bus, core, wait_s=args.wait,
-                             expected_commands=len(replay.recorded), rate=args.rate)
+        match = live_match(replay, args.tolerance_V)
+        played = play_to_bus(replay, bus, match, wait_s=args.wait, rate=args.rate)
     finally:
         bus.shutdown()
-    live = compare_live(replay, played.commands, args.tolerance_V)
+    live = match.summary()
     live.update({"frames_sent": played.sent, "send_errors": played.send_errors,
                  "error_frames_not_sent": played.skipped_error_frames, "wall_s": played.wall_s,
                  "controller_seen": played.controller_seen, "rate": args.rate, "bus": profile})

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.trace.report_data import ReportSeries
 
     gathered = ReportSeries()
-    replay, status = load_or_say_why(args, "hil report", keep=False, observer=gathered)
+    replay, status = load_or_say_why(args, "hil report", observer=gathered)
     if replay is None:
         return status
     out = result(replay, 0.0)
