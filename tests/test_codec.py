@@ -627,6 +627,60 @@ def test_unsupported_dbc_features_refused(tmp_path):
     Codec(crc_not_in_byte_0, e2e={"M1": False})  # fine without E2E
 
 
+# ------------------------------------------------ alive counter without a CRC
+
+#: A rig's valve frame: a 4-bit alive counter in the low nibble of byte 0, no CRC (issue 14's first rule).
+_COUNTER_ONLY = PREAMBLE + """BO_ 512 Cmd: 4 A
+ SG_ Alive : 0|4@1+ (1,0) [0|15] "-" B
+ SG_ Demand : 8|16@1- (0.001,0) [-10|10] "V" B
+"""
+
+
+def _counter_only(tmp_path, **kw) -> Codec:
+    path = tmp_path / "counter_only.dbc"
+    path.write_text(_COUNTER_ONLY)
+    return Codec(path, e2e={"Cmd": (None, "Alive")}, **kw)
+
+
+def test_counter_without_crc_is_filled_by_the_sender_and_checked_by_the_receiver(tmp_path):
+    tx, rx = _counter_only(tmp_path), _counter_only(tmp_path)
+    assert tx.e2e_enabled("Cmd") and not tx.has_crc("Cmd") and tx.counter_modulus("Cmd") == 16
+    frames = [tx.encode("Cmd", {"Demand": 1.5}) for _ in range(40)]
+    assert [f.data[0] & 0x0F for f in frames] == [k % 16 for k in range(40)]   # it cycles, 15 -> 0
+    assert all(rx.decode(f) == ("Cmd", {"Alive": k % 16, "Demand": 1.5}) for k, f in enumerate(frames))
+    assert rx.decode(frames[-1]) is None                                       # the same frame again
+    assert rx.decode(tx.encode("Cmd", {"Demand": 0.0})) is not None            # the next: accepted
+    tx.encode("Cmd", {"Demand": 0.0})                                          # one lost
+    assert rx.decode(tx.encode("Cmd", {"Demand": 0.0})) is None
+    assert rx.rejected == {("Cmd", "counter_repeat"): 1, ("Cmd", "counter_skip"): 1}
+    with pytest.raises(ValueError, match="Cmd: E2E is off"):
+        Codec(tmp_path / "counter_only.dbc").resealed(frames[0], 3)
+
+
+def test_resealed_frames_carry_the_counter_asked_for_and_a_valid_crc(tmp_path):
+    tx, rx = _counter_only(tmp_path), _counter_only(tmp_path)
+    first = tx.encode("Cmd", {"Demand": -2.0})
+    assert rx.decode(first) is not None
+    again = frame(0x200, tx.resealed(first, 0))                             # stuck at 0
+    ahead = frame(0x200, tx.resealed(first, 17))                            # modulo 16: 1, the next
+    assert rx.decode(again) is None and rx.decode(ahead) == ("Cmd", {"Alive": 1, "Demand": -2.0})
+    e2e_tx, e2e_rx = Codec(DBC), Codec(DBC)
+    msg = e2e_tx.encode("EncoderPosition", {"Position": 0.01})
+    assert e2e_rx.decode(msg) is not None and e2e_tx.has_crc("EncoderPosition")
+    resealed = frame(msg.arbitration_id, e2e_tx.resealed(msg, e2e_tx.counter_in(msg) + 1))
+    assert e2e_rx.decode(resealed) is not None, e2e_rx.rejected                # CRC recomputed
+    stale = frame(msg.arbitration_id, e2e_tx.resealed(msg, e2e_tx.counter_in(msg) + 1))
+    assert e2e_rx.decode(stale) is None and e2e_rx.rejected == {("EncoderPosition", "counter_repeat"): 1}
+
+
+def test_a_counter_without_crc_may_sit_in_byte_0_but_must_be_unsigned(tmp_path):
+    _counter_only(tmp_path)
+    signed = tmp_path / "signed.dbc"
+    signed.write_text(_COUNTER_ONLY.replace("Alive : 0|4@1+", "Alive : 0|4@1-").replace("[0|15]", "[-8|7]"))
+    with pytest.raises(ValueError, match="'Alive' must be an unscaled unsigned signal of >= 2 bits$"):
+        Codec(signed, e2e={"Cmd": (None, "Alive")})
+
+
 # ------------------------------------------------------------------- fuzz
 
 

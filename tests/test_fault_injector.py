@@ -1,6 +1,7 @@
 """The fault scenario parser and the injector, in process: a real PlantCore and BusLink on a virtual bus."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from pathlib import Path
@@ -83,15 +84,15 @@ def test_flood_id_must_not_be_a_dbc_message():
 class Rig:
     """PlantCore + BusLink with an injector on a virtual bus, published by hand one instant at a time."""
 
-    def __init__(self, entries: list[dict]) -> None:
+    def __init__(self, entries: list[dict], cfg=CFG) -> None:
         channel = {"interface": "virtual", "channel": f"fault-injector-{next(_channels)}"}
         self.tx, self.rx = can.Bus(**channel), can.Bus(**channel)
-        self.codec = CFG.make_codec()
-        self.core = PlantCore(CFG)
-        self.link = BusLink(self.codec, self.tx, CFG.signals)
-        self.injector = FaultInjector(parse_scenario(entries, "test.yaml"), codec=self.codec, signals=CFG.signals,
+        self.codec = cfg.make_codec()
+        self.core = PlantCore(cfg)
+        self.link = BusLink(self.codec, self.tx, cfg.signals)
+        self.injector = FaultInjector(parse_scenario(entries, "test.yaml"), codec=self.codec, signals=cfg.signals,
                                       period_s=PERIOD,
-                                      seed=3, full_scale_Pa=CFG.sensors.pressure_full_scale_Pa,
+                                      seed=3, full_scale_Pa=cfg.sensors.pressure_full_scale_Pa,
                                       closed_loop_clock=False)
         self.injector.attach(self.core, self.link)
 
@@ -119,8 +120,8 @@ class Rig:
 def rig(request):
     made = []
 
-    def make(entries):
-        made.append(Rig(entries))
+    def make(entries, cfg=CFG):
+        made.append(Rig(entries, cfg))
         return made[-1]
     yield make
     for r in made:
@@ -168,6 +169,54 @@ def test_duplicate_reorder_and_mangling_as_the_daemon_codec_sees_them(rig):
     # monitor stays at 5 and widens its next step by 2, as AUTOSAR's window: hil.codec.e2e); the repeated 7 is
     # then a step of 2 from 5 and accepted, 9 skips; the skipped 11, and 11 again repeats
     assert rejected == {"counter_repeat": 2, "counter_skip": 5, "crc": 1, "dlc": 1}, rejected
+
+
+#: the emulator's config of each shipped DBC
+SHIPPED = {"vccs": CFG, "rig_example": load_emulator_config(ROOT / "config" / "rig_example" / "emulator.yaml")}
+
+
+def _counter_only_encoder(cfg):
+    """``cfg`` with the encoder frame's E2E reduced to its alive counter (a rig frame without a CRC)."""
+    smap = cfg.signals
+    name = smap.encoder_message
+    e2e = {**smap.e2e, name: dataclasses.replace(smap.e2e[name], crc=None)}
+    return dataclasses.replace(cfg, signals=dataclasses.replace(smap, e2e=e2e))
+
+
+@pytest.mark.parametrize("name", [*SHIPPED, "rig_example counter only"])
+def test_frame_faults_on_the_encoder_are_the_same_rejections_on_every_dbc(rig, name):
+    """The injector alters the counter where the message's E2E has it, with the CRC that goes with it: a
+    repeated counter is a counter_repeat and a skipped one a counter_skip whatever the DBC's layout."""
+    cfg = _counter_only_encoder(SHIPPED["rig_example"]) if name.endswith("counter only") else SHIPPED[name]
+    codec = cfg.make_codec()
+    encoder = codec.key(cfg.signals.encoder_message)
+    with_crc = codec.has_crc(cfg.signals.encoder_message)
+    faults = [{"at_s": 0.002, "fault": "counter_repeat", "count": 1, "frame": cfg.signals.encoder_message},
+              {"at_s": 0.005, "fault": "counter_skip", "count": 1, "frame": cfg.signals.encoder_message}]
+    if with_crc:
+        faults.append({"at_s": 0.008, "fault": "crc", "count": 1, "frame": cfg.signals.encoder_message})
+    r = rig(faults, cfg)
+    for frames in r.publish(11):
+        for m in frames:
+            if (m.arbitration_id, m.is_extended_id) == encoder:
+                codec.decode(m)
+    rejected = {reason: n for (msg, reason), n in codec.rejected.items() if msg == cfg.signals.encoder_message}
+    # counters 0 1 1 3 4 | 6 6 7 | crc 9 10: the 1 repeats, the 3 is then two steps on (a skip); the 6 skips
+    # and the 6 after it repeats; the frame after the CRC error may step two (AUTOSAR's window)
+    assert rejected == {"counter_repeat": 2, "counter_skip": 2, **({"crc": 1} if with_crc else {})}, rejected
+
+
+def test_a_crc_fault_on_a_frame_without_a_crc_is_refused():
+    cfg = _counter_only_encoder(SHIPPED["rig_example"])
+    scenario = parse_scenario([{"at_s": 1.0, "fault": "crc", "frame": "RIG_ENC_POS"}], "s.yaml")
+    with pytest.raises(ConfigError, match=r"s.yaml: faults\[0\].fault: expected a fault the frame can carry: "
+                                          r"RIG_ENC_POS has no E2E CRC in the signal map's e2e section, got 'crc'"):
+        FaultInjector(scenario, codec=cfg.make_codec(), signals=cfg.signals, period_s=PERIOD, seed=1,
+                      full_scale_Pa=250e5)
+    scenario = parse_scenario([{"at_s": 1.0, "fault": "counter_repeat", "frame": "RigPressCap"}], "s.yaml")
+    with pytest.raises(ConfigError, match=r"RigPressCap has no alive counter"):
+        FaultInjector(scenario, codec=cfg.make_codec(), signals=cfg.signals, period_s=PERIOD, seed=1,
+                      full_scale_Pa=250e5)
 
 
 def test_silence_sends_nothing_then_frames_resume(rig):

@@ -60,6 +60,7 @@ class _Msg:
         "extended",
         "dlc",
         "e2e",
+        "seal",
         "byteorder",
         "counter_shift",
         "counter_mask",
@@ -89,7 +90,8 @@ class Codec:
     :param e2e: message name -> whether E2E (CRC + alive counter) is applied
         and checked: ``False``, ``True`` (with the signals ``crc_signal`` and
         ``counter_signal``) or a pair ``(crc signal, counter signal)`` naming
-        that message's own signals.  Messages not named get the default: on
+        that message's own signals, the CRC signal None for an alive counter
+        without a CRC.  Messages not named get the default: on
         when the message has both ``crc_signal`` and ``counter_signal``, off
         otherwise.
     :param max_counter_delta: largest counter step still accepted (1: any
@@ -166,7 +168,7 @@ class Codec:
 
         sig = {s.name: s for s in cm.signals}
         crc_name, counter_name = e2e_wanted if isinstance(e2e_wanted, tuple) else self._e2e_default
-        has_e2e_signals = crc_name in sig and counter_name in sig
+        has_e2e_signals = (crc_name is None or crc_name in sig) and counter_name in sig
         e2e_on = has_e2e_signals if e2e_wanted is None else bool(e2e_wanted)
 
         m = _Msg()
@@ -180,32 +182,19 @@ class Codec:
         m.cycle_time_s = cm.cycle_time / 1000.0 if cm.cycle_time else None
         m.counter_shift = 0
         m.counter_mask = 0
+        m.seal = None
 
         skip_tx: set[str] = set()
         seal = None
         if e2e_on:
             if not has_e2e_signals:
-                raise self._fail(cm, f"E2E requested but signals {crc_name!r}/{counter_name!r} missing "
-                                     f"(it has {', '.join(sig)})")
-            crc = sig[crc_name]
-            cnt = sig[counter_name]
-            byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
-            crc_layout = (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset)
-            if crc_layout != (byte0_shift, 8, False, 1, 0):
-                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
-            cnt_shift = self._shift(cnt, m.dlc)
-            in_byte0 = cnt_shift < 8 if m.byteorder == "little" else cnt_shift + cnt.length > byte0_shift
-            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_byte0 or cnt.length < 2:
-                raise self._fail(
-                    cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits outside byte 0"
-                )
-            modulus = 1 << cnt.length
-            check_counter_params(self._max_counter_delta, modulus)
-            seal = Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
-                        frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
-            m.counter_shift = cnt_shift
-            m.counter_mask = modulus - 1
-            skip_tx = {crc.name, cnt.name}
+                wanted = f"{crc_name!r}/{counter_name!r}" if crc_name is not None else repr(counter_name)
+                raise self._fail(cm, f"E2E requested but signals {wanted} missing (it has {', '.join(sig)})")
+            seal = self._seal(cm, m, sig[crc_name] if crc_name is not None else None, sig[counter_name])
+            m.seal = seal
+            m.counter_shift = seal.counter_shift
+            m.counter_mask = seal.counter_mask
+            skip_tx = {counter_name} if crc_name is None else {crc_name, counter_name}
 
         layouts = []
         for s in cm.signals:
@@ -233,6 +222,28 @@ class Codec:
         m.encode = encoder(m.name, m.tx_signals, frame, self.dbc_path)
         m.decode, m.reset_rx, m.lost_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
         return m
+
+    def _seal(self, cm: cantools.database.Message, m: _Msg, crc: cantools.database.Signal | None,
+              cnt: cantools.database.Signal) -> Seal:
+        """The E2E of message ``m``: the alive counter ``cnt`` and, unless ``crc`` is None (a counter without a
+        CRC, as many rigs' valve and encoder frames carry), the CRC-8 in byte 0 over the ID and the rest."""
+        byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
+        if crc is not None:
+            crc_layout = (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset)
+            if crc_layout != (byte0_shift, 8, False, 1, 0):
+                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
+        cnt_shift = self._shift(cnt, m.dlc)
+        in_byte0 = crc is not None and (cnt_shift < 8 if m.byteorder == "little"
+                                        else cnt_shift + cnt.length > byte0_shift)
+        if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_byte0 or cnt.length < 2:
+            where = " outside byte 0 (the CRC's)" if crc is not None else ""
+            raise self._fail(cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits{where}")
+        modulus = 1 << cnt.length
+        check_counter_params(self._max_counter_delta, modulus)
+        if crc is None:
+            return Seal(cnt_shift, modulus - 1, None, None, None)
+        return Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
+                    frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
 
     @staticmethod
     def _shift(s: cantools.database.Signal, dlc: int) -> int:
@@ -281,8 +292,27 @@ class Codec:
         return m.name if m is not None else "unknown"
 
     def e2e_enabled(self, name: str) -> bool:
-        """Whether E2E (CRC + counter) is applied/checked for ``name``."""
+        """Whether E2E (an alive counter, and a CRC where the profile has one) is applied/checked for ``name``."""
         return self._msg(name).e2e
+
+    def has_crc(self, name: str) -> bool:
+        """Whether frames of ``name`` carry an E2E CRC (E2E on, and not the profile of a counter alone)."""
+        seal = self._msg(name).seal
+        return seal is not None and seal.has_crc
+
+    def resealed(self, msg: can.Message, counter: int) -> bytearray:
+        """The payload of ``msg`` (a frame of an E2E message, of its DLC) with alive counter ``counter`` and the
+        CRC that goes with it, where the profile has one: a frame a sender with that counter would have sent
+        (the fault injector's repeated or skipped counters)."""
+        m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
+        if m.seal is None:
+            raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
+        value = _from_bytes(msg.data, m.byteorder) & ~(m.counter_mask << m.counter_shift)
+        value |= (counter & m.counter_mask) << m.counter_shift
+        data = bytearray(value.to_bytes(m.dlc, m.byteorder))
+        if m.seal.has_crc:
+            data[0] = frame_crc(m.frame_id, data, extended=m.extended)  # byte 0 in either byte order
+        return data
 
     def counter_modulus(self, name: str) -> int | None:
         """Number of alive counter values of an E2E message; None when E2E is off for it."""

@@ -81,13 +81,17 @@ class Layout(NamedTuple):
 
 
 class Seal(NamedTuple):
-    """What the sender of an E2E message adds: the alive counter and the CRC (byte 0)."""
+    """What the sender of an E2E message adds: the alive counter and, in the profile with one, the CRC (byte 0)."""
 
     counter_shift: int
     counter_mask: int   # modulus - 1 (the modulus is a power of two)
-    crc_zero: int       # the frame CRC of an all-zero payload
-    crc_chunks: tuple[tuple[int, int, bytes], ...]  # hil.codec.e2e.frame_crc_chunks of the DLC and byte order
-    crc_shift: int      # position of byte 0 in the frame's integer
+    crc_zero: int | None  # the frame CRC of an all-zero payload; None: a counter without a CRC
+    crc_chunks: tuple[tuple[int, int, bytes], ...] | None  # hil.codec.e2e.frame_crc_chunks of the DLC, byte order
+    crc_shift: int | None  # position of byte 0 in the frame's integer
+
+    @property
+    def has_crc(self) -> bool:
+        return self.crc_chunks is not None
 
 
 class Frame(NamedTuple):
@@ -308,6 +312,7 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
         src.add(2, "c = counter")
         src.add(2, f"counter = (c + 1) & {seal.counter_mask}")
         src.add(2, f"value |= c << {seal.counter_shift}")
+    if seal is not None and seal.has_crc:
         crc = _crc(seal, 8 * frame.dlc)
         src.add(2, f"value |= ({crc}) << {seal.crc_shift}" if seal.crc_shift else f"value |= {crc}")
     if FILL_SLOTS:
@@ -332,7 +337,7 @@ def _crc(seal: Seal, frame_bits: int) -> str:
 
 
 def _tables(seal: Seal | None) -> list[bytes | None]:
-    return [t for _, _, t in seal.crc_chunks] if seal is not None else [None] * 3
+    return [t for _, _, t in seal.crc_chunks] if seal is not None and seal.has_crc else [None] * 3
 
 
 def _no_state() -> None:
@@ -350,7 +355,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
     ``decode(data)`` takes a payload of the DBC length (the codec has checked
     the frame type and DLC) and returns ``{signal: physical value}`` in DBC
     order, or the reason it rejects the payload, in this order: "crc" (E2E
-    CRC), "range" (a raw value outside its DBC limits), "counter_repeat" /
+    CRC, where the profile has one), "range" (a raw value outside its DBC limits), "counter_repeat" /
     "counter_skip" (E2E alive counter: a step of 1..``max_delta`` modulo the
     counter's modulus is OK, any other is named by
     :func:`hil.codec.e2e.classify_counter`, so the verdicts are those of
@@ -367,7 +372,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
     src = _factory("t0, t1, t2, from_bytes, classify, reasons", "decode(data)",
                    [("last", "None"), ("lost", "0")] if seal else [])
     src.add(2, f"value = from_bytes(data, {frame.byteorder!r})")
-    if seal is not None:
+    if seal is not None and seal.has_crc:
         src.add(2, f"if data[0] != {_crc(seal, bits)}:")
         src.add(3, "lost += 1")
         src.add(3, "return 'crc'")

@@ -38,8 +38,9 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
         if seal is not None:
             value |= counter << seal.counter_shift
             counter = (counter + 1) & seal.counter_mask
-            crc = frame_crc(frame.frame_id, _payload(value, frame), extended=frame.extended)
-            value |= crc << seal.crc_shift
+            if seal.has_crc:
+                crc = frame_crc(frame.frame_id, _payload(value, frame), extended=frame.extended)
+                value |= crc << seal.crc_shift
         return can.Message(arbitration_id=frame.frame_id, is_extended_id=frame.extended, dlc=frame.dlc,
                            data=_payload(value, frame), is_fd=False, is_rx=False)
 
@@ -56,7 +57,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
 
     def decode(data: bytes | bytearray) -> dict[str, float] | str:
         nonlocal last, lost
-        if seal is not None and data[0] != frame_crc(frame.frame_id, data, extended=frame.extended):
+        if seal is not None and seal.has_crc and data[0] != frame_crc(frame.frame_id, data, extended=frame.extended):
             lost += 1
             return "crc"
         value = int.from_bytes(data, frame.byteorder)

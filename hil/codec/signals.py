@@ -40,8 +40,10 @@ Sections (each entry ``{message: NAME, signal: NAME, scale: S, offset: O}``):
     when it sees this message (checked at the emulator's start-up).
 ``e2e``
     message name -> ``{crc: NAME, counter: NAME}``: CRC-8 in byte 0 and alive
-    counter (:mod:`hil.codec.e2e`) on that message; every message not named has
-    E2E off (no CRC, no counter checked).
+    counter (:mod:`hil.codec.e2e`) on that message, or ``{counter: NAME}``: the
+    alive counter alone (no CRC; the sender fills it, the receiver rejects a
+    repeat or a skip); every message not named has E2E off (no CRC, no counter
+    checked).
 
 Checked once at start-up (:meth:`SignalMap.check`): every named message and
 signal exists in the DBC (else a :class:`~hil.schema.ConfigError` naming the
@@ -91,10 +93,11 @@ class SignalRef:
 
 @dataclass(frozen=True)
 class E2ESignals:
-    """The CRC-8 (byte 0) and alive counter signals of one E2E-protected message."""
+    """The alive counter and the CRC-8 (byte 0) signals of one E2E-protected message; ``crc`` None: the
+    counter alone (a rig's frame without a CRC still has its repeats and losses caught)."""
 
-    crc: str
     counter: str
+    crc: str | None = None
 
 
 @dataclass(frozen=True)
@@ -207,7 +210,7 @@ class SignalMap:
             return Codec(dbc_path, e2e=self.codec_e2e(names), max_counter_delta=max_counter_delta, database=db)
         except ValueError as exc:
             Codec(dbc_path, e2e=dict.fromkeys(names, False), database=db)  # raises if the DBC itself is the trouble
-            raise ConfigError(self.source, self._key("e2e"), "CRC and alive counter signals the codec can use",
+            raise ConfigError(self.source, self._key("e2e"), "alive counter (and CRC) signals the codec can use",
                               Raw(str(exc))) from None
 
     # -------------------------------------------------------------- checks
@@ -241,7 +244,7 @@ class SignalMap:
             m = message_of(self._key("e2e", name), name)
             sig = {s.name for s in m.signals}
             for what in ("crc", "counter"):
-                if getattr(e, what) not in sig:
+                if getattr(e, what) is not None and getattr(e, what) not in sig:
                     raise ConfigError(self.source, self._key("e2e", name, what),
                                       f"a signal of {name} in {dbc_path} ({', '.join(sorted(sig))})", getattr(e, what))
 

@@ -17,7 +17,6 @@ from typing import Any
 
 import can
 
-from hil.codec.e2e import frame_crc
 from hil.schema import ConfigError
 from plant_emulator.faults.scenario import (
     CounterRepeat, CounterSkip, CrcCorrupt, Delay, Duplicate, EncoderJump, EncoderNoise, EncoderStuck, Exit,
@@ -75,6 +74,14 @@ class FaultInjector:
             if isinstance(entry, FrameFault) and entry.frame not in sent:
                 raise ConfigError(scenario.source, f"faults[{i}].frame",
                                   f"a frame the emulator sends ({', '.join(sorted(sent))})", entry.frame)
+        for i, entry in enumerate(scenario.entries):
+            needs = ("alive counter" if isinstance(entry, (CounterRepeat, CounterSkip)) and
+                     not codec.e2e_enabled(entry.frame) else
+                     "E2E CRC" if isinstance(entry, CrcCorrupt) and not codec.has_crc(entry.frame) else None)
+            if needs is not None:
+                raise ConfigError(scenario.source, f"faults[{i}].fault",
+                                  f"a fault the frame can carry: {entry.frame} has no {needs} in the signal map's "
+                                  f"e2e section", entry.fault)
         for i, entry in enumerate(scenario.entries):
             if isinstance(entry, PressureStuck) and entry.value_Pa is not None and entry.value_Pa > full_scale_Pa:
                 raise ConfigError(scenario.source, f"faults[{i}].value_Pa",
@@ -261,17 +268,17 @@ class FaultInjector:
             data[0] ^= 0xFF
         elif isinstance(e, WrongDlc):
             data = data[:-1]
-        else:  # the alive counter (low nibble of byte 1, hil.codec.e2e), with a valid CRC
-            counter = data[1] & 0x0F
+        else:  # the alive counter where the message's E2E profile has it, with the CRC that goes with it
+            codec = self.link.codec
+            counter = codec.counter_in(msg)
             if isinstance(e, CounterRepeat):  # stuck at the value of the frame before the fault
                 if a.value is None:
-                    a.value = (counter - 1) % 16
+                    a.value = counter - 1
                 new = int(a.value)
             else:                              # each frame one value further ahead: it advances by 2
                 a.value = 1 if a.value is None else a.value + 1
-                new = (counter + int(a.value)) % 16
-            data[1] = (data[1] & 0xF0) | new
-            data[0] = frame_crc(msg.arbitration_id, data)
+                new = counter + int(a.value)
+            data = codec.resealed(msg, new)   # the counter modulo its modulus
         return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                            dlc=len(data), data=data, is_rx=False)
 
