@@ -19,7 +19,7 @@ from hil.config import Disturbance, PlantParams, RealtimeConfig
 from hil.process_config import ProcessFiles, load_process_config
 from hil.resources import DEFAULT_EMULATOR_CONFIG
 from hil.codec import Codec
-from hil.schema import NON_NEGATIVE, NOTHING, POSITIVE, ConfigError, between, check
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, check
 from plant_emulator.physics.sensors import SensorModelConfig
 from plant_emulator.physics.valve import ValveAmpConfig
 
@@ -140,9 +140,6 @@ def check_signal_map(cfg: EmulatorConfig, codec: Codec) -> None:
             raise ConfigError(cfg.source, f"sensors.{key}",
                               f"a whole multiple of the step of {ref.message}.{ref.signal} ({step:g} SI units per "
                               f"count, zero at {zero:g}), so that each sensor value is one raw value", resolution)
-    if cfg.lockstep and smap.status_message is None:
-        raise ConfigError(smap.source, smap._key("status"), "a status message: lock-step starts when the "
-                          "controller's status frame arrives", NOTHING)
 
 
 def load_emulator_config(path: str | Path = DEFAULT_EMULATOR_CONFIG) -> EmulatorConfig:

@@ -112,7 +112,12 @@ class LockstepLoop:
     """One period per matching ValveCommand; emulated time is simulated time.
 
     1. Wait (wall time, up to ``startup_wait_s``) for a ControllerStatus frame,
-       then publish instant 0.
+       then publish instant 0.  A signal map without a status message has no
+       frame to wait for: instant 0 is published at once and sent again, byte
+       for byte, every ANNOUNCE_EVERY_S until the first matching command
+       (up to ``startup_wait_s``); a daemon started later answers the copy it
+       receives first, the same frames whenever it comes (a lock-step daemon
+       takes a copy it has as the same instant), so the run is the same.
     2. A ValveCommand whose EncoderCounterEcho is the counter of the last
        EncoderPosition sent is applied at the current instant (Enable 1:
        command, 0: disable), the plant advances exactly one period, and the new
@@ -137,6 +142,8 @@ class LockstepLoop:
 
     #: longest single wait in recv, so that a stop request is seen promptly
     WAIT_SLICE_S = 0.05
+    #: wall time between two copies of instant 0 while no controller answered (a map without a status message)
+    ANNOUNCE_EVERY_S = 0.1
 
     def __init__(self, core: PlantCore, link: BusLink, stop: threading.Event, *,
                  duration_s: float | None = None, clock: Clock = time.perf_counter_ns) -> None:
@@ -159,10 +166,7 @@ class LockstepLoop:
         while not self.stop.is_set():
             left = give_up - clock()
             if left <= 0:
-                raise StartupTimeout(
-                    f"lock-step: no {link.status_message} frame from a controller within "
-                    f"{self.core.cfg.emulator.startup_wait_s:g} s (emulator.startup_wait_s); is `hil run` "
-                    f"running on the same bus?")
+                raise self._startup_timeout(f"{link.status_message} frame")
             rx = link.receive(min(left * 1e-9, self.WAIT_SLICE_S))
             if rx is not None and rx.name == link.status_message:
                 self.controller_seen = True
@@ -187,15 +191,34 @@ class LockstepLoop:
                 link.resend(name)
         link.resend(link.encoder_message)
 
+    def _startup_timeout(self, what: str) -> StartupTimeout:
+        return StartupTimeout(f"lock-step: no {what} from a controller within {self.core.cfg.emulator.startup_wait_s:g}"
+                              f" s (emulator.startup_wait_s); is `hil run` running on the same bus?")
+
     def run(self) -> RunStats:
         core, link, stop, clock, stats = self.core, self.link, self.stop, self.clock, self.stats
-        if self.target_steps == 0 or not self._wait_for_controller():
+        announcing = link.status_message is None  # no status frame to wait for: instant 0 until answered
+        if self.target_steps == 0 or not (announcing or self._wait_for_controller()):
             return stats
+        if announcing:
+            log.info("lock-step: the signal map has no controller status message: publishing instant 0 every "
+                     "%g s until a %s answers it", self.ANNOUNCE_EVERY_S, link.command_message)
         self._publish()
-        last_pub = clock()
+        last_pub = give_up = clock()
+        give_up += self._startup_ns
+        announce_ns = round(self.ANNOUNCE_EVERY_S * 1e9)
         while not stop.is_set() and (self.target_steps is None or core.steps < self.target_steps):
             now = clock()
-            resend_at = last_pub + self._resend_ns
+            if announcing:
+                if now >= give_up:
+                    raise self._startup_timeout(f"{link.command_message} answering instant 0")
+                resend_at = last_pub + announce_ns
+                if now >= resend_at:
+                    self._republish()
+                    last_pub = clock()
+                    continue
+            else:
+                resend_at = last_pub + self._resend_ns
             if now >= resend_at:
                 stats.resends += 1
                 log.warning("lock-step: no matching %s for %g s, sending instant %d again",
@@ -213,6 +236,10 @@ class LockstepLoop:
                 if not enable:  # a disable is honoured whatever instant it answers (safe state first)
                     core.apply_command(core.t_s, False, 0.0)
                 continue
+            if announcing:
+                announcing = False
+                self.controller_seen = True
+                log.info("lock-step: instant 0 answered, the run goes on")
             core.apply_command(core.t_s, enable, u)
             core.advance()
             self._publish()

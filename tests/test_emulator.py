@@ -420,6 +420,41 @@ def test_lockstep_startup_timeout():
     assert emu.summary["steps"] == 0
 
 
+def _without_status(**kw):
+    """The shipped config with a signal map that has no controller status message (as many rigs' DBCs)."""
+    cfg = virtual_cfg(**kw)
+    return dataclasses.replace(cfg, signals=dataclasses.replace(cfg.signals, status=None))
+
+
+def test_lockstep_without_a_status_frame_announces_instant_0_until_a_command_answers():
+    emu = Emulator(_without_status(lockstep=True, emulator={"lockstep_resend_s": 30.0}))
+    with EmulatorRun(emu) as run:
+        fake = run.fake                                    # sends no status: the map has none
+        first = fake.instant()
+        for _ in range(2):                                 # instant 0, again and again, byte for byte
+            again: dict[str, bytes] = {}
+            while "EncoderPosition" not in again:          # read raw: the controller's codec calls these repeats
+                msg = fake.bus.recv(1.0)
+                assert msg is not None, f"no copy of instant 0 within 1 s (got {list(again)})"
+                again[fake.codec.name_of(msg.arbitration_id)] = bytes(msg.data)
+            assert again == {name: first[name][1] for name in ("CylinderPressures", "EncoderPosition")}
+        assert emu.core.steps == 0
+        fake.command(1.0, counter(first["EncoderPosition"][0]))
+        nxt = fake.instant()
+        assert emu.core.steps == 1 and nxt["EncoderPosition"][1] != first["EncoderPosition"][1]
+        fake.command(1.0, counter(nxt["EncoderPosition"][0]))
+        fake.instant()
+        assert emu.core.steps == 2
+    assert run.summary["resends"] == 0                     # the announcement is not a lost frame sent again
+
+
+def test_lockstep_without_a_status_frame_gives_up_after_startup_wait():
+    emu = Emulator(_without_status(lockstep=True, emulator={"startup_wait_s": 0.3}))
+    with pytest.raises(StartupTimeout, match="no ValveCommand answering instant 0 from a controller within 0.3 s"):
+        emu.run()
+    assert emu.summary["steps"] == 0
+
+
 def _lockstep_payloads(seed: int, noise_Pa: float, steps: int = 120) -> list[bytes]:
     cfg = virtual_cfg(lockstep=True, seed=seed, sensors={"pressure_noise_std_Pa": noise_Pa},
                       emulator={"lockstep_resend_s": 30.0})

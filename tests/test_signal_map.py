@@ -110,7 +110,7 @@ def test_error_in_a_map_file_names_that_file(tmp_path):
      "signals.command.encoder_counter_echo", "unsigned integer"),
     (lambda m: m["valve"]["command_timeout"].update(scale=2.0), "signals.valve.command_timeout", "as they are"),
     (lambda m: m["e2e"].update(RIG_AMP_FB={"crc": "CoilCurrent", "counter": "AmpOff"}), "signals.e2e",
-     "CRC and alive counter"),
+     "alive counter (and CRC)"),
 ])
 def test_map_mistakes_are_config_errors(tmp_path, mutate, key, expected):
     smap = _rig_map_data()
@@ -137,21 +137,6 @@ def test_emulator_sensor_steps_must_be_what_the_dbc_carries(tmp_path):
         check_signal_map(cfg, cfg.make_codec())
     assert info.value.key == "sensors.encoder_resolution_m" and "RIG_ENC_POS.ENC_COUNTS" in info.value.expected
     check_signal_map(replace(cfg, sensors=replace(cfg.sensors, encoder_resolution_m=1.0e-6)), cfg.make_codec())
-
-
-def test_lockstep_needs_a_status_message(tmp_path):
-    smap = _rig_map_data()
-    del smap["status"]
-    (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
-    data = load_yaml(RIG / "emulator.yaml")
-    data.update(dbc=str((RIG / data["dbc"]).resolve()), signals="signals.yaml", lockstep=True)
-    path = tmp_path / "emulator.yaml"
-    path.write_text(yaml.safe_dump(data))
-    cfg = load_emulator_config(path)
-    with pytest.raises(ConfigError) as info:
-        check_signal_map(cfg, cfg.make_codec())
-    assert info.value.file == str(tmp_path / "signals.yaml") and info.value.key == "status"
-    check_signal_map(replace(cfg, lockstep=False), cfg.make_codec())   # real time does without
 
 
 # ------------------------------------------------------------- conversion
@@ -250,13 +235,10 @@ def test_the_two_dbcs_track_alike():
         assert abs(a["steady"][key] - b["steady"][key]) < 0.05, (a["steady"], b["steady"])
 
 
-@pytest.mark.netns
-def test_without_counter_and_echo_the_loop_is_the_same(tmp_path):
-    """The rig map less encoder_counter and encoder_counter_echo (the encoder frame keeps its E2E counter):
-    one period per encoder frame, lock-step matches any command, and the loop is the same to the bit."""
-    require_private_netns()
+def _rig_lockstep_with(tmp_path, mutate) -> dict:
+    """`hil demo --lockstep` ARDSC case 2 on the rig set, its signal map changed by ``mutate``."""
     smap = _rig_map_data()
-    del smap["sensors"]["encoder_counter"], smap["command"]["encoder_counter_echo"]
+    mutate(smap)
     (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
     paths = []
     for source in CONFIG_SETS["rig_example"]:
@@ -264,10 +246,31 @@ def test_without_counter_and_echo_the_loop_is_the_same(tmp_path):
         data.update(dbc=str((source.parent / data["dbc"]).resolve()), signals="signals.yaml")
         paths.append(tmp_path / source.name)
         paths[-1].write_text(yaml.safe_dump(data))
-    run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
-                    "--config", str(paths[0]), "--plant-config", str(paths[1]))
+    return demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
+                     "--config", str(paths[0]), "--plant-config", str(paths[1]))
+
+
+@pytest.mark.netns
+def test_without_counter_and_echo_the_loop_is_the_same(tmp_path):
+    """The rig map less encoder_counter and encoder_counter_echo (the encoder frame keeps its E2E counter):
+    one period per encoder frame, lock-step matches any command, and the loop is the same to the bit."""
+    require_private_netns()
+    run = _rig_lockstep_with(tmp_path, lambda m: (m["sensors"].pop("encoder_counter"),
+                                                  m["command"].pop("encoder_counter_echo")))
     _clean(run)
     full = _lockstep("rig_example")
     assert run["steady"] == full["steady"] and run["theta_hat_final"] == full["theta_hat_final"]
     assert run["commands_sha256"] != full["commands_sha256"]       # the echo bits are gone from the payload
     assert run["e2e_latency_us"]["n"] >= 15_000                   # answered the newest encoder frame
+
+
+@pytest.mark.netns
+def test_lockstep_without_a_status_message_is_the_same_loop(tmp_path):
+    """The rig map less its controller status message: the emulator cannot wait for the daemon's status frame,
+    so it announces instant 0 until answered; the loop is the same to the bit (status frames only report)."""
+    require_private_netns()
+    run = _rig_lockstep_with(tmp_path, lambda m: m.pop("status"))
+    _clean(run)
+    full = _lockstep("rig_example")
+    assert run["commands_sha256"] == full["commands_sha256"] and run["steady"] == full["steady"]
+    assert "RIG_CTRL_STAT" not in run["emulator"]["frames"]["received"]
