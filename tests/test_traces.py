@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import os
 import signal
 import subprocess
@@ -24,6 +25,7 @@ import yaml
 
 from hil.transport.bus import open_bus
 from hil.cli.main import main
+from hil.cli.replay_cmd import mismatch_text
 from hil.codec import Codec
 from hil.schema import load_yaml
 from hil.control import make_controller
@@ -216,7 +218,18 @@ def test_replay_cli_json_and_text(capsys):
     assert (out["commands_compared"], out["mismatches"], out["first_mismatch"]) == (COMMANDS, 0, None)
     assert set(out["steady"]) == set(out["total"]) == {"e_min_mm", "e_max_mm", "e_rms_mm"}
     status, stdout, _ = run_main(capsys, "replay", str(DATA / "lockstep_pid_case1.log"), "--gains", "tuned")
-    assert status == 1 and "first divergence at command" in stdout and "recorded: SpoolCommand" in stdout
+    assert status == 1 and "first divergence at command" in stdout
+    assert re.search(r"recorded: Counter \d+, SpoolCommand \S+, Enable 1, EncoderCounterEcho \d+ \(data ", stdout)
+
+
+def test_mismatch_text_names_the_signals_of_any_dbc():
+    """A rig map's command frame has other signal names than vccs.dbc's: the text names what the frame has."""
+    m = {"command_index": 4, "reason": "payload differs", "frame_index": 17, "position": "line 18", "time_s": 0.004,
+         "expected": {"SpoolDemand": 12.5, "AmpEnable": 1, "CMD_ECHO": 3, "data": "00"},
+         "computed": {"SpoolDemand": -2.25, "AmpEnable": 0, "CMD_ECHO": 3, "data": "01"}}
+    text = mismatch_text(m)
+    assert "recorded: SpoolDemand 12.5, AmpEnable 1, CMD_ECHO 3 (data 00)" in text
+    assert "replayed core: SpoolDemand -2.25, AmpEnable 0, CMD_ECHO 3 (data 01)" in text
 
 
 def test_report_draws_the_picture(tmp_path, capsys):

@@ -155,12 +155,13 @@ def _to_bus(args: argparse.Namespace, replay: ReplayRun, out: dict[str, Any]) ->
 
 
 def _signals(d: dict[str, Any] | None) -> str:
+    """A decoded command frame: its signals by the DBC's names, in DBC units (whatever the signal map)."""
     if not d:
         return "(none)"
     if "error" in d:
         return f"undecodable ({d['error']}) data {d.get('data')}"
-    return (f"SpoolCommand {d['SpoolCommand']:+.3f} V, Enable {int(d['Enable'])}, "
-            f"EncoderCounterEcho {int(d['EncoderCounterEcho'])}, Counter {int(d['Counter'])} (data {d['data']})")
+    values = ", ".join(f"{k} {v:g}" for k, v in d.items() if k != "data")
+    return f"{values} (data {d['data']})"
 
 
 def mismatch_text(m: dict[str, Any] | None, label: str = "replayed core") -> str:
