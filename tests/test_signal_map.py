@@ -111,6 +111,17 @@ def test_error_in_a_map_file_names_that_file(tmp_path):
     (lambda m: m["valve"]["command_timeout"].update(scale=2.0), "signals.valve.command_timeout", "as they are"),
     (lambda m: m["e2e"].update(RIG_AMP_FB={"crc": "CoilCurrent", "counter": "AmpOff"}), "signals.e2e",
      "alive counter (and CRC)"),
+    # one sender per frame: the daemon sends command and status, the rig the sensor and valve frames
+    (lambda m: m.update(status={"lifecycle_state": {"message": "RIG_ENC_POS", "signal": "ENC_CHK"}}),
+     "signals.status.lifecycle_state.message", "RIG_ENC_POS is already the encoder frame, which the rig sends "
+     "(status is sent by the daemon)"),
+    (lambda m: m.update(status={"lifecycle_state": {"message": "RIG_CMD", "signal": "CMD_CRC"}}),
+     "signals.status.lifecycle_state.message", "RIG_CMD is already the command frame, which the daemon sends"),
+    (lambda m: m.update(valve={"disabled": {"message": "RIG_CMD", "signal": "CMD_CRC"}}),
+     "signals.command.valve_V.message", "RIG_CMD is already the valve frame, which the rig sends"),
+    (lambda m: m["command"].update(valve_V={"message": "RIG_P_ROD", "signal": "RodCrc"},
+                                   enable={"message": "RIG_P_ROD", "signal": "RodAlive"}, encoder_counter_echo=None),
+     "signals.command.valve_V.message", "RIG_P_ROD is already the p2 frame, which the rig sends"),
 ])
 def test_map_mistakes_are_config_errors(tmp_path, mutate, key, expected):
     smap = _rig_map_data()

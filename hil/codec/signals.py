@@ -48,7 +48,9 @@ Sections (each entry ``{message: NAME, signal: NAME, scale: S, offset: O}``):
 Checked once at start-up (:meth:`SignalMap.check`): every named message and
 signal exists in the DBC (else a :class:`~hil.schema.ConfigError` naming the
 key and listing what the DBC has), each section's entries share their
-message, the counter and its echo are unsigned integers that fit each other.
+message, each frame has one sender (the daemon's command and status frames
+are no sensor or valve frame, and not each other), one signal carries one
+quantity, the counter and its echo are unsigned integers that fit each other.
 """
 from __future__ import annotations
 
@@ -265,6 +267,7 @@ class SignalMap:
                                       f"the message of {section}.{first_name} ({first.message}): these share a frame",
                                       ref.message)
 
+        self._check_senders(groups)
         for section, refs in groups.values():
             for name, ref in refs.items():
                 if name in AS_IS and (ref.scale, ref.offset) != (1.0, 0.0):
@@ -292,6 +295,25 @@ class SignalMap:
                 if other != key:  # one signal, two meanings: what one side writes the other reads as something else
                     raise ConfigError(self.source, key, f"a signal no other quantity uses ({ref.message}.{ref.signal} "
                                       f"is already {other})", ref.signal)
+
+    def _check_senders(self, groups: dict[str, tuple[str, dict[str, SignalRef]]]) -> None:
+        """Each frame has one sender: the daemon sends the command and the status frame, the rig the sensor and
+        valve frames.  A section on a frame of the other side (or status on the command frame) would have two
+        senders of one ID: the daemon's frames of it would overwrite, or be taken for, the other's."""
+        senders = {"encoder": "the rig", "p1": "the rig", "p2": "the rig", "valve": "the rig",
+                   "command": "the daemon", "status": "the daemon"}
+        owner: dict[str, str] = {}  # message -> the group that first placed an entry on it
+        for group in ("encoder", "p1", "p2", "valve", "command", "status"):
+            section, refs = groups[group]
+            if not refs:
+                continue
+            name, ref = next(iter(refs.items()))
+            first = owner.setdefault(ref.message, group)
+            shared_ok = first == group or {first, group} <= {"encoder", "p1", "p2"}  # sensors may share a frame
+            if not shared_ok:
+                raise ConfigError(self.source, self._key(section, name, "message"),
+                                  f"a message of its own: {ref.message} is already the {first} frame, which "
+                                  f"{senders[first]} sends ({section} is sent by {senders[group]})", ref.message)
 
     def counter_modulus(self, codec: Codec) -> int | None:
         """Number of values of the encoder's alive counter; None without one."""
