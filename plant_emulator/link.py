@@ -143,6 +143,7 @@ class BusLink:
         self._position = b.position
         flags = ((b.position_valid, 1), (b.position_referenced, 1), (b.sensor_error, 0))
         self._encoder_values: dict[str, float] = {key: value for key, value in flags if key is not None}
+        self._encoder_values.update({h.signal: h.healthy for h in b.health.get(self.encoder_message, ())})
         self._codec_counter = b.counter_is_e2e
         self._counter_key = None if b.counter_is_e2e else b.encoder_counter
         modulus = b.counter_modulus or 16
@@ -150,9 +151,13 @@ class BusLink:
         self.latency = LatencyTracker(slots=modulus)
         # pressure frames: (message, its reusable values, its chambers as (signal, 0 = p1 / 1 = p2, scale, offset))
         self._pressure_plans = tuple(
-            (name, {ch.valid: 1 for ch in chambers if ch.valid is not None},
+            (name, {**{ch.valid: 1 for ch in chambers if ch.valid is not None},
+                    **{h.signal: h.healthy for h in b.health.get(name, ())}},
              tuple((ch.signal, ch.index, ch.scale, ch.offset) for ch in chambers))
             for name, chambers in b.pressure_frames.items())
+        #: the reusable values of each sensor frame, by message: where a status signal is set (set_health)
+        self._sensor_values = {self.encoder_message: self._encoder_values,
+                               **{name: values for name, values, _ in self._pressure_plans}}
         # valve status frame: the spool feedback (signal, scale, offset) and the flags' signals (None: not in the map)
         self._feedback = b.spool_feedback[1] if b.spool_feedback else None
         self._timeout = b.command_timeout.signal if b.command_timeout else None
@@ -229,6 +234,12 @@ class BusLink:
         except Exception:  # noqa: BLE001 - a frame a fault cut short carries no counter
             return None
         return int(sig[self._counter_key]) if self._counter_key in sig else None
+
+    def set_health(self, message: str, signal: str, raw: int | None) -> None:
+        """Send ``raw`` in the status signal ``message.signal`` of the map's health section from the next frame
+        on (a transducer reporting a fault); None: its healthy value again."""
+        check = next(h for h in self.binding.health[message] if h.signal == signal)
+        self._sensor_values[message][signal] = check.healthy if raw is None else raw
 
     # ------------------------------------------------------------------ send
 

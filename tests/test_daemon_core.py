@@ -130,6 +130,39 @@ def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
     assert core.state is State.FAULT
 
 
+def test_a_status_signal_of_the_health_section_latches_sensor_status_naming_its_value(daemon_cfg):
+    """vccs.yaml's health rule: CylinderPressures.PressureState healthy when OK (0); 3 is OPEN_CIRCUIT."""
+    from hil.control import make_controller
+    from hil.daemon.core import DaemonCore
+    core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller))
+    core.start(0.0)
+    emu = Codec(daemon_cfg.dbc_path)
+    ok = {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}
+    core.on_frame(emu.encode("CylinderPressures", {**ok, "PressureState": 0}), 0.0)
+    core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 1}), 0.0)
+    assert core.state is State.INACTIVE
+    core.on_frame(emu.encode("CylinderPressures", {**ok, "PressureState": 3}), 0.001)
+    assert core.state is State.FAULT and core.lifecycle.fault_code is FaultCode.SENSOR_STATUS
+    assert core.lifecycle.faults[0].reason == \
+        "CylinderPressures.PressureState = 3 (OPEN_CIRCUIT): healthy when 0 (OK)"
+
+
+def test_health_rules_by_value_set_and_by_fault_mask(daemon_cfg):
+    from hil.codec.binding import SignalBinding
+    from hil.codec.signals import HealthRule
+    smap = replace(daemon_cfg.signals, health=(
+        HealthRule("CylinderPressures", "PressureState", ok=[0, "DRIFT"]),))
+    (check,) = SignalBinding(smap, Codec(daemon_cfg.dbc_path)).health["CylinderPressures"]
+    assert [check.bad(raw) for raw in (0, 5, 1, 200)] == [False, False, True, True]
+    assert check.reason("CylinderPressures", 200) == \
+        "CylinderPressures.PressureState = 200: healthy when 0 (OK), 5 (DRIFT)"
+    smap = replace(daemon_cfg.signals, health=(HealthRule("CylinderPressures", "PressureState", fault_mask=0x0C),))
+    (check,) = SignalBinding(smap, Codec(daemon_cfg.dbc_path)).health["CylinderPressures"]
+    assert [check.bad(raw) for raw in (0, 3, 4, 8, 0xF3)] == [False, False, True, True, False]
+    assert check.healthy == 0 and check.reason("CylinderPressures", 4) == \
+        "CylinderPressures.PressureState = 4 (SHORT_CIRCUIT): fault bits 0x0c"
+
+
 def test_timer_trigger_steps_on_control_not_on_the_frame(daemon_cfg):
     from hil.control import make_controller
     from hil.daemon.core import DaemonCore

@@ -34,6 +34,7 @@ SIGNALS = {
     ("CylinderPressures", "P2Valid"): (13, 1, False, 1, 0, 0, 1, None),
     ("CylinderPressures", "P1"): (16, 16, False, 0.005, 0, 0, 250, "bar"),
     ("CylinderPressures", "P2"): (32, 16, False, 0.005, 0, 0, 250, "bar"),
+    ("CylinderPressures", "PressureState"): (48, 8, False, 1, 0, 0, 255, "-"),
     ("ValveStatus", "SpoolFeedback"): (16, 16, True, 0.001, 0, -10, 10, "V"),
     ("ValveStatus", "CommandTimeout"): (32, 1, False, 1, 0, 0, 1, None),
     ("ValveStatus", "CommandInvalid"): (33, 1, False, 1, 0, 0, 1, None),
@@ -157,8 +158,12 @@ def test_value_tables(db):
     status = db.get_message_by_name("ControllerStatus")
     assert {int(k): str(v) for k, v in status.get_signal_by_name("LifecycleState").choices.items()} == LIFECYCLE
     assert {int(k): str(v) for k, v in status.get_signal_by_name("FaultCode").choices.items()} == FAULT_CODES
+    pressures = db.get_message_by_name("CylinderPressures").get_signal_by_name("PressureState")
+    assert {int(k): str(v) for k, v in pressures.choices.items()} == {
+        0: "OK", 1: "OVERRANGE", 2: "UNDERRANGE", 3: "OPEN_CIRCUIT", 4: "SHORT_CIRCUIT", 5: "DRIFT"}
     with_choices = {(m.name, s.name) for m in db.messages for s in m.signals if s.choices}
-    assert with_choices == {("ControllerStatus", "LifecycleState"), ("ControllerStatus", "FaultCode")}
+    assert with_choices == {("ControllerStatus", "LifecycleState"), ("ControllerStatus", "FaultCode"),
+                            ("CylinderPressures", "PressureState")}
 
 
 def test_physical_units(db):

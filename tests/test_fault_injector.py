@@ -261,6 +261,28 @@ def test_pressure_stuck_freezes_one_transducer_at_its_onset_reading_or_a_given_v
     assert p1[2] == 4.0e6 and p1[3] != 4.0e6                               # the given value, one period
 
 
+def test_sensor_health_sends_the_bad_status_then_the_healthy_one_again(rig):
+    r = rig([{"at_s": 0.002, "fault": "sensor_health", "frame": "CylinderPressures", "signal": "PressureState",
+              "value": 3, "duration_s": 0.002}])
+    daemon = CFG.make_codec()
+    states = []
+    for frames in r.publish(6):
+        for m in frames:
+            decoded = daemon.decode(m)
+            if decoded is not None and decoded[0] == "CylinderPressures":
+                states.append(decoded[1]["PressureState"])
+    assert states == [0, 0, 3, 3, 0, 0] and daemon.rejected == {}   # a valid frame: E2E intact
+
+
+def test_sensor_health_names_a_status_signal_of_the_health_section():
+    scenario = parse_scenario([{"at_s": 1.0, "fault": "sensor_health", "frame": "CylinderPressures",
+                                "signal": "P1Valid"}], "s.yaml")
+    with pytest.raises(ConfigError, match=r"s.yaml: faults\[0\].signal: expected a status signal of the signal "
+                                          r"map's health section \(CylinderPressures.PressureState\), "
+                                          r"got 'CylinderPressures.P1Valid'"):
+        FaultInjector(scenario, codec=CODEC, signals=CFG.signals, period_s=PERIOD, seed=1, full_scale_Pa=250e5)
+
+
 def test_stuck_values_out_of_range_are_refused_with_file_and_key():
     beyond = parse_scenario([{"at_s": 1.0, "fault": "pressure_stuck", "value_Pa": 300e5}], "s.yaml")
     with pytest.raises(ConfigError, match=r"s.yaml: faults\[0\].value_Pa: expected a reading within the "

@@ -102,6 +102,7 @@ LOCKSTEP = [
     ("pressure_low", "command_slew", 100.0),
     ("valve_stuck", "valve_feedback", 200.0),
     ("valve_stuck_open", "valve_feedback", 30.0),  # stuck at +2 V: 2 status frames (10 ms each) and one more
+    ("sensor_health", "sensor_status", 1.0),       # the first CylinderPressures frame that says OPEN_CIRCUIT
 ]
 
 
@@ -112,8 +113,10 @@ def test_lockstep_fault(name, code, bound_ms, tmp_path, plant_config):
         _rode_through(run)
         assert run["frames"]["rejected"] == {} and run["total"]["e_max_mm"] < 1.0  # nothing reached the loop
         return
-    _faulted(run, {code})
+    fault = _faulted(run, {code})
     assert 0.0 <= run["valve_zero_after_fault_sim_ms"] <= bound_ms, run["valve_zero_after_fault_sim_ms"]
+    if name == "sensor_health":  # the reason names frame, signal, raw value and its VAL_ name
+        assert fault["reason"] == "CylinderPressures.PressureState = 3 (OPEN_CIRCUIT): healthy when 0 (OK)"
 
 
 def test_lockstep_lost_frame_costs_wall_time_only(tmp_path, plant_config):

@@ -131,6 +131,37 @@ def test_map_mistakes_are_config_errors(tmp_path, mutate, key, expected):
     assert info.value.key == key and expected in info.value.expected, str(info.value)
 
 
+VCCS_MAP = ROOT / "config" / "signals" / "vccs.yaml"
+
+
+@pytest.mark.parametrize("rule, key, expected", [
+    ({"message": "CylinderPressures", "signal": "PressureState"}, "signals.health[0].ok", "either ok"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "ok": 0, "fault_mask": 1}, "signals.health[0].ok",
+     "either ok"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "ok": "FINE"}, "signals.health[0].ok",
+     "a raw value or a VAL_ name of CylinderPressures.PressureState (OK, OVERRANGE, UNDERRANGE, OPEN_CIRCUIT"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "ok": [0, 256]}, "signals.health[0].ok",
+     "a raw value of the 8-bit signal"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "ok": []}, "signals.health[0].ok",
+     "at least one healthy value"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "fault_mask": 0x100},
+     "signals.health[0].fault_mask", "bits of the 8-bit signal"),
+    ({"message": "CylinderPressures", "signal": "PressureState", "fault_mask": 0}, "signals.health[0].fault_mask",
+     "a mask > 0"),
+    ({"message": "ValveStatus", "signal": "Saturated", "ok": 0}, "signals.health[0].message", "a sensor frame"),
+    ({"message": "CylinderPressures", "signal": "P1", "ok": 0}, "signals.health[0].signal",
+     "an unscaled unsigned integer signal"),
+    ({"message": "CylinderPressures", "signal": "P1Valid", "ok": 1}, "signals.health[0].signal",
+     "a signal no other quantity uses"),
+])
+def test_health_rule_mistakes_are_config_errors(tmp_path, rule, key, expected):
+    smap = load_yaml(VCCS_MAP)
+    smap["health"] = [rule]
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(_config_with_map(tmp_path, smap, ROOT / "config" / "daemon.yaml"))
+    assert info.value.key == key and expected in info.value.expected, str(info.value)
+
+
 def test_a_map_name_that_is_neither_shipped_nor_a_file(tmp_path):
     with pytest.raises(ConfigError, match=r"signals: expected a shipped signal map \(.*vccs.*\)"):
         load_signal_map("rig_nowhere", tmp_path / "daemon.yaml")

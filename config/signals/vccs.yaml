@@ -23,6 +23,9 @@ sensors:                             # encoder and transducers -> daemon
   p1_valid: {message: CylinderPressures, signal: P1Valid}
   p2_valid: {message: CylinderPressures, signal: P2Valid}
 
+health:                              # status signals of the sensor frames, each with its rule
+  - {message: CylinderPressures, signal: PressureState, ok: OK}         # the node's diagnosis: 0 = OK
+
 command:                             # daemon -> valve amplifier
   valve_V: {message: ValveCommand, signal: SpoolCommand}                # V on the wire
   enable: {message: ValveCommand, signal: Enable}

@@ -10,9 +10,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from hil.codec.codec import Codec
-from hil.codec.signals import SignalMap, SignalRef
+from hil.codec.signals import HealthRule, SignalMap, SignalRef
 
-__all__ = ["Chamber", "Scaled", "SignalBinding"]
+__all__ = ["Chamber", "HealthCheck", "Scaled", "SignalBinding"]
 
 
 class Scaled(NamedTuple):
@@ -31,6 +31,36 @@ class Chamber(NamedTuple):
     scale: float
     offset: float
     valid: str | None
+
+
+class HealthCheck(NamedTuple):
+    """A sensor frame's status signal bound: healthy raw values (or None) or fault bits, and the names of values."""
+
+    signal: str
+    ok: frozenset[int] | None     # healthy raw values; None: fault_mask decides
+    fault_mask: int
+    healthy: int                  # what a healthy sensor sends (the emulator's value)
+    names: dict[int, str]         # VAL_ names of the raw values (may be empty)
+    rule: str                     # the rule, for a person: "healthy when 0 (OK)", "fault bits 0x0c"
+
+    def bad(self, raw: int) -> bool:
+        return raw not in self.ok if self.ok is not None else bool(raw & self.fault_mask)
+
+    def reason(self, message: str, raw: int) -> str:
+        """The fault message of a bad reading."""
+        name = self.names.get(raw)
+        return f"{message}.{self.signal} = {raw}{f' ({name})' if name else ''}: {self.rule}"
+
+
+def _health(rule: HealthRule, codec: Codec) -> HealthCheck:
+    choices = codec.message(rule.message).get_signal_by_name(rule.signal).choices or {}
+    names = {int(k): str(v) for k, v in choices.items()}
+    by_name = {v: k for k, v in names.items()}
+    if rule.fault_mask is not None:
+        return HealthCheck(rule.signal, None, rule.fault_mask, 0, names, f"fault bits {rule.fault_mask:#04x}")
+    ok = [v if isinstance(v, int) else by_name[v] for v in rule.ok_values]
+    shown = ", ".join(f"{v} ({names[v]})" if v in names else str(v) for v in ok)
+    return HealthCheck(rule.signal, frozenset(ok), 0, ok[0], names, f"healthy when {shown}")
 
 
 def _scaled(ref: SignalRef) -> Scaled:
@@ -67,6 +97,11 @@ class SignalBinding:
         for i, (p, valid) in enumerate(((s.p1_Pa, s.p1_valid), (s.p2_Pa, s.p2_valid))):
             chambers[p.message].append(Chamber(i, p.signal, p.scale, p.offset, _name(valid)))
         self.pressure_frames: dict[str, tuple[Chamber, ...]] = {name: tuple(ch) for name, ch in chambers.items()}
+        #: the status signals of each sensor frame with their rules (the map's health section)
+        health: dict[str, list[HealthCheck]] = {}
+        for rule in smap.health:
+            health.setdefault(rule.message, []).append(_health(rule, codec))
+        self.health: dict[str, tuple[HealthCheck, ...]] = {name: tuple(h) for name, h in health.items()}
         # command frame
         self.valve_V = _scaled(c.valve_V)
         self.enable, self.encoder_counter_echo = _name(c.enable), _name(c.encoder_counter_echo)

@@ -38,6 +38,13 @@ Sections (each entry ``{message: NAME, signal: NAME, scale: S, offset: O}``):
     ``lifecycle_state``, ``fault_code``, ``tracking_error_m``,
     ``overrun_count``, all optional.  Lock-step needs it: the emulator starts
     when it sees this message (checked at the emulator's start-up).
+``health``, optional
+    a list of status signals of the sensor frames, each with its rule:
+    ``{message, signal, ok: 0}`` (healthy at that raw value), ``ok: [0, 1]``
+    or ``ok: OK`` (a VAL_ name of the DBC), or ``fault_mask: 0x0C`` (each set
+    bit a fault).  Any other reading is a ``sensor_status`` fault naming the
+    frame, the signal, the raw value and its VAL_ name.  The emulator sends the
+    healthy value (the first ``ok``, or 0).
 ``e2e``
     message name -> ``{crc: NAME, counter: NAME}``: CRC-8 in byte 0 and alive
     counter (:mod:`hil.codec.e2e`) on that message, or ``{counter: NAME}``: the
@@ -66,7 +73,7 @@ from hil.codec.codec import Codec
 from hil.schema import NOTHING, ConfigError, Raw, build, check, load_yaml
 from hil.resources import CONFIG_DIR
 
-__all__ = ["SignalRef", "E2ESignals", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
+__all__ = ["SignalRef", "E2ESignals", "HealthRule", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
            "SignalMap", "load_signal_map", "map_names", "MAP_DIR"]
 
 _NONZERO = ("a non-zero number", lambda v: v != 0)
@@ -100,6 +107,33 @@ class E2ESignals:
 
     counter: str
     crc: str | None = None
+
+
+@dataclass(frozen=True)
+class HealthRule:
+    """A status signal of a sensor frame and the rule that says it is healthy: ``ok``, the raw value (or the DBC
+    VAL_ name) or a list of those that mean healthy, or ``fault_mask``, the bits that each mean a fault.  Any
+    other reading is a ``sensor_status`` fault that names the frame, the signal, the raw value and its name."""
+
+    message: str
+    signal: str
+    ok: Any = None                 # int | str | list of them (checked in validate)
+    fault_mask: int | None = check(("a mask > 0", lambda v: v > 0), default=None)
+
+    def validate(self) -> Iterable[tuple[str, str, Any]]:
+        if (self.ok is None) == (self.fault_mask is None):
+            yield "ok", "either ok (the healthy raw value, VAL_ name, or a list of them) or fault_mask", \
+                Raw("both" if self.ok is not None else "neither")
+        values = self.ok if isinstance(self.ok, list) else [self.ok] if self.ok is not None else []
+        if isinstance(self.ok, list) and not values:
+            yield "ok", "at least one healthy value", self.ok
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, str)):
+                yield "ok", "raw integers or VAL_ names of the signal", v
+
+    @property
+    def ok_values(self) -> tuple[int | str, ...]:
+        return tuple(self.ok) if isinstance(self.ok, list) else (self.ok,) if self.ok is not None else ()
 
 
 @dataclass(frozen=True)
@@ -169,6 +203,7 @@ class SignalMap:
     valve: ValveSignals | None = None
     status: StatusSignals | None = None
     e2e: dict[str, E2ESignals] = dataclasses.field(default_factory=dict)
+    health: tuple[HealthRule, ...] = ()
     source: str = dataclasses.field(default="", init=False, compare=False)
     key: str = dataclasses.field(default="", init=False, compare=False)
 
@@ -295,6 +330,31 @@ class SignalMap:
                 if other != key:  # one signal, two meanings: what one side writes the other reads as something else
                     raise ConfigError(self.source, key, f"a signal no other quantity uses ({ref.message}.{ref.signal} "
                                       f"is already {other})", ref.signal)
+        sensor_frames = {self.encoder_message, *self.pressure_messages}
+        for i, rule in enumerate(self.health):
+            key = self._key(f"health[{i}]")
+            if rule.message not in sensor_frames:
+                raise ConfigError(self.source, f"{key}.message",
+                                  f"a sensor frame ({', '.join(sorted(sensor_frames))}): the rig sends health signals",
+                                  rule.message)
+            sig = signal_of(key, SignalRef(rule.message, rule.signal))
+            if sig.is_signed or (sig.scale, sig.offset) != (1, 0):
+                raise ConfigError(self.source, f"{key}.signal", "an unscaled unsigned integer signal (a raw status)",
+                                  rule.signal)
+            other = used.setdefault((rule.message, rule.signal), key)
+            if other != key:
+                raise ConfigError(self.source, f"{key}.signal", f"a signal no other quantity uses ({rule.message}."
+                                  f"{rule.signal} is already {other})", rule.signal)
+            names = {str(v): int(k) for k, v in (sig.choices or {}).items()}
+            for v in rule.ok_values:
+                if isinstance(v, str) and v not in names:
+                    raise ConfigError(self.source, f"{key}.ok", f"a raw value or a VAL_ name of {rule.message}."
+                                      f"{rule.signal} ({', '.join(sorted(names, key=names.get)) or 'it has none'})", v)
+                if isinstance(v, int) and not 0 <= v < 1 << sig.length:
+                    raise ConfigError(self.source, f"{key}.ok", f"a raw value of the {sig.length}-bit signal", v)
+            if rule.fault_mask is not None and rule.fault_mask >= 1 << sig.length:
+                raise ConfigError(self.source, f"{key}.fault_mask", f"bits of the {sig.length}-bit signal",
+                                  rule.fault_mask)
 
     def _check_senders(self, groups: dict[str, tuple[str, dict[str, SignalRef]]]) -> None:
         """Each frame has one sender: the daemon sends the command and the status frame, the rig the sensor and

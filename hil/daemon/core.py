@@ -21,7 +21,7 @@ from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.daemon.supervisor import Fault, Supervisor
 from hil.daemon.timebase import EncoderTimebase
 from hil.metrics import TrackingRecord
-from hil.codec.binding import SignalBinding
+from hil.codec.binding import HealthCheck, SignalBinding
 from hil.codec.signals import SignalMap
 from hil.control.catch_up import step_through_gap
 from hil.control.rate_limit import RateLimiter
@@ -114,6 +114,7 @@ class DaemonCore:
         self._counter, self._counter_modulus = b.encoder_counter, b.counter_modulus
         self._encoder_key = codec.key(self.encoder_message)
         self._pressure_frames = b.pressure_frames
+        self._health = b.health
         self._pressure_names = "/".join(self._pressure_frames)
         self._feedback = (b.spool_feedback[0], *b.spool_feedback[1]) if b.spool_feedback else None
         timeout = b.command_timeout  # the amplifier's own timeout counts only when it comes with the feedback
@@ -242,6 +243,9 @@ class DaemonCore:
         if payloads is not None and key in self.sensor_keys:
             payloads[key] = msg.data
         name, sig = decoded
+        health = self._health.get(name)
+        if health is not None and self.lifecycle.state in WATCHED:
+            self._check_health(name, health, sig, now_s)
         chambers = self._pressure_frames.get(name)
         if chambers is not None:
             self._pressures(name, chambers, sig, now_s)
@@ -259,6 +263,15 @@ class DaemonCore:
             elif self.lifecycle.state is State.ACTIVE:
                 self._latch(now_s, self.supervisor.valve(name, self.spool_feedback_V, self._u_sent_V))
         return None
+
+    def _check_health(self, name: str, health: tuple[HealthCheck, ...], sig: dict[str, float], now_s: float) -> None:
+        """The status signals of a sensor frame against their rules (the map's health section): the first bad
+        one latches sensor_status, naming frame, signal, raw value and its VAL_ name."""
+        for h in health:
+            raw = int(sig[h.signal])
+            if h.bad(raw):
+                self.fault(now_s, FaultCode.SENSOR_STATUS, h.reason(name, raw))
+                return
 
     def _answer_rejected(self, msg: can.Message, now_s: float) -> can.Message | None:
         """Lock-step, latched: a rejected encoder frame is answered all the same, zero and disabled, echoing the

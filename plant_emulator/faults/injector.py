@@ -17,11 +17,12 @@ from typing import Any
 
 import can
 
+from hil.codec.binding import SignalBinding
 from hil.schema import ConfigError
 from plant_emulator.faults.scenario import (
     CounterRepeat, CounterSkip, CrcCorrupt, Delay, Duplicate, EncoderJump, EncoderNoise, EncoderStuck, Exit,
     FaultEntry, FrameFault, LoadStep, PressureHigh, PressureLow, PressureNoise, PressureStuck, Reorder, SENSOR_FAULTS,
-    Scenario, Silence, SupplyDrop, UnknownIdFlood, ValveStuck, WrongDlc,
+    Scenario, SensorHealth, Silence, SupplyDrop, UnknownIdFlood, ValveStuck, WrongDlc,
 )
 
 __all__ = ["FaultInjector"]
@@ -74,6 +75,13 @@ class FaultInjector:
             if isinstance(entry, FrameFault) and entry.frame not in sent:
                 raise ConfigError(scenario.source, f"faults[{i}].frame",
                                   f"a frame the emulator sends ({', '.join(sorted(sent))})", entry.frame)
+        health = {(name, h.signal) for name, checks in SignalBinding(signals, codec).health.items() for h in checks}
+        for i, entry in enumerate(scenario.entries):
+            if isinstance(entry, SensorHealth) and (entry.frame, entry.signal) not in health:
+                raise ConfigError(scenario.source, f"faults[{i}].signal",
+                                  "a status signal of the signal map's health section (" +
+                                  (", ".join(f"{m}.{sig}" for m, sig in sorted(health)) or "it has none") + ")",
+                                  f"{entry.frame}.{entry.signal}")
         for i, entry in enumerate(scenario.entries):
             needs = ("alive counter" if isinstance(entry, (CounterRepeat, CounterSkip)) and
                      not codec.e2e_enabled(entry.frame) else
@@ -204,6 +212,8 @@ class FaultInjector:
             plant.set_load_offset(self._load_offset_N + e.force_N)
         elif isinstance(e, ValveStuck):
             self.core.valve.hold(True, at_V=e.value_V)
+        elif isinstance(e, SensorHealth):
+            self.link.set_health(e.frame, e.signal, e.value)
         elif isinstance(e, (FrameFault, Silence)):
             self._frame.append(a)
             self.link.frame_hook = self._on_frame
@@ -222,6 +232,8 @@ class FaultInjector:
             plant.set_load_offset(self._load_offset_N)
         elif isinstance(e, ValveStuck):
             self.core.valve.hold(False)
+        elif isinstance(e, SensorHealth):
+            self.link.set_health(e.frame, e.signal, None)
         elif a in self._frame:
             self._frame.remove(a)
             if not self._frame:

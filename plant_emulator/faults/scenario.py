@@ -169,6 +169,16 @@ class ValveStuck(FaultEntry):
     value_V: float | None = check(between(-1e3, 1e3), default=None)  # within valve.u_max_V: FaultInjector.attach
 
 
+@dataclass(frozen=True, kw_only=True)
+class SensorHealth(FaultEntry):
+    """A sensor reporting a fault of its own: the status signal ``frame.signal`` of the signal map's health section
+    sends the raw ``value`` (e.g. a transducer's overrange code) while the readings stay plausible."""
+
+    frame: str = "CylinderPressures"
+    signal: str = "PressureState"
+    value: int = check(between(0, 2**32 - 1), default=1)
+
+
 FAULTS: dict[str, type[FaultEntry]] = {
     "drop": Drop, "delay": Delay, "duplicate": Duplicate, "reorder": Reorder, "crc": CrcCorrupt,
     "counter_repeat": CounterRepeat, "counter_skip": CounterSkip, "dlc": WrongDlc,
@@ -176,7 +186,7 @@ FAULTS: dict[str, type[FaultEntry]] = {
     "encoder_stuck": EncoderStuck, "encoder_jump": EncoderJump, "encoder_noise": EncoderNoise,
     "pressure_low": PressureLow, "pressure_high": PressureHigh, "pressure_stuck": PressureStuck,
     "pressure_noise": PressureNoise,
-    "supply_drop": SupplyDrop, "load_step": LoadStep, "valve_stuck": ValveStuck,
+    "supply_drop": SupplyDrop, "load_step": LoadStep, "valve_stuck": ValveStuck, "sensor_health": SensorHealth,
 }
 _NAMES = {cls: name for name, cls in FAULTS.items()}
 SENSOR_FAULTS = (EncoderStuck, EncoderJump, EncoderNoise, PressureLow, PressureHigh, PressureStuck, PressureNoise)
