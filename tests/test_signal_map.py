@@ -11,6 +11,8 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+import can
+import cantools
 import pytest
 import yaml
 from hypothesis import given, settings
@@ -22,6 +24,9 @@ from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.schema import ConfigError, load_yaml
 from hil.codec.signals import SignalRef, load_signal_map
+from hil.trace.compare import result
+from hil.trace.reader import TraceStream
+from hil.trace.replay import replay_settings, run_core
 from plant_emulator.config import check_signal_map, load_emulator_config
 from plant_emulator.link import BusLink
 from plant_emulator.physics.valve import ValveAmp
@@ -32,10 +37,12 @@ RIG = ROOT / "config" / "rig_example"
 CONFIG_SETS = {
     "vccs": (ROOT / "config" / "daemon.yaml", ROOT / "config" / "emulator.yaml"),
     "rig_example": (RIG / "daemon.yaml", RIG / "emulator.yaml"),
+    "rig_minimal": (ROOT / "config" / "rig_minimal" / "daemon.yaml", ROOT / "config" / "rig_minimal" / "emulator.yaml"),
 }
 #: what the daemon must have received from the emulator on each bus
 SENSOR_FRAMES = {"vccs": ("EncoderPosition", "CylinderPressures", "ValveStatus"),
-                 "rig_example": ("RIG_ENC_POS", "RigPressCap", "RIG_P_ROD", "RIG_AMP_FB")}
+                 "rig_example": ("RIG_ENC_POS", "RigPressCap", "RIG_P_ROD", "RIG_AMP_FB"),
+                 "rig_minimal": ("ENC_DATA", "PRESS_DATA")}
 
 
 def _rig_map_data() -> dict:
@@ -221,7 +228,9 @@ def test_emulator_frames_read_back_by_the_daemon_in_si(name):
         step_x = ecfg.sensors.encoder_resolution_m
         assert core.position_m == pytest.approx(x_m, abs=step_x / 2)
         assert core.p1_Pa == pytest.approx(p1_Pa, abs=1e-6) and core.p2_Pa == pytest.approx(p2_Pa, abs=1e-6)
-        assert core.spool_feedback_V == pytest.approx(valve.spool_V, abs=1e-3)
+        # a map without a valve feedback frame leaves the daemon's reading at 0
+        fed_back = valve.spool_V if dcfg.signals.valve_message is not None else 0.0
+        assert core.spool_feedback_V == pytest.approx(fed_back, abs=1e-3)
         assert core.codec.rejected == {}
         # the daemon's answer (inactive: zero, disabled), then a command of 3.21 V as active would send it
         core.lifecycle.activate()
@@ -229,7 +238,8 @@ def test_emulator_frames_read_back_by_the_daemon_in_si(name):
         rx = link.receive(1.0)
         assert rx is not None and rx.name == link.command_message
         assert link.command_of(rx) == (True, pytest.approx(3.21, abs=1e-9))
-        assert link.echo(rx.signals) == link.encoder_counter
+        has_echo = dcfg.signals.command.encoder_counter_echo is not None  # else it answers the newest frame
+        assert link.echo(rx.signals) == (link.encoder_counter if has_echo else None)
         assert link.latency.n == 1
     finally:
         core_bus.shutdown()
@@ -259,7 +269,7 @@ def _inside(band: dict, lo: float, hi: float) -> bool:
 
 @pytest.mark.netns
 @pytest.mark.parametrize("name", list(CONFIG_SETS))
-def test_lockstep_ardsc_case_2_same_band_on_both_dbcs(name):
+def test_lockstep_ardsc_case_2_same_band_on_every_dbc(name):
     require_private_netns()
     run = _lockstep(name)
     _clean(run)
@@ -275,6 +285,32 @@ def test_the_two_dbcs_track_alike():
     a, b = _lockstep("vccs"), _lockstep("rig_example")
     for key in ("e_min_mm", "e_max_mm"):
         assert abs(a["steady"][key] - b["steady"][key]) < 0.05, (a["steady"], b["steady"])
+
+
+@pytest.mark.netns
+def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path):
+    """dbc/rig_minimal.dbc: alive counters without a CRC (setpoint, encoder), a health byte healthy when 0, no
+    status and no valve feedback frame, no echo. Lock-step closes the loop of the default config to within
+    0.01 mm, the recording replays bit-exact, and the setpoint's alive counter cycles 0..15 on the bus as
+    cantools decodes the recorded frames."""
+    require_private_netns()
+    daemon, emulator = CONFIG_SETS["rig_minimal"]
+    record = tmp_path / "rig_minimal.log"
+    run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
+                    "--config", str(daemon), "--plant-config", str(emulator), "--record", str(record))
+    _clean(run)
+    default = _lockstep("vccs")
+    for key in ("e_min_mm", "e_max_mm"):
+        assert abs(run["steady"][key] - default["steady"][key]) < 0.01, (run["steady"], default["steady"])
+    replayed = result(run_core(TraceStream(record), replay_settings(record), keep=False))
+    assert (replayed["mismatches"], replayed["commands_compared"]) == (0, run["frames"]["sent"]["SERVO_SET"]), \
+        replayed["first_mismatch"]
+    db = cantools.database.load_file(str(ROOT / "dbc" / "rig_minimal.dbc"))
+    setpoint = db.get_message_by_name("SERVO_SET")
+    alive = [db.decode_message(setpoint.frame_id, m.data)["SetAlive"] for m in can.LogReader(str(record))
+             if m.arbitration_id == setpoint.frame_id and not m.is_rx]
+    assert len(alive) == run["frames"]["sent"]["SERVO_SET"] and set(alive) == set(range(16))
+    assert all((b - a) % 16 == 1 for a, b in zip(alive, alive[1:]))
 
 
 def _rig_lockstep_with(tmp_path, mutate) -> dict:

@@ -121,6 +121,10 @@ class DaemonCore:
         self._valve_timeout = timeout.signal if timeout is not None and self._feedback is not None \
             and timeout.message == self._feedback[0] else None
         self.sensor_keys, self.receive_ids = b.sensor_keys, b.daemon_receives
+        #: sensor frames that carry a counter (E2E, or the encoder's sequence): one byte for byte the last is the
+        #: same instant sent again; a frame without one may repeat its payload (steady pressures) and is new
+        self._numbered_keys = {codec.key(n) for n in (b.encoder_message, *b.pressure_messages)
+                               if codec.e2e_enabled(n) or (n == b.encoder_message and b.encoder_counter is not None)}
         # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
         self._command = b.valve_V
         self._enable, self._echo = b.enable, b.encoder_counter_echo
@@ -219,14 +223,15 @@ class DaemonCore:
         frame is built - the caller is draining a queue and sends, with :meth:`command_now`, only the
         command of the newest sample (a frame built and dropped would advance the E2E counter).
 
-        Lock-step: a sensor frame byte for byte the last accepted one of its message is the emulator sending
-        the instant again (no answer reached it): not decoded twice (no step, no repeat rejection); the
+        Lock-step: a sensor frame with a counter (E2E or the encoder's sequence) byte for byte the last accepted
+        one of its message is the emulator sending the instant again (no answer reached it): not decoded twice
+        (no step, no repeat rejection; a frame without a counter may repeat its payload and is taken); the
         encoder's is answered with the command frame of that instant again, the same frame (its alive counter
         too: a retransmission, which the emulator takes once; :attr:`retransmitted` is that frame)."""
         payloads = self._last_payload
         if payloads is not None:
             key = (msg.arbitration_id, bool(msg.is_extended_id))
-            if not msg.is_error_frame and payloads.get(key) == msg.data:
+            if not msg.is_error_frame and key in self._numbered_keys and payloads.get(key) == msg.data:
                 self.lockstep_repeats += 1
                 if key != self._encoder_key or not transmit or self.last_command is None:
                     return None
@@ -240,7 +245,7 @@ class DaemonCore:
                         and key == self._encoder_key:
                     return self._answer_rejected(msg, now_s)
             return None
-        if payloads is not None and key in self.sensor_keys:
+        if payloads is not None and key in self._numbered_keys:
             payloads[key] = msg.data
         name, sig = decoded
         health = self._health.get(name)
