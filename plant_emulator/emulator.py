@@ -70,7 +70,8 @@ class Emulator:
             full_scale_Pa=cfg.sensors.pressure_full_scale_Pa)
         self._own_bus = bus is None
         self.bus = open_bus(cfg.bus, BusLink.receive_filters(self.codec, cfg.signals)) if bus is None else bus
-        self.link = BusLink(self.codec, self.bus, cfg.signals, stop=self.stop, recorder=recorder)
+        self.link = BusLink(self.codec, self.bus, cfg.signals, stop=self.stop, recorder=recorder,
+                            lockstep=cfg.lockstep)
         if self.injector is not None:
             self.injector.attach(self.core, self.link)
         self.loop: RealtimeLoop | LockstepLoop | None = None

@@ -104,7 +104,7 @@ class BusLink:
     """
 
     def __init__(self, codec: Codec, bus: can.BusABC, signals: SignalMap, *, clock: Clock = time.perf_counter_ns,
-                 stop: threading.Event | None = None, recorder: Any = None) -> None:
+                 stop: threading.Event | None = None, recorder: Any = None, lockstep: bool = False) -> None:
         self.codec = codec
         self.bus = bus
         #: a hil.trace.recorder.TraceRecorder (or None): every frame sent (tx) and received (rx), a queue put each
@@ -124,8 +124,10 @@ class BusLink:
         self.unpublished: dict[str, int] = dict.fromkeys(tx, 0)
         #: the last frame built of each message, as built (before a fault hook): what lock-step sends again
         self.last_frames: dict[str, can.Message] = {}
-        #: command frames byte for byte the last accepted one: a lock-step controller answering an instant
-        #: sent again retransmits its answer (hil.daemon.core); not decoded twice, never a rejection
+        #: lock-step: command frames byte for byte the last accepted one: a lock-step controller answering an
+        #: instant sent again retransmits its answer (hil.daemon.core); not decoded twice, never a rejection. In
+        #: real time a frame sent again is what the alive counter is for: a repeat, rejected as any amplifier does
+        self.lockstep = lockstep
         self.command_retransmissions = 0
         self._last_command_data: bytearray | None = None
         self.malformed = 0  # received units that were no CAN frame (hil.transport.malformed.MalformedFrame)
@@ -311,7 +313,7 @@ class BusLink:
         if self.recorder is not None:
             self.recorder.rx(msg)
         is_command = (msg.arbitration_id, bool(msg.is_extended_id)) == self._cmd_key
-        if is_command and msg.data == self._last_command_data and not msg.is_error_frame:
+        if is_command and self.lockstep and msg.data == self._last_command_data and not msg.is_error_frame:
             self.command_retransmissions += 1
             return None
         decoded = self.codec.decode(msg)

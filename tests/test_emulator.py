@@ -486,6 +486,51 @@ def test_lockstep_is_reproducible_and_seeded():
     assert noisy[1::2] == other[1::2] == a[1::2]       # noise on pressures only (no feedback here)
 
 
+SHIPPED_SETS = {"vccs": DEFAULT_EMULATOR_CONFIG, "rig_example": ROOT / "config" / "rig_example" / "emulator.yaml",
+                "rig_minimal": ROOT / "config" / "rig_minimal" / "emulator.yaml"}
+
+
+@pytest.mark.parametrize("name", list(SHIPPED_SETS))
+def test_a_frozen_command_counter_is_rejected_and_the_valve_times_out_to_zero(name):
+    """A controller whose command alive counter stopped (a hung task re-sending its last frame with new data):
+    the amplifier rejects every command after the first as a repeat and drives the spool to zero after its
+    timeout, on every shipped DBC (CRC and counter, Motorola, a counter without a CRC)."""
+    cfg = load_emulator_config(SHIPPED_SETS[name])
+    cfg = dataclasses.replace(cfg, bus={"interface": "virtual", "channel": f"emu-{uuid.uuid4().hex[:12]}"})
+    emu = Emulator(cfg)
+    codec, smap = cfg.make_codec(), cfg.signals
+    command, encoder = smap.command, codec.key(smap.encoder_message)
+    bus = can.Bus(**cfg.bus)
+    summary: dict = {}
+    runner = threading.Thread(target=lambda: summary.update(emu.run(duration_s=0.5)), daemon=True)
+    runner.start()
+    frozen = None
+    try:
+        while runner.is_alive():
+            msg = bus.recv(0.05)
+            if msg is None or (msg.arbitration_id, msg.is_extended_id) != encoder:
+                continue
+            values = {command.valve_V.signal: command.valve_V.to_dbc(2.0)}
+            if command.enable is not None:
+                values[command.enable.signal] = 1
+            cmd = codec.encode(smap.command_message, values)
+            if frozen is None:
+                frozen = codec.counter_in(cmd)          # the first command is valid ...
+            else:                                        # ... then the counter stands still
+                cmd = can.Message(arbitration_id=cmd.arbitration_id, is_extended_id=cmd.is_extended_id,
+                                  data=codec.resealed(cmd, frozen))
+            bus.send(cmd)
+    finally:
+        runner.join(5.0)
+        bus.shutdown()
+    timeout_s = cfg.valve.command_timeout_s
+    repeats = summary["frames"]["rejected"].get(f"{smap.command_message}/counter_repeat", 0)
+    assert repeats > 0.5 * (0.5 - timeout_s) / PERIOD, summary["frames"]["rejected"]
+    struck = summary["last_valve_timeout"]
+    assert struck is not None and struck["after_command_ms"] >= timeout_s * 1e3, struck
+    assert summary["final_state"]["spool_V"] == 0.0
+
+
 # ---------------------------------------------------------------- real time
 
 def test_realtime_rate_timeout_and_recovery():
