@@ -131,13 +131,15 @@ def test_lockstep_lost_frame_costs_wall_time_only(tmp_path, plant_config):
 
 
 def test_lockstep_resends_change_no_command(tmp_path):
-    """An emulator that sends each instant again after 0.3 ms without an answer (every slow answer of the daemon
-    then crosses a resend): the daemon answers a repeat with the same frame, the emulator takes it once, and the
+    """An emulator that sends each instant again after 20 us without an answer (shorter than any round trip of
+    the daemon's, about 100 us here, so nearly every answer crosses a resend, on a fast machine too: at 0.3 ms a
+    machine whose daemon answered within 0.2 ms resent only after the run, to nobody): the daemon answers a
+    repeat with the same frame, the emulator takes it once, and the
     commands are the golden trace's bit for bit - a stall of a loaded machine longer than lockstep_resend_s
     changed them (CI: the flood demo in the TCG VM)."""
     data = load_yaml(ROOT / "config" / "emulator.yaml")
     data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
-    data["emulator"]["lockstep_resend_s"] = 0.0003
+    data["emulator"]["lockstep_resend_s"] = 0.00002
     config = tmp_path / "emulator.yaml"
     config.write_text(yaml.safe_dump(data))
     golden, args = golden_lockstep()

@@ -40,7 +40,7 @@ HOT_MESSAGES = ("ValveCommand", "EncoderPosition", "CylinderPressures")
 SAMPLE_SIGNALS: dict[str, dict[str, float]] = {
     "ValveCommand": {"SpoolCommand": 1.234, "Enable": 1, "EncoderCounterEcho": 5},
     "EncoderPosition": {"Position": 0.123456, "PositionValid": 1, "Referenced": 1, "SensorError": 0},
-    "CylinderPressures": {"P1": 29.595, "P2": 60.405, "P1Valid": 1, "P2Valid": 1},
+    "CylinderPressures": {"P1": 29.595, "P2": 60.405, "P1Valid": 1, "P2Valid": 1, "PressureState": 0},
 }
 
 #: Frames per batch: a multiple of the 16 counter values, so a batch decoded again continues the counter.
