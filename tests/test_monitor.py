@@ -140,6 +140,21 @@ def test_monitor_reads_a_rig_dbc_through_its_signal_map():
     assert "active" in _text(render({"bus": "virtual", "elapsed_s": 0.0, **snap}))
 
 
+def test_monitor_shows_no_flag_the_rig_does_not_report():
+    """config/rig_minimal: no valid, referenced or sensor error flags in its map: the
+    snapshot says null (not reported), not true, and the view does not call the pressures invalid."""
+    from hil.tools.monitor import BusWatch
+    cfg = load_daemon_config(ROOT / "config" / "rig_minimal" / "daemon.yaml")
+    sender, watch = cfg.make_codec(), BusWatch(cfg.make_codec(), cfg.signals)
+    m = cfg.signals
+    watch.feed(sender.encode(m.encoder_message, {m.sensors.position_m.signal: 0.01}))
+    watch.feed(sender.encode("PRESS_DATA", {"PCap": 30.0, "PRod": 60.0}))
+    snap = watch.snapshot()
+    assert snap["encoder"] == {"valid": None, "referenced": None, "sensor_error": None}
+    assert snap["pressures"]["valid"] is None and snap["controller"] is None
+    assert "invalid" not in _text(render({"bus": "virtual", "elapsed_s": 0.0, **snap}))
+
+
 class _Clock:
     def __init__(self) -> None:
         self.t = 100.0

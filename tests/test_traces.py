@@ -232,6 +232,18 @@ def test_mismatch_text_names_the_signals_of_any_dbc():
     assert "replayed core: SpoolDemand -2.25, AmpEnable 0, CMD_ECHO 3 (data 01)" in text
 
 
+def test_report_says_why_a_map_without_an_echo_has_no_latency():
+    from hil.daemon.build import build_daemon
+    from hil.process_config import load_daemon_config
+    from hil.trace.report_data import ReportSeries
+    series = ReportSeries()
+    series.begin(build_daemon(load_daemon_config(ROOT / "config" / "rig_minimal" / "daemon.yaml")))
+    assert series.latency_unmeasurable == \
+        "the signal map has no command.encoder_counter_echo:\nno command names the frame it answers"
+    series.begin(build_daemon(load_daemon_config(ROOT / "config" / "daemon.yaml")))
+    assert series.latency_unmeasurable is None
+
+
 def test_report_draws_the_picture(tmp_path, capsys):
     png = tmp_path / "report.png"
     status, stdout, _ = run_main(capsys, "report", str(REFERENCE), "--plot", str(png), "--json", "--gains", "tuned")

@@ -162,9 +162,10 @@ def render(snap: dict[str, Any]) -> Group:
                              f"   error {_v(ctl and ctl['tracking_error_mm'], 'mm', '+.4f')}")
     p = snap["pressures"]
     head.add_row("pressures", "-" if p is None else
-                 f"p1 {p['p1_bar']:.2f} bar   p2 {p['p2_bar']:.2f} bar" + ("" if p["valid"] else "  [red]invalid[/red]"))
+                 f"p1 {p['p1_bar']:.2f} bar   p2 {p['p2_bar']:.2f} bar" + ("  [red]invalid[/red]" if p["valid"] is False else ""))
     c, v = snap["command"], snap["valve"]
-    head.add_row("command", "-" if c is None else f"{c['spool_V']:+.3f} V  " + ("enabled" if c["enable"] else "disabled"))
+    enable = {True: "enabled", False: "disabled", None: ""}  # None: the command frame has no enable signal
+    head.add_row("command", "-" if c is None else f"{c['spool_V']:+.3f} V  " + enable[c["enable"] if c else None])
     head.add_row("valve", "-" if v is None else
                  f"spool feedback {_v(v['spool_feedback_V'], 'V', '+.3f')}   " +
                  " ".join(k for k in ("command_timeout", "command_invalid", "saturated", "disabled") if v[k]) +

@@ -36,6 +36,12 @@ RATE_WINDOW_S = 1.0   # the rate counts the frames received in this recent windo
 STALE_S = 1.0         # a message whose last frame is older than this is stale: rate 0
 
 
+
+def _all_known(*flags: bool | None) -> bool | None:
+    """All the flags the rig reports are set; None when it reports none of them."""
+    known = [f for f in flags if f is not None]
+    return all(known) if known else None
+
 class BusWatch:
     """The newest decoded signals of each DBC message, their arrival statistics and the decoder's rejects.
 
@@ -83,9 +89,10 @@ class BusWatch:
         sig = self.latest.get(ref.message)
         return None if sig is None else ref.to_si(sig[ref.signal])
 
-    def _flag(self, ref: SignalRef | None, default: bool | None = None) -> bool | None:
+    def _flag(self, ref: SignalRef | None) -> bool | None:
+        """A flag's newest value; None when the map has no such signal (the rig does not report it) or none seen."""
         value = self._si(ref)
-        return default if value is None else bool(value)
+        return None if value is None else bool(value)
 
     def snapshot(self) -> dict[str, Any]:
         """Everything known now, JSON-ready (SI values at the edges in mm, bar, V)."""
@@ -111,13 +118,13 @@ class BusWatch:
             "faults_seen": list(self.faults_seen),
             "position_mm": x_mm,
             "reference_mm": None if x_mm is None or e_mm is None else round(x_mm - e_mm, 4),
-            "encoder": None if x is None else {"valid": flag(sen.position_valid, True),
-                                               "referenced": flag(sen.position_referenced, True),
-                                               "sensor_error": flag(sen.sensor_error, False)},
+            "encoder": None if x is None else {"valid": flag(sen.position_valid),
+                                               "referenced": flag(sen.position_referenced),
+                                               "sensor_error": flag(sen.sensor_error)},
             "pressures": None if p1 is None or p2 is None else {
-                "p1_bar": p1 / BAR_Pa, "p2_bar": p2 / BAR_Pa,
-                "valid": bool(flag(sen.p1_valid, True) and flag(sen.p2_valid, True))},
-            "command": None if u is None else {"spool_V": u, "enable": flag(cmd.enable, True)},
+                "p1_bar": p1 / BAR_Pa, "p2_bar": p2 / BAR_Pa, "valid": _all_known(flag(sen.p1_valid),
+                                                                           flag(sen.p2_valid))},
+            "command": None if u is None else {"spool_V": u, "enable": flag(cmd.enable)},
             "valve": None if not valve_seen else {
                 "spool_feedback_V": si(vs.spool_feedback_V), "command_timeout": flag(vs.command_timeout),
                 "command_invalid": flag(vs.command_invalid), "saturated": flag(vs.saturated),

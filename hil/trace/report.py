@@ -180,7 +180,7 @@ def plot_report(run: ReplayRun, replay: dict[str, Any], path: str | Path, data: 
     h2 = fig.add_subplot(gs[2:4, 1])
     _hist(h2, data["latency_us"], 1.0, "µs", f"received {enc} -> sent {cmd}",
           f"frame-to-command latency\n({cmd} echoing the encoder's alive counter)", "C2",
-          f"needs both directions in the trace:\nreceived {enc} and sent {cmd}")
+          data["latency_unmeasurable"] or f"needs both directions in the trace:\nreceived {enc} and sent {cmd}")
     box = fig.add_subplot(gs[4:6, 1])
     box.axis("off")
     box.text(0.0, 1.0, _summary_text(replay), transform=box.transAxes, va="top", ha="left", fontsize=8,

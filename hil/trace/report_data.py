@@ -92,6 +92,7 @@ class ReportSeries:
         self._events: list[tuple[float, int, int]] = []  # (timestamp, 0 frame / 1 command, counter), a heap
         self._newest_ts = -math.inf
         self.core: DaemonCore | None = None
+        self.latency_unmeasurable: str | None = None  # set by begin() from the signal map
 
     # ------------------------------------------------------------ run_core's hooks
     def begin(self, core: DaemonCore) -> None:
@@ -107,6 +108,12 @@ class ReportSeries:
         self._command_name, self._status_name = smap.command_message, smap.status_message
         self._counts_latency = smap.sensors.encoder_counter is not None and \
             smap.command.encoder_counter_echo is not None
+        #: why the latency cannot be measured on this signal map at all (None: it can, given both directions)
+        self.latency_unmeasurable = None if self._counts_latency else (
+            "the signal map has no " + " and no ".join(
+                k for k, ref in (("sensors.encoder_counter", smap.sensors.encoder_counter),
+                                 ("command.encoder_counter_echo", smap.command.encoder_counter_echo))
+                if ref is None) + ":\nno command names the frame it answers")
         self._encoder_key = codec.key(smap.encoder_message)
         counter, e2e = smap.sensors.encoder_counter, smap.e2e.get(smap.encoder_message)
         if counter is not None and e2e is not None and counter.signal == e2e.counter:
@@ -250,5 +257,6 @@ class ReportSeries:
         data["activated"] = self.activated()
         data["loop_ms"] = self.loop
         data["latency_us"] = self.latency
+        data["latency_unmeasurable"] = self.latency_unmeasurable
         data["lifecycle"] = list(self.lifecycle)
         return data
