@@ -172,7 +172,8 @@ def test_duplicate_reorder_and_mangling_as_the_daemon_codec_sees_them(rig):
 
 
 #: the emulator's config of each shipped DBC
-SHIPPED = {"vccs": CFG, "rig_example": load_emulator_config(ROOT / "config" / "rig_example" / "emulator.yaml")}
+SHIPPED = {"vccs": CFG, "rig_example": load_emulator_config(ROOT / "config" / "rig_example" / "emulator.yaml"),
+           "rig_minimal": load_emulator_config(ROOT / "config" / "rig_minimal" / "emulator.yaml")}
 
 
 def _counter_only_encoder(cfg):
@@ -204,6 +205,25 @@ def test_frame_faults_on_the_encoder_are_the_same_rejections_on_every_dbc(rig, n
     # counters 0 1 1 3 4 | 6 6 7 | crc 9 10: the 1 repeats, the 3 is then two steps on (a skip); the 6 skips
     # and the 6 after it repeats; the frame after the CRC error may step two (AUTOSAR's window)
     assert rejected == {"counter_repeat": 2, "counter_skip": 2, **({"crc": 1} if with_crc else {})}, rejected
+
+
+@pytest.mark.parametrize("name, frame, signal, bad", [("vccs", "CylinderPressures", "PressureState", 3),
+                                                       ("rig_minimal", "PRESS_DATA", "PHealth", 2)])
+def test_a_health_byte_going_bad_is_a_sensor_status_fault_naming_the_raw_value(rig, name, frame, signal, bad):
+    """The injector's sensor_health on each shipped DBC with a health signal, read by the daemon's own core."""
+    from hil.control import make_controller
+    from hil.daemon.core import DaemonCore, State
+    from hil.process_config import load_daemon_config
+    daemon_cfg = load_daemon_config(ROOT / "config" / ("daemon.yaml" if name == "vccs" else f"{name}/daemon.yaml"))
+    core = DaemonCore(daemon_cfg, daemon_cfg.make_codec(), make_controller(daemon_cfg.controller))
+    core.start(0.0)
+    r = rig([{"at_s": 0.003, "fault": "sensor_health", "frame": frame, "signal": signal, "value": bad}], SHIPPED[name])
+    for k, frames in enumerate(r.publish(5)):
+        for m in frames:
+            core.on_frame(m, k * PERIOD)
+    names = {int(v): str(n) for v, n in r.codec.message(frame).get_signal_by_name(signal).choices.items()}
+    assert core.state is State.FAULT and core.lifecycle.fault_code.name == "SENSOR_STATUS"
+    assert core.lifecycle.faults[0].reason.startswith(f"{frame}.{signal} = {bad} ({names[bad]}): healthy when 0")
 
 
 def test_a_crc_fault_on_a_frame_without_a_crc_is_refused():
