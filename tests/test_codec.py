@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil.codec import REJECT_REASONS, Codec
-from hil.codec.e2e import CounterMonitor, CounterStatus, frame_crc
+from hil.codec.e2e import CRC8_ALGORITHMS, CounterMonitor, CounterStatus, E2EProfile, crc8, frame_crc
 from tests.dbcs import E2E_INTEL, E2E_MOTOROLA, PREAMBLE
 
 DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
@@ -618,13 +618,13 @@ def test_unsupported_dbc_features_refused(tmp_path):
     float_signal = _tmp_dbc(tmp_path, ' SG_ Y : 16|32@1- (1,0) [0|0] "-" B\nSIG_VALTYPE_ 256 Y : 1;')
     with pytest.raises(ValueError, match="float"):
         Codec(float_signal)
-    crc_not_in_byte_0 = tmp_path / "crc.dbc"
-    crc_not_in_byte_0.write_text(
-        _TEMPLATE.format(extra="").replace("Crc : 0|8@1+", "Crc : 16|8@1+")
+    crc_across_bytes = tmp_path / "crc.dbc"
+    crc_across_bytes.write_text(
+        _TEMPLATE.format(extra="").replace("Crc : 0|8@1+", "Crc : 20|8@1+")
     )
-    with pytest.raises(ValueError, match="Crc"):
-        Codec(crc_not_in_byte_0)
-    Codec(crc_not_in_byte_0, e2e={"M1": False})  # fine without E2E
+    with pytest.raises(ValueError, match="'Crc' must be an unscaled 8 bit unsigned signal filling one byte"):
+        Codec(crc_across_bytes)
+    Codec(crc_across_bytes, e2e={"M1": False})  # fine without E2E
 
 
 # ------------------------------------------------ alive counter without a CRC
@@ -679,6 +679,68 @@ def test_a_counter_without_crc_may_sit_in_byte_0_but_must_be_unsigned(tmp_path):
     signed.write_text(_COUNTER_ONLY.replace("Alive : 0|4@1+", "Alive : 0|4@1-").replace("[0|15]", "[-8|7]"))
     with pytest.raises(ValueError, match="'Alive' must be an unscaled unsigned signal of >= 2 bits$"):
         Codec(signed, e2e={"Cmd": (None, "Alive")})
+
+
+# --------------------------------------------------------- E2E profiles
+
+#: A frame whose CRC-8H2F sits in its last byte over a Data ID of its own, with a counter in byte 0.
+_PROFILED = PREAMBLE + """BO_ 768 Tail: 6 A
+ SG_ Seq : 0|4@1+ (1,0) [0|15] "-" B
+ SG_ Level : 8|16@1+ (0.01,0) [0|600] "bar" B
+ SG_ Flags : 24|8@1+ (1,0) [0|255] "-" B
+ SG_ Check : 40|8@1+ (1,0) [0|255] "-" B
+BO_ 769 Motor: 4 A
+ SG_ Value : 7|16@0+ (1,0) [0|65535] "-" B
+ SG_ Sum : 31|8@0+ (1,0) [0|255] "-" B
+"""
+
+
+def _profiled(tmp_path) -> Codec:
+    path = tmp_path / "profiled.dbc"
+    path.write_text(_PROFILED)
+    return Codec(path, e2e={"Tail": E2EProfile("Check", "Seq", "crc8h2f", 0x1234),
+                            "Motor": E2EProfile("Sum", None)})
+
+
+def test_crc_in_any_byte_with_its_algorithm_and_data_id(tmp_path):
+    tx, rx = _profiled(tmp_path), _profiled(tmp_path)
+    msg = tx.encode("Tail", {"Level": 12.34, "Flags": 0xA5})
+    data = bytes(msg.data)
+    expected = crc8(bytes([0x34, 0x12]) + data[:5], poly=CRC8_ALGORITHMS["crc8h2f"])  # Data ID low byte first
+    assert data[5] == expected and tx.crc_byte("Tail") == 5 and tx.has_counter("Tail")
+    assert rx.decode(msg) == ("Tail", {"Seq": 0, "Level": 12.34, "Flags": 0xA5, "Check": expected})
+    bad = bytearray(tx.encode("Tail", {"Level": 1.0}).data)
+    bad[3] ^= 0x10
+    assert rx.decode(frame(0x300, bad)) is None and rx.rejected == {("Tail", "crc"): 1}
+    nxt = tx.encode("Tail", {"Level": 1.0})                           # after the corrupt one: two steps, accepted
+    assert rx.decode(nxt) is not None, rx.rejected
+    other_id = Codec(tmp_path / "profiled.dbc", e2e={"Tail": E2EProfile("Check", "Seq", "crc8h2f", 0x1235)})
+    assert other_id.decode(tx.encode("Tail", {"Level": 1.0})) is None  # another Data ID: another CRC
+
+
+def test_crc_without_a_counter_checks_the_payload_and_takes_repeats(tmp_path):
+    """Motorola, the CRC in the last byte, no counter: a repeated frame is new data, a damaged one is rejected."""
+    tx, rx = _profiled(tmp_path), _profiled(tmp_path)
+    assert tx.has_crc("Motor") and not tx.has_counter("Motor") and tx.counter_modulus("Motor") is None
+    msg = tx.encode("Motor", {"Value": 4660})
+    assert bytes(msg.data)[:2] == b"\x12\x34" and tx.crc_byte("Motor") == 3
+    assert rx.decode(msg) is not None and rx.decode(msg) is not None and rx.decode(msg) is not None
+    bad = bytearray(msg.data)
+    bad[0] ^= 0x01
+    assert rx.decode(frame(0x301, bad)) is None and rx.rejected == {("Motor", "crc"): 1}
+    with pytest.raises(ValueError, match="Motor: its E2E profile has no counter"):
+        tx.resealed(msg, 1)
+
+
+def test_bad_profiles_are_refused(tmp_path):
+    path = tmp_path / "profiled.dbc"
+    path.write_text(_PROFILED)
+    with pytest.raises(ValueError, match="CRC algorithm 'crc16': expected one of crc8_sae_j1850, crc8h2f"):
+        Codec(path, e2e={"Tail": E2EProfile("Check", "Seq", "crc16")})
+    with pytest.raises(ValueError, match="Data ID 65536: expected 16 bits"):
+        Codec(path, e2e={"Tail": E2EProfile("Check", "Seq", data_id=0x10000)})
+    with pytest.raises(ValueError, match="'Flags' must be an unscaled unsigned signal of >= 2 bits outside byte 3"):
+        Codec(path, e2e={"Tail": E2EProfile("Flags", "Flags")})
 
 
 # ------------------------------------------------------------------- fuzz

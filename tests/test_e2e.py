@@ -19,6 +19,7 @@ from hil.codec.e2e import (
     data_id_bytes,
     frame_crc,
     frame_crc_chunks,
+    CRC8_ALGORITHMS,
 )
 
 DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
@@ -26,13 +27,13 @@ DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs.dbc"
 OK, REP, SKIP = CounterStatus.OK, CounterStatus.REPEATED, CounterStatus.SKIPPED
 
 
-def crc8_bitwise(data: bytes) -> int:
-    """Reference: CRC-8 SAE J1850 bit by bit (poly 0x1D, init 0xFF, xorout 0xFF)."""
+def crc8_bitwise(data: bytes, poly: int = 0x1D) -> int:
+    """Reference: CRC-8 bit by bit, not reflected, init 0xFF, xorout 0xFF (poly 0x1D: SAE J1850, 0x2F: 8H2F)."""
     crc = 0xFF
     for byte in data:
         crc ^= byte
         for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
     return crc ^ 0xFF
 
 
@@ -114,6 +115,29 @@ def test_frame_crc_chunks_look_up_the_frame_crc(payload, byteorder, arb_id, exte
     for shift, mask, table in frame_crc_chunks(len(payload), byteorder):
         crc ^= table[(v >> shift) & mask]
     assert crc == frame_crc(arb_id, payload, extended=extended)
+
+
+@settings(max_examples=300)
+@given(st.integers(1, 8).flatmap(lambda n: st.tuples(st.binary(min_size=n, max_size=n), st.integers(0, n - 1))),
+       st.sampled_from(["little", "big"]), st.integers(0, 0x7FF), st.sampled_from(sorted(CRC8_ALGORITHMS.values())),
+       st.one_of(st.none(), st.integers(0, 0xFFFF)))
+def test_frame_crc_chunks_for_any_crc_byte_algorithm_and_data_id(payload_at, byteorder, arb_id, poly, data_id):
+    payload, crc_byte = payload_at
+    v = int.from_bytes(payload, byteorder)
+    kw = {"crc_byte": crc_byte, "data_id": data_id, "poly": poly}
+    crc = frame_crc(arb_id, bytes(len(payload)), **kw)
+    for shift, mask, table in frame_crc_chunks(len(payload), byteorder, crc_byte, poly):
+        crc ^= table[(v >> shift) & mask]
+    assert crc == frame_crc(arb_id, payload, **kw)
+    ids = bytes([arb_id & 0xFF, arb_id >> 8]) if data_id is None else data_id.to_bytes(2, "little")
+    assert crc == crc8_bitwise(ids + payload[:crc_byte] + payload[crc_byte + 1:], poly)  # the CRC's own byte: not
+
+
+def test_crc8h2f_check_value_and_chunk_count():
+    assert crc8(b"123456789", poly=CRC8_ALGORITHMS["crc8h2f"]) == 0xDF  # AUTOSAR Crc_CalculateCRC8H2F
+    assert crc8_bitwise(b"123456789", 0x2F) == 0xDF
+    # the CRC in byte 3 of 8 splits the other 56 bits in two runs: 24 and 32 bits, in 2 and 2 chunks
+    assert [m.bit_length() for _, m, _ in frame_crc_chunks(8, "little", 3)] == [12, 12, 16, 16]
 
 
 def test_frame_crc_chunks_limits():

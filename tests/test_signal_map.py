@@ -118,6 +118,11 @@ def test_error_in_a_map_file_names_that_file(tmp_path):
     (lambda m: m["valve"]["command_timeout"].update(scale=2.0), "signals.valve.command_timeout", "as they are"),
     (lambda m: m["e2e"].update(RIG_AMP_FB={"crc": "CoilCurrent", "counter": "AmpOff"}), "signals.e2e",
      "alive counter (and CRC)"),
+    (lambda m: m["e2e"]["RIG_CMD"].update(algorithm="crc16"), "signals.e2e.RIG_CMD.algorithm",
+     "one of crc8_sae_j1850, crc8h2f"),
+    (lambda m: m["e2e"]["RIG_CMD"].update(data_id=0x10000), "signals.e2e.RIG_CMD.data_id", "a number in [0, 65535]"),
+    (lambda m: m["e2e"].update(RIG_CMD={"algorithm": "crc8h2f"}), "signals.e2e.RIG_CMD.counter",
+     "an alive counter signal, a CRC signal or both"),
     # one sender per frame: the daemon sends command and status, the rig the sensor and valve frames
     (lambda m: m.update(status={"lifecycle_state": {"message": "RIG_ENC_POS", "signal": "ENC_CHK"}}),
      "signals.status.lifecycle_state.message", "RIG_ENC_POS is already the encoder frame, which the rig sends "
@@ -204,7 +209,19 @@ def test_conversion_round_trip(si, scale, offset):
 def test_emulator_frames_read_back_by_the_daemon_in_si(name):
     """The emulator's BusLink encodes sensors, the daemon core decodes them: the same SI values (to one step);
     the daemon's command comes back to the emulator as the same volts."""
-    daemon_path, emulator_path = CONFIG_SETS[name]
+    _read_back(name, *CONFIG_SETS[name])
+
+
+def test_every_e2e_profile_reads_back(tmp_path):
+    """The rig map with other profiles: CRC-8H2F over a Data ID of its own on the command, a CRC alone on the rod
+    pressure (its 8-bit counter then a plain signal): both sides fill and check them alike."""
+    def profiles(m):
+        m["e2e"]["RIG_CMD"].update(algorithm="crc8h2f", data_id=0x0C0)
+        m["e2e"]["RIG_P_ROD"] = {"crc": "RodCrc"}
+    _read_back("profiles", *_rig_set_with(tmp_path, profiles))
+
+
+def _read_back(name, daemon_path, emulator_path):
     dcfg, ecfg = load_daemon_config(daemon_path), load_emulator_config(emulator_path)
     channel = {"interface": "virtual", "channel": f"signal-map-{name}-{threading.get_ident()}"}
     core = DaemonCore(dcfg, dcfg.make_codec(), make_controller(dcfg.controller))
@@ -313,8 +330,8 @@ def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path):
     assert all((b - a) % 16 == 1 for a, b in zip(alive, alive[1:]))
 
 
-def _rig_lockstep_with(tmp_path, mutate) -> dict:
-    """`hil demo --lockstep` ARDSC case 2 on the rig set, its signal map changed by ``mutate``."""
+def _rig_set_with(tmp_path, mutate) -> tuple[Path, Path]:
+    """Copies of the rig's daemon and emulator configs whose signal map ``mutate`` changed."""
     smap = _rig_map_data()
     mutate(smap)
     (tmp_path / "signals.yaml").write_text(yaml.safe_dump(smap))
@@ -324,8 +341,14 @@ def _rig_lockstep_with(tmp_path, mutate) -> dict:
         data.update(dbc=str((source.parent / data["dbc"]).resolve()), signals="signals.yaml")
         paths.append(tmp_path / source.name)
         paths[-1].write_text(yaml.safe_dump(data))
+    return paths[0], paths[1]
+
+
+def _rig_lockstep_with(tmp_path, mutate) -> dict:
+    """`hil demo --lockstep` ARDSC case 2 on the rig set, its signal map changed by ``mutate``."""
+    daemon, emulator = _rig_set_with(tmp_path, mutate)
     return demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
-                     "--config", str(paths[0]), "--plant-config", str(paths[1]))
+                     "--config", str(daemon), "--plant-config", str(emulator))
 
 
 @pytest.mark.netns

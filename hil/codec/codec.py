@@ -19,7 +19,7 @@ from collections.abc import Mapping
 import can
 import cantools
 
-from hil.codec.e2e import check_counter_params, frame_crc, frame_crc_chunks
+from hil.codec.e2e import CRC8_ALGORITHMS, E2EProfile, check_counter_params, frame_crc, frame_crc_chunks
 from hil.codec import plain
 from hil.codec.framecode import Frame, Layout, Seal, bit_limits, make_decoder, make_encoder
 
@@ -154,7 +154,7 @@ class Codec:
     def _fail(self, cm: cantools.database.Message, what: str) -> ValueError:
         return ValueError(f"{self.dbc_path}: message {cm.name!r} ({cm.frame_id:#x}): {what}")
 
-    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | tuple[str, str] | None) -> _Msg:
+    def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | tuple | None) -> _Msg:
         if cm.is_fd or cm.length > 8:
             raise self._fail(cm, "only classical CAN messages (DLC <= 8) are supported")
         if cm.is_multiplexed() or cm.is_container:
@@ -167,8 +167,9 @@ class Codec:
                 raise self._fail(cm, f"signal {s.name!r}: float signals are not supported")
 
         sig = {s.name: s for s in cm.signals}
-        crc_name, counter_name = e2e_wanted if isinstance(e2e_wanted, tuple) else self._e2e_default
-        has_e2e_signals = (crc_name is None or crc_name in sig) and counter_name in sig
+        profile = E2EProfile(*e2e_wanted) if isinstance(e2e_wanted, tuple) else E2EProfile(*self._e2e_default)
+        named = [n for n in (profile.crc, profile.counter) if n is not None]
+        has_e2e_signals = bool(named) and all(n in sig for n in named)
         e2e_on = has_e2e_signals if e2e_wanted is None else bool(e2e_wanted)
 
         m = _Msg()
@@ -188,13 +189,13 @@ class Codec:
         seal = None
         if e2e_on:
             if not has_e2e_signals:
-                wanted = f"{crc_name!r}/{counter_name!r}" if crc_name is not None else repr(counter_name)
+                wanted = "/".join(repr(n) for n in named) or "(none named)"
                 raise self._fail(cm, f"E2E requested but signals {wanted} missing (it has {', '.join(sig)})")
-            seal = self._seal(cm, m, sig[crc_name] if crc_name is not None else None, sig[counter_name])
+            seal = self._seal(cm, m, profile, sig)
             m.seal = seal
-            m.counter_shift = seal.counter_shift
-            m.counter_mask = seal.counter_mask
-            skip_tx = {counter_name} if crc_name is None else {crc_name, counter_name}
+            if seal.has_counter:
+                m.counter_shift, m.counter_mask = seal.counter_shift, seal.counter_mask
+            skip_tx = set(named)
 
         layouts = []
         for s in cm.signals:
@@ -223,27 +224,40 @@ class Codec:
         m.decode, m.reset_rx, m.lost_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
         return m
 
-    def _seal(self, cm: cantools.database.Message, m: _Msg, crc: cantools.database.Signal | None,
-              cnt: cantools.database.Signal) -> Seal:
-        """The E2E of message ``m``: the alive counter ``cnt`` and, unless ``crc`` is None (a counter without a
-        CRC, as many rigs' valve and encoder frames carry), the CRC-8 in byte 0 over the ID and the rest."""
-        byte0_shift = 0 if m.byteorder == "little" else (m.dlc - 1) * 8
+    def _seal(self, cm: cantools.database.Message, m: _Msg, profile: E2EProfile,
+              sig: dict[str, cantools.database.Signal]) -> Seal:
+        """The E2E of message ``m`` by its ``profile``: the alive counter and the CRC-8 where it names them. The CRC
+        fills one whole byte (any byte: AUTOSAR profiles 1 and 2 put it in byte 0, many rigs in the last) and covers
+        the Data ID and every other payload byte; the counter lies outside it."""
+        crc = sig[profile.crc] if profile.crc is not None else None
+        cnt = sig[profile.counter] if profile.counter is not None else None
+        if profile.algorithm not in CRC8_ALGORITHMS:
+            raise self._fail(cm, f"CRC algorithm {profile.algorithm!r}: expected one of {', '.join(CRC8_ALGORITHMS)}")
+        if profile.data_id is not None and not 0 <= profile.data_id <= 0xFFFF:
+            raise self._fail(cm, f"Data ID {profile.data_id!r}: expected 16 bits (0..0xFFFF)")
+        crc_byte = crc_shift = None
         if crc is not None:
-            crc_layout = (self._shift(crc, m.dlc), crc.length, crc.is_signed, crc.scale, crc.offset)
-            if crc_layout != (byte0_shift, 8, False, 1, 0):
-                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling byte 0")
-        cnt_shift = self._shift(cnt, m.dlc)
-        in_byte0 = crc is not None and (cnt_shift < 8 if m.byteorder == "little"
-                                        else cnt_shift + cnt.length > byte0_shift)
-        if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_byte0 or cnt.length < 2:
-            where = " outside byte 0 (the CRC's)" if crc is not None else ""
-            raise self._fail(cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits{where}")
-        modulus = 1 << cnt.length
-        check_counter_params(self._max_counter_delta, modulus)
+            crc_shift = self._shift(crc, m.dlc)
+            if (crc_shift % 8, crc.length, crc.is_signed, crc.scale, crc.offset) != (0, 8, False, 1, 0):
+                raise self._fail(cm, f"{crc.name!r} must be an unscaled 8 bit unsigned signal filling one byte")
+            crc_byte = crc_shift // 8 if m.byteorder == "little" else m.dlc - 1 - crc_shift // 8
+        counter_shift = counter_mask = None
+        if cnt is not None:
+            counter_shift = self._shift(cnt, m.dlc)
+            in_crc = crc_shift is not None and counter_shift < crc_shift + 8 and crc_shift < counter_shift + cnt.length
+            if cnt.is_signed or (cnt.scale, cnt.offset) != (1, 0) or in_crc or cnt.length < 2:
+                where = f" outside byte {crc_byte} (the CRC's)" if crc is not None else ""
+                raise self._fail(cm, f"{cnt.name!r} must be an unscaled unsigned signal of >= 2 bits{where}")
+            modulus = 1 << cnt.length
+            check_counter_params(self._max_counter_delta, modulus)
+            counter_mask = modulus - 1
         if crc is None:
-            return Seal(cnt_shift, modulus - 1, None, None, None)
-        return Seal(cnt_shift, modulus - 1, frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended),
-                    frame_crc_chunks(m.dlc, m.byteorder), byte0_shift)
+            return Seal(counter_shift, counter_mask, None, None, None)
+        poly = CRC8_ALGORITHMS[profile.algorithm]
+        zero = frame_crc(cm.frame_id, bytes(m.dlc), extended=m.extended, crc_byte=crc_byte, data_id=profile.data_id,
+                         poly=poly)
+        return Seal(counter_shift, counter_mask, zero, frame_crc_chunks(m.dlc, m.byteorder, crc_byte, poly), crc_shift,
+                    crc_byte, poly, profile.data_id)
 
     @staticmethod
     def _shift(s: cantools.database.Signal, dlc: int) -> int:
@@ -292,45 +306,61 @@ class Codec:
         return m.name if m is not None else "unknown"
 
     def e2e_enabled(self, name: str) -> bool:
-        """Whether E2E (an alive counter, and a CRC where the profile has one) is applied/checked for ``name``."""
+        """Whether E2E (an alive counter, a CRC or both, by the message's profile) is applied/checked for ``name``."""
         return self._msg(name).e2e
 
     def has_crc(self, name: str) -> bool:
-        """Whether frames of ``name`` carry an E2E CRC (E2E on, and not the profile of a counter alone)."""
+        """Whether frames of ``name`` carry an E2E CRC."""
         seal = self._msg(name).seal
         return seal is not None and seal.has_crc
 
-    def resealed(self, msg: can.Message, counter: int) -> bytearray:
-        """The payload of ``msg`` (a frame of an E2E message, of its DLC) with alive counter ``counter`` and the
-        CRC that goes with it, where the profile has one: a frame a sender with that counter would have sent
-        (the fault injector's repeated or skipped counters)."""
+    def has_counter(self, name: str) -> bool:
+        """Whether frames of ``name`` carry an E2E alive counter."""
+        seal = self._msg(name).seal
+        return seal is not None and seal.has_counter
+
+    def crc_byte(self, name: str) -> int | None:
+        """The payload byte of ``name`` that holds its E2E CRC; None without one."""
+        seal = self._msg(name).seal
+        return seal.crc_byte if seal is not None and seal.has_crc else None
+
+    def _counted(self, msg: can.Message) -> _Msg:
         m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
-        if m.seal is None:
-            raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
+        if m.seal is None or not m.seal.has_counter:
+            raise ValueError(f"{m.name}: {'E2E is off' if m.seal is None else 'its E2E profile has no counter'}, "
+                             "the frame has no alive counter")
+        return m
+
+    def resealed(self, msg: can.Message, counter: int) -> bytearray:
+        """The payload of ``msg`` (a frame of an E2E message with a counter, of its DLC) with alive counter
+        ``counter`` and the CRC that goes with it, where the profile has one: a frame a sender with that counter
+        would have sent (the fault injector's repeated or skipped counters)."""
+        m = self._counted(msg)
         value = _from_bytes(msg.data, m.byteorder) & ~(m.counter_mask << m.counter_shift)
         value |= (counter & m.counter_mask) << m.counter_shift
         data = bytearray(value.to_bytes(m.dlc, m.byteorder))
-        if m.seal.has_crc:
-            data[0] = frame_crc(m.frame_id, data, extended=m.extended)  # byte 0 in either byte order
+        seal = m.seal
+        if seal.has_crc:
+            data[seal.crc_byte] = frame_crc(m.frame_id, data, extended=m.extended, crc_byte=seal.crc_byte,
+                                            data_id=seal.data_id, poly=seal.crc_poly)
         return data
 
     def counter_modulus(self, name: str) -> int | None:
-        """Number of alive counter values of an E2E message; None when E2E is off for it."""
+        """Number of alive counter values of an E2E message with a counter; None without one."""
         m = self._msg(name)
-        return m.counter_mask + 1 if m.e2e else None
+        return m.counter_mask + 1 if m.seal is not None and m.seal.has_counter else None
 
     def sent_counter(self, msg: can.Message) -> int:
-        """The alive counter in a frame that :meth:`encode` built for an E2E message (ValueError if E2E is off)."""
-        m = (self._ext if msg.is_extended_id else self._std)[msg.arbitration_id]
-        if not m.e2e:
-            raise ValueError(f"{m.name}: E2E is off, the frame has no alive counter")
+        """The alive counter in a frame that :meth:`encode` built (ValueError if the message has no counter)."""
+        m = self._counted(msg)
         return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
 
     def counter_in(self, msg: can.Message) -> int | None:
         """The alive counter where a frame of an E2E message carries it, whatever else is wrong with the frame
-        (a rejected one too); None when the frame is of no E2E message of this codec or too short for it."""
+        (a rejected one too); None when the frame is of no message of this codec with a counter or too short."""
         m = (self._ext if msg.is_extended_id else self._std).get(msg.arbitration_id)
-        if m is None or not m.e2e or msg.is_error_frame or msg.is_remote_frame or len(msg.data) != m.dlc:
+        if m is None or m.seal is None or not m.seal.has_counter or msg.is_error_frame or msg.is_remote_frame \
+                or len(msg.data) != m.dlc:
             return None
         return (_from_bytes(msg.data, m.byteorder) >> m.counter_shift) & m.counter_mask
 

@@ -1,38 +1,42 @@
-"""End-to-end (E2E) protection of VCCS CAN frames: CRC-8 and alive counter.
+"""End-to-end (E2E) protection of CAN frames: CRC-8 and alive counter, as a profile per message.
 
-Frame layout (the same placement as AUTOSAR E2E Profile 1)::
+Profiles (:class:`E2EProfile`, one per message, written in the signal map)::
 
-    byte 0          CRC-8
-    byte 1 bits 0-3 alive counter 0..15 (low nibble of byte 1)
-    bytes 1..DLC-1  application data (counter nibble included)
+    counter and CRC   the VCCS bus: CRC-8 in byte 0, a 4-bit alive counter in the low nibble of byte 1
+    counter only      many rigs' valve and encoder frames: repeats and losses caught, corruption not
+    CRC only          corruption caught, a repeated frame is new data
+    none              taken as it comes
 
 CRC
-    CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, final XOR 0xFF, not
-    reflected.  Check value: ``crc8(b"123456789") == 0x4B``.  The CRC is
-    affine over GF(2) (:func:`crc8_weights`), so :func:`frame_crc_chunks` gives
-    a frame's CRC in three table look-ups on the frame's integer, the way the
-    codec computes it per frame.
+    CRC-8, not reflected, initial value 0xFF, final XOR 0xFF, with one of two
+    polynomials (:data:`CRC8_ALGORITHMS`, the two of AUTOSAR's CRC routines):
+    SAE J1850, 0x1D (Crc_CalculateCRC8, check ``crc8(b"123456789") == 0x4B``),
+    the default, and 0x2F (Crc_CalculateCRC8H2F, check 0xDF, E2E Profile 2's).
+    The CRC is affine over GF(2) (:func:`crc8_weights`), so
+    :func:`frame_crc_chunks` gives a frame's CRC in three or four table
+    look-ups on the frame's integer, the way the codec computes it per frame.
 
 What the CRC covers
-    The 11-bit arbitration ID as two bytes, little endian (low byte first),
-    followed by payload bytes 1..DLC-1.  Byte 0 is the CRC itself and is not
-    covered.  The ID plays the role of the AUTOSAR "Data ID": it is not sent
-    as part of the data, but sender and receiver both include it in the CRC.
-    So a frame whose payload is valid for one message but arrives with a
-    different ID (masquerading, mis-routing, a wrong ID in a gateway table)
-    fails the CRC check.  29-bit IDs are covered as four bytes, little endian
-    (``frame_crc(..., extended=True)``); the VCCS bus uses 11-bit IDs only.
+    The Data ID, then every payload byte but the CRC's own, in order.  The CRC
+    fills one whole byte, any byte of the frame (byte 0 on the VCCS bus).  The
+    Data ID is the 11-bit arbitration ID as two bytes, little endian (low
+    byte first), a 29-bit one as four, unless the profile gives a 16-bit
+    ``data_id`` (two bytes, low first, as AUTOSAR Profile 1's DataIDMode
+    "both").  It is not sent, but sender and receiver both include it, so a
+    frame whose payload is valid for one message but arrives with a different
+    ID (masquerading, mis-routing, a wrong ID in a gateway table) fails the
+    CRC check.
 
-Where this differs from Profile 1
-    This is *not* a conforming implementation of AUTOSAR E2E Profile 1.  It
-    uses the same placement of CRC and counter and the same CRC polynomial,
-    but the Data ID is the CAN ID and is not configured separately (there is
-    no DataIDMode), and the counter uses all 16 values 0..15 (Profile 1
-    reserves 15).  The receiver check is the three-way classification below
-    with Profile 1's growing window (a frame rejected before its counter was
-    read lets the next counter step one more, as MaxDeltaCounter grows with
-    each check cycle without valid data), not the whole Profile 1 state
-    machine (no SyncCounter, no NoNewOrRepeatedDataCounter).
+Where this differs from AUTOSAR's profiles
+    This is *not* a conforming implementation of AUTOSAR E2E Profile 1 or 2.
+    It takes their CRCs and Data ID placement, and the counter uses every
+    value of its width (Profile 1 reserves 15; Profile 2's Data ID list per
+    counter value is not implemented).  The receiver check is the three-way
+    classification below with Profile 1's growing window (a frame rejected
+    before its counter was read lets the next counter step one more, as
+    MaxDeltaCounter grows with each check cycle without valid data), not the
+    whole Profile 1 state machine (no SyncCounter, no
+    NoNewOrRepeatedDataCounter).
 
 Alive counter
     The sender increments the counter by one for every frame it sends and
@@ -59,11 +63,13 @@ from __future__ import annotations
 
 import functools
 from enum import StrEnum
+from typing import NamedTuple
 
 __all__ = [
     "CRC8_POLY",
     "CRC8_INIT",
     "CRC8_XOR_OUT",
+    "CRC8_ALGORITHMS",
     "COUNTER_MODULUS",
     "crc8",
     "crc8_weights",
@@ -71,6 +77,7 @@ __all__ = [
     "frame_crc_chunks",
     "data_id_bytes",
     "CounterStatus",
+    "E2EProfile",
     "classify_counter",
     "check_counter_params",
     "AliveCounter",
@@ -80,6 +87,11 @@ __all__ = [
 CRC8_POLY = 0x1D
 CRC8_INIT = 0xFF
 CRC8_XOR_OUT = 0xFF
+
+#: The CRC-8 algorithms a message's E2E may name, by polynomial; both not reflected, initial value 0xFF and final
+#: XOR 0xFF, as AUTOSAR's CRC routines define them (Crc_CalculateCRC8: SAE J1850, check 0x4B; Crc_CalculateCRC8H2F:
+#: polynomial 0x2F, check 0xDF, the CRC of E2E Profile 2).
+CRC8_ALGORITHMS: dict[str, int] = {"crc8_sae_j1850": CRC8_POLY, "crc8h2f": 0x2F}
 
 #: Number of distinct alive counter values (4-bit counter: 0..15).
 COUNTER_MODULUS = 16
@@ -95,12 +107,17 @@ def _build_table(poly: int) -> tuple[int, ...]:
     return tuple(table)
 
 
-#: Built once at import. A tuple: immutable, and indexing is as fast as a list.
-_TABLE: tuple[int, ...] = _build_table(CRC8_POLY)
+@functools.cache
+def _table(poly: int) -> tuple[int, ...]:
+    """The byte table of polynomial ``poly``, built once. A tuple: immutable, and indexing is as fast as a list."""
+    return _build_table(poly)
 
 
-def crc8(data: bytes | bytearray | memoryview, start: int = CRC8_INIT) -> int:
-    """CRC-8 SAE J1850 of ``data``.
+_TABLE: tuple[int, ...] = _table(CRC8_POLY)
+
+
+def crc8(data: bytes | bytearray | memoryview, start: int = CRC8_INIT, *, poly: int = CRC8_POLY) -> int:
+    """CRC-8 of ``data``: SAE J1850, or another of :data:`CRC8_ALGORITHMS` by ``poly``.
 
     ``start`` is the register value before the first byte (the initial value,
     0xFF).  The result has the final XOR (0xFF) applied.  To continue a CRC
@@ -108,7 +125,7 @@ def crc8(data: bytes | bytearray | memoryview, start: int = CRC8_INIT) -> int:
 
         crc8(a + b) == crc8(b, start=crc8(a) ^ CRC8_XOR_OUT)
     """
-    table = _TABLE
+    table = _TABLE if poly == CRC8_POLY else _table(poly)
     crc = start
     for byte in data:
         crc = table[crc ^ byte]
@@ -116,7 +133,7 @@ def crc8(data: bytes | bytearray | memoryview, start: int = CRC8_INIT) -> int:
 
 
 @functools.cache
-def crc8_weights(length: int) -> tuple[bytes, ...]:
+def crc8_weights(length: int, poly: int = CRC8_POLY) -> tuple[bytes, ...]:
     """What each byte of a ``length``-byte message adds to its CRC-8, one 256-byte table per position.
 
     CRC-8 without reflection is affine over GF(2): the register after a byte
@@ -131,9 +148,10 @@ def crc8_weights(length: int) -> tuple[bytes, ...]:
     """
     if length < 0:
         raise ValueError(f"length must be >= 0, got {length}")
+    table = _table(poly)
     steps = [bytes(range(256))]  # steps[k][b]: byte b after k table steps
     for _ in range(length):
-        steps.append(bytes(_TABLE[b] for b in steps[-1]))
+        steps.append(bytes(table[b] for b in steps[-1]))
     return tuple(steps[length - i] for i in range(length))
 
 
@@ -156,56 +174,100 @@ def frame_crc(
     payload: bytes | bytearray | memoryview,
     *,
     extended: bool = False,
+    crc_byte: int = 0,
+    data_id: int | None = None,
+    poly: int = CRC8_POLY,
 ) -> int:
-    """E2E CRC of a frame: CRC-8 over the ID bytes, then ``payload[1:]``.
+    """E2E CRC of a frame: CRC-8 over the Data ID bytes, then every payload byte but the CRC's own.
 
-    ``payload`` is the whole frame payload including byte 0 (whose value is
-    ignored: it is where the CRC goes).  An empty payload has no room for the
-    CRC and raises ``ValueError``.
+    ``payload`` is the whole frame payload including byte ``crc_byte`` (whose
+    value is ignored: it is where the CRC goes).  The Data ID is the
+    arbitration ID (:func:`data_id_bytes`) unless ``data_id`` gives one of 16
+    bits, low byte first.  ``poly``: the algorithm (:data:`CRC8_ALGORITHMS`).
+    A payload without room for the CRC raises ``ValueError``.
     """
-    if len(payload) < 1:
-        raise ValueError("payload must have at least one byte (byte 0 holds the CRC)")
-    state = crc8(data_id_bytes(arbitration_id, extended=extended)) ^ CRC8_XOR_OUT
-    return crc8(payload[1:], start=state)
+    if not 0 <= crc_byte < len(payload):
+        raise ValueError(f"payload must hold the CRC in byte {crc_byte}, it has {len(payload)} bytes")
+    state = crc8(_id_bytes(arbitration_id, extended, data_id), poly=poly) ^ CRC8_XOR_OUT
+    return crc8(bytes(payload[:crc_byte]) + bytes(payload[crc_byte + 1:]), start=state, poly=poly)
+
+
+def _id_bytes(arbitration_id: int, extended: bool, data_id: int | None) -> bytes:
+    if data_id is None:
+        return data_id_bytes(arbitration_id, extended=extended)
+    if not 0 <= data_id <= 0xFFFF:
+        raise ValueError(f"a Data ID has 16 bits, got {data_id:#x}")
+    return data_id.to_bytes(2, "little")
+
+
+#: widest chunk of a frame's bits one look-up table covers (2**19 bytes)
+_CHUNK_BITS = 19
 
 
 @functools.cache
-def frame_crc_chunks(dlc: int, byteorder: str) -> tuple[tuple[int, int, bytes], ...]:
-    """The E2E CRC of a frame from its integer in three table look-ups (no loop over its bytes).
+def frame_crc_chunks(dlc: int, byteorder: str, crc_byte: int = 0,
+                     poly: int = CRC8_POLY) -> tuple[tuple[int, int, bytes], ...]:
+    """The E2E CRC of a frame from its integer in a few table look-ups (no loop over its bytes).
 
     With ``v = int.from_bytes(payload, byteorder)`` for a payload of ``dlc``
-    bytes and ``((s0, m0, t0), (s1, m1, t1), (s2, m2, t2))`` what this returns::
+    bytes and ``((s0, m0, t0), (s1, m1, t1), ...)`` what this returns::
 
-        frame_crc(id, payload) == (frame_crc(id, bytes(dlc))
-                                   ^ t0[(v >> s0) & m0] ^ t1[(v >> s1) & m1] ^ t2[(v >> s2) & m2])
+        frame_crc(id, payload) == (frame_crc(id, bytes(dlc)) ^ t0[(v >> s0) & m0] ^ t1[(v >> s1) & m1] ^ ...)
 
-    whatever byte 0 holds.  The three chunks split the bits of payload bytes
-    1..dlc-1 in the integer (from bit 8 for "little", from bit 0 for "big");
-    an entry of a table is the XOR of what the chunk's set bits add to the CRC
-    (:func:`crc8_weights`).  A chunk of ``w`` bits has a table of ``2**w``
-    bytes (DLC 8: 19, 19 and 18 bits, 1.25 MB together), built by doubling,
-    bit by bit, with ``bytes.translate``: a few ms, once per DLC and byte order.
+    whatever byte ``crc_byte`` holds (the same ``crc_byte`` and ``poly`` on
+    both sides).  The chunks split the bits of the covered payload bytes (all
+    but the CRC's) in the integer into runs of consecutive bits, at most
+    19 bits a chunk, the wider chunks first: three for 8 bytes with the CRC in
+    byte 0 (19, 19 and 18 bits, 1.25 MB together), four where the CRC byte
+    splits the rest.  An entry of a table is the XOR of what the chunk's set
+    bits add to the CRC (:func:`crc8_weights`), built by doubling, bit by bit,
+    with ``bytes.translate``: a few ms, once per layout.
     """
     if not 1 <= dlc <= 8 or byteorder not in ("little", "big"):
         raise ValueError(f"frame_crc_chunks: DLC 1..8 and byte order 'little' or 'big', got {dlc}, {byteorder!r}")
-    weights = crc8_weights(dlc - 1)  # weights[i]: payload byte i + 1
+    if not 0 <= crc_byte < dlc:
+        raise ValueError(f"frame_crc_chunks: the CRC byte must be one of the {dlc} bytes, got {crc_byte}")
+    weights = crc8_weights(dlc - 1, poly)  # weights[j]: the j-th covered payload byte
+
+    def byte_of(p: int) -> int:
+        return p // 8 if byteorder == "little" else dlc - 1 - p // 8
 
     def weight_of_bit(p: int) -> int:
-        byte = p // 8 if byteorder == "little" else dlc - 1 - p // 8
-        return weights[byte - 1][1 << (p % 8)]
+        byte = byte_of(p)
+        return weights[byte - (byte > crc_byte)][1 << (p % 8)]
 
-    n_bits = 8 * (dlc - 1)
+    runs: list[list[int]] = []  # consecutive covered bit positions of the integer
+    for p in range(8 * dlc):
+        if byte_of(p) == crc_byte:
+            continue
+        if runs and runs[-1][-1] == p - 1:
+            runs[-1].append(p)
+        else:
+            runs.append([p])
     chunks = []
-    pos = 8 if byteorder == "little" else 0
-    for k in range(3):
-        width = (n_bits + 2 - k) // 3  # the wider chunks first, together n_bits
-        table = b"\0"
-        for p in range(pos, pos + width):
-            w = weight_of_bit(p)
-            table += table.translate(bytes(x ^ w for x in range(256)))
-        chunks.append((pos, (1 << width) - 1, table))
-        pos += width
+    for run in runs:
+        n = -(-len(run) // _CHUNK_BITS)
+        pos = run[0]
+        for k in range(n):
+            width = (len(run) + n - 1 - k) // n  # the wider chunks first, together the run
+            table = b"\0"
+            for p in range(pos, pos + width):
+                w = weight_of_bit(p)
+                table += table.translate(bytes(x ^ w for x in range(256)))
+            chunks.append((pos, (1 << width) - 1, table))
+            pos += width
     return tuple(chunks)
+
+
+class E2EProfile(NamedTuple):
+    """One message's E2E protection, as :class:`hil.codec.Codec` applies and checks it: the CRC signal (None: no
+    CRC) and the alive counter signal (None: no counter), the CRC's algorithm (a key of :data:`CRC8_ALGORITHMS`)
+    and its Data ID (None: the arbitration ID, as bytes of :func:`data_id_bytes`; else 16 bits, low byte first)."""
+
+    crc: str | None
+    counter: str | None
+    algorithm: str = "crc8_sae_j1850"
+    data_id: int | None = None
 
 
 class CounterStatus(StrEnum):

@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import can
 
-from hil.codec.e2e import CounterStatus, classify_counter
+from hil.codec.e2e import CRC8_POLY, CounterStatus, classify_counter
 
 __all__ = ["Decoder", "Layout", "Frame", "Seal", "bit_limits", "make_encoder", "make_decoder", "pack_checked"]
 
@@ -81,17 +81,24 @@ class Layout(NamedTuple):
 
 
 class Seal(NamedTuple):
-    """What the sender of an E2E message adds: the alive counter and, in the profile with one, the CRC (byte 0)."""
+    """What the sender of an E2E message adds: the alive counter and the CRC, each where the profile has one."""
 
-    counter_shift: int
-    counter_mask: int   # modulus - 1 (the modulus is a power of two)
-    crc_zero: int | None  # the frame CRC of an all-zero payload; None: a counter without a CRC
-    crc_chunks: tuple[tuple[int, int, bytes], ...] | None  # hil.codec.e2e.frame_crc_chunks of the DLC, byte order
-    crc_shift: int | None  # position of byte 0 in the frame's integer
+    counter_shift: int | None  # position of the counter in the frame's integer; None: no counter
+    counter_mask: int | None   # modulus - 1 (the modulus is a power of two)
+    crc_zero: int | None       # the frame CRC of an all-zero payload; None: no CRC
+    crc_chunks: tuple[tuple[int, int, bytes], ...] | None  # hil.codec.e2e.frame_crc_chunks of the layout
+    crc_shift: int | None      # position of the CRC byte in the frame's integer
+    crc_byte: int = 0          # the payload byte that holds the CRC
+    crc_poly: int = CRC8_POLY  # the CRC's algorithm (hil.codec.e2e.CRC8_ALGORITHMS), for the plain path
+    data_id: int | None = None  # the CRC's Data ID (None: the arbitration ID), for the plain path
 
     @property
     def has_crc(self) -> bool:
         return self.crc_chunks is not None
+
+    @property
+    def has_counter(self) -> bool:
+        return self.counter_mask is not None
 
 
 class Frame(NamedTuple):
@@ -297,7 +304,9 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     """
     given = [s for s in layouts.values() if s is not None]
     seal = frame.seal
-    src = _factory("checked, Defer, new, Message, t0, t1, t2", "encode(signals)", [("counter", "0")] if seal else [])
+    counted = seal is not None and seal.has_counter
+    src = _factory(f"checked, Defer, new, Message, {_table_args(seal)}", "encode(signals)",
+                   [("counter", "0")] if counted else [])
     src.add(2, "try:")
     src.add(3, "value = 0")
     src.add(3, f"n = {len(given)}  # signals given")
@@ -308,7 +317,7 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     src.add(3, "fast = False")
     src.add(2, "if not fast:")
     src.add(3, "value = checked(signals)")
-    if seal is not None:
+    if counted:
         src.add(2, "c = counter")
         src.add(2, f"counter = (c + 1) & {seal.counter_mask}")
         src.add(2, f"value |= c << {seal.counter_shift}")
@@ -330,14 +339,20 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
 
 
 def _crc(seal: Seal, frame_bits: int) -> str:
-    """The expression of the frame's CRC from ``value`` (whatever byte 0 holds)."""
+    """The expression of the frame's CRC from ``value`` (whatever the CRC byte holds)."""
     look_ups = [f"t{k}[{_field(shift, mask.bit_length(), frame_bits)}]"
                 for k, (shift, mask, _) in enumerate(seal.crc_chunks)]
     return " ^ ".join([str(seal.crc_zero), *look_ups])
 
 
-def _tables(seal: Seal | None) -> list[bytes | None]:
-    return [t for _, _, t in seal.crc_chunks] if seal is not None and seal.has_crc else [None] * 3
+def _tables(seal: Seal | None) -> list[bytes]:
+    """The CRC's look-up tables, the arguments ``t0, t1, ...`` of a generated factory (none without a CRC)."""
+    return [t for _, _, t in seal.crc_chunks] if seal is not None and seal.has_crc else []
+
+
+def _table_args(seal: Seal | None) -> str:
+    """``t0, t1, ...``: the factory's parameters for :func:`_tables` (a placeholder without a CRC)."""
+    return ", ".join(f"t{k}" for k in range(len(_tables(seal)))) or "*_no_tables"
 
 
 def _no_state() -> None:
@@ -369,12 +384,14 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
     whatever it is.
     """
     seal, bits = frame.seal, 8 * frame.dlc
-    src = _factory("t0, t1, t2, from_bytes, classify, reasons", "decode(data)",
-                   [("last", "None"), ("lost", "0")] if seal else [])
+    counted = seal is not None and seal.has_counter
+    src = _factory("from_bytes, classify, reasons, " + _table_args(seal), "decode(data)",
+                   [("last", "None"), ("lost", "0")] if counted else [])
     src.add(2, f"value = from_bytes(data, {frame.byteorder!r})")
     if seal is not None and seal.has_crc:
-        src.add(2, f"if data[0] != {_crc(seal, bits)}:")
-        src.add(3, "lost += 1")
+        src.add(2, f"if data[{seal.crc_byte}] != {_crc(seal, bits)}:")
+        if counted:
+            src.add(3, "lost += 1")
         src.add(3, "return 'crc'")
     items = []
     for i, s in enumerate(signals):
@@ -389,7 +406,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
                 src.add(3, f"r{i} -= {1 << s.bits}")
             if checks:
                 src.add(2, f"if {' or '.join(checks)}:")
-                if seal is not None:
+                if counted:
                     src.add(3, "lost += 1")
                 src.add(3, "return 'range'")
             raw = f"r{i}"
@@ -401,7 +418,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
                 phys = f"{phys} + {src.const(s.offset)}"
         items.append(f"{s.name!r}: {phys}")
     src.add(2, "out = {" + ", ".join(items) + "}")
-    if seal is not None:
+    if counted:
         mask = seal.counter_mask
         src.add(2, f"counter = {_field(seal.counter_shift, mask.bit_length(), bits)}")
         src.add(2, "prev = last")
@@ -411,7 +428,7 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
         src.add(2, f"if prev is not None and not 0 < (counter - prev) & {mask} <= allowed:")
         src.add(3, f"return reasons[classify(counter, prev, allowed, {mask + 1})]")
     src.add(2, "return out")
-    if seal is not None:
+    if counted:
         src.add(1, "def reset():")
         src.add(2, "nonlocal last, lost")
         src.add(2, "last = None")
@@ -419,8 +436,8 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
         src.add(1, "def note_lost():")
         src.add(2, "nonlocal lost")
         src.add(2, "lost += 1")
-    src.add(1, "return decode, reset, note_lost" if seal is not None else "return decode, None, None")
-    decode, reset, lost = src.build("make", f"decode {name}")(*_tables(seal), int.from_bytes, classify_counter,
-                                                             _COUNTER_REASON)
+    src.add(1, "return decode, reset, note_lost" if counted else "return decode, None, None")
+    decode, reset, lost = src.build("make", f"decode {name}")(int.from_bytes, classify_counter, _COUNTER_REASON,
+                                                             *_tables(seal))
     decode.__qualname__ = f"Codec.decode.{name}"
     return (decode, reset, lost) if reset is not None else (decode, _no_state, _no_state)

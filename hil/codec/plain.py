@@ -26,6 +26,13 @@ def _payload(value: int, frame: Frame) -> bytearray:
     return bytearray(value.to_bytes(frame.dlc, frame.byteorder))
 
 
+def _crc(payload: bytes | bytearray, frame: Frame) -> int:
+    """The frame's E2E CRC by the byte loop, on the message's profile (CRC byte, algorithm, Data ID)."""
+    seal = frame.seal
+    return frame_crc(frame.frame_id, payload, extended=frame.extended, crc_byte=seal.crc_byte, data_id=seal.data_id,
+                     poly=seal.crc_poly)
+
+
 def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
                  dbc: str) -> Callable[[Mapping[str, float]], can.Message]:
     """``encode(signals)`` of message ``name``, as :func:`hil.codec.framecode.make_encoder`'s."""
@@ -35,12 +42,11 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
     def encode(signals: Mapping[str, float]) -> can.Message:
         nonlocal counter
         value = pack_checked(layouts, signals, name, dbc)
-        if seal is not None:
+        if seal is not None and seal.has_counter:
             value |= counter << seal.counter_shift
             counter = (counter + 1) & seal.counter_mask
-            if seal.has_crc:
-                crc = frame_crc(frame.frame_id, _payload(value, frame), extended=frame.extended)
-                value |= crc << seal.crc_shift
+        if seal is not None and seal.has_crc:
+            value |= _crc(_payload(value, frame), frame) << seal.crc_shift
         return can.Message(arbitration_id=frame.frame_id, is_extended_id=frame.extended, dlc=frame.dlc,
                            data=_payload(value, frame), is_fd=False, is_rx=False)
 
@@ -57,8 +63,9 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
 
     def decode(data: bytes | bytearray) -> dict[str, float] | str:
         nonlocal last, lost
-        if seal is not None and seal.has_crc and data[0] != frame_crc(frame.frame_id, data, extended=frame.extended):
-            lost += 1
+        counted = seal is not None and seal.has_counter
+        if seal is not None and seal.has_crc and data[seal.crc_byte] != _crc(data, frame):
+            lost += counted
             return "crc"
         value = int.from_bytes(data, frame.byteorder)
         out: dict[str, float] = {}
@@ -67,10 +74,10 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
             if s.signed and raw & (1 << (s.bits - 1)):
                 raw -= 1 << s.bits
             if raw < s.raw_lo or raw > s.raw_hi:
-                lost += seal is not None
+                lost += counted
                 return "range"
             out[s.name] = raw * s.scale + s.offset
-        if seal is not None:
+        if counted:
             counter = (value >> seal.counter_shift) & seal.counter_mask
             prev, last = last, counter
             allowed, lost = max_delta + lost, 0
@@ -84,6 +91,6 @@ def make_decoder(name: str, signals: Sequence[Layout], frame: Frame, max_delta: 
 
     def note_lost() -> None:
         nonlocal lost
-        lost += seal is not None
+        lost += seal is not None and seal.has_counter
 
     return decode, reset, note_lost

@@ -46,11 +46,13 @@ Sections (each entry ``{message: NAME, signal: NAME, scale: S, offset: O}``):
     frame, the signal, the raw value and its VAL_ name.  The emulator sends the
     healthy value (the first ``ok``, or 0).
 ``e2e``
-    message name -> ``{crc: NAME, counter: NAME}``: CRC-8 in byte 0 and alive
-    counter (:mod:`hil.codec.e2e`) on that message, or ``{counter: NAME}``: the
-    alive counter alone (no CRC; the sender fills it, the receiver rejects a
-    repeat or a skip); every message not named has E2E off (no CRC, no counter
-    checked).
+    message name -> its E2E profile (:mod:`hil.codec.e2e`): ``{crc: NAME,
+    counter: NAME}`` (CRC-8 and alive counter), ``{counter: NAME}`` (the
+    counter alone: the sender fills it, the receiver rejects a repeat or a
+    skip) or ``{crc: NAME}`` (the CRC alone); the CRC fills one whole byte,
+    any byte of the frame; ``algorithm: crc8_sae_j1850`` (default) or
+    ``crc8h2f``; ``data_id: 0x1234`` (16 bits in the CRC instead of the
+    arbitration ID).  Every message not named has E2E off.
 
 Checked once at start-up (:meth:`SignalMap.check`): every named message and
 signal exists in the DBC (else a :class:`~hil.schema.ConfigError` naming the
@@ -70,7 +72,8 @@ from typing import Any
 import cantools
 
 from hil.codec.codec import Codec
-from hil.schema import NOTHING, ConfigError, Raw, build, check, load_yaml
+from hil.codec.e2e import CRC8_ALGORITHMS, E2EProfile
+from hil.schema import NOTHING, ConfigError, Raw, between, build, check, load_yaml
 from hil.resources import CONFIG_DIR
 
 __all__ = ["SignalRef", "E2ESignals", "HealthRule", "SensorSignals", "CommandSignals", "ValveSignals", "StatusSignals",
@@ -102,11 +105,23 @@ class SignalRef:
 
 @dataclass(frozen=True)
 class E2ESignals:
-    """The alive counter and the CRC-8 (byte 0) signals of one E2E-protected message; ``crc`` None: the
-    counter alone (a rig's frame without a CRC still has its repeats and losses caught)."""
+    """One E2E-protected message's profile: its alive counter and CRC-8 signals (either may be left out: a
+    rig's frame with a counter alone still has its repeats and losses caught, one with a CRC alone its
+    corruption), the CRC's algorithm and its Data ID (default: the arbitration ID)."""
 
-    counter: str
+    counter: str | None = None
     crc: str | None = None
+    algorithm: str = check(("one of " + ", ".join(CRC8_ALGORITHMS), lambda v: v in CRC8_ALGORITHMS),
+                           default="crc8_sae_j1850")
+    data_id: int | None = check(between(0, 0xFFFF), default=None)
+
+    def validate(self) -> Iterable[tuple[str, str, Any]]:
+        if self.counter is None and self.crc is None:
+            yield "counter", "an alive counter signal, a CRC signal or both", NOTHING
+
+    @property
+    def profile(self) -> E2EProfile:
+        return E2EProfile(self.crc, self.counter, self.algorithm, self.data_id)
 
 
 @dataclass(frozen=True)
@@ -231,10 +246,10 @@ class SignalMap:
         refs = _refs(self.status)
         return next(iter(refs.values())).message if refs else None
 
-    def codec_e2e(self, message_names: Iterable[str]) -> dict[str, bool | tuple[str, str]]:
+    def codec_e2e(self, message_names: Iterable[str]) -> dict[str, bool | E2EProfile]:
         """The ``e2e`` argument of :class:`hil.codec.Codec`: the messages of ``e2e`` on, every other one off."""
-        out: dict[str, bool | tuple[str, str]] = dict.fromkeys(message_names, False)
-        out.update({name: (e.crc, e.counter) for name, e in self.e2e.items()})
+        out: dict[str, bool | E2EProfile] = dict.fromkeys(message_names, False)
+        out.update({name: e.profile for name, e in self.e2e.items()})
         return out
 
     def make_codec(self, dbc_path: str | Path, *, max_counter_delta: int = 1) -> Codec:

@@ -124,7 +124,7 @@ class DaemonCore:
         #: sensor frames that carry a counter (E2E, or the encoder's sequence): one byte for byte the last is the
         #: same instant sent again; a frame without one may repeat its payload (steady pressures) and is new
         self._numbered_keys = {codec.key(n) for n in (b.encoder_message, *b.pressure_messages)
-                               if codec.e2e_enabled(n) or (n == b.encoder_message and b.encoder_counter is not None)}
+                               if codec.has_counter(n) or (n == b.encoder_message and b.encoder_counter is not None)}
         # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
         self._command = b.valve_V
         self._enable, self._echo = b.enable, b.encoder_counter_echo

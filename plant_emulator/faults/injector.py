@@ -84,7 +84,7 @@ class FaultInjector:
                                   f"{entry.frame}.{entry.signal}")
         for i, entry in enumerate(scenario.entries):
             needs = ("alive counter" if isinstance(entry, (CounterRepeat, CounterSkip)) and
-                     not codec.e2e_enabled(entry.frame) else
+                     not codec.has_counter(entry.frame) else
                      "E2E CRC" if isinstance(entry, CrcCorrupt) and not codec.has_crc(entry.frame) else None)
             if needs is not None:
                 raise ConfigError(scenario.source, f"faults[{i}].fault",
@@ -277,7 +277,7 @@ class FaultInjector:
     def _mangled(self, a: _Active, msg: can.Message) -> can.Message:
         e, data = a.entry, bytearray(msg.data)
         if isinstance(e, CrcCorrupt):
-            data[0] ^= 0xFF
+            data[self.link.codec.crc_byte(self.link.codec.name_of(msg.arbitration_id, msg.is_extended_id))] ^= 0xFF
         elif isinstance(e, WrongDlc):
             data = data[:-1]
         else:  # the alive counter where the message's E2E profile has it, with the CRC that goes with it
