@@ -130,6 +130,17 @@ def test_sensor_checks_latch_a_fault(daemon_cfg, signals, code):
     assert core.state is State.FAULT
 
 
+def test_the_encoder_flags_fault_names_the_flags_that_are_bad_with_their_values(daemon_cfg):
+    from hil.control import make_controller
+    from hil.daemon.core import DaemonCore
+    core = DaemonCore(daemon_cfg, Codec(daemon_cfg.dbc_path), make_controller(daemon_cfg.controller))
+    core.start(0.0)
+    emu = Codec(daemon_cfg.dbc_path)
+    core.on_frame(emu.encode("CylinderPressures", {"P1": 30, "P2": 60, "P1Valid": 1, "P2Valid": 1}), 0.0)
+    core.on_frame(emu.encode("EncoderPosition", {"Position": 0.0, "PositionValid": 0, "SensorError": 1}), 0.0)
+    assert core.lifecycle.faults[0].reason == "EncoderPosition: PositionValid = 0 and SensorError = 1"
+
+
 def test_a_status_signal_of_the_health_section_latches_sensor_status_naming_its_value(daemon_cfg):
     """vccs.yaml's health rule: CylinderPressures.PressureState healthy when OK (0); 3 is OPEN_CIRCUIT."""
     from hil.control import make_controller

@@ -72,8 +72,7 @@ class DaemonCore:
         self._wire(cfg.signals, codec)
         self.supervisor = Supervisor(cfg.limits, d, lockstep=cfg.lockstep, period_s=self.period_s,
                                      accel_noise_m_s2=cfg.estimator.accel_noise_m_s2,
-                                     encoder_message=self.encoder_message, pressure_names=self._pressure_names,
-                                     encoder_status_text=self._encoder_status_text)
+                                     encoder_message=self.encoder_message, pressure_names=self._pressure_names)
         self.stale_s = self.supervisor.stale_s
         #: a gap longer than the stale timeout: the estimator starts again from the sample
         self._reacquire_periods = max(1, int(self.stale_s / self.period_s))
@@ -109,8 +108,6 @@ class DaemonCore:
         self.status_message_name = b.status_message
         self._position = b.position
         self._position_valid, self._sensor_error = b.position_valid, b.sensor_error
-        flags = [f"{k} = {v}" for k, v in ((self._position_valid, 0), (self._sensor_error, 1)) if k]
-        self._encoder_status_text = f"{self.encoder_message}: {' or '.join(flags)}"
         self._counter, self._counter_modulus = b.encoder_counter, b.counter_modulus
         self._encoder_key = codec.key(self.encoder_message)
         self._pressure_frames = b.pressure_frames
@@ -358,8 +355,9 @@ class DaemonCore:
         self._position_m = x
         if self.lifecycle.state in WATCHED:
             valid, error = self._position_valid, self._sensor_error
-            status_bad = (valid is not None and not sig[valid]) or (error is not None and bool(sig[error]))
-            self._latch(now_s, self.supervisor.sensors(status_bad, x, self.p1_Pa, self.p2_Pa, self.pressure_time_s,
+            status = self._encoder_status(sig) if (valid is not None and not sig[valid]) or \
+                (error is not None and sig[error]) else None
+            self._latch(now_s, self.supervisor.sensors(status, x, self.p1_Pa, self.p2_Pa, self.pressure_time_s,
                                                        now_s))
         if steps > self._reacquire_periods:
             # longer than the stale timeout without a sample (possible only while inactive, or latched): the
@@ -368,6 +366,13 @@ class DaemonCore:
         self._update_periods = steps
         self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
         return self.control(now_s, transmit) if self.step_on_encoder else None
+
+    def _encoder_status(self, sig: dict[str, float]) -> str:
+        """Why the encoder's own flags say its sample is bad: the flags that do, with the raw values they hold."""
+        valid, error = self._position_valid, self._sensor_error
+        bad = [f"{k} = {int(sig[k])}" for k, is_bad in ((valid, valid is not None and not sig[valid]),
+                                                        (error, error is not None and sig[error])) if is_bad]
+        return f"{self.encoder_message}: {' and '.join(bad)}"
 
     def on_deadline(self, now_s: float, missed: int = 0) -> can.Message | None:
         """The timer trigger's deadline at ``now_s``, ``missed`` earlier ones passed without a step (counted):

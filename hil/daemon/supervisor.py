@@ -34,12 +34,11 @@ class Supervisor:
     """The limits of ``limits:`` and the watchdogs of ``daemon:``, for one run."""
 
     def __init__(self, limits: LimitsConfig, daemon: DaemonSettings, *, lockstep: bool, period_s: float,
-                 accel_noise_m_s2: float, encoder_message: str, pressure_names: str, encoder_status_text: str) -> None:
+                 accel_noise_m_s2: float, encoder_message: str, pressure_names: str) -> None:
         self.limits, self.daemon, self.period_s = limits, daemon, period_s
         self.stale_s = daemon.lockstep_stale_timeout_s if lockstep else daemon.stale_timeout_s
         self.stale_key = "daemon.lockstep_stale_timeout_s" if lockstep else "daemon.stale_timeout_s"
         self.encoder_message, self.pressure_names = encoder_message, pressure_names
-        self.encoder_status_text = encoder_status_text
         #: real time: a counter rejection after at least this long without a frame of that message is explained
         #: by the gap (frames lost while nothing arrived: counted, not an E2E error); lock-step: never
         self.explained_gap_s = math.inf if lockstep else (daemon.e2e_max_counter_delta + 0.5) * period_s
@@ -73,13 +72,13 @@ class Supervisor:
         return None
 
     # ------------------------------------------------------------- a sample
-    def sensors(self, status_bad: bool, x_m: float, p1_Pa: float, p2_Pa: float, pressure_time_s: float | None,
+    def sensors(self, status: str | None, x_m: float, p1_Pa: float, p2_Pa: float, pressure_time_s: float | None,
                 now_s: float) -> Fault | None:
-        """An encoder sample: its status flags (``status_bad``), the pressures' age, the soft position limits and
-        the pressure limit."""
+        """An encoder sample: what its status flags say is wrong (``status``, None: nothing), the pressures' age,
+        the soft position limits and the pressure limit."""
         lim = self.limits
-        if status_bad:
-            return FaultCode.SENSOR_STATUS, self.encoder_status_text
+        if status is not None:
+            return FaultCode.SENSOR_STATUS, status
         if pressure_time_s is not None and now_s - pressure_time_s > self.stale_s:
             # none yet is no fault: a daemon that joins the bus between an instant's pressure and encoder frames
             # sees the encoder first (a demo in 40 faulted so); it does not go active without them (control),
