@@ -6,6 +6,8 @@ It sits above the codec and the transport, which :mod:`hil.config` must not impo
 """
 from __future__ import annotations
 
+import itertools
+
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -47,6 +49,14 @@ class ProcessFiles:
     def check_codec(self, codec: Codec) -> Problems:
         """What the file asks of the DBC beyond the signal map's names (none here; the daemon's: its commands)."""
         return iter(())
+
+    def check_bus(self, codec: Codec) -> Problems:
+        """A DBC with CAN FD messages on a bus profile that carries only classical frames (socketcan and
+        udp_multicast need ``fd: true``; python-can's virtual bus carries both)."""
+        bus = self.bus if isinstance(self.bus, dict) else {}
+        if codec.fd_names and bus.get("interface") != "virtual" and not bus.get("fd"):
+            yield "bus", (f"a bus profile with fd: true (e.g. udp_multicast_fd, vcan_fd): the DBC has CAN FD "
+                          f"messages ({', '.join(codec.fd_names)})"), Raw(str(bus.get("interface", "a profile")))
 
     def make_codec(self) -> Codec:
         """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`): the first
@@ -128,7 +138,7 @@ def load_process_config(cls: type, path: str | Path) -> Any:
     # every name of the map against the DBC, now rather than when the bus is open; the codec is kept for the
     # config's first make_codec (a process builds its codec once)
     codec = cfg.make_codec()
-    for key, expected, got in cfg.check_codec(codec):
+    for key, expected, got in itertools.chain(cfg.check_bus(codec), cfg.check_codec(codec)):
         raise ConfigError(path, key, expected, got)
     _checked[cfg._codec_key] = (cfg.signals, codec)
     return cfg

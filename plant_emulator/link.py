@@ -152,11 +152,16 @@ class BusLink:
         self._sequence = AliveCounter(modulus=modulus)
         self.latency = LatencyTracker(slots=modulus)
         # pressure frames: (message, its reusable values, its chambers as (signal, 0 = p1 / 1 = p2, scale, offset))
+        # a pressure message that is the encoder frame itself (one CAN FD frame) shares its values and goes out
+        # with the encoder (send_encoder), not on its own
         self._pressure_plans = tuple(
-            (name, {**{ch.valid: 1 for ch in chambers if ch.valid is not None},
-                    **{h.signal: h.healthy for h in b.health.get(name, ())}},
+            (name, self._merged(self._encoder_values if name == self.encoder_message else {}, {
+                **{ch.valid: 1 for ch in chambers if ch.valid is not None},
+                **{h.signal: h.healthy for h in b.health.get(name, ())}}),
              tuple((ch.signal, ch.index, ch.scale, ch.offset) for ch in chambers))
             for name, chambers in b.pressure_frames.items())
+        #: the pressure messages sent on their own (those not riding in the encoder frame)
+        self.pressure_frames_apart = tuple(n for n in b.pressure_messages if n != self.encoder_message)
         #: the reusable values of each sensor frame, by message: where a status signal is set (set_health)
         self._sensor_values = {self.encoder_message: self._encoder_values,
                                **{name: values for name, values, _ in self._pressure_plans}}
@@ -245,12 +250,19 @@ class BusLink:
 
     # ------------------------------------------------------------------ send
 
+    @staticmethod
+    def _merged(into: dict[str, float], values: dict[str, float]) -> dict[str, float]:
+        into.update(values)
+        return into
+
     def send_pressures(self, p1_Pa: float, p2_Pa: float) -> None:
-        """The pressure frame(s): both chambers in one message, or one message each."""
+        """The pressure frame(s): both chambers in one message, or one message each; in the encoder frame's
+        values when they ride in it (sent by the next :meth:`send_encoder`)."""
         for name, values, chambers in self._pressure_plans:
             for key, i, scale, offset in chambers:
                 values[key] = ((p2_Pa if i else p1_Pa) - offset) / scale
-            self._out(name, self.codec.encode(name, self._clamped(name, values)))
+            if name != self.encoder_message:
+                self._out(name, self.codec.encode(name, self._clamped(name, values)))
 
     def send_encoder(self, x_m: float) -> int:
         """Send the encoder frame; returns its sequence number (what a command answering it echoes)."""

@@ -187,7 +187,7 @@ class LockstepLoop:
     def _republish(self) -> None:
         link = self.link
         if self.core.steps % self._pressure_every == 0:
-            for name in link.binding.pressure_messages:
+            for name in link.pressure_frames_apart:
                 link.resend(name)
         link.resend(link.encoder_message)
 

@@ -42,6 +42,35 @@ def test_frame_bits_match_a_hand_calculation():
         bench_busload.frame_bits(9)
 
 
+def test_can_fd_frame_bits_by_hand():
+    # 11-bit ID, 16 bytes: arbitration 17 + 4 stuff + ACK..IFS 12 at the nominal rate; ESI+DLC 5 + 128 data + 33
+    # stuff + stuff count 4 + CRC-17 + 6 fixed stuff bits + delimiter at the data rate
+    assert bench_busload.fd_frame_bits(16) == (17 + 4 + 12, 5 + 128 + 33 + 4 + 17 + 6 + 1) == (33, 194)
+    assert bench_busload.fd_frame_bits(64)[1] == 5 + 512 + (17 + 5 + 512 - 1) // 4 - 4 + 4 + 21 + 7 + 1
+    with pytest.raises(ValueError, match="CAN FD carries"):
+        bench_busload.fd_frame_bits(10)
+
+
+def test_one_can_fd_sensor_frame_cuts_the_bus_load():
+    """dbc/vccs_fd.dbc's SensorFrame (16 bytes at 1 kHz) for vccs.dbc's two 8-byte frames: at 1 / 2 Mbit/s the
+    bus is 29.2 % busy, against 43.2 % at 1 Mbit/s classical."""
+    load = bench_busload.bus_load(bench_busload.cyclic_frames(DBC.parent / "vccs_fd.dbc"), loop_period_ms=1.0)
+    classic = 2 * 135  # ValveCommand every 1 ms; ValveStatus and ControllerStatus every 10 ms
+    busy = (33 / 1e6 + 194 / 2e6 + 135 / 1e6) * 1000 + classic / 1e6 * 100
+    assert load["1000000/2000000"]["load_pct"] == pytest.approx(100 * busy) == pytest.approx(29.2, abs=0.05)
+    assert load["1000000/5000000"]["load_pct"] < load["1000000/2000000"]["load_pct"] < 43.2
+    assert "ISO 11898-1" in load["source"]
+
+
+def test_bench_bus_load_command_prints_both_shipped_dbcs(capsys):
+    from hil.cli.main import main
+    assert main(["bench", "bus-load"]) == 0
+    out = capsys.readouterr().out
+    assert "vccs.dbc: 1000 Hz loop" in out and "at 1000 kbit/s" in out and " 43.2 %" in out
+    assert "vccs_fd.dbc: 1000 Hz loop" in out and "at 1000 kbit/s / 2000 kbit/s" in out and " 29.2 %" in out
+    assert main(["bench", "bus-load", "--dbc", "missing.dbc"]) == 2
+
+
 def test_bus_load_of_the_dbc_by_hand():
     frames = bench_busload.cyclic_frames(DBC)
     assert {f["name"]: f["cycle_ms"] for f in frames} == {

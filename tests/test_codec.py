@@ -743,6 +743,38 @@ def test_bad_profiles_are_refused(tmp_path):
         Codec(path, e2e={"Tail": E2EProfile("Flags", "Flags")})
 
 
+# ---------------------------------------------------------------- CAN FD
+
+FD_DBC = Path(__file__).resolve().parents[1] / "dbc" / "vccs_fd.dbc"
+
+
+def test_can_fd_messages_go_out_as_fd_frames_and_only_fd_frames_are_taken():
+    tx, rx = Codec(FD_DBC), Codec(FD_DBC)
+    assert tx.fd_names == ("SensorFrame",)
+    msg = tx.encode("SensorFrame", {"Position": 0.0123, "P1": 30.0, "P2": 60.0, "PressureState": 3})
+    assert msg.is_fd and msg.bitrate_switch and msg.dlc == len(msg.data) == 16
+    name, sig = rx.decode(msg)
+    assert name == "SensorFrame" and (sig["Position"], sig["P2"], sig["PressureState"]) == (0.0123, 60.0, 3)
+    classic = can.Message(arbitration_id=0x118, is_extended_id=False, data=bytes(msg.data)[:8])
+    assert rx.decode(classic) is None                        # the FD message as a classical frame
+    command = tx.encode("ValveCommand", {"SpoolCommand": 1.0})
+    assert not command.is_fd
+    as_fd = can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(command.data))
+    assert rx.decode(as_fd) is None                          # a classical message as an FD frame
+    assert rx.rejected == {("SensorFrame", "fd_frame"): 1, ("ValveCommand", "fd_frame"): 1}
+    damaged = bytearray(tx.encode("SensorFrame", {"Position": 0.0}).data)
+    damaged[13] ^= 0x04                                      # beyond the 8 bytes of a classical frame
+    assert rx.decode(can.Message(arbitration_id=0x118, is_fd=True, is_extended_id=False, data=damaged)) is None
+    assert rx.rejected[("SensorFrame", "crc")] == 1
+
+
+def test_a_can_fd_length_between_the_fd_sizes_is_refused(tmp_path):
+    path = tmp_path / "fd.dbc"
+    path.write_text(FD_DBC.read_text().replace("BO_ 280 SensorFrame: 16 Encoder", "BO_ 280 SensorFrame: 11 Encoder"))
+    with pytest.raises(ValueError, match="11 bytes: a classical CAN message has 0..8, a CAN FD one 0, 1, .*, 64"):
+        Codec(path)
+
+
 # ------------------------------------------------------------------- fuzz
 
 

@@ -143,9 +143,11 @@ def test_crc8h2f_check_value_and_chunk_count():
 def test_frame_crc_chunks_limits():
     assert [len(t) for _, _, t in frame_crc_chunks(8, "little")] == [2**19, 2**19, 2**18]
     assert [(s, m) for s, m, _ in frame_crc_chunks(8, "big")] == [(0, 2**19 - 1), (19, 2**19 - 1), (38, 2**18 - 1)]
-    for dlc, order in ((0, "little"), (9, "big"), (8, "middle")):
-        with pytest.raises(ValueError, match="DLC 1..8"):
+    for dlc, order in ((0, "little"), (65, "big"), (8, "middle")):
+        with pytest.raises(ValueError, match="1..64 bytes"):
             frame_crc_chunks(dlc, order)
+    # a 16-byte CAN FD frame: the 120 bits after the CRC byte in 7 chunks of at most 19 bits
+    assert [m.bit_length() for _, m, _ in frame_crc_chunks(16, "little")] == [18, 17, 17, 17, 17, 17, 17]
 
 
 def test_frame_crc_empty_payload_rejected():

@@ -38,11 +38,13 @@ CONFIG_SETS = {
     "vccs": (ROOT / "config" / "daemon.yaml", ROOT / "config" / "emulator.yaml"),
     "rig_example": (RIG / "daemon.yaml", RIG / "emulator.yaml"),
     "rig_minimal": (ROOT / "config" / "rig_minimal" / "daemon.yaml", ROOT / "config" / "rig_minimal" / "emulator.yaml"),
+    "can_fd": (ROOT / "config" / "can_fd" / "daemon.yaml", ROOT / "config" / "can_fd" / "emulator.yaml"),
 }
 #: what the daemon must have received from the emulator on each bus
 SENSOR_FRAMES = {"vccs": ("EncoderPosition", "CylinderPressures", "ValveStatus"),
                  "rig_example": ("RIG_ENC_POS", "RigPressCap", "RIG_P_ROD", "RIG_AMP_FB"),
-                 "rig_minimal": ("ENC_DATA", "PRESS_DATA")}
+                 "rig_minimal": ("ENC_DATA", "PRESS_DATA"),
+                 "can_fd": ("SensorFrame", "ValveStatus")}
 
 
 def _rig_map_data() -> dict:
@@ -328,6 +330,35 @@ def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path):
              if m.arbitration_id == setpoint.frame_id and not m.is_rx]
     assert len(alive) == run["frames"]["sent"]["SERVO_SET"] and set(alive) == set(range(16))
     assert all((b - a) % 16 == 1 for a, b in zip(alive, alive[1:]))
+
+
+@pytest.mark.netns
+def test_can_fd_one_sensor_frame_a_period_the_same_loop_and_a_bit_exact_replay(tmp_path):
+    """dbc/vccs_fd.dbc: encoder and pressures in one 16-byte CAN FD frame. Lock-step sends the same commands as
+    the default config's two classical frames (the same sha256), the recording holds FD frames (candump's ##)
+    and replays bit-exact."""
+    require_private_netns()
+    daemon, emulator = CONFIG_SETS["can_fd"]
+    record = tmp_path / "can_fd.log"
+    run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
+                    "--config", str(daemon), "--plant-config", str(emulator), "--record", str(record))
+    _clean(run)
+    assert run["commands_sha256"] == _lockstep("vccs")["commands_sha256"]
+    assert run["frames"]["received"]["SensorFrame"] == run["frames"]["sent"]["ValveCommand"]
+    assert sum(" 118##" in line for line in record.read_text().splitlines()) == run["frames"]["received"]["SensorFrame"]
+    replayed = result(run_core(TraceStream(record), replay_settings(record), keep=False))
+    assert (replayed["mismatches"], replayed["frame_kinds"]["fd"]) == (0, run["frames"]["received"]["SensorFrame"])
+    assert replayed["commands_compared"] == run["frames"]["sent"]["ValveCommand"]
+
+
+def test_a_dbc_with_can_fd_messages_needs_a_bus_that_carries_them(tmp_path):
+    data = load_yaml(CONFIG_SETS["can_fd"][0])
+    data.update(dbc=str(ROOT / "dbc" / "vccs_fd.dbc"), bus="udp_multicast")
+    path = tmp_path / "daemon.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(path)
+    assert info.value.key == "bus" and "fd: true" in info.value.expected and "SensorFrame" in info.value.expected
 
 
 def _rig_set_with(tmp_path, mutate) -> tuple[Path, Path]:

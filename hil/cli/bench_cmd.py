@@ -25,11 +25,11 @@ from hil.cli.ctl_cmd import request as ctl_request
 from hil.cli.output import Progress, positive, print_json
 from hil.config import load_sim_config
 from hil.process_config import load_daemon_config
-from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
+from hil.resources import DBC_DIR, DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.transport.netns import reexec_in_private_netns
 from plant_emulator.config import load_emulator_config
 
-__all__ = ["add_parser", "emulator_safe_bus", "run", "run_operator_socket"]
+__all__ = ["add_parser", "emulator_safe_bus", "run", "run_bus_load", "run_operator_socket"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil bench --bus vcan         # the bus runs on SocketCAN vcan0\n"
                "  hil bench --bus udp_multicast_stock   # python-can's own udp_multicast, for comparison\n"
                "  hil bench operator-socket    # one benchmark alone: e-stop beside 200 hostile socket clients\n"
-               "  hil bench operator-socket --help",
+               "  hil bench operator-socket --help\n"
+               "  hil bench bus-load           # the bus load of vccs.dbc beside its CAN FD variant",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="short runs (5 s instead of 30 s; CI smoke run)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -98,6 +99,45 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="the operator's client gives up after S seconds, as `hil ctl --timeout` (default 5)")
     op.add_argument("--json", action="store_true", help="print one JSON object")
     op.set_defaults(run=run_operator_socket)
+    bl = single.add_parser(
+        "bus-load", help="bus load of each DBC's cyclic frames at the loop rate, classical and CAN FD (computed)",
+        description="The share of the bus the cyclic frames of each DBC take at the configured loop rate, and the "
+                    "highest loop rate the bus allows: computed from the DBC (frame lengths at worst-case bit "
+                    "stuffing, CAN FD with bit rate switch at its nominal and data rates), not measured.",
+        epilog="examples:\n"
+               "  hil bench bus-load                          # dbc/vccs.dbc beside dbc/vccs_fd.dbc (CAN FD)\n"
+               "  hil bench bus-load --dbc my_rig.dbc --period-ms 0.5 --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    bl.add_argument("--dbc", type=Path, action="append", metavar="FILE",
+                    help="a DBC (again for more; default: the shipped vccs.dbc and vccs_fd.dbc)")
+    bl.add_argument("--period-ms", type=positive(), default=1.0, metavar="MS",
+                    help="control period: the frames of this cycle time scale with it (default %(default)s)")
+    bl.add_argument("--json", action="store_true", help="print one JSON object")
+    bl.set_defaults(run=run_bus_load)
+
+
+def run_bus_load(args: argparse.Namespace) -> int:
+    """`hil bench bus-load`: each DBC's load side by side."""
+    dbcs = args.dbc or [DBC_DIR / "vccs.dbc", DBC_DIR / "vccs_fd.dbc"]
+    out = {}
+    for dbc in dbcs:
+        try:
+            out[str(dbc)] = bench_busload.bus_load(bench_busload.cyclic_frames(dbc), loop_period_ms=args.period_ms)
+        except (OSError, ValueError) as exc:  # cantools: a missing or broken file
+            print(f"hil bench bus-load: {dbc}: {exc}", file=sys.stderr)
+            return 2
+    if args.json:
+        print_json(out)
+        return 0
+    for dbc, load in out.items():
+        print(f"{dbc}: {load['loop_rate_Hz']:g} Hz loop")
+        for rate, fig in load.items():
+            if isinstance(fig, dict) and "load_pct" in fig:
+                at = " / ".join(f"{int(x) // 1000} kbit/s" for x in rate.split("/"))
+                print(f"  at {at:<28} {fig['load_pct']:5.1f} %   highest loop rate {fig['max_loop_rate_Hz']:.0f} Hz")
+    for formula in dict.fromkeys(load["formula"] for load in out.values()):
+        print(f"frame lengths: {formula}")
+    return 0
 
 
 def run_operator_socket(args: argparse.Namespace) -> int:

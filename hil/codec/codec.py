@@ -41,6 +41,8 @@ REJECT_REASONS: tuple[str, ...] = (
 )
 
 _UNKNOWN = "unknown"
+#: The payload lengths a CAN FD frame may have (ISO 11898-1: DLC 9..15 stand for 12 to 64 bytes).
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 #: Whether codecs use the generated code of hil.codec.framecode (environment ``VCCS_HIL_FRAMECODE``, default on)
 #: or the plain reference path of hil.codec.plain (``VCCS_HIL_FRAMECODE=0``: CI runs the codec's tests so)
 GENERATED = os.environ.get("VCCS_HIL_FRAMECODE", "1").strip() not in ("0", "false", "no", "off")
@@ -59,6 +61,7 @@ class _Msg:
         "frame_id",
         "extended",
         "dlc",
+        "fd",
         "e2e",
         "seal",
         "byteorder",
@@ -142,6 +145,8 @@ class Codec:
             (self._ext if m.extended else self._std)[m.frame_id] = m
 
         self.names: tuple[str, ...] = tuple(self._by_name)
+        #: the CAN FD messages of the DBC (a bus must carry FD frames for them)
+        self.fd_names: tuple[str, ...] = tuple(n for n, m in self._by_name.items() if m.fd)
         #: accepted frames per message name
         self.accepted: dict[str, int] = dict.fromkeys(self.names, 0)
         #: rejected frames per (message name or "unknown", reason)
@@ -155,8 +160,9 @@ class Codec:
         return ValueError(f"{self.dbc_path}: message {cm.name!r} ({cm.frame_id:#x}): {what}")
 
     def _compile(self, cm: cantools.database.Message, e2e_wanted: bool | tuple | None) -> _Msg:
-        if cm.is_fd or cm.length > 8:
-            raise self._fail(cm, "only classical CAN messages (DLC <= 8) are supported")
+        if cm.length > (64 if cm.is_fd else 8) or (cm.is_fd and cm.length not in FD_LENGTHS):
+            raise self._fail(cm, f"{cm.length} bytes: a classical CAN message has 0..8, a CAN FD one "
+                                 f"{', '.join(map(str, FD_LENGTHS))}")
         if cm.is_multiplexed() or cm.is_container:
             raise self._fail(cm, "multiplexed/container messages are not supported")
         orders = {s.byte_order for s in cm.signals}
@@ -177,6 +183,7 @@ class Codec:
         m.frame_id = cm.frame_id
         m.extended = bool(cm.is_extended_frame)
         m.dlc = cm.length
+        m.fd = bool(cm.is_fd)
         m.byteorder = "big" if orders == {"big_endian"} else "little"
         m.e2e = e2e_on
         m.cantools_message = cm
@@ -218,7 +225,7 @@ class Codec:
                                   phys_lo, phys_hi, raw_lo, raw_hi))
         m.layouts = {lay.name: lay for lay in layouts}
         m.tx_signals = {lay.name: None if lay.name in skip_tx else lay for lay in layouts}
-        frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal)
+        frame = Frame(m.frame_id, m.extended, m.dlc, m.byteorder, seal, m.fd)
         encoder, decoder = (make_encoder, make_decoder) if GENERATED else (plain.make_encoder, plain.make_decoder)
         m.encode = encoder(m.name, m.tx_signals, frame, self.dbc_path)
         m.decode, m.reset_rx, m.lost_rx = decoder(m.name, layouts, frame, self._max_counter_delta)
@@ -410,7 +417,7 @@ class Codec:
         try:
             arb = msg.arbitration_id
             m = (self._ext if msg.is_extended_id else self._std).get(arb)
-            if m is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            if m is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd != m.fd:
                 return self._reject_frame(msg)
             name = m.name
             data = msg.data
@@ -449,7 +456,7 @@ class Codec:
         name = known.name if known is not None else _UNKNOWN
         if msg.is_remote_frame:
             return self._reject(name, "remote_frame")
-        if msg.is_fd:
+        if m is not None and bool(msg.is_fd) != m.fd:  # a classical message as an FD frame, or the reverse
             return self._reject(name, "fd_frame")
         if m is None and other is not None:
             return self._reject(name, "id_type")

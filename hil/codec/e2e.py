@@ -223,8 +223,8 @@ def frame_crc_chunks(dlc: int, byteorder: str, crc_byte: int = 0,
     bits add to the CRC (:func:`crc8_weights`), built by doubling, bit by bit,
     with ``bytes.translate``: a few ms, once per layout.
     """
-    if not 1 <= dlc <= 8 or byteorder not in ("little", "big"):
-        raise ValueError(f"frame_crc_chunks: DLC 1..8 and byte order 'little' or 'big', got {dlc}, {byteorder!r}")
+    if not 1 <= dlc <= 64 or byteorder not in ("little", "big"):
+        raise ValueError(f"frame_crc_chunks: 1..64 bytes and byte order 'little' or 'big', got {dlc}, {byteorder!r}")
     if not 0 <= crc_byte < dlc:
         raise ValueError(f"frame_crc_chunks: the CRC byte must be one of the {dlc} bytes, got {crc_byte}")
     weights = crc8_weights(dlc - 1, poly)  # weights[j]: the j-th covered payload byte

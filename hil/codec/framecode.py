@@ -34,12 +34,12 @@ _COUNTER_REASON = {CounterStatus.REPEATED: "counter_repeat", CounterStatus.SKIPP
 #: (``{...}``: a field of the frame).
 _MESSAGE_SLOTS = {
     "timestamp": "0.0", "arbitration_id": "{frame_id}", "is_extended_id": "{extended}", "is_remote_frame": "False",
-    "is_error_frame": "False", "channel": "None", "is_fd": "False", "is_rx": "False", "bitrate_switch": "False",
+    "is_error_frame": "False", "channel": "None", "is_fd": "{fd}", "is_rx": "False", "bitrate_switch": "{fd}",
     "error_state_indicator": "False", "data": "bytearray(value.to_bytes({dlc}, {byteorder!r}))", "dlc": "{dlc}",
 }
 #: The same frame by python-can's own constructor: what encode builds when the slots above are not python-can's
 _MESSAGE_CALL = ("Message(arbitration_id={frame_id}, is_extended_id={extended}, dlc={dlc}, "
-                 "data=bytearray(value.to_bytes({dlc}, {byteorder!r})), is_fd=False, is_rx=False)")
+                 "data=bytearray(value.to_bytes({dlc}, {byteorder!r})), is_fd={fd}, bitrate_switch={fd}, is_rx=False)")
 
 
 def _slots_match(message_class: type = can.Message) -> bool:
@@ -109,6 +109,7 @@ class Frame(NamedTuple):
     dlc: int
     byteorder: str      # of the frame's integer: "little" (Intel) or "big" (Motorola)
     seal: Seal | None   # None: E2E off
+    fd: bool = False    # a CAN FD frame (up to 64 bytes, sent with bit rate switch)
 
 
 def bit_limits(bits: int, signed: bool) -> tuple[int, int]:

@@ -48,7 +48,7 @@ def make_encoder(name: str, layouts: Mapping[str, Layout | None], frame: Frame,
         if seal is not None and seal.has_crc:
             value |= _crc(_payload(value, frame), frame) << seal.crc_shift
         return can.Message(arbitration_id=frame.frame_id, is_extended_id=frame.extended, dlc=frame.dlc,
-                           data=_payload(value, frame), is_fd=False, is_rx=False)
+                           data=_payload(value, frame), is_fd=frame.fd, bitrate_switch=frame.fd, is_rx=False)
 
     return encode
 

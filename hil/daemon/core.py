@@ -251,7 +251,8 @@ class DaemonCore:
         chambers = self._pressure_frames.get(name)
         if chambers is not None:
             self._pressures(name, chambers, sig, now_s)
-            return None
+            if name != self.encoder_message:  # else the pressures ride in the encoder frame (one CAN FD frame)
+                return None
         if name == self.encoder_message:
             return self._step(sig, now_s, transmit)
         fb = self._feedback

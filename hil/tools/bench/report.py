@@ -191,10 +191,10 @@ def _rows(r: dict) -> list[Row]:
                     f"{_num(lock.get('in_process'), 0)} steps/s = {_num(lock.get('in_process_over_bus'))}x the bus",
                     lock.get("in_process")))
     load = r.get("bus_load_pct") or {}
-    for rate in ("500000", "1000000"):
-        fig = load.get(rate)
-        if fig:
-            out.append(_row(f"bus load at {int(rate) // 1000} kbit/s, {load['loop_rate_Hz']:g} Hz loop",
+    for rate, fig in load.items():
+        if isinstance(fig, dict) and "load_pct" in fig:  # "500000", or "1000000/5000000" (CAN FD nominal/data)
+            at = " / ".join(f"{int(x) // 1000} kbit/s" for x in rate.split("/"))
+            out.append(_row(f"bus load at {at}, {load['loop_rate_Hz']:g} Hz loop",
                             f"{fig['load_pct']:.1f} % (max loop {fig['max_loop_rate_Hz']:.0f} Hz)", fig["load_pct"]))
     return out
 
