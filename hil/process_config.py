@@ -10,7 +10,7 @@ import itertools
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from hil.codec import Codec
 from hil.codec.binding import SignalBinding
@@ -24,6 +24,7 @@ __all__ = ["DaemonConfig", "ProcessFiles", "load_daemon_config", "load_process_c
 
 #: (DBC path, max counter delta) -> (the signal map, the codec built to check it): handed to the first
 #: make_codec of a config with that very map object (dataclasses.replace keeps it), then gone
+_P = TypeVar("_P", bound="ProcessFiles")
 _checked: dict[tuple[str, int], tuple[Any, Codec]] = {}
 
 
@@ -57,6 +58,17 @@ class ProcessFiles:
         if codec.fd_names and bus.get("interface") != "virtual" and not bus.get("fd"):
             yield "bus", (f"a bus profile with fd: true (e.g. udp_multicast_fd, vcan_fd): the DBC has CAN FD "
                           f"messages ({', '.join(codec.fd_names)})"), Raw(str(bus.get("interface", "a profile")))
+
+    def with_bus(self: _P, profile: dict[str, Any], file: str, key: str) -> _P:
+        """This config on another bus profile (a command line's ``--bus``), checked as the file's own is
+        (:meth:`check_bus`: a ConfigError naming ``file`` and ``key``); the codec built for the check is kept
+        for the process's first :meth:`make_codec`."""
+        cfg = replace(self, bus=profile)
+        codec = cfg.make_codec()
+        for _key, expected, got in cfg.check_bus(codec):
+            raise ConfigError(file, key, expected, got)
+        _checked[cfg._codec_key] = (cfg.signals, codec)
+        return cfg
 
     def make_codec(self) -> Codec:
         """The DBC's codec with the signal map's E2E settings (after :func:`load_process_config`): the first

@@ -102,7 +102,7 @@ def configure(args: argparse.Namespace) -> EmulatorConfig:
             raise ConfigError("command line", "--seed", "an integer >= 0", args.seed)
         changes["seed"] = args.seed
     if args.bus is not None:
-        changes["bus"] = resolve_profile(args.bus, "command line", "--bus")
+        cfg = cfg.with_bus(resolve_profile(args.bus, "command line", "--bus"), "command line", "--bus")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("command line", "--duration", "a positive number of seconds", args.duration)
     if args.case is not None:

@@ -11,7 +11,7 @@ import subprocess
 
 import pytest
 
-from tests.procs import demo_json, golden_lockstep
+from tests.procs import ROOT, demo_json, golden_lockstep
 
 pytestmark = pytest.mark.vcan
 
@@ -45,3 +45,24 @@ def test_transport_does_not_change_the_result(vcan_run):
     meta, vcan = vcan_run
     assert vcan["commands_sha256"] == meta["result"]["commands_sha256"], \
         "different commands over vcan0 than in tests/data (re-recorded after an intended change? see its README)"
+
+
+def test_can_fd_over_socketcan_the_same_commands_and_candump_sees_fd_frames():
+    """dbc/vccs_fd.dbc on SocketCAN with CAN FD (vcan0 at MTU 72, profile vcan_fd): encoder and pressures in one
+    16-byte FD frame, the commands bit-identical to the golden run's two classical frames, and candump shows the
+    frames as FD (its ``##``)."""
+    meta, args = golden_lockstep()
+    dump = subprocess.Popen(["candump", "-L", "-n", "20", "vcan0,118:7FF"], stdout=subprocess.PIPE, text=True)
+    try:
+        run = demo_json(*args, "--bus", "vcan_fd", "--config", str(ROOT / "config" / "can_fd" / "daemon.yaml"),
+                        "--plant-config", str(ROOT / "config" / "can_fd" / "emulator.yaml"), timeout=900)
+        lines = dump.communicate(timeout=60)[0].splitlines()
+    finally:
+        if dump.poll() is None:
+            dump.kill()
+            dump.wait()
+    assert run["exit_status"] == {"daemon": 0, "emulator": 0} and run["faults"] == [], run["faults"]
+    assert run["frames"]["rejected"] == {} and run["frames"]["received"]["SensorFrame"] > 0
+    assert run["commands_sha256"] == meta["result"]["commands_sha256"]
+    assert len(lines) == 20 and all(" 118##" in line for line in lines), lines
+

@@ -187,11 +187,12 @@ def test_stdout_and_stderr_are_separate(probe):
     assert "ERR-MARK" in r.stderr and "ERR-MARK" not in r.stdout
 
 
-def test_vcan0_is_up_with_txqueuelen_1000(probe):
+def test_vcan0_is_up_with_txqueuelen_1000_and_mtu_72(probe):
     r, _ = probe
     ip = r.stdout.split("OUT-MARK", 1)[1].split("QLEN=", 1)[0]
     head = ip.splitlines()[1]
     assert "vcan0:" in head and "UP" in head.split(">")[0], ip
+    assert " mtu 72 " in head, ip  # CANFD_MTU: CAN FD frames pass
     assert "link/can" in ip and "\n    vcan " in ip, ip
     assert "QLEN=1000" in r.stdout
 

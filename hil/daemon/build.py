@@ -39,7 +39,7 @@ def daemon_config(path: str | Path, *, controller: str | None = None, gains: str
         for _key, expected, got in cfg.daemon.validate():
             raise ConfigError("command line", "--control-socket", expected, got)
     if bus:
-        cfg = replace(cfg, bus=resolve_profile(bus, "--bus", "bus"))
+        cfg = cfg.with_bus(resolve_profile(bus, "--bus", "bus"), "command line", "--bus")
     return cfg
 
 
