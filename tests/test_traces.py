@@ -559,6 +559,53 @@ def test_to_bus_across_processes_over_udp_multicast(tmp_path):
 
 
 @pytest.mark.netns
+@pytest.mark.parametrize("event", ["machine_stop", "emulator_killed"])
+def test_a_real_time_recording_replays_bit_exact_through_a_stop_or_a_dead_emulator(tmp_path, event):
+    """A real-time `hil run --record` through what a loaded machine or a rig does to it: both processes stopped for
+    150 ms at once (3 stale timeouts: the hypervisor took the CPU away), or the emulator killed (the daemon faults
+    and sends zeros). The replay sends what the live daemon sent, bit for bit, and latches the fault it had: the
+    watchdog runs when the live one ran (a command in a silence), and after a stop of the whole machine the frames
+    were waiting (the live daemon, stalled itself, found them in its socket)."""
+    require_private_netns()
+    record, ready = tmp_path / "run.log", tmp_path / "ready"
+    emu = subprocess.Popen([sys.executable, "-m", "plant_emulator.cli", "--ready-file", str(ready)], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    dae = subprocess.Popen([sys.executable, "-m", "hil.cli.main", "run", "--duration", "3", "--record", str(record),
+                            "--summary", str(tmp_path / "daemon.json")], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(600):
+            if ready.exists() and record.exists() and record.stat().st_size > 100_000:  # active by then
+                break
+            time.sleep(0.05)
+        if event == "machine_stop":
+            for p in (emu, dae):
+                p.send_signal(signal.SIGSTOP)
+            time.sleep(0.15)
+            for p in (dae, emu):  # the daemon wakes first: it may find no frame waiting and fault (both replay)
+                p.send_signal(signal.SIGCONT)
+        else:
+            emu.send_signal(signal.SIGKILL)
+        dae.wait(timeout=60)
+    finally:
+        for p in (emu, dae):
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.terminate()
+                p.wait(timeout=20)
+    live = json.loads((tmp_path / "daemon.json").read_text())
+    out = replay_file(record)
+    assert (out["mismatches"], out["commands_compared"]) == (0, live["frames"]["sent"]["ValveCommand"]), \
+        (out["first_mismatch"], out["gaps"], out["faults"], live["faults"])
+    if event == "machine_stop":
+        assert [f["code"] for f in out["faults"]] == [f["code"] for f in live["faults"]]
+    else:  # both sensors went silent 20 us apart: the live tick and the recorded command's time may fall either side
+        assert [f["code"] for f in live["faults"]] in (["stale_encoder"], ["stale_pressure"])
+        assert [f["code"] for f in out["faults"]] in (["stale_encoder"], ["stale_pressure"])
+    print(f"{event}: live faults {live['faults']}, replay gaps {out['gaps']}")
+
+
+@pytest.mark.netns
 def test_plant_emulator_records_its_side(tmp_path):
     require_private_netns()
     emu_trace, ready = tmp_path / "emulator.asc", tmp_path / "ready"

@@ -6,11 +6,18 @@ those its live receive filters pass (its receive IDs, and error frames):
 others are counted as ``filtered``; the watchdog ``on_tick`` runs after every
 frame and, between received frames, every ``min(period, stale timeout)`` as
 the bus runner's receive timeout would wake it, while the trace shows time
-passing: up to the stale timeout plus two ticks after the latest frame of
-any direction.  A longer stretch without any frame is a *gap* in the
-recording (the recorder or its machine stopped): the watchdog clock jumps
-over it to the next frame, without computing the periods in between
-(counted in ``gaps``, ``gap_s``).  At the end the runner's shutdown (zero,
+passing.  A stretch without any frame at all is a *gap* in the recording
+beyond a horizon: the watchdog clock jumps over it to the next frame, without
+computing the periods in between (counted in ``gaps``, ``gap_s``).  Where the
+trace holds the daemon's commands, the horizon is the stale timeout after the
+latest frame of any direction: a live daemon that latched a stale fault in a
+silence sent its zero command at that moment, a frame of the recording, so a
+silence without one is a stop of the whole machine, the daemon's too, and the
+frames after it were waiting in its socket when it woke (its ``frame_waiting``:
+no stale fault for them, as after any stall of the daemon).  A trace without the
+daemon's commands (a sniffer's) cannot tell: the watchdog runs two ticks
+beyond the stale timeout, and latches the fault a live daemon would have.  At
+the end the runner's shutdown (zero,
 disabled command when the run did not finish by itself) is applied.  Each command the core computes is
 compared, in order, with the recorded ValveCommand frames: payload bytes
 equal (bit-exact) by default, or SpoolCommand within a tolerance (Enable and
@@ -65,7 +72,8 @@ from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream, meta_path, r
 __all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplayObserver", "ReplaySettings", "ReplayRun", "controller_keys",
            "received_by_daemon", "replay_settings", "run_core", "view_of"]
 
-#: ticks of the watchdog past the latest frame of any direction before a silent stretch is a gap in the recording
+#: ticks of the watchdog past the stale timeout after the latest frame before a silent stretch of a trace without the
+#: daemon's commands is a gap in the recording
 GAP_TICKS = 2
 
 
@@ -306,7 +314,7 @@ class ReplayRun:
     t0: float                           # first timestamp of the trace (time origin of reports)
     filtered: int = 0                   # received frames the live receive filters would not have passed
     gaps: int = 0                       # silent stretches the watchdog clock jumped (see the module doc)
-    gap_s: float = 0.0                  # their time beyond the stale timeout and GAP_TICKS ticks, s
+    gap_s: float = 0.0                  # their time beyond the watchdog's horizon (see the module doc), s
     kept: bool = False
     received: list[bool] = field(default_factory=list)
     computed: list[Computed] = field(default_factory=list)
@@ -397,6 +405,9 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     cmd_key, enc_key = codec.key(core.command_message), codec.key(core.encoder_message)
     drain_check = view == "daemon" and any(not m.is_rx and not m.is_error_frame and _key(m) == cmd_key
                                            for m in ahead)
+    # the recording holds the daemon's commands: a silence of every frame for the stale timeout is then a stop of
+    # the whole machine, the daemon's too (see the module doc and docs/traces.md)
+    commands_in_trace = any(not m.is_error_frame and _key(m) == cmd_key for m in ahead)
     del ahead
     match = CommandMatch(core, tolerance_V, t0, unit, observer.pair if observer is not None else None)
     tally = FrameTally(codec)
@@ -405,7 +416,23 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     timer = core.trigger == "timer"
     deadlines: list[float] = []  # recorded command times not yet reached: the timer trigger's deadlines
     passes = set(core.receive_ids)
-    horizon = core.stale_s + GAP_TICKS * tick
+    # how far the watchdog runs past the latest frame of any direction: with the daemon's commands in the trace
+    # one tick (a live daemon running through a silence latched its stale fault with a zero command, a frame of the
+    # trace at or after the fault; none: it was not running), else the stale timeout and GAP_TICKS ticks
+    horizon = tick if commands_in_trace else core.stale_s + GAP_TICKS * tick
+    resumed: list[float | None] = [None, 0.0]  # [the end of the latest gap (None: none yet), the time fed now]
+
+    def waiting_after_gap() -> bool:
+        """The live daemon's frame_waiting after a stop of the machine: the frames after the gap were in its socket
+        when it woke, until both sensors are fresh again (for at most one stale timeout)."""
+        end, now = resumed
+        return end is not None and now < end + core.stale_s and (
+            core.encoder_time_s is None or core.encoder_time_s < end
+            or core.pressure_time_s is None or core.pressure_time_s < end)
+
+    if commands_in_trace:
+        core.frame_waiting = waiting_after_gap
+    watchdog_sends = commands_in_trace and not timer  # a command in a silence is the watchdog's (sensor trigger)
     accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
     on_sample = observer.sample if observer is not None else None
     watch_samples = keep or on_sample is not None  # who needs to know which frames were accepted samples
@@ -435,10 +462,13 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             while next_tick < end and not core.finished:
                 emit(core.on_tick(next_tick), next_tick, None, None, "tick", False)
                 next_tick += tick
-            if next_tick < now:  # ... but beyond the horizon of the latest frame the recording has a gap
-                run.gaps += 1
-                run.gap_s += now - next_tick
+            if next_tick < now:  # ... but not beyond the horizon of the latest frame: the clock jumps to this one
+                if now - seen > core.stale_s:  # a silence no live watchdog sat through: a gap in the recording
+                    run.gaps += 1
+                    run.gap_s += now - next_tick
+                    resumed[0] = now
                 next_tick += math.ceil((now - next_tick) / tick) * tick
+        resumed[1] = now
         if now > seen:
             seen = now
         while deadlines and deadlines[0] <= now:
@@ -490,6 +520,13 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             if key == cmd_key and not msg.is_error_frame:
                 if held:
                     release(False)
+                if watchdog_sends and now >= next_tick - tick / 2 and not core.finished:
+                    # no received frame for about a tick before it (a control step's command follows its frame within
+                    # microseconds; a tick may wake a little early by the recorder's clock): the live runner's receive
+                    # timeout woke on_tick, which sent this command (a latched fault's zero): the watchdog runs when
+                    # it ran, not on a grid
+                    emit(core.on_tick(now), now, None, None, "tick", False)
+                    next_tick = now + tick
                 match.recorded(Recorded(bytes(msg.data), i, position, now))
                 if keep:
                     run.recorded.append(i)
