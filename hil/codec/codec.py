@@ -23,7 +23,7 @@ from hil.codec.e2e import CRC8_ALGORITHMS, E2EProfile, check_counter_params, fra
 from hil.codec import plain
 from hil.codec.framecode import Frame, Layout, Seal, bit_limits, make_decoder, make_encoder
 
-__all__ = ["Codec", "REJECT_REASONS"]
+__all__ = ["FD_LENGTHS", "Codec", "REJECT_REASONS"]
 
 #: Every reason under which :meth:`Codec.decode` may reject a frame.
 REJECT_REASONS: tuple[str, ...] = (

@@ -18,6 +18,7 @@ from typing import Any
 import can
 
 from hil.codec.binding import SignalBinding
+from hil.codec.codec import FD_LENGTHS
 from hil.schema import ConfigError
 from plant_emulator.faults.scenario import (
     CounterRepeat, CounterSkip, CrcCorrupt, Delay, Duplicate, EncoderJump, EncoderNoise, EncoderStuck, Exit,
@@ -278,8 +279,8 @@ class FaultInjector:
         e, data = a.entry, bytearray(msg.data)
         if isinstance(e, CrcCorrupt):
             data[self.link.codec.crc_byte(self.link.codec.name_of(msg.arbitration_id, msg.is_extended_id))] ^= 0xFF
-        elif isinstance(e, WrongDlc):
-            data = data[:-1]
+        elif isinstance(e, WrongDlc):  # the last byte cut; a CAN FD frame to the next length it can have
+            data = data[:-1] if not msg.is_fd else data[:max(n for n in FD_LENGTHS if n < len(data))]
         else:  # the alive counter where the message's E2E profile has it, with the CRC that goes with it
             codec = self.link.codec
             counter = codec.counter_in(msg)
@@ -292,7 +293,7 @@ class FaultInjector:
                 new = counter + int(a.value)
             data = codec.resealed(msg, new)   # the counter modulo its modulus
         return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                           dlc=len(data), data=data, is_rx=False)
+                           dlc=len(data), data=data, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, is_rx=False)
 
     def _flood(self, a: _Active) -> None:
         e = a.entry

@@ -40,6 +40,8 @@ from pathlib import Path
 
 import cantools
 
+from hil.codec.codec import FD_LENGTHS
+
 __all__ = ["BITRATES", "CITATION", "FD_BITRATES", "FORMULA", "bus_load", "cyclic_frames", "fd_frame_bits",
            "frame_bits"]
 
@@ -67,8 +69,8 @@ def frame_bits(n_bytes: int, *, extended: bool = False, stuffing: bool = True) -
 def fd_frame_bits(n_bytes: int, *, extended: bool = False) -> tuple[int, int]:
     """Bits on the wire of one CAN FD data frame with bit rate switch at worst: (at the nominal rate, at the data
     rate), IFS included (see the module doc)."""
-    if n_bytes not in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64):
-        raise ValueError(f"CAN FD carries 0..8, 12, 16, 20, 24, 32, 48 or 64 data bytes, got {n_bytes}")
+    if n_bytes not in FD_LENGTHS:
+        raise ValueError(f"CAN FD carries {', '.join(map(str, FD_LENGTHS))} data bytes, got {n_bytes}")
     a = 36 if extended else 17
     arb_stuff = (a - 1) // 4
     data_stuff = (a + 5 + 8 * n_bytes - 1) // 4 - arb_stuff
