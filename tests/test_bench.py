@@ -69,6 +69,9 @@ def test_bench_bus_load_command_prints_both_shipped_dbcs(capsys):
     assert "vccs.dbc: 1000 Hz loop" in out and "at 1000 kbit/s" in out and " 43.2 %" in out
     assert "vccs_fd.dbc: 1000 Hz loop" in out and "at 1000 kbit/s / 2000 kbit/s" in out and " 29.2 %" in out
     assert main(["bench", "bus-load", "--dbc", "missing.dbc"]) == 2
+    assert main(["bench", "bus-load", "--bitrate", "500000", "--data-bitrate", "4000000"]) == 0
+    out = capsys.readouterr().out
+    assert "at 500 kbit/s / 4000 kbit/s" in out and "at 1000 kbit/s" not in out
 
 
 def test_bus_load_of_the_dbc_by_hand():

@@ -106,14 +106,31 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "stuffing, CAN FD with bit rate switch at its nominal and data rates), not measured.",
         epilog="examples:\n"
                "  hil bench bus-load                          # dbc/vccs.dbc beside dbc/vccs_fd.dbc (CAN FD)\n"
-               "  hil bench bus-load --dbc my_rig.dbc --period-ms 0.5 --json",
+               "  hil bench bus-load --dbc my_rig.dbc --period-ms 0.5 --json\n"
+               "  hil bench bus-load --bitrate 500000 --data-bitrate 4000000   # a rig's FD bus",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     bl.add_argument("--dbc", type=Path, action="append", metavar="FILE",
                     help="a DBC (again for more; default: the shipped vccs.dbc and vccs_fd.dbc)")
     bl.add_argument("--period-ms", type=positive(), default=1.0, metavar="MS",
                     help="control period: the frames of this cycle time scale with it (default %(default)s)")
+    bl.add_argument("--bitrate", type=positive(int), metavar="BIT_S",
+                    help="the bus's (nominal) bit rate, e.g. a profile's bitrate (default: 500 k and 1 M)")
+    bl.add_argument("--data-bitrate", type=positive(int), metavar="BIT_S",
+                    help="CAN FD: the data phase's bit rate, e.g. a profile's data_bitrate (default: 2 M and 5 M)")
     bl.add_argument("--json", action="store_true", help="print one JSON object")
     bl.set_defaults(run=run_bus_load)
+
+
+def _rates(args: argparse.Namespace) -> dict:
+    """bus_load's bit rates from --bitrate / --data-bitrate (its defaults where not given)."""
+    out: dict = {}
+    if args.bitrate:
+        out["bitrates"] = (args.bitrate,)
+    if args.bitrate or args.data_bitrate:
+        nominal = (args.bitrate,) if args.bitrate else sorted({n for n, _ in bench_busload.FD_BITRATES})
+        data = (args.data_bitrate,) if args.data_bitrate else sorted({d for _, d in bench_busload.FD_BITRATES})
+        out["fd_bitrates"] = tuple((n, d) for n in nominal for d in data)
+    return out
 
 
 def run_bus_load(args: argparse.Namespace) -> int:
@@ -122,7 +139,8 @@ def run_bus_load(args: argparse.Namespace) -> int:
     out = {}
     for dbc in dbcs:
         try:
-            out[str(dbc)] = bench_busload.bus_load(bench_busload.cyclic_frames(dbc), loop_period_ms=args.period_ms)
+            out[str(dbc)] = bench_busload.bus_load(bench_busload.cyclic_frames(dbc), loop_period_ms=args.period_ms,
+                                                   **_rates(args))
         except (OSError, ValueError) as exc:  # cantools: a missing or broken file
             print(f"hil bench bus-load: {dbc}: {exc}", file=sys.stderr)
             return 2

@@ -97,10 +97,10 @@ def cyclic_frames(dbc_path: str | Path) -> list[dict]:
     return out
 
 
-def _fd_load(frames: list[dict], loop_period_ms: float, max_load: float) -> dict:
+def _fd_load(frames: list[dict], loop_period_ms: float, max_load: float, fd_bitrates) -> dict:
     """The load of frames some of which are CAN FD: time on the wire per second at each (nominal, data) pair."""
     out: dict = {}
-    for nominal, data in FD_BITRATES:
+    for nominal, data in fd_bitrates:
         def wire_s(f: dict) -> float:
             return f["bits"] / nominal + f.get("data_bits", 0) / data
         per_cycle_s = sum(wire_s(f) for f in frames if math.isclose(f["cycle_ms"], loop_period_ms))
@@ -111,7 +111,7 @@ def _fd_load(frames: list[dict], loop_period_ms: float, max_load: float) -> dict
     return out
 
 
-def bus_load(frames: list[dict], *, loop_period_ms: float = 1.0, bitrates=BITRATES,
+def bus_load(frames: list[dict], *, loop_period_ms: float = 1.0, bitrates=BITRATES, fd_bitrates=FD_BITRATES,
              max_load: float = 1.0) -> dict:
     """Load in percent at each bitrate at the configured loop rate, and the highest loop rate the frames allow.
 
@@ -120,7 +120,7 @@ def bus_load(frames: list[dict], *, loop_period_ms: float = 1.0, bitrates=BITRAT
     """
     if any(f.get("fd") for f in frames):
         return {"formula": f"{FORMULA}; CAN FD frames: {FD_FORMULA}", "loop_rate_Hz": 1000.0 / loop_period_ms,
-                "frames": frames, "max_load": max_load, **_fd_load(frames, loop_period_ms, max_load),
+                "frames": frames, "max_load": max_load, **_fd_load(frames, loop_period_ms, max_load, fd_bitrates),
                 "source": f"{CITATION}; {FD_SOURCE}"}
     per_cycle = sum(f["bits"] for f in frames if math.isclose(f["cycle_ms"], loop_period_ms))
     fixed_bps = sum(f["bits"] * 1000.0 / f["cycle_ms"] for f in frames
