@@ -350,7 +350,8 @@ def test_a_synthesized_trace_replays_bit_exact_as_the_run_recorded_it(tmp_path):
     from hil.tools.bench.replay import measure, synthesize
     from hil.trace.compare import result
     from hil.trace.reader import TraceStream
-    from hil.trace.replay import replay_settings, run_core
+    from hil.trace.replay import run_core
+    from hil.trace.settings import replay_settings
     path = tmp_path / "synthetic.log"
     made = synthesize(path, 1.2)
     assert made["frames"] > 3 * 1200

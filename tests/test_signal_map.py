@@ -26,7 +26,8 @@ from hil.schema import ConfigError, load_yaml
 from hil.codec.signals import SignalRef, load_signal_map
 from hil.trace.compare import result
 from hil.trace.reader import TraceStream
-from hil.trace.replay import replay_settings, run_core
+from hil.trace.replay import run_core
+from hil.trace.settings import replay_settings
 from plant_emulator.config import check_signal_map, load_emulator_config
 from plant_emulator.link import BusLink
 from plant_emulator.physics.valve import ValveAmp

@@ -33,7 +33,8 @@ from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
 from hil.trace.reader import FORMATS, TraceError, TraceStream, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
-from hil.trace.replay import replay_settings, run_core
+from hil.trace.replay import run_core
+from hil.trace.settings import replay_settings
 from hil.trace.play import live_match, play_to_bus, recorded_commands
 from hil.trace.compare import compare, result
 from tests.procs import ROOT, hil, require_private_netns

@@ -19,7 +19,8 @@ from hil.transport.bus import BusError, open_bus, profile_names, resolve_profile
 from hil.cli.output import non_negative, positive, print_json, results_table
 from hil.control import LAWS
 from hil.trace.reader import FORMATS, TraceError, TraceStream
-from hil.trace.replay import ReplayObserver, ReplayRun, replay_settings, run_core
+from hil.trace.replay import ReplayObserver, ReplayRun, run_core
+from hil.trace.settings import replay_settings
 from hil.trace.play import live_match, play_to_bus
 from hil.trace.compare import result
 

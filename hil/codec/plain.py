@@ -4,7 +4,7 @@ The same functions as :mod:`hil.codec.framecode` makes, in the plainest form: th
 :func:`~hil.codec.framecode.pack_checked` and a decode loop (shift, mask, sign extension, range check,
 ``raw * scale + offset``), the E2E CRC by :func:`hil.codec.e2e.frame_crc` (the byte loop, not the
 look-up tables), the frame by ``can.Message(...)``.  ``VCCS_HIL_FRAMECODE=0`` makes every
-:class:`~hil.codec.Codec` use it (``hil.codec.codec.GENERATED``), and CI runs the codec's tests so
+:class:`~hil.codec.Codec` use it (``hil.codec.compile.GENERATED``), and CI runs the codec's tests so
 (scripts/test): the two paths answer the same tests.  About twice as slow; a way to rule the generated code
 out when a frame looks wrong.
 """
