@@ -297,13 +297,14 @@ def test_cantools_decode_cli_reads_the_capture(recording):
                      "CylinderPressures": emu["CylinderPressures"], "ValveStatus": emu["ValveStatus"],
                      "ControllerStatus": dae["ControllerStatus"]}
     signals = {"EncoderPosition": ("Crc", "Counter", "PositionValid", "Referenced", "SensorError", "Position"),
-               "CylinderPressures": ("Crc", "Counter", "P1Valid", "P2Valid", "P1", "P2"),
+               "CylinderPressures": ("Crc", "Counter", "P1Valid", "P2Valid", "P1", "P2", "PressureState"),
                "ValveCommand": ("Crc", "Counter", "SpoolCommand", "Enable", "EncoderCounterEcho")}
     for d, n in zip(decoded, names):
         if n in signals:
             assert re.findall(r"(\w+): ", d) == list(signals[n]), d
-    # value tables come through: the daemon's last status says finalized
+    # value tables come through: the daemon's last status says finalized, the transducers say OK
     assert "LifecycleState: finalized" in [d for d, n in zip(decoded, names) if n == "ControllerStatus"][-1]
+    assert all("PressureState: OK" in d for d, n in zip(decoded, names) if n == "CylinderPressures")
     # cantools and our codec agree on the values (first encoder frame)
     first = next(i for i, n in enumerate(names) if n == "EncoderPosition")
     mine = Codec(DBC).decode(parse_canutils(lines[first].split()[-1]))
