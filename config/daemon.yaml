@@ -113,3 +113,10 @@ trajectory:
   amplitude_m: 0.3
   frequency_Hz: 0.2
   ramp_s: 2.0                        # daemon only: smooth ramp from the current position onto x_d
+  # profile: another reference instead of the sine (hil/control/profiles.py), checked before anything moves
+  # against the soft limits and the speed and acceleration the valve and the supply allow; e.g.
+  #   profile: {kind: steps, levels_m: [0.0, 0.05, -0.05, 0.0], hold_s: 1.5, transition_s: 0.5}
+  #   profile: {kind: ramp, points_m: [0.0, 0.2, -0.1], speed_m_s: 0.1, accel_m_s2: 0.5, hold_s: 1.0}
+  #   profile: {kind: multisine, amplitudes_m: [0.05, 0.01], frequencies_Hz: [0.2, 2.0]}
+  #   profile: {kind: chirp, amplitude_m: 0.01, f0_Hz: 0.1, f1_Hz: 5.0, duration_s: 20.0, sweep: logarithmic}
+  #   profile: {kind: file, path: drive_cycle.csv}   # columns time_s,position_m[,velocity_m_s], relative to this file

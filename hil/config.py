@@ -18,7 +18,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 
 __all__ = ["UNIX_PATH_MAX", "Adaptation", "ControllerConfig", "CylinderGeometry", "DaemonSettings", "Disturbance",
            "DscGains", "EstimatorConfig", "GainSet", "LimitsConfig", "load_section", "load_sim_config",
-           "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory"]
+           "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory",
+           "PROFILES", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "StepsProfile"]
 
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
 UNIX_PATH_MAX = 107
@@ -108,13 +109,100 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class StepsProfile:
+    """Levels held ``hold_s`` each, joined by minimum-jerk moves of ``transition_s`` (hil.control.profiles)."""
+
+    levels_m: tuple[float, ...] = check()
+    hold_s: float = check(POSITIVE, default=1.0)
+    transition_s: float = check(POSITIVE, default=0.5)
+
+    def validate(self) -> Problems:
+        if len(self.levels_m) < 1:
+            yield "levels_m", "at least one level", list(self.levels_m)
+
+
+@dataclass(frozen=True)
+class RampProfile:
+    """Points joined at ``speed_m_s`` with trapezoidal velocity of ``accel_m_s2``, ``hold_s`` at each."""
+
+    points_m: tuple[float, ...] = check()
+    speed_m_s: float = check(POSITIVE)
+    accel_m_s2: float = check(POSITIVE, default=2.0)
+    hold_s: float = check(NON_NEGATIVE, default=0.5)
+
+    def validate(self) -> Problems:
+        if len(self.points_m) < 2:
+            yield "points_m", "at least two points", list(self.points_m)
+
+
+@dataclass(frozen=True)
+class MultiSineProfile:
+    """offset + sum of amplitude_i sin(2 pi frequency_i t + phase_i)."""
+
+    amplitudes_m: tuple[float, ...] = check(NON_NEGATIVE)
+    frequencies_Hz: tuple[float, ...] = check(POSITIVE)
+    phases_rad: tuple[float, ...] | None = None
+    offset_m: float = 0.0
+
+    def validate(self) -> Problems:
+        n = len(self.amplitudes_m)
+        if n < 1 or len(self.frequencies_Hz) != n or (self.phases_rad is not None and len(self.phases_rad) != n):
+            yield "frequencies_Hz", f"one frequency (and phase) for each of the {n} amplitudes", \
+                list(self.frequencies_Hz)
+
+
+@dataclass(frozen=True)
+class ChirpProfile:
+    """A sine sweeping f0_Hz to f1_Hz over duration_s, faded in and out over taper_s (starts and ends at rest)."""
+
+    amplitude_m: float = check(NON_NEGATIVE)
+    f0_Hz: float = check(POSITIVE)
+    f1_Hz: float = check(POSITIVE)
+    duration_s: float = check(POSITIVE)
+    sweep: Literal["linear", "logarithmic"] = "logarithmic"
+    taper_s: float = check(POSITIVE, default=0.5)
+    offset_m: float = 0.0
+
+    def validate(self) -> Problems:
+        if 2.0 * self.taper_s > self.duration_s:
+            yield "taper_s", f"at most half the duration ({self.duration_s / 2:g} s)", self.taper_s
+
+
+@dataclass(frozen=True)
+class FileProfile:
+    """A CSV of time_s, position_m (and optionally velocity_m_s); ``path`` relative to the config file (made
+    absolute when the file is read)."""
+
+    path: str
+
+
+#: the profile kinds of ``trajectory.profile``, by their ``kind:``
+PROFILES: dict[str, type] = {"steps": StepsProfile, "ramp": RampProfile, "multisine": MultiSineProfile,
+                             "chirp": ChirpProfile, "file": FileProfile}
+
+
+def _profile(value: Any, file: str | Path, key: str) -> Any:
+    """``trajectory.profile``: a mapping with ``kind`` (one of PROFILES) and that kind's keys."""
+    if not isinstance(value, dict) or value.get("kind") not in PROFILES:
+        got = value.get("kind") if isinstance(value, dict) else value
+        raise ConfigError(file, f"{key}.kind" if isinstance(value, dict) else key,
+                          "a profile: kind one of " + ", ".join(PROFILES) + " (none: the sine above)", got)
+    profile = build(PROFILES[value["kind"]], {k: v for k, v in value.items() if k != "kind"}, file, key)
+    if isinstance(profile, FileProfile) and not Path(profile.path).is_absolute():  # relative to its config file
+        profile = FileProfile(str((Path(file).parent / profile.path).resolve()))
+    return profile
+
+
+@dataclass(frozen=True)
 class Trajectory:
-    """x_d(t) = offset + amplitude*sin(2*pi*frequency*t), eq (35): 0.3 m at 0.2 Hz (0.4*pi rad/s)."""
+    """x_d(t) = offset + amplitude*sin(2*pi*frequency*t), eq (35): 0.3 m at 0.2 Hz (0.4*pi rad/s); or a
+    ``profile`` (hil.control.profiles), blended in from the start position over ``ramp_s`` all the same."""
 
     amplitude_m: float = check(NON_NEGATIVE)
     frequency_Hz: float = check(NON_NEGATIVE)
     offset_m: float = check(default=0.0)
     ramp_s: float = check(NON_NEGATIVE, default=2.0)
+    profile: Any = check(default=None, parse=_profile)
 
 
 @dataclass(frozen=True)
@@ -188,10 +276,12 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class SimSection:
-    """What `hil sim` takes from the daemon file: the law, its gains and the reference."""
+    """What `hil sim` takes from the daemon file: the law, its gains and the reference (checked against the soft
+    limits where the file has them)."""
 
     controller: ControllerConfig
     trajectory: Trajectory
+    limits: LimitsConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -211,7 +301,7 @@ def load_section(cls: type, path: str | Path, keys: tuple[str, ...]) -> Any:
 def load_sim_config(daemon_path: str | Path = DEFAULT_DAEMON_CONFIG,
                     emulator_path: str | Path = DEFAULT_EMULATOR_CONFIG) -> tuple[SimSection, PlantSection]:
     """The controller side and the plant side of an offline run."""
-    return (load_section(SimSection, daemon_path, ("controller", "trajectory")),
+    return (load_section(SimSection, daemon_path, ("controller", "trajectory", "limits")),
             load_section(PlantSection, emulator_path, ("plant", "disturbance")))
 
 

@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from hil.codec import Codec
 from hil.codec.binding import SignalBinding
 from hil.codec.signals import load_signal_map
+from hil.control.profiles import refusal
 from hil.config import ControllerConfig, DaemonSettings, EstimatorConfig, LimitsConfig, Problems, Trajectory
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.schema import ConfigError, Raw, build, load_yaml
@@ -118,10 +119,14 @@ class DaemonConfig(ProcessFiles):
             yield "limits.position_max_m", f"a soft limit inside the stroke (<= {geo.stroke_max_m:g} m, " \
                 "controller.geometry.stroke_max_m)", lim.position_max_m
         lo, hi = tr.offset_m - tr.amplitude_m, tr.offset_m + tr.amplitude_m
-        if lo < lim.position_min_m or hi > lim.position_max_m:
+        if tr.profile is None and (lo < lim.position_min_m or hi > lim.position_max_m):
             yield "trajectory.amplitude_m", (f"a trajectory inside the soft limits [{lim.position_min_m:g}, "
                                              f"{lim.position_max_m:g}] m (offset_m +- amplitude_m spans "
                                              f"[{lo:g}, {hi:g}] m)"), tr.amplitude_m
+            return
+        problem = refusal(tr, lim, self.controller)  # the whole profile, against the stroke, the valve, the supply
+        if problem is not None:
+            yield problem
 
     def check_codec(self, codec: Codec) -> Problems:
         """The commands the loop may send within what the command signal carries: controller.u_max_V and

@@ -65,9 +65,11 @@ def between(lo: float, hi: float) -> Rule:
     return (f"a number in [{lo:g}, {hi:g}]", lambda v: lo <= v <= hi)
 
 
-def check(*rules: Rule, length: int | None = None, **kw: Any) -> Any:
-    """A dataclass field with range rules (applied to each element of a tuple)."""
-    return dataclasses.field(metadata={"rules": rules, "length": length}, **kw)
+def check(*rules: Rule, length: int | None = None, parse: Callable[[Any, Any, str], Any] | None = None,
+          **kw: Any) -> Any:
+    """A dataclass field with range rules (applied to each element of a tuple); ``parse(value, file, key)``
+    builds a field whose YAML takes several shapes (a tagged mapping) instead of its type."""
+    return dataclasses.field(metadata={"rules": rules, "length": length, "parse": parse}, **kw)
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
@@ -128,6 +130,9 @@ def _join(key: str, name: str) -> str:
 
 
 def _convert(tp: Any, value: Any, file: str | Path, key: str, meta: Mapping[str, Any]) -> Any:
+    parse = meta.get("parse")
+    if parse is not None:
+        return None if value is None else parse(value, file, key)
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from hil.cli.output import Progress, non_negative, positive, print_json, results_table
 from hil.config import load_sim_config
+from hil.control.profiles import refusal
+from hil.schema import ConfigError
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.control import LAWS
 from hil.tools.sim import RunRecord, run_offline
@@ -43,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
     if args.duration <= 0:
         raise SystemExit("hil sim: --duration must be positive")
     sim, plant = load_sim_config(args.config, args.plant_config)
+    if sim.limits is not None:  # the reference against what the cylinder can follow, as hil run checks it
+        problem = refusal(sim.trajectory, sim.limits, sim.controller)
+        if problem is not None:
+            raise ConfigError(args.config, *problem)
     period_ms = sim.controller.period_s * 1e3
     delay_periods = round(args.delay_ms / period_ms)
     if args.delay_ms < 0 or abs(delay_periods * period_ms - args.delay_ms) > 1e-9:

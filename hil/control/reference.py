@@ -1,35 +1,31 @@
-"""Reference x_d(t) of eq (35), and the smooth start the daemon needs on a real rig."""
+"""The reference x_d(t) of a profile (eq (35) by default), and the smooth start and stop the daemon needs on a rig."""
 from __future__ import annotations
 
-import math
-
-from hil.config import Trajectory
+from hil.control.profiles import Profile
 
 __all__ = ["Reference", "StopRamp"]
 
 
 class Reference:
-    """x_d(t) and dx_d/dt(t): eq (35) blended in from a start position over ``ramp_s``.
+    """x_d(t) and dx_d/dt(t): a profile (eq (35) by default, hil.control.profiles) blended in from a start
+    position over ``ramp_s``.
 
     A real cylinder starts wherever it stands, at rest, while eq (35) starts at 0 m
     with 0.377 m/s.  Over the first ``ramp_s`` the reference is
     x0 + (x_d(t) - x0)*sigma(t/ramp_s) with sigma the quintic smoothstep, so position,
-    velocity and acceleration of the reference start at (x0, 0, 0) and join eq (35)
-    without a step.  ``ramp_s = 0`` gives eq (35) itself (the paper's offline runs).
+    velocity and acceleration of the reference start at (x0, 0, 0) and join the profile
+    without a step.  ``ramp_s = 0`` gives the profile itself (the paper's offline runs).
     """
 
-    def __init__(self, trajectory: Trajectory, *, start_m: float = 0.0, ramp_s: float | None = None) -> None:
-        self.amplitude_m = trajectory.amplitude_m
-        self.omega_rad_s = 2.0 * math.pi * trajectory.frequency_Hz
-        self.offset_m = trajectory.offset_m
-        self.ramp_s = trajectory.ramp_s if ramp_s is None else ramp_s
+    def __init__(self, profile: Profile, *, start_m: float = 0.0, ramp_s: float) -> None:
+        self.profile = profile
+        self._base = profile.sample
+        self.ramp_s = ramp_s
         self.start_m = start_m
 
     def sample(self, t_s: float) -> tuple[float, float]:
         """(x_d in m, dx_d/dt in m/s) at time t_s since the start."""
-        wt = self.omega_rad_s * t_s
-        xd = self.offset_m + self.amplitude_m * math.sin(wt)
-        dxd = self.amplitude_m * self.omega_rad_s * math.cos(wt)
+        xd, dxd = self._base(t_s)
         if t_s >= self.ramp_s:
             return xd, dxd
         if t_s <= 0.0:
@@ -61,13 +57,13 @@ class StopRamp:
         self.rest_m = x0_m + 0.5 * v0_m_s * duration_s
 
     @classmethod
-    def from_reference(cls, reference: Reference | StopRamp, t_s: float, trajectory: Trajectory, *, duration_s: float,
-                       limits_m: tuple[float, float]) -> StopRamp:
-        """The operator's stop of ``reference`` at ``t_s``: the rest point stays inside the trajectory's own
-        envelope and the soft limits ``limits_m`` (low, high)."""
+    def from_reference(cls, reference: Reference | StopRamp, t_s: float, envelope_m: tuple[float, float], *,
+                       duration_s: float, limits_m: tuple[float, float]) -> StopRamp:
+        """The operator's stop of ``reference`` at ``t_s``: the rest point stays inside the profile's own
+        ``envelope_m`` and the soft limits ``limits_m`` (low, high)."""
         xd, dxd = reference.sample(t_s)
-        lo = max(limits_m[0], min(trajectory.offset_m - trajectory.amplitude_m, xd))
-        hi = min(limits_m[1], max(trajectory.offset_m + trajectory.amplitude_m, xd))
+        lo = max(limits_m[0], min(envelope_m[0], xd))
+        hi = min(limits_m[1], max(envelope_m[1], xd))
         return cls(t0_s=t_s, x0_m=xd, v0_m_s=dxd, duration_s=duration_s, lo_m=lo, hi_m=hi)
 
     @property

@@ -25,6 +25,7 @@ from hil.codec.binding import HealthCheck, SignalBinding
 from hil.codec.signals import SignalMap
 from hil.control.catch_up import step_through_gap
 from hil.control.rate_limit import RateLimiter
+from hil.control.profiles import make_profile
 from hil.control.reference import Reference, StopRamp
 
 __all__ = ["WATCHED", "DaemonCore"]
@@ -68,6 +69,10 @@ class DaemonCore:
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
         self.estimator = VelocityEstimator.for_config(cfg.controller, cfg.estimator)
+        #: the reference's profile (trajectory.profile, else eq (35)), and the positions it spans (an operator
+        #: stop rests inside them)
+        self.profile = make_profile(cfg.trajectory)
+        self._envelope_m = self.profile.envelope_m()
         self.lifecycle = Lifecycle()
         self._wire(cfg.signals, codec)
         self.supervisor = Supervisor(cfg.limits, d, lockstep=cfg.lockstep, period_s=self.period_s,
@@ -188,14 +193,14 @@ class DaemonCore:
         self.controller.reset()
         self.rate_limiter.reset()  # the valve was at zero: the first command ramps from there
         self._x_law_m, self._v_law_m_s = self._x_hat, self._v_hat  # where the law's catch-up starts from
-        self.reference = Reference(self.cfg.trajectory, start_m=x_start_m)
+        self.reference = Reference(self.profile, start_m=x_start_m, ramp_s=self.cfg.trajectory.ramp_s)
         self.samples_active = 0
         self.stop_at_s = math.inf
 
     def stop(self) -> StopRamp:
         """Operator stop: the reference comes to rest from where it is now; at rest, zero valve and inactive."""
         lim = self.cfg.limits
-        ramp = StopRamp.from_reference(self.reference, self.samples_active * self.period_s, self.cfg.trajectory,
+        ramp = StopRamp.from_reference(self.reference, self.samples_active * self.period_s, self._envelope_m,
                                        duration_s=self.cfg.daemon.stop_ramp_s,
                                        limits_m=(lim.position_min_m, lim.position_max_m))
         self.reference, self.stop_at_s = ramp, ramp.end_s - 1e-9  # the tolerance of a sum of periods

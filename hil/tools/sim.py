@@ -15,6 +15,7 @@ from hil.control.cases import disturbance_for_case
 from hil.config import PlantSection, SimSection
 from hil.control import make_controller
 from hil.metrics import STEADY_FROM_S, tracking_metrics
+from hil.control.profiles import make_profile
 from hil.control.reference import Reference
 from plant_emulator.physics.plant import Plant
 
@@ -79,7 +80,7 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
         raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
                          f"({sim.controller.period_s}) offline: one plant step per control period")
-    reference = Reference(sim.trajectory, start_m=plant.x_m, ramp_s=0.0)
+    reference = Reference(make_profile(sim.trajectory), start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
                     theta_true=plant_cfg.plant.theta, delay_periods=delay_periods)
     in_flight = deque([0.0] * delay_periods)  # commands sent, not yet at the valve

@@ -1,0 +1,176 @@
+"""Reference profiles (hil/control/profiles.py): their shapes, their checks before anything moves, their use."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hil.config import ChirpProfile, FileProfile, MultiSineProfile, RampProfile, StepsProfile, load_sim_config
+from hil.control.profiles import Capability, check_profile, make_profile, refusal
+from hil.control.reference import Reference
+from hil.process_config import load_daemon_config
+from hil.schema import ConfigError, load_yaml
+from hil.tools.sim import run_offline
+from tests.procs import ROOT, demo_json, require_private_netns
+
+CFG = load_daemon_config()
+CAN = Capability.of(CFG.limits, CFG.controller)
+
+
+def _with(profile) -> object:
+    return replace(CFG.trajectory, profile=profile)
+
+
+def _numeric_v(profile, t: float, h: float = 1e-6) -> float:
+    return (profile.sample(t + h)[0] - profile.sample(t - h)[0]) / (2 * h)
+
+
+def test_the_default_is_eq_35_to_the_bit_with_the_same_start_ramp():
+    """No profile: the paper's sine, computed as before profiles existed (recorded runs replay bit-exact)."""
+    tr = CFG.trajectory
+    ref = Reference(make_profile(tr), start_m=0.01, ramp_s=tr.ramp_s)
+    omega = 2.0 * math.pi * tr.frequency_Hz
+    for t in (0.0, 0.5, 1.9999, 2.0, 3.21, 14.999):
+        xd, dxd = tr.offset_m + tr.amplitude_m * math.sin(omega * t), tr.amplitude_m * omega * math.cos(omega * t)
+        if t >= tr.ramp_s:
+            assert ref.sample(t) == (xd, dxd)
+    assert ref.sample(0.0) == (0.01, 0.0)
+
+
+def test_steps_hold_each_level_and_move_without_a_jump():
+    p = make_profile(_with(StepsProfile((0.0, 0.05, -0.02), hold_s=1.0, transition_s=0.5)))
+    assert p.duration_s == pytest.approx(4.0)
+    assert p.sample(0.5) == (0.0, 0.0) and p.sample(2.0) == (0.05, 0.0) and p.sample(9.0) == (-0.02, 0.0)
+    assert p.sample(1.25)[0] == pytest.approx(0.025)                        # half way through the first move
+    assert p.sample(1.25)[1] == pytest.approx(0.05 / 0.5 * 1.875)           # the smoothstep's peak rate 15/8
+    assert p.sample(1.0 + 1e-9)[1] == pytest.approx(0.0, abs=1e-12)         # leaves each level at rest
+    assert "step 1 (0 -> 0.05 m in 0.5 s)" == p.segment(1.2) and p.segment(0.3) == "level 1 (0 m)"
+
+
+def test_ramps_move_at_their_speed_with_bounded_acceleration():
+    p = make_profile(_with(RampProfile((0.0, 0.2, 0.1), speed_m_s=0.1, accel_m_s2=0.5, hold_s=0.5)))
+    # 0.2 m at 0.1 m/s with 0.2 s of acceleration at each end: 2.2 s; then 0.1 m back: 1.2 s; holds 3 x 0.5 s
+    assert p.duration_s == pytest.approx(0.5 + 2.2 + 0.5 + 1.2 + 0.5)
+    assert p.sample(1.5) == pytest.approx((0.09, 0.1)) and p.sample(2.8) == (0.2, 0.0)  # 0.01 m accelerating
+    speeds = [p.sample(k * 1e-3)[1] for k in range(5000)]
+    assert max(speeds) == pytest.approx(0.1) and min(speeds) == pytest.approx(-0.1)
+    assert max(abs(b - a) / 1e-3 for a, b in zip(speeds, speeds[1:])) <= 0.5 + 1e-9
+    short = make_profile(_with(RampProfile((0.0, 0.001), speed_m_s=1.0, accel_m_s2=1.0, hold_s=0.0)))
+    assert short.sample(short.duration_s) == (0.001, 0.0)                   # a triangle: never at the speed
+
+
+def test_multisine_and_chirp_velocities_are_the_derivatives_of_their_positions():
+    multi = make_profile(_with(MultiSineProfile((0.02, 0.01), (0.5, 3.0), (0.0, 1.0), offset_m=0.05)))
+    chirp = make_profile(_with(ChirpProfile(0.01, 0.1, 5.0, 10.0, "logarithmic", taper_s=1.0)))
+    linear = make_profile(_with(ChirpProfile(0.01, 0.1, 5.0, 10.0, "linear", taper_s=1.0)))
+    for p in (multi, chirp, linear):
+        for t in (0.3, 0.77, 1.5, 4.2, 8.9, 9.5):
+            assert p.sample(t)[1] == pytest.approx(_numeric_v(p, t), rel=1e-5, abs=1e-9), (p.kind, t)
+    assert chirp.sample(0.0) == (0.0, 0.0) and chirp.sample(10.0) == (0.0, 0.0)   # starts and ends at rest
+    assert chirp.segment(10.0 - 1e-9) == "the sweep at 5 Hz" and linear.segment(5.0) == "the sweep at 2.55 Hz"
+    assert multi.period_s == pytest.approx(2.0) and multi.sample(0.0)[0] == pytest.approx(0.05 + 0.01 * math.sin(1))
+
+
+def test_a_csv_profile_passes_through_its_rows(tmp_path):
+    csv = tmp_path / "drive.csv"
+    csv.write_text("time_s,position_m\n0,0\n1,0.05\n2,0.05\n3,-0.02\n")
+    p = make_profile(_with(FileProfile(str(csv))))
+    assert [p.sample(t)[0] for t in (0.0, 1.0, 2.0, 3.0)] == [0.0, 0.05, 0.05, -0.02]
+    assert p.sample(1.5)[1] == pytest.approx(_numeric_v(p, 1.5), rel=1e-6)
+    assert p.sample(1.0 - 1e-9)[1] == pytest.approx(p.sample(1.0 + 1e-9)[1], abs=1e-6)  # velocity continuous
+    given = tmp_path / "given.csv"
+    given.write_text("time_s,position_m,velocity_m_s\n0,0,0\n1,0.1,0\n")
+    q = make_profile(_with(FileProfile(str(given))))
+    assert q.sample(0.5) == pytest.approx((0.05, 0.15))  # a cubic from rest to rest: 1.5 x the mean speed
+
+
+@pytest.mark.parametrize("text, row, expected", [
+    ("t,x\n0,0\n", "row 1", "the header time_s,position_m"),
+    ("time_s,position_m\n0,0\n1,x\n", "row 3", "numbers"),
+    ("time_s,position_m\n0,0\n1,0.1\n1,0.2\n", "row 4", "a time after 1 s"),
+    ("time_s,position_m\n0,0\n2,0.1,7\n", "row 3", "2 finite numbers"),
+    ("time_s,position_m\n0.5,0\n1,0.1\n", "(file)", "the first at time_s = 0"),
+])
+def test_a_bad_csv_is_refused_naming_the_file_and_row(tmp_path, text, row, expected):
+    csv = tmp_path / "bad.csv"
+    csv.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        make_profile(_with(FileProfile(str(csv))))
+    assert info.value.file == str(csv) and info.value.key == row and expected in info.value.expected
+
+
+def test_what_the_cylinder_can_follow_comes_from_the_model():
+    # Table 1 through theta_initial: kq u_max sqrt(ps) / A1 ~ 0.98 m/s, / A2 ~ 2.0 m/s; ps A1 / m ~ 47 m/s^2
+    assert CAN.speed_out_m_s == pytest.approx(1.019e-7 * 10 * 3000 / 3.117e-3, rel=2e-3)
+    assert CAN.speed_in_m_s == pytest.approx(1.019e-7 * 10 * 3000 / 1.527e-3, rel=2e-3)
+    assert CAN.accel_out_m_s2 == pytest.approx(9e6 * 3.117e-3 * 0.0017, rel=1e-9)
+    assert check_profile(make_profile(CFG.trajectory), CAN) is None          # the paper's sine
+
+
+@pytest.mark.parametrize("profile, expected", [
+    (StepsProfile((0.0, 0.35), transition_s=2.0), "the position leaves the soft limits [-0.31, 0.31] m"),
+    (ChirpProfile(0.05, 0.5, 8.0, 10.0, "linear"), "(the sweep at 3."),      # 0.05 m at 3.1 Hz: ~1 m/s
+    (RampProfile((0.0, 0.2), speed_m_s=0.1, accel_m_s2=60.0), "the acceleration exceeds"),
+])
+def test_an_unreachable_profile_is_refused_before_anything_moves(tmp_path, profile, expected):
+    problem = refusal(_with(profile), CFG.limits, CFG.controller)
+    assert problem is not None and problem[0] == "trajectory.profile" and expected in problem[1], problem
+    data = load_yaml(ROOT / "config" / "daemon.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    kind = {StepsProfile: "steps", ChirpProfile: "chirp", RampProfile: "ramp"}[type(profile)]
+    data["trajectory"]["profile"] = {"kind": kind, **{k: list(v) if isinstance(v, tuple) else v
+                                                      for k, v in profile.__dict__.items()}}
+    path = tmp_path / "daemon.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        load_daemon_config(path)
+    assert info.value.key == "trajectory.profile" and expected in info.value.expected, str(info.value)
+
+
+def test_a_profile_of_no_known_kind_names_the_kinds(tmp_path):
+    data = load_yaml(ROOT / "config" / "daemon.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    data["trajectory"]["profile"] = {"kind": "triangle"}
+    path = tmp_path / "daemon.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"trajectory.profile.kind: expected a profile: kind one of steps, ramp, "
+                                          r"multisine, chirp, file"):
+        load_daemon_config(path)
+
+
+def _profile_config(tmp_path: Path) -> Path:
+    """config/daemon.yaml with a step series and a CSV segment's worth of profile (the CSV beside it)."""
+    data = load_yaml(ROOT / "config" / "daemon.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    data["trajectory"]["profile"] = {"kind": "steps", "levels_m": [0.0, 0.05, -0.05, 0.0], "hold_s": 1.5,
+                                     "transition_s": 0.5}
+    path = tmp_path / "daemon.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_hil_sim_follows_a_step_series(tmp_path):
+    sim, plant = load_sim_config(_profile_config(tmp_path))
+    rec = run_offline(sim, plant, law="ardsc", case=1, duration_s=7.0)
+    x, xd = rec.x_m, rec.xd_m
+    worst = max(abs(a - b) for a, b in zip(x[1500:], xd[1500:]))
+    assert xd[-1] == 0.0 and max(xd) == pytest.approx(0.05) and min(xd) == pytest.approx(-0.05)
+    assert worst < 2e-3, worst  # ARDSC, paper gains: within 2 mm through three 5-10 cm steps
+
+
+@pytest.mark.netns
+def test_a_lockstep_run_on_a_profile_replays_bit_exact(tmp_path):
+    require_private_netns()
+    from hil.trace.compare import result
+    from hil.trace.reader import TraceStream
+    from hil.trace.replay import run_core
+    from hil.trace.settings import replay_settings
+    record = tmp_path / "steps.log"
+    run = demo_json("--lockstep", "--duration", "8", "--controller", "ardsc", "--config",
+                    str(_profile_config(tmp_path)), "--record", str(record))
+    assert run["faults"] == [] and run["exit_status"] == {"daemon": 0, "emulator": 0}
+    out = result(run_core(TraceStream(record), replay_settings(record), keep=False))
+    assert out["mismatches"] == 0 and out["commands_compared"] == run["frames"]["sent"]["ValveCommand"]
