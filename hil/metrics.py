@@ -6,8 +6,8 @@ from bisect import bisect_left
 from collections.abc import Sequence
 from itertools import accumulate
 
-__all__ = ["STEADY_FROM_S", "DurationHistogram", "error_band_mm", "percentile", "StepStats", "tracking_metrics",
-           "TrackingRecord"]
+__all__ = ["STEADY_FROM_S", "DurationHistogram", "error_band_mm", "percentile", "StepStats", "step_response",
+           "tracking_metrics", "TrackingRecord"]
 
 STEADY_FROM_S = 5.0
 """Start of the steady window: the plant starts at rest while dx_d/dt(0) = 0.377 m/s (eq (35))."""
@@ -26,6 +26,36 @@ def tracking_metrics(times_s: Sequence[float], errors_m: Sequence[float],
     """``steady`` (t >= steady_from_s) and ``total`` error bands."""
     steady = [e for t, e in zip(times_s, errors_m) if t >= steady_from_s]
     return {"steady": error_band_mm(steady), "total": error_band_mm(list(errors_m))}
+
+
+def step_response(times_s: Sequence[float], x_m: Sequence[float],
+                  moves: Sequence[tuple[float, float, float, float]], *, band: float = 0.02) -> list[dict[str, float | None]]:
+    """Per step of a step series ((start s, end s, from m, to m), hil.control.profiles): the rise time (10 to
+    90 % of the step, from its start), the overshoot beyond the target in % of the step, the settling time
+    (from the start until x stays within ``band`` of the step around the target) and the steady error (mean of
+    x - target over the last fifth of the step's window), from the measured positions ``x_m``; None where a
+    figure was not reached within the window."""
+    out: list[dict[str, float | None]] = []
+    for start, end, a, b in moves:
+        lo, hi = bisect_left(times_s, start), bisect_left(times_s, end)
+        t, x = times_s[lo:hi], x_m[lo:hi]
+        step = b - a
+        if not t or step == 0.0:
+            continue
+        frac = [(xi - a) / step for xi in x]  # 0 at the old level, 1 at the new one
+        t10 = next((ti for ti, f in zip(t, frac) if f >= 0.1), None)
+        t90 = next((ti for ti, f in zip(t, frac) if f >= 0.9), None)
+        outside = [ti for ti, f in zip(t, frac) if abs(f - 1.0) > band]
+        settled = outside[-1] if outside else t[0]
+        tail = [xi - b for ti, xi in zip(t, x) if ti >= end - 0.2 * (end - start)]
+        out.append({
+            "t_s": start, "from_mm": a * 1e3, "to_mm": b * 1e3,
+            "rise_s": None if t10 is None or t90 is None else t90 - t10,
+            "overshoot_pct": max(0.0, 100.0 * (max(frac) - 1.0)),
+            "settling_s": None if outside and outside[-1] >= t[-1] else settled - start,
+            "steady_error_mm": math.fsum(tail) / len(tail) * 1e3 if tail else None,
+        })
+    return out
 
 
 def percentile(samples: Sequence[float], q: float) -> float:

@@ -159,6 +159,30 @@ def test_hil_sim_follows_a_step_series(tmp_path):
     worst = max(abs(a - b) for a, b in zip(x[1500:], xd[1500:]))
     assert xd[-1] == 0.0 and max(xd) == pytest.approx(0.05) and min(xd) == pytest.approx(-0.05)
     assert worst < 2e-3, worst  # ARDSC, paper gains: within 2 mm through three 5-10 cm steps
+    steps = rec.summary()["steps"]
+    assert [(s["from_mm"], s["to_mm"]) for s in steps] == [(0.0, 50.0), (50.0, -50.0), (-50.0, 0.0)]
+    assert all(s["overshoot_pct"] < 5.0 and s["settling_s"] < 1.0 for s in steps), steps
+
+
+def test_step_response_figures_of_a_known_response():
+    """A first-order response x = 1 - exp(-t/tau) to a step from 0 to 1 at t = 0: rise (10 -> 90 %) tau ln 9,
+    settling (2 %) tau ln 50, no overshoot; a step down from 2 to 1 that starts 6 % short and stays 1 % short."""
+    from hil.metrics import step_response
+    tau, dt = 0.1, 1e-4
+    t = [k * dt for k in range(int(2.0 / dt))]
+    x = [1 - math.exp(-ti / tau) if ti < 1.0 else 1.0 + 0.01 + 0.05 * math.exp(-(ti - 1.0) / 0.02) for ti in t]
+    first, second = step_response(t, x, [(0.0, 1.0, 0.0, 1.0), (1.0, 2.0, 2.0, 1.0)])
+    assert first["rise_s"] == pytest.approx(tau * math.log(9), abs=2 * dt)
+    assert first["settling_s"] == pytest.approx(tau * math.log(50), abs=2 * dt)
+    # the mean of -exp(-t/tau) over the last fifth (0.8 .. 1 s), in mm of this 1 m step
+    assert first["overshoot_pct"] == 0.0
+    assert first["steady_error_mm"] == pytest.approx(-1e3 * (math.exp(-8) - math.exp(-10)) * tau / 0.2, rel=1e-3)
+    # x = 1.01 + 0.05 exp(-(t - 1)/0.02): never past the target; inside 2 % once 0.05 exp(..) < 0.01
+    assert second["overshoot_pct"] == 0.0 and second["steady_error_mm"] == pytest.approx(10.0)
+    assert second["settling_s"] == pytest.approx(0.02 * math.log(5), abs=2 * dt)
+    overshoot = step_response(t, [1.0 + 0.05 * math.exp(-ti / 0.05) * math.sin(ti * 60) for ti in t],
+                              [(0.0, 1.0, 0.0, 1.0)])[0]["overshoot_pct"]
+    assert 0.0 < overshoot <= 5.0
 
 
 @pytest.mark.netns

@@ -34,6 +34,12 @@ def results_table(summary: dict[str, Any]) -> str:
                  f"{_figure(summary['u_max_steady_V'], '.3f')} V)")
     if summary.get("theta_hat_final"):
         lines.append("theta_hat final: " + ", ".join(f"{v:.6g}" for v in summary["theta_hat_final"]))
+    if summary.get("steps"):  # a step series: the step-response figures (hil.metrics.step_response)
+        lines.append(f"{'step':<24}{'rise [s]':>10}{'overshoot [%]':>15}{'settling 2 % [s]':>18}{'steady [mm]':>13}")
+        for st in summary["steps"]:
+            lines.append(f"{st['from_mm']:+.1f} -> {st['to_mm']:+.1f} mm at {st['t_s']:g} s".ljust(24)
+                         + f"{_figure(st['rise_s'], '.3f'):>10}{_figure(st['overshoot_pct'], '.2f'):>15}"
+                         + f"{_figure(st['settling_s'], '.3f'):>18}{_figure(st['steady_error_mm'], '+.4f'):>13}")
     return "\n".join(lines)
 
 

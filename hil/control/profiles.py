@@ -47,6 +47,9 @@ class Profile:
     duration_s: float | None
     period_s: float | None = None  # an endless periodic one: the span a check samples
     segment: Callable[[float], str] | None = None  # which part of the profile a time falls in, for a person
+    #: the steps of a step series: (start s, end s (the next step's start or the end), from m, to m), for the
+    #: step-response figures (hil.metrics.step_response)
+    moves: tuple[tuple[float, float, float, float], ...] = ()
 
     @property
     def span_s(self) -> float:
@@ -93,7 +96,10 @@ def _steps(p: StepsProfile) -> Profile:
         if k == len(levels) - 1 or t_s - k * cycle <= hold:
             return f"level {k + 1} ({levels[k]:g} m)"
         return f"step {k + 1} ({levels[k]:g} -> {levels[k + 1]:g} m in {move:g} s)"
-    return Profile("steps", sample, (len(levels) - 1) * cycle + hold, segment=segment)
+    end = (len(levels) - 1) * cycle + hold
+    moves = tuple((k * cycle + hold, min((k + 1) * cycle + hold, end), levels[k], levels[k + 1])
+                  for k in range(len(levels) - 1))
+    return Profile("steps", sample, end, segment=segment, moves=moves)
 
 
 def _trapezoid(distance: float, speed: float, accel: float) -> tuple[float, Callable[[float], tuple[float, float]]]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from hil.control.cases import disturbance_for_case
 from hil.config import PlantSection, SimSection
 from hil.control import make_controller
-from hil.metrics import STEADY_FROM_S, tracking_metrics
+from hil.metrics import STEADY_FROM_S, step_response, tracking_metrics
 from hil.control.profiles import make_profile
 from hil.control.reference import Reference
 from plant_emulator.physics.plant import Plant
@@ -40,6 +40,7 @@ class RunRecord:
     theta_true: tuple[float, ...] = ()
     delay_periods: int = 0
     wall_s: float = 0.0
+    moves: tuple[tuple[float, float, float, float], ...] = ()  # the reference's steps, if a step series
 
     @property
     def errors_m(self) -> list[float]:
@@ -59,6 +60,7 @@ class RunRecord:
             "u_max_V": max((abs(u) for u in self.u_V), default=0.0),
             "u_max_steady_V": max((abs(u) for t, u in zip(self.t_s, self.u_V) if t >= STEADY_FROM_S), default=0.0),
             "theta_hat_final": list(self.theta_hat[-1]) if self.theta_hat else [],
+            **({"steps": step_response(self.t_s, self.x_m, self.moves)} if self.moves else {}),
         }
 
 
@@ -80,9 +82,10 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
         raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
                          f"({sim.controller.period_s}) offline: one plant step per control period")
-    reference = Reference(make_profile(sim.trajectory), start_m=plant.x_m, ramp_s=0.0)
+    profile = make_profile(sim.trajectory)
+    reference = Reference(profile, start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
-                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods)
+                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods, moves=profile.moves)
     in_flight = deque([0.0] * delay_periods)  # commands sent, not yet at the valve
     dt = sim.controller.period_s
     steps = int(round(duration_s / dt))
