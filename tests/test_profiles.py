@@ -1,6 +1,7 @@
 """Reference profiles (hil/control/profiles.py): their shapes, their checks before anything moves, their use."""
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -183,6 +184,43 @@ def test_step_response_figures_of_a_known_response():
     overshoot = step_response(t, [1.0 + 0.05 * math.exp(-ti / 0.05) * math.sin(ti * 60) for ti in t],
                               [(0.0, 1.0, 0.0, 1.0)])[0]["overshoot_pct"]
     assert 0.0 < overshoot <= 5.0
+
+
+def test_the_frequency_response_of_a_known_first_order_loop():
+    """x the reference through a first-order low pass of 2 Hz (exact discretisation): -3 dB at 2 Hz, -45 deg."""
+    from hil.tools.frequency import frequency_response
+    chirp = make_profile(_with(ChirpProfile(0.001, 0.2, 20.0, 60.0, "logarithmic", taper_s=1.0)))
+    dt, fc = 1e-3, 2.0
+    t = [k * dt for k in range(60_000)]
+    xd = [chirp.sample(ti)[0] for ti in t]
+    a = math.exp(-2 * math.pi * fc * dt)
+    x, y = [], 0.0
+    for u in xd:
+        y = a * y + (1 - a) * u
+        x.append(y)
+    fr = frequency_response(t, xd, x, f_lo_Hz=0.2, f_hi_Hz=20.0)
+    assert fr.bandwidth_Hz == pytest.approx(fc, rel=0.05) and fr.phase_at_bandwidth_deg == pytest.approx(-45, abs=4)
+    assert fr.summary()["bandwidth_Hz"] == fr.bandwidth_Hz
+    flat = frequency_response(t, xd, xd, f_lo_Hz=0.2, f_hi_Hz=20.0)   # x = x_d: 0 dB, no bandwidth in the sweep
+    assert flat.bandwidth_Hz is None and max(abs(m) for m in flat.magnitude_dB) < 0.01
+
+
+def test_hil_sim_draws_the_bode_plot_of_a_chirp_run(tmp_path, capsys):
+    from hil.cli.main import main
+    data = load_yaml(ROOT / "config" / "daemon.yaml")
+    data["dbc"] = str(ROOT / "dbc" / "vccs.dbc")
+    data["trajectory"]["profile"] = {"kind": "chirp", "amplitude_m": 0.0005, "f0_Hz": 0.2, "f1_Hz": 40.0,
+                                     "duration_s": 30.0, "taper_s": 1.0}
+    path = tmp_path / "chirp.yaml"
+    path.write_text(yaml.safe_dump(data))
+    png = tmp_path / "bode.png"
+    assert main(["sim", "--config", str(path), "--controller", "ardsc", "--case", "1", "--duration", "30",
+                 "--bode", str(png), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["frequency_response"]
+    assert png.stat().st_size > 10_000
+    assert 10.0 < out["bandwidth_Hz"] < 30.0 and -180.0 <= out["phase_at_bandwidth_deg"] < 0.0, out
+    with pytest.raises(SystemExit, match="--bode: the reference is no chirp"):
+        main(["sim", "--duration", "1", "--bode", str(png)])
 
 
 @pytest.mark.netns

@@ -23,6 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "Simulink runs (sec. 4): ode3, 1 ms, full-state feedback. Error e = x - x_d.",
         epilog="examples:\n  hil sim --controller ardsc --case 2 --duration 15 --json\n"
                "  hil sim --controller rc --case 1 --plot rc_case1.png --csv rc_case1.csv\n"
+               "  hil sim --config chirp.yaml --duration 30 --bode bode.png   # trajectory.profile of kind chirp\n"
                "  hil sim --gains tuned\n"
                "  hil sim --gains tuned --delay-ms 10     # the command 10 ms late: the set's margin for a late computer",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -37,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="emulator config with plant and disturbance")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--plot", type=Path, metavar="FILE.png", help="draw the paper's Fig. 3/4 layout")
+    p.add_argument("--bode", type=Path, metavar="FILE.png",
+                   help="a chirp profile's closed-loop frequency response x / x_d as a Bode plot, with its -3 dB "
+                        "bandwidth (trajectory.profile kind chirp)")
     p.add_argument("--csv", type=Path, metavar="FILE", help="write the time series")
     p.set_defaults(run=run)
 
@@ -63,6 +67,13 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from hil.tools.plots import plot_run  # matplotlib only when asked for
         plot_run(rec, args.plot)
+    if args.bode:
+        response = rec.frequency_response()
+        if response is None:
+            raise SystemExit("hil sim: --bode: the reference is no chirp (trajectory.profile: {kind: chirp, ...})")
+        from hil.tools.plots import plot_bode
+        plot_bode({rec.controller: response}, args.bode, title=f"closed loop x / x_d, {rec.controller}, "
+                                                               f"case {rec.case}, gains {rec.gains}")
     if args.json:
         print_json(summary)
     else:

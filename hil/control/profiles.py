@@ -50,6 +50,8 @@ class Profile:
     #: the steps of a step series: (start s, end s (the next step's start or the end), from m, to m), for the
     #: step-response figures (hil.metrics.step_response)
     moves: tuple[tuple[float, float, float, float], ...] = ()
+    #: a chirp's sweep (f0, f1) in Hz: the band its frequency response holds (hil.tools.frequency)
+    band_Hz: tuple[float, float] | None = None
 
     @property
     def span_s(self) -> float:
@@ -194,7 +196,7 @@ def _chirp(p: ChirpProfile) -> Profile:
 
     def segment(t_s: float) -> str:
         return f"the sweep at {phase(t_s)[1] / (2.0 * math.pi):.3g} Hz"
-    return Profile("chirp", sample, span, segment=segment)
+    return Profile("chirp", sample, span, segment=segment, band_Hz=(min(f0, f1), max(f0, f1)))
 
 
 def _file(p: FileProfile) -> Profile:

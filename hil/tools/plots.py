@@ -14,6 +14,7 @@ matplotlib.use("Agg")  # files only; no display on a rig computer or in CI
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hil.tools.frequency import MIN_COHERENCE, FrequencyResponse  # noqa: E402
 from hil.tools.sim import RunRecord  # noqa: E402
 from hil.units import BAR_Pa  # noqa: E402
 
@@ -91,3 +92,31 @@ def plot_lateness(histogram: Any, bounds: Sequence[Any], path: str | Path, *, ti
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_bode(responses: dict[str, FrequencyResponse], path: str | Path, *, title: str) -> Path:
+    """Magnitude and phase of x / x_d over the chirp's sweep, one line per label, the -3 dB line and each
+    bandwidth marked; bins of low coherence faded."""
+    fig, (mag, ph) = plt.subplots(2, 1, sharex=True, figsize=(8, 6), constrained_layout=True)
+    for label, fr in responses.items():
+        good = fr.coherence >= MIN_COHERENCE
+        line, = mag.semilogx(fr.f_Hz, np.where(good, fr.magnitude_dB, np.nan),
+                             label=f"{label}: " + ("bandwidth beyond the sweep" if fr.bandwidth_Hz is None else
+                                                   f"-3 dB at {fr.bandwidth_Hz:.2f} Hz, "
+                                                   f"{fr.phase_at_bandwidth_deg:.0f} deg"))
+        mag.semilogx(fr.f_Hz, fr.magnitude_dB, color=line.get_color(), alpha=0.25)
+        ph.semilogx(fr.f_Hz, np.where(good, fr.phase_deg, np.nan), color=line.get_color())
+        if fr.bandwidth_Hz is not None:
+            mag.axvline(fr.bandwidth_Hz, color=line.get_color(), linestyle=":")
+    mag.axhline(-3.0, color="0.5", linestyle="--", linewidth=0.8)
+    mag.set_ylabel("|x / x_d| [dB]")
+    ph.set_ylabel("phase [deg]")
+    ph.set_xlabel("frequency [Hz]")
+    mag.legend(fontsize=8)
+    mag.set_title(title)
+    for a in (mag, ph):
+        a.grid(True, which="both", alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+

@@ -10,6 +10,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from hil.control.cases import disturbance_for_case
 from hil.config import PlantSection, SimSection
@@ -18,6 +19,9 @@ from hil.metrics import STEADY_FROM_S, step_response, tracking_metrics
 from hil.control.profiles import make_profile
 from hil.control.reference import Reference
 from plant_emulator.physics.plant import Plant
+
+if TYPE_CHECKING:
+    from hil.tools.frequency import FrequencyResponse
 
 __all__ = ["run_offline", "RunRecord"]
 
@@ -41,6 +45,14 @@ class RunRecord:
     delay_periods: int = 0
     wall_s: float = 0.0
     moves: tuple[tuple[float, float, float, float], ...] = ()  # the reference's steps, if a step series
+    band_Hz: tuple[float, float] | None = None                 # the reference's sweep, if a chirp
+
+    def frequency_response(self) -> FrequencyResponse | None:
+        """x / x_d over the chirp's sweep (hil.tools.frequency); None when the reference was no chirp."""
+        if self.band_Hz is None:
+            return None
+        from hil.tools.frequency import frequency_response  # scipy only for a chirp
+        return frequency_response(self.t_s, self.xd_m, self.x_m, f_lo_Hz=self.band_Hz[0], f_hi_Hz=self.band_Hz[1])
 
     @property
     def errors_m(self) -> list[float]:
@@ -61,6 +73,7 @@ class RunRecord:
             "u_max_steady_V": max((abs(u) for t, u in zip(self.t_s, self.u_V) if t >= STEADY_FROM_S), default=0.0),
             "theta_hat_final": list(self.theta_hat[-1]) if self.theta_hat else [],
             **({"steps": step_response(self.t_s, self.x_m, self.moves)} if self.moves else {}),
+            **({"frequency_response": self.frequency_response().summary()} if self.band_Hz else {}),
         }
 
 
@@ -85,7 +98,8 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     profile = make_profile(sim.trajectory)
     reference = Reference(profile, start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
-                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods, moves=profile.moves)
+                    theta_true=plant_cfg.plant.theta, delay_periods=delay_periods, moves=profile.moves,
+                    band_Hz=profile.band_Hz)
     in_flight = deque([0.0] * delay_periods)  # commands sent, not yet at the valve
     dt = sim.controller.period_s
     steps = int(round(duration_s / dt))
