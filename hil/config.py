@@ -19,7 +19,7 @@ from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 __all__ = ["UNIX_PATH_MAX", "Adaptation", "ControllerConfig", "CylinderGeometry", "DaemonSettings", "Disturbance",
            "DscGains", "EstimatorConfig", "GainSet", "LimitsConfig", "load_section", "load_sim_config",
            "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory",
-           "PROFILES", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "StepsProfile"]
+           "PROFILES", "parse_profile", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "StepsProfile"]
 
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
 UNIX_PATH_MAX = 107
@@ -181,7 +181,7 @@ PROFILES: dict[str, type] = {"steps": StepsProfile, "ramp": RampProfile, "multis
                              "chirp": ChirpProfile, "file": FileProfile}
 
 
-def _profile(value: Any, file: str | Path, key: str) -> Any:
+def parse_profile(value: Any, file: str | Path, key: str) -> Any:
     """``trajectory.profile``: a mapping with ``kind`` (one of PROFILES) and that kind's keys."""
     if not isinstance(value, dict) or value.get("kind") not in PROFILES:
         got = value.get("kind") if isinstance(value, dict) else value
@@ -202,7 +202,7 @@ class Trajectory:
     frequency_Hz: float = check(NON_NEGATIVE)
     offset_m: float = check(default=0.0)
     ramp_s: float = check(NON_NEGATIVE, default=2.0)
-    profile: Any = check(default=None, parse=_profile)
+    profile: Any = check(default=None, parse=parse_profile)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from hil.config import (ChirpProfile, ControllerConfig, FileProfile, LimitsConfi
 from hil.errors import ConfigError
 from hil.schema import Raw
 
-__all__ = ["Capability", "Profile", "check_profile", "make_profile", "refusal"]
+__all__ = ["Capability", "Profile", "check_profile", "hold", "make_profile", "move", "profile_of", "refusal"]
 
 Sample = Callable[[float], tuple[float, float]]
 
@@ -262,9 +262,11 @@ def _read_csv(path: Path) -> tuple[list[float], list[float], list[float] | None]
 
 def make_profile(tr: Trajectory) -> Profile:
     """The profile of a ``trajectory`` section: its ``profile:`` entry, else the sine of eq (35)."""
-    p = tr.profile
-    if p is None:
-        return _sine(tr)
+    return _sine(tr) if tr.profile is None else profile_of(tr.profile)
+
+
+def profile_of(p: StepsProfile | RampProfile | MultiSineProfile | ChirpProfile | FileProfile) -> Profile:
+    """The profile a profile section describes (one of hil.config.PROFILES)."""
     if isinstance(p, StepsProfile):
         return _steps(p)
     if isinstance(p, RampProfile):
@@ -297,6 +299,25 @@ class Capability:
         flow = th[4] * u * math.sqrt(geo.supply_pressure_Pa)  # beta kq u sqrt(ps): over beta A gives the speed
         return cls(limits.position_min_m, limits.position_max_m, flow / th[2], flow / th[5],
                    th[0] * geo.supply_pressure_Pa * geo.area_cap_m2, th[0] * geo.supply_pressure_Pa * geo.area_rod_m2)
+
+
+def hold(x_m: float, duration_s: float) -> Profile:
+    """Standing at ``x_m`` for ``duration_s``."""
+    return Profile("hold", lambda _t: (x_m, 0.0), duration_s)
+
+
+def move(a_m: float, b_m: float, duration_s: float) -> Profile:
+    """From rest at ``a_m`` to rest at ``b_m`` in ``duration_s``, minimum jerk."""
+    gap = b_m - a_m
+
+    def sample(t_s: float) -> tuple[float, float]:
+        if t_s >= duration_s:
+            return b_m, 0.0
+        if t_s <= 0.0:
+            return a_m, 0.0
+        s, ds = _smooth(t_s / duration_s)
+        return a_m + gap * s, gap * ds / duration_s
+    return Profile("move", sample, duration_s)
 
 
 def check_profile(profile: Profile, can: Capability, *, step_s: float = 1e-3) -> tuple[float, str, float] | None:

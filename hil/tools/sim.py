@@ -16,7 +16,7 @@ from hil.control.cases import disturbance_for_case
 from hil.config import PlantSection, SimSection
 from hil.control import make_controller
 from hil.metrics import STEADY_FROM_S, step_response, tracking_metrics
-from hil.control.profiles import make_profile
+from hil.control.profiles import Profile, make_profile
 from hil.control.reference import Reference
 from plant_emulator.physics.plant import Plant
 
@@ -79,7 +79,7 @@ class RunRecord:
 
 def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = None, case: int = 2,
                 gains: str | None = None, duration_s: float = 15.0, delay_periods: int = 0,
-                progress: Callable[[float], None] | None = None) -> RunRecord:
+                progress: Callable[[float], None] | None = None, profile: Profile | None = None) -> RunRecord:
     """Run one experiment of sec. 4 for ``duration_s`` and return its record.
 
     ``delay_periods``: the command of step k reaches the valve at step k + delay_periods (zero
@@ -95,7 +95,7 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
         raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
                          f"({sim.controller.period_s}) offline: one plant step per control period")
-    profile = make_profile(sim.trajectory)
+    profile = profile or make_profile(sim.trajectory)  # a test sequence brings its own (hil.tools.sequence)
     reference = Reference(profile, start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
                     theta_true=plant_cfg.plant.theta, delay_periods=delay_periods, moves=profile.moves,

@@ -305,6 +305,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     if commands_in_trace:
         core.frame_waiting = waiting_after_gap
     watchdog_sends = commands_in_trace and not timer  # a command in a silence is the watchdog's (sensor trigger)
+    fed_since_command = [True]  # a received frame was fed since the latest recorded command
     accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
     on_sample = observer.sample if observer is not None else None
     watch_samples = keep or on_sample is not None  # who needs to know which frames were accepted samples
@@ -325,6 +326,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     def feed(i: int, msg: can.Message, position: int, transmit: bool) -> None:
         """One received frame the live filters pass: the watchdog up to it, the timer's deadlines, the frame."""
         nonlocal last, seen, next_tick
+        fed_since_command[0] = True
         if core.finished:
             run.frames_after_finish += 1  # the live loop stopped here too
             return
@@ -392,13 +394,20 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             if key == cmd_key and not msg.is_error_frame:
                 if held:
                     release(False)
-                if watchdog_sends and now >= next_tick - tick / 2 and not core.finished:
-                    # no received frame for about a tick before it (a control step's command follows its frame within
-                    # microseconds; a tick may wake a little early by the recorder's clock): the live runner's receive
-                    # timeout woke on_tick, which sent this command (a latched fault's zero): the watchdog runs when
-                    # it ran, not on a grid
-                    emit(core.on_tick(now), now, None, None, "tick", False)
-                    next_tick = now + tick
+                if watchdog_sends and not fed_since_command[0]:
+                    # no received frame since the command before: no control step sent this one, the live runner's
+                    # receive timeout woke on_tick, which did (a latched fault's zero, one a period): the watchdog
+                    # runs when it ran, not on a grid, and a period after the last command at the earliest (the
+                    # live daemon's own clock said so; a loaded recorder may stamp two frames closer together).
+                    # The live daemon sent it, so it had not finished, whatever the recorded clock says of a run
+                    # that ends on the wall clock
+                    sent = core.last_command_time_s
+                    # a microsecond beyond the period: epoch timestamps are floats 0.24 us apart, so sent + period
+                    # minus sent may come out below the period and on_tick would not send
+                    when = now if sent is None or now - sent >= core.period_s else sent + core.period_s + 1e-6
+                    emit(core.on_tick(when), when, None, None, "tick", False)
+                    next_tick = when + tick
+                fed_since_command[0] = False
                 match.recorded(Recorded(bytes(msg.data), i, position, now))
                 if keep:
                     run.recorded.append(i)

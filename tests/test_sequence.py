@@ -1,0 +1,91 @@
+"""Test sequences (hil/tools/sequence.py) and `hil test`: segments, criteria, verdicts, JUnit XML, pictures."""
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+
+import pytest
+import yaml
+
+from hil.cli.main import main
+from hil.schema import ConfigError
+from hil.tools.sequence import load_sequence
+from tests.procs import ROOT, strict_json
+
+ACCEPTANCE = ROOT / "config" / "sequences" / "acceptance.yaml"
+
+
+def _sequence(tmp_path, segments, **top):
+    path = tmp_path / "seq.yaml"
+    path.write_text(yaml.safe_dump({"segments": segments, **top}))
+    return path
+
+
+def test_segments_are_joined_in_order_with_a_move_where_one_starts_elsewhere(tmp_path):
+    seq = load_sequence(_sequence(tmp_path, [
+        {"kind": "hold", "duration_s": 1.0},
+        {"kind": "steps", "levels_m": [0.02, 0.04], "hold_s": 1.0, "transition_s": 0.5},   # starts at 20 mm
+        {"kind": "move", "to_m": 0.0, "duration_s": 2.0},
+    ], transition_s=0.75))
+    assert [(s.kind, s.start_s, s.end_s, s.inserted) for s in seq.segments] == [
+        ("hold", 0.0, 1.0, False), ("move", 1.0, 1.75, True), ("steps", 1.75, 4.25, False),
+        ("move", 4.25, 6.25, False)]
+    p = seq.profile
+    assert p.sample(0.5) == (0.0, 0.0) and p.sample(1.75) == (0.02, 0.0) and p.sample(6.25) == (0.0, 0.0)
+    assert p.sample(1.375)[0] == pytest.approx(0.01)                  # half way through the inserted move
+    assert p.segment(3.2).startswith("segment 2: steps, step 1")
+
+
+@pytest.mark.parametrize("segments, key, expected", [
+    ([{"kind": "triangle"}], "segments[0].kind", "a segment: kind one of hold, move, sine, steps"),
+    ([{"kind": "hold", "duration_s": 1, "pass": {"band": 1}}], "segments[0].pass.band", "one of the criteria"),
+    ([{"kind": "hold", "duration_s": 1, "pass": {"overshoot_pct_max": 5}}], "segments[0].pass.overshoot_pct_max",
+     "a criterion of a steps segment"),
+    ([{"kind": "chirp", "amplitude_m": 0.001, "f0_Hz": 1, "f1_Hz": 2, "duration_s": 5,
+       "pass": {"bandwidth_Hz_min": -1}}], "segments[0].pass.bandwidth_Hz_min", "a number >= 0"),
+    ([{"kind": "multisine", "amplitudes_m": [0.01], "frequencies_Hz": [1.0]}], "segments[0].duration_s",
+     "a multisine never ends"),
+    ([{"kind": "sine", "amplitude_m": 0.01, "frequency_Hz": 1.0, "cycles": 1, "taper_s": 0.6}],
+     "segments[0].taper_s", "at most half the segment"),
+    ([{"kind": "move", "duration_s": 1}], "segments[0].to_m", "this key to be set"),
+    ([], "segments", "a list of segments"),
+])
+def test_sequence_mistakes_name_the_segment_and_key(tmp_path, segments, key, expected):
+    with pytest.raises(ConfigError) as info:
+        load_sequence(_sequence(tmp_path, segments))
+    assert info.value.key == key and expected in info.value.expected, str(info.value)
+
+
+def test_a_sequence_the_cylinder_cannot_follow_is_refused_before_it_runs(tmp_path, capsys):
+    path = _sequence(tmp_path, [{"kind": "hold", "duration_s": 0.5}, {"kind": "move", "to_m": 0.25,
+                                                                         "duration_s": 0.2, "name": "too fast"}])
+    assert main(["test", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "segments: expected a sequence the cylinder can follow: at t = " in err
+    assert "(segment too fast)" in err and "the speed exceeds what the valve and the supply allow" in err
+
+
+def test_the_acceptance_sequence_passes_with_ardsc_and_fails_with_pid(tmp_path, capsys):
+    """The shipped sequence: hold, three steps, a chirp, the paper's sine, a CSV drive cycle, hold."""
+    out = {}
+    for law in ("ardsc", "pid"):
+        status = main(["test", str(ACCEPTANCE), "--controller", law, "--out", str(tmp_path / law), "--json"])
+        out[law] = strict_json(capsys.readouterr().out)
+        assert status == (0 if law == "ardsc" else 1), out[law]["segments"]
+    ardsc, pid = out["ardsc"], out["pid"]
+    assert ardsc["passed"] and not pid["passed"]
+    judged = [s for s in ardsc["segments"] if s["criteria"]]
+    assert [s["kind"] for s in judged] == ["steps", "chirp", "sine", "file"] and all(s["passed"] for s in judged)
+    assert [s["passed"] for s in pid["segments"] if s["criteria"]] == [False, False, False, False]
+    bandwidth = {law: next(s for s in out[law]["segments"] if s["kind"] == "chirp")["figures"]
+                 ["frequency_response"]["bandwidth_Hz"] for law in out}
+    assert bandwidth["ardsc"] > 10.0 > 1.0 > bandwidth["pid"], bandwidth
+    suite = ET.parse(tmp_path / "pid" / "junit.xml").getroot().find("testsuite")
+    assert (suite.get("tests"), suite.get("failures")) == ("4", "4")
+    assert "overshoot [%]" in suite.find("testcase/failure").get("message")
+    suite = ET.parse(tmp_path / "ardsc" / "junit.xml").getroot().find("testsuite")
+    assert (suite.get("tests"), suite.get("failures")) == ("4", "0")
+    assert json.loads((tmp_path / "ardsc" / "result.json").read_text())["passed"] is True
+    pictures = sorted(p.name for p in (tmp_path / "ardsc").glob("segment_*.png"))
+    assert pictures == ["segment_01_hold.png", "segment_02_steps.png", "segment_03_move.png", "segment_04_chirp.png",
+                        "segment_05_sine.png", "segment_06_file.png", "segment_07_hold.png"]
