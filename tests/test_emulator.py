@@ -488,7 +488,8 @@ def test_lockstep_is_reproducible_and_seeded():
 
 SHIPPED_SETS = {"vccs": DEFAULT_EMULATOR_CONFIG, "rig_example": ROOT / "config" / "rig_example" / "emulator.yaml",
                 "rig_minimal": ROOT / "config" / "rig_minimal" / "emulator.yaml",
-                "can_fd": ROOT / "config" / "can_fd" / "emulator.yaml"}
+                "can_fd": ROOT / "config" / "can_fd" / "emulator.yaml",
+                "rig_minimal_fd": ROOT / "config" / "rig_minimal_fd" / "emulator.yaml"}
 
 
 @pytest.mark.parametrize("name", list(SHIPPED_SETS))

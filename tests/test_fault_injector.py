@@ -174,7 +174,8 @@ def test_duplicate_reorder_and_mangling_as_the_daemon_codec_sees_them(rig):
 #: the emulator's config of each shipped DBC
 SHIPPED = {"vccs": CFG, "rig_example": load_emulator_config(ROOT / "config" / "rig_example" / "emulator.yaml"),
            "rig_minimal": load_emulator_config(ROOT / "config" / "rig_minimal" / "emulator.yaml"),
-           "can_fd": load_emulator_config(ROOT / "config" / "can_fd" / "emulator.yaml")}
+           "can_fd": load_emulator_config(ROOT / "config" / "can_fd" / "emulator.yaml"),
+           "rig_minimal_fd": load_emulator_config(ROOT / "config" / "rig_minimal_fd" / "emulator.yaml")}
 
 
 def _counter_only_encoder(cfg):
@@ -210,7 +211,8 @@ def test_frame_faults_on_the_encoder_are_the_same_rejections_on_every_dbc(rig, n
 
 @pytest.mark.parametrize("name, frame, signal, bad", [("vccs", "CylinderPressures", "PressureState", 3),
                                                        ("rig_minimal", "PRESS_DATA", "PHealth", 2),
-                                                       ("can_fd", "SensorFrame", "PressureState", 4)])
+                                                       ("can_fd", "SensorFrame", "PressureState", 4),
+                                                       ("rig_minimal_fd", "SENSE_DATA", "PHealth", 3)])
 def test_a_health_byte_going_bad_is_a_sensor_status_fault_naming_the_raw_value(rig, name, frame, signal, bad):
     """The injector's sensor_health on each shipped DBC with a health signal, read by the daemon's own core."""
     from hil.control import make_controller

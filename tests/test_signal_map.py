@@ -40,12 +40,15 @@ CONFIG_SETS = {
     "rig_example": (RIG / "daemon.yaml", RIG / "emulator.yaml"),
     "rig_minimal": (ROOT / "config" / "rig_minimal" / "daemon.yaml", ROOT / "config" / "rig_minimal" / "emulator.yaml"),
     "can_fd": (ROOT / "config" / "can_fd" / "daemon.yaml", ROOT / "config" / "can_fd" / "emulator.yaml"),
+    "rig_minimal_fd": (ROOT / "config" / "rig_minimal_fd" / "daemon.yaml",
+                       ROOT / "config" / "rig_minimal_fd" / "emulator.yaml"),
 }
 #: what the daemon must have received from the emulator on each bus
 SENSOR_FRAMES = {"vccs": ("EncoderPosition", "CylinderPressures", "ValveStatus"),
                  "rig_example": ("RIG_ENC_POS", "RigPressCap", "RIG_P_ROD", "RIG_AMP_FB"),
                  "rig_minimal": ("ENC_DATA", "PRESS_DATA"),
-                 "can_fd": ("SensorFrame", "ValveStatus")}
+                 "can_fd": ("SensorFrame", "ValveStatus"),
+                 "rig_minimal_fd": ("SENSE_DATA",)}
 
 
 def _rig_map_data() -> dict:
@@ -308,14 +311,15 @@ def test_the_two_dbcs_track_alike():
 
 
 @pytest.mark.netns
-def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path):
+@pytest.mark.parametrize("name", ["rig_minimal", "rig_minimal_fd"])
+def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path, name):
     """dbc/rig_minimal.dbc: alive counters without a CRC (setpoint, encoder), a health byte healthy when 0, no
-    status and no valve feedback frame, no echo. Lock-step closes the loop of the default config to within
-    0.01 mm, the recording replays bit-exact, and the setpoint's alive counter cycles 0..15 on the bus as
-    cantools decodes the recorded frames."""
+    status and no valve feedback frame, no echo; and its CAN FD variant (the sensors in one FD frame). Lock-step
+    closes the loop of the default config to within 0.01 mm, the recording replays bit-exact, and the setpoint's
+    alive counter cycles 0..15 on the bus as cantools decodes the recorded frames."""
     require_private_netns()
-    daemon, emulator = CONFIG_SETS["rig_minimal"]
-    record = tmp_path / "rig_minimal.log"
+    daemon, emulator = CONFIG_SETS[name]
+    record = tmp_path / f"{name}.log"
     run = demo_json("--lockstep", "--controller", "ardsc", "--case", "2", "--duration", "15",
                     "--config", str(daemon), "--plant-config", str(emulator), "--record", str(record))
     _clean(run)
@@ -325,7 +329,7 @@ def test_a_lean_protocol_closes_the_same_loop_and_replays_bit_exact(tmp_path):
     replayed = result(run_core(TraceStream(record), replay_settings(record), keep=False))
     assert (replayed["mismatches"], replayed["commands_compared"]) == (0, run["frames"]["sent"]["SERVO_SET"]), \
         replayed["first_mismatch"]
-    db = cantools.database.load_file(str(ROOT / "dbc" / "rig_minimal.dbc"))
+    db = cantools.database.load_file(str(ROOT / "dbc" / f"{name}.dbc"))
     setpoint = db.get_message_by_name("SERVO_SET")
     alive = [db.decode_message(setpoint.frame_id, m.data)["SetAlive"] for m in can.LogReader(str(record))
              if m.arbitration_id == setpoint.frame_id and not m.is_rx]
