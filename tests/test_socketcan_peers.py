@@ -675,8 +675,17 @@ def test_link_down_mid_run_latches_a_fault(tmp_path):
     from hil.process_config import load_daemon_config
     stale_s = load_daemon_config().daemon.lockstep_stale_timeout_s
     listener = StatusListener()
+    # the emulator first, listening before the daemon starts: a process takes 20-40 s to start in the VM, and a
+    # daemon up first faults stale_encoder after its 10 s start-up timeout if the emulator is slower still
+    ready = tmp_path / "emulator.ready"
+    emulator = Proc(tmp_path, "emulator", "plant_emulator.cli", "--bus", "vcan", "--lockstep", "--case", "2",
+                    "--ready-file", str(ready))
+    for _ in range(3600):
+        if ready.exists() or emulator.proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert ready.exists(), f"the emulator did not come up:\n{emulator.stderr[-3000:]}"
     daemon = Proc(tmp_path, "daemon", "hil.cli.main", "run", "--bus", "vcan", "--lockstep", "--duration", "60")
-    emulator = Proc(tmp_path, "emulator", "plant_emulator.cli", "--bus", "vcan", "--lockstep", "--case", "2")
     try:
         try:
             listener.wait(lambda s: s["LifecycleState"] == ACTIVE, 180, daemon, "the daemon active")
