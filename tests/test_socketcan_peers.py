@@ -482,6 +482,13 @@ def probed_daemon(tmp_path_factory):
     cfg["daemon"]["startup_timeout_s"] = 120.0
     (tmp / "daemon.yaml").write_text(yaml.safe_dump(cfg))
     out: dict = {}
+    # a quiet bus first: a process of an earlier test still ending (a demo's emulator resending its last
+    # instant) must not feed this daemon genuine sensor frames
+    with socketcan() as quiet:
+        end, last = time.monotonic() + 60, time.monotonic()
+        while time.monotonic() < end and time.monotonic() - last < 1.0:
+            if quiet.recv(0.2) is not None:
+                last = time.monotonic()
     listener = StatusListener()
     witness = socketcan(*WITNESSED)
     daemon = Proc(tmp, "daemon", "hil.cli.main", "run", "--config", str(tmp / "daemon.yaml"), "--bus", "vcan",
@@ -554,7 +561,7 @@ def test_error_frames_from_userspace_reach_the_daemon_and_are_counted(probed_dae
     assert probed_daemon["rc"] == 1       # the fault latched by the forged frames, not a crash
     assert "Traceback" not in probed_daemon["stderr"], probed_daemon["stderr"][-4000:]
     # error frames do not count as E2E errors of a sensor: the only fault is the one of the forged frames
-    assert [f["code"] for f in s["faults"]] == ["e2e_errors"]
+    assert [f["code"] for f in s["faults"]] == ["e2e_errors"], (s["faults"], s["frames"])
 
 
 def test_forged_sensor_frames_are_rejected_and_latch_e2e_errors(probed_daemon):
@@ -574,7 +581,7 @@ def test_forged_sensor_frames_are_rejected_and_latch_e2e_errors(probed_daemon):
     assert s["frames"]["received"]["EncoderPosition"] == expected.accepted["EncoderPosition"]
     # 5 rejected sensor frames within 1 s (daemon.e2e_fault_count / e2e_fault_window_s) latch the fault
     assert expected.rejected_total() + 1 >= 5
-    assert [f["code"] for f in s["faults"]] == ["e2e_errors"]
+    assert [f["code"] for f in s["faults"]] == ["e2e_errors"], (s["faults"], s["frames"])
     assert probed_daemon["status_after"]["FaultCode"] == E2E_ERRORS
 
 
