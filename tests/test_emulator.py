@@ -351,6 +351,17 @@ def test_frames_queued_when_the_loop_stops_are_read_and_counted(lockstep):
     assert summary["frames"]["rejected"] == {}
 
 
+def _raw_instant(fake) -> dict[str, bytes]:
+    """The payloads of the frames up to the next EncoderPosition, read raw: the controller's codec would call an
+    instant sent again a repeat."""
+    got: dict[str, bytes] = {}
+    while "EncoderPosition" not in got:
+        msg = fake.bus.recv(1.0)
+        assert msg is not None, f"no EncoderPosition within 1 s (got {list(got)})"
+        got[fake.codec.name_of(msg.arbitration_id)] = bytes(msg.data)
+    return got
+
+
 def test_lockstep_resends_the_instant_when_no_command_comes():
     cfg = virtual_cfg(lockstep=True, emulator={"lockstep_resend_s": 0.05})
     emu = Emulator(cfg)
@@ -358,11 +369,7 @@ def test_lockstep_resends_the_instant_when_no_command_comes():
         fake = run.fake
         fake.status()
         first = fake.instant()
-        again: dict[str, bytes] = {}
-        while "EncoderPosition" not in again:  # read raw: the controller's codec would call these repeats
-            msg = fake.bus.recv(1.0)
-            assert msg is not None, f"no resend within 1 s (got {list(again)})"
-            again[fake.codec.name_of(msg.arbitration_id)] = bytes(msg.data)
+        again = _raw_instant(fake)
         # the sensor frames of instant 0 byte for byte (the same alive counters); the valve status is not resent
         assert again == {name: first[name][1] for name in ("CylinderPressures", "EncoderPosition")}
         assert emu.core.steps == 0
@@ -432,11 +439,7 @@ def test_lockstep_without_a_status_frame_announces_instant_0_until_a_command_ans
         fake = run.fake                                    # sends no status: the map has none
         first = fake.instant()
         for _ in range(2):                                 # instant 0, again and again, byte for byte
-            again: dict[str, bytes] = {}
-            while "EncoderPosition" not in again:          # read raw: the controller's codec calls these repeats
-                msg = fake.bus.recv(1.0)
-                assert msg is not None, f"no copy of instant 0 within 1 s (got {list(again)})"
-                again[fake.codec.name_of(msg.arbitration_id)] = bytes(msg.data)
+            again = _raw_instant(fake)
             assert again == {name: first[name][1] for name in ("CylinderPressures", "EncoderPosition")}
         assert emu.core.steps == 0
         fake.command(1.0, counter(first["EncoderPosition"][0]))
