@@ -125,3 +125,25 @@ def test_a_wrong_import_is_found(tmp_path, module, line, reason):
     target.write_text(target.read_text() + f"\n\ndef _wrong():\n    {line}\n")
     found = violations(tmp_path)
     assert len(found) == 1 and module in found[0] and reason in found[0], found
+
+
+#: issue 15's bound: a module a newcomer reads in one sitting (python-can's and cantools' central modules run
+#: longer; ours split by concept before they get there)
+MODULE_LINES_MAX = 450
+
+
+def modules_over(limit: int, root: Path = ROOT) -> list[str]:
+    paths = sorted([*root.glob("hil/**/*.py"), *root.glob("plant_emulator/**/*.py")])
+    lengths = {p: len(p.read_text().splitlines()) for p in paths}
+    return [f"{p.relative_to(root)}: {n} lines" for p, n in lengths.items() if n > limit]
+
+
+def test_no_module_is_over_the_line_limit():
+    assert modules_over(MODULE_LINES_MAX) == []
+
+
+def test_the_line_limit_check_sees_a_long_module(tmp_path):
+    (tmp_path / "hil").mkdir()
+    (tmp_path / "hil" / "long.py").write_text("x = 1\n" * (MODULE_LINES_MAX + 1))
+    (tmp_path / "hil" / "short.py").write_text("x = 1\n" * MODULE_LINES_MAX)
+    assert modules_over(MODULE_LINES_MAX, tmp_path) == [f"hil/long.py: {MODULE_LINES_MAX + 1} lines"]

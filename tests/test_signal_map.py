@@ -250,10 +250,10 @@ def _read_back(name, daemon_path, emulator_path):
             cmd = core.on_frame(msg, 0.0) or cmd
         step_x = ecfg.sensors.encoder_resolution_m
         assert core.position_m == pytest.approx(x_m, abs=step_x / 2)
-        assert core.p1_Pa == pytest.approx(p1_Pa, abs=1e-6) and core.p2_Pa == pytest.approx(p2_Pa, abs=1e-6)
+        assert core.inputs.p1_Pa == pytest.approx(p1_Pa, abs=1e-6) and core.inputs.p2_Pa == pytest.approx(p2_Pa, abs=1e-6)
         # a map without a valve feedback frame leaves the daemon's reading at 0
         fed_back = valve.spool_V if dcfg.signals.valve_message is not None else 0.0
-        assert core.spool_feedback_V == pytest.approx(fed_back, abs=1e-3)
+        assert core.inputs.spool_feedback_V == pytest.approx(fed_back, abs=1e-3)
         assert core.codec.rejected == {}
         # the daemon's answer (inactive: zero, disabled), then a command of 3.21 V as active would send it
         core.lifecycle.activate()

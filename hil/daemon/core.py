@@ -17,11 +17,13 @@ from hil.process_config import DaemonConfig
 from hil.control.law import Controller
 from hil.control.estimator import VelocityEstimator
 from hil.daemon import views
+from hil.daemon.inputs import SensorInputs
 from hil.daemon.lifecycle import FaultCode, Lifecycle, State
+from hil.daemon.output import CommandOutput
 from hil.daemon.supervisor import Fault, Supervisor
 from hil.daemon.timebase import EncoderTimebase
 from hil.metrics import TrackingRecord
-from hil.codec.binding import HealthCheck, SignalBinding
+from hil.codec.binding import SignalBinding
 from hil.codec.signals import SignalMap
 from hil.control.catch_up import step_through_gap
 from hil.control.rate_limit import RateLimiter
@@ -55,11 +57,9 @@ class DaemonCore:
         #: counter alone)
         self._real_time = not cfg.lockstep
         self.rate_limiter = RateLimiter(cfg.limits.command_slew_V_per_s, self.period_s)
-        self.valve_timeouts_seen = 0  # valve status frames reporting the amplifier's own command timeout
         #: lock-step: sensor frames that came again byte for byte (the emulator asking for the instant's answer
         #: again, hil.daemon docs): answered, never decoded twice
         self.lockstep_repeats = 0
-        self.last_command: can.Message | None = None  # the last command frame built
         #: the command frame answered again to a repeat (lock-step), identical to one sent before: a runner
         #: sends it but counts it apart (not in commands_sha256), as replay does
         self.retransmitted: can.Message | None = None
@@ -77,7 +77,7 @@ class DaemonCore:
         self._wire(cfg.signals, codec)
         self.supervisor = Supervisor(cfg.limits, d, lockstep=cfg.lockstep, period_s=self.period_s,
                                      accel_noise_m_s2=cfg.estimator.accel_noise_m_s2,
-                                     encoder_message=self.encoder_message, pressure_names=self._pressure_names)
+                                     encoder_message=self.encoder_message, pressure_names=self.inputs.pressure_names)
         self.stale_s = self.supervisor.stale_s
         #: a gap longer than the stale timeout: the estimator starts again from the sample
         self._reacquire_periods = max(1, int(self.stale_s / self.period_s))
@@ -96,10 +96,9 @@ class DaemonCore:
         #: encoder periods by the counter since the first sample: lock-step's clock, and the count real time's
         #: timebase holds the counter against
         self.sample_periods = 0
-        self.spool_feedback_V = 0.0
-        self._u_sent_V = 0.0  # the last command sent, V
-        self._u_window_V = self.supervisor.u_window_V  # widened by every command sent (the valve check's window)
-        self._reset_inputs()  # the sensors' newest values, the reference and the last command
+        #: the frames out; its window of commands sent is the supervisor's valve check's
+        self.output = CommandOutput(self.binding, codec, self.supervisor.u_window_V)
+        self._reset_inputs()  # the encoder's newest values and the reference
         #: the state the run ended in, before :meth:`shutdown` finalised it
         self.state_at_stop: State | None = None
         self.tracking = TrackingRecord(keep_steps=keep_steps)  # the active phase's figures (and steps, if kept)
@@ -115,27 +114,15 @@ class DaemonCore:
         self._position_valid, self._sensor_error = b.position_valid, b.sensor_error
         self._counter, self._counter_modulus = b.encoder_counter, b.counter_modulus
         self._encoder_key = codec.key(self.encoder_message)
-        self._pressure_frames = b.pressure_frames
-        self._health = b.health
-        self._pressure_names = "/".join(self._pressure_frames)
-        self._feedback = (b.spool_feedback[0], *b.spool_feedback[1]) if b.spool_feedback else None
-        timeout = b.command_timeout  # the amplifier's own timeout counts only when it comes with the feedback
-        self._valve_timeout = timeout.signal if timeout is not None and self._feedback is not None \
-            and timeout.message == self._feedback[0] else None
+        self.inputs = SensorInputs(b)  # the pressures and the spool feedback
+        self._pressure_frames, self._health = self.inputs.pressure_frames, self.inputs.health_checks
         self.sensor_keys, self.receive_ids = b.sensor_keys, b.daemon_receives
         #: sensor frames that carry a counter (E2E, or the encoder's sequence): one byte for byte the last is the
         #: same instant sent again; a frame without one may repeat its payload (steady pressures) and is new
         self._numbered_keys = {codec.key(n) for n in (b.encoder_message, *b.pressure_messages)
                                if codec.has_counter(n) or (n == b.encoder_message and b.encoder_counter is not None)}
-        # the command frame: one dict, refilled every period (no per-frame allocation beyond the codec's)
-        self._command = b.valve_V
-        self._enable, self._echo = b.enable, b.encoder_counter_echo
-        self._command_values: dict[str, float] = {k: 0.0 for k in (b.valve_V.signal, self._enable, self._echo) if k}
 
     def _reset_inputs(self) -> None:
-        self.p1_Pa = self.p2_Pa = 0.0
-        self.pressure_time_s: float | None = None
-        self._chamber_time_s: list[float | None] = [None, None]
         self.encoder_time_s: float | None = None
         self.last_counter: int | None = None
         self.fresh_frames = 0
@@ -144,8 +131,6 @@ class DaemonCore:
         self.last_error_m = 0.0
         self.last_reference_m = 0.0  # x_d of the last active step, m
         self.last_command_V = 0.0    # u of the last active step, V
-        self.last_command_time_s: float | None = None
-        self.last_command_enabled = False
         self._position_m: float | None = None  # the newest encoder position
         self._pending_steps = 0
         self._update_periods = 1  # the periods the estimator's last update predicted over
@@ -167,7 +152,7 @@ class DaemonCore:
         if self.lifecycle.state is State.ACTIVE:
             self.lifecycle.deactivate()
         out: list[can.Message | None] = []
-        if self.last_command_enabled or self.last_command_time_s is None:
+        if self.output.enabled or self.output.time_s is None:
             out.append(self.command_frame(0.0, now_s))
         out.append(self.status_message())
         self.lifecycle.finalize()
@@ -235,10 +220,11 @@ class DaemonCore:
             key = (msg.arbitration_id, bool(msg.is_extended_id))
             if not msg.is_error_frame and key in self._numbered_keys and payloads.get(key) == msg.data:
                 self.lockstep_repeats += 1
-                if key != self._encoder_key or not transmit or self.last_command is None:
+                last = self.output.last
+                if key != self._encoder_key or not transmit or last is None:
                     return None
-                self.retransmitted = self.last_command
-                return self.last_command
+                self.retransmitted = last
+                return last
         decoded = self.codec.decode(msg)
         if decoded is None:
             if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
@@ -250,36 +236,21 @@ class DaemonCore:
         if payloads is not None and key in self._numbered_keys:
             payloads[key] = msg.data
         name, sig = decoded
-        health = self._health.get(name)
-        if health is not None and self.lifecycle.state in WATCHED:
-            self._check_health(name, health, sig, now_s)
+        if name in self._health and self.lifecycle.state in WATCHED:
+            self._latch(now_s, self.inputs.health(name, sig))
         chambers = self._pressure_frames.get(name)
         if chambers is not None:
-            self._pressures(name, chambers, sig, now_s)
+            self._latch(now_s, self.inputs.pressures(name, chambers, sig, now_s))
             if name != self.encoder_message:  # else the pressures ride in the encoder frame (one CAN FD frame)
                 return None
         if name == self.encoder_message:
             return self._step(sig, now_s, transmit)
-        fb = self._feedback
-        if fb is not None and name == fb[0]:
-            self.spool_feedback_V = sig[fb[1]] * fb[2] + fb[3]
-            if self._valve_timeout is not None and sig[self._valve_timeout]:
-                # the amplifier zeroed the spool itself (no command for its timeout): not a stuck valve; the
-                # daemon's own bounds (stale, stall) say whether the gap was a fault
-                self.valve_timeouts_seen += 1
+        if name == self.inputs.feedback_message:
+            if self.inputs.spool(sig):  # the amplifier zeroed the spool itself: no stuck valve
                 self.supervisor.spool_off_frames = 0
             elif self.lifecycle.state is State.ACTIVE:
-                self._latch(now_s, self.supervisor.valve(name, self.spool_feedback_V, self._u_sent_V))
+                self._latch(now_s, self.supervisor.valve(name, self.inputs.spool_feedback_V, self.output.u_sent_V))
         return None
-
-    def _check_health(self, name: str, health: tuple[HealthCheck, ...], sig: dict[str, float], now_s: float) -> None:
-        """The status signals of a sensor frame against their rules (the map's health section): the first bad
-        one latches sensor_status, naming frame, signal, raw value and its VAL_ name."""
-        for h in health:
-            raw = int(sig[h.signal])
-            if h.bad(raw):
-                self.fault(now_s, FaultCode.SENSOR_STATUS, h.reason(name, raw))
-                return
 
     def _answer_rejected(self, msg: can.Message, now_s: float) -> can.Message | None:
         """Lock-step, latched: a rejected encoder frame is answered all the same, zero and disabled, echoing the
@@ -293,21 +264,6 @@ class DaemonCore:
         self.samples_active += 1  # the run's clock goes on with the emulator's: it still ends at duration_s
         self._run_over(self.samples_active * self.period_s)
         return self.command_frame(0.0, now_s)
-
-    def _pressures(self, name: str, chambers: tuple, sig: dict[str, float], now_s: float) -> None:
-        """A pressure frame (one chamber or both): values in Pa, validity, and when both were last fresh."""
-        times = self._chamber_time_s
-        for i, key, scale, offset, valid in chambers:
-            if valid is not None and not sig[valid]:
-                self.fault(now_s, FaultCode.SENSOR_STATUS, f"{name}: {valid} = 0")
-            if i:
-                self.p2_Pa = sig[key] * scale + offset
-            else:
-                self.p1_Pa = sig[key] * scale + offset
-            times[i] = now_s
-        t1, t2 = times
-        if t1 is not None and t2 is not None:
-            self.pressure_time_s = t1 if t1 < t2 else t2
 
     def _latch(self, now_s: float, fault: Fault | None) -> None:
         if fault is not None:
@@ -323,11 +279,7 @@ class DaemonCore:
             self._latch(now_s, self.supervisor.e2e_reject(self.sample_periods * self.period_s, reason, None,
                                                           self.rejected_text))
             return
-        if name == self.encoder_message:
-            last = self.encoder_time_s
-        else:
-            chambers = self._pressure_frames.get(name)
-            last = self._chamber_time_s[chambers[0][0]] if chambers else None
+        last = self.encoder_time_s if name == self.encoder_message else self.inputs.arrival_s(name)
         self._latch(now_s, self.supervisor.e2e_reject(now_s, reason, last, self.rejected_text))
 
     def rejected_text(self) -> str:
@@ -359,18 +311,18 @@ class DaemonCore:
         self.encoder_time_s = now_s
         self._pending_steps += steps
         self._position_m = x
+        inp = self.inputs
         if self.lifecycle.state in WATCHED:
             valid, error = self._position_valid, self._sensor_error
             status = self._encoder_status(sig) if (valid is not None and not sig[valid]) or \
                 (error is not None and sig[error]) else None
-            self._latch(now_s, self.supervisor.sensors(status, x, self.p1_Pa, self.p2_Pa, self.pressure_time_s,
-                                                       now_s))
+            self._latch(now_s, self.supervisor.sensors(status, x, inp.p1_Pa, inp.p2_Pa, inp.pressure_time_s, now_s))
         if steps > self._reacquire_periods:
             # longer than the stale timeout without a sample (possible only while inactive, or latched): the
             # held-force prediction means nothing that far; the estimate starts again from this sample
             self.estimator.reset()
         self._update_periods = steps
-        self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * self.p1_Pa - self._a2 * self.p2_Pa, steps)
+        self._x_hat, self._v_hat = self.estimator.update(x, self._a1 * inp.p1_Pa - self._a2 * inp.p2_Pa, steps)
         return self.control(now_s, transmit) if self.step_on_encoder else None
 
     def _encoder_status(self, sig: dict[str, float]) -> str:
@@ -393,9 +345,10 @@ class DaemonCore:
             return None
         steps, self._pending_steps = self._pending_steps, 0
         state = self.lifecycle.state
+        inp = self.inputs
         u = 0.0
         if state is State.INACTIVE:
-            if self.pressure_time_s is not None:  # the law needs both chambers' pressures
+            if inp.pressure_time_s is not None:  # the law needs both chambers' pressures
                 self.fresh_frames += 1
             if self.auto_start and self.fresh_frames >= self.cfg.daemon.activate_after_frames:
                 self.activate(x)
@@ -404,12 +357,12 @@ class DaemonCore:
         if state is State.ACTIVE:
             if steps > 1:
                 step_through_gap(self.controller.step, self.reference.sample, (self._x_law_m, self._v_law_m_s),
-                                 (self._x_hat, self._v_hat), self.p1_Pa, self.p2_Pa, self.samples_active, steps,
+                                 (self._x_hat, self._v_hat), inp.p1_Pa, inp.p2_Pa, self.samples_active, steps,
                                  self.period_s)
             self.samples_active += steps
             t = self.last_t_s = self.samples_active * self.period_s
             xd, dxd = self.reference.sample(t)
-            u_law = self.controller.step(self._x_hat, self._v_hat, self.p1_Pa, self.p2_Pa, xd, dxd)
+            u_law = self.controller.step(self._x_hat, self._v_hat, inp.p1_Pa, inp.p2_Pa, xd, dxd)
             self._x_law_m, self._v_law_m_s = self._x_hat, self._v_hat
             u = self.rate_limiter.limit(u_law, steps)
             e = self.last_error_m = x - xd
@@ -448,7 +401,7 @@ class DaemonCore:
         then every period while the encoder is silent.  A watchdog that would fire first asks
         :attr:`frame_waiting`: a frame already waiting in the socket is a late daemon, not a silent sensor."""
         if self.lifecycle.state in WATCHED:
-            reason = self.supervisor.stale(now_s, self.start_s, self.encoder_time_s, self.pressure_time_s)
+            reason = self.supervisor.stale(now_s, self.start_s, self.encoder_time_s, self.inputs.pressure_time_s)
             if reason is not None:
                 if self.frame_waiting is not None and self.frame_waiting():
                     return None
@@ -458,10 +411,10 @@ class DaemonCore:
             if self.duration_s is not None and (encoder_silent or self.reference is None):
                 # no closed-loop samples to count: a run of duration_s ends on the wall clock
                 self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
-            if self.last_command_enabled:  # latched between control steps (a rejected frame, a status): zero now
+            sent_s = self.output.time_s
+            if self.output.enabled:  # latched between control steps (a rejected frame, a status): zero now
                 return self.command_frame(0.0, now_s)
-            if encoder_silent and (self.last_command_time_s is None
-                                   or now_s - self.last_command_time_s >= self.period_s):
+            if encoder_silent and (sent_s is None or now_s - sent_s >= self.period_s):
                 return self.command_frame(0.0, now_s)
         return None
 
@@ -472,52 +425,11 @@ class DaemonCore:
     # ------------------------------------------------------------ frames out
     def command_frame(self, u_V: float, now_s: float) -> can.Message:
         """The valve command frame: u while active, else zero with the amplifier disabled."""
-        active = self.lifecycle.state is State.ACTIVE  # Lifecycle.commanding, without the property call
-        self.last_command_time_s = now_s
-        self.last_command_enabled = active
-        values = self._command_values
-        u_sent = u_V if active else 0.0
-        self._u_sent_V = u_sent
-        window = self._u_window_V
-        if u_sent < window[0]:
-            window[0] = u_sent
-        elif u_sent > window[1]:
-            window[1] = u_sent
-        key, scale, offset = self._command
-        values[key] = (u_sent - offset) / scale
-        if self._enable is not None:
-            values[self._enable] = 1 if active else 0
-        if self._echo is not None:
-            values[self._echo] = self.last_counter or 0
-        self.last_command = self.codec.encode(self.command_message, values)
-        return self.last_command
+        return self.output.command(u_V, self.lifecycle.state is State.ACTIVE, self.last_counter, now_s)
 
     def status_message(self) -> can.Message | None:
         """The controller status frame; None when the signal map has no status message."""
-        b = self.binding
-        if b.status_message is None:
-            return None
-        values: dict[str, float] = {}
-        if b.lifecycle_state is not None:
-            values[b.lifecycle_state] = int(self.lifecycle.state)
-        if b.fault_code is not None:
-            values[b.fault_code] = int(self.lifecycle.fault_code)
-        if b.tracking_error is not None:
-            lo, hi = b.tracking_error_range_m
-            values[b.tracking_error.signal] = b.tracking_error.to_dbc(max(lo, min(hi, self.last_error_m)))
-        if b.overrun_count is not None:
-            values[b.overrun_count] = min(self.overruns, b.overrun_max)
-        return self.codec.encode(b.status_message, values)
-
-    def sensors_stale(self, now_s: float) -> str | None:
-        """Why the sensors are not fresh enough to start on (no frame yet, or older than the stale timeout), or None."""
-        pressures = self._pressure_names
-        for name, t in ((self.encoder_message, self.encoder_time_s), (pressures, self.pressure_time_s)):
-            if t is None:
-                return f"no {name} frame received yet"
-            if now_s - t > self.stale_s:
-                return f"{name} {(now_s - t) * 1e3:.1f} ms old (limit {self.stale_s * 1e3:g} ms)"
-        return None
+        return self.output.status(self.lifecycle, self.last_error_m, self.overruns)
 
     def snapshot(self, now_s: float) -> dict:
         """The state a person asks for while it runs (`hil ctl status`): :func:`hil.daemon.views.snapshot`."""

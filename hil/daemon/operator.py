@@ -23,6 +23,7 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from hil.daemon import views
 from hil.daemon.lifecycle import FaultCode, State
 from hil.errors import Refused
 
@@ -83,7 +84,7 @@ class Operator:
             raise Refused("already active")
         if not core.lifecycle.armed:
             raise Refused("not armed: run `hil ctl arm` first")
-        stale = core.sensors_stale(now_s)
+        stale = views.sensors_stale(core, now_s)
         if stale is not None:
             raise Refused(f"sensors not fresh: {stale}")
         x, lim = core.position_m, core.cfg.limits

@@ -319,7 +319,7 @@ class BusRunner:
         """Apply one operator command; a valve it disabled gets its zero command now."""
         reply = self.operator.apply(request.command, now)
         core = self.core
-        if core.last_command_enabled and not core.lifecycle.commanding:
+        if core.output.enabled and not core.lifecycle.commanding:
             self._send(core.command_frame(0.0, now), None)
         request.answer(reply)
 

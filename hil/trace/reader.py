@@ -33,11 +33,8 @@ Timestamps that repeat or run backwards within one direction are counted
 from __future__ import annotations
 
 import gzip
-import io
 import json
 import logging
-import math
-import re
 import struct
 import zlib
 from collections.abc import Iterator
@@ -49,7 +46,8 @@ import can
 from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
-from hil.trace.candump import candump_frames
+from hil.trace.problems import MAX_PROBLEMS, Problem, reason
+from hil.trace.text_reader import text_frames
 
 __all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
            "read_trace", "Trace"]
@@ -64,23 +62,9 @@ FORMATS: dict[str, str] = {
     ".db": "python-can SQLite log; no direction column",
     ".mf4": "ASAM MDF 4 (needs the asammdf package: pip install 'python-can[mf4]')",
 }
-MAX_PROBLEMS = 20  # listed one by one; the rest are counted
 TEXT_FORMATS = (".log", ".asc", ".csv", ".trc")
 #: formats that store whether a frame was received or sent
 DIRECTION_FORMATS = (".log", ".asc", ".blf", ".trc", ".mf4")
-
-# Lines a text reader consumes without a frame that are not damage: header, comments, markers.
-_IGNORABLE: dict[str, re.Pattern[str]] = {
-    ".log": re.compile(r"^$"),
-    ".csv": re.compile(r"^$|^timestamp,arbitration_id,"),
-    ".trc": re.compile(r"^$|^;"),
-    ".asc": re.compile(
-        r"^$|^//|^date\s|^base\s|^(no\s+)?internal\s+events\s+logged|^begin\s+triggerblock|^end\s+triggerblock"
-        r"|^\d+\.\d+\s+(start of measurement|statistic:|\d+\s+statistic:|can\s+\d+\s+status:|\d+\s+status:"
-        r"|sv:|sp:|\d+\s+\w+\s+j1939)",
-        re.IGNORECASE),
-}
-
 
 def meta_path(trace: str | Path) -> Path:
     """The metadata sidecar of a trace: ``FILE.meta.json`` next to ``FILE``."""
@@ -103,25 +87,6 @@ def read_meta(trace: str | Path) -> dict[str, Any] | None:
     if not isinstance(meta, dict):
         raise TraceError(path, None, "metadata sidecar is not a JSON object")
     return meta
-
-
-@dataclass
-class Problem:
-    """Damage found while reading: ``garbled`` or ``truncated`` (the trace is not whole), ``note`` (it is)."""
-
-    kind: str
-    position: str          # "line 12", "frame 345 (byte 6789)", "end of file"
-    message: str
-
-    @property
-    def fatal(self) -> bool:
-        return self.kind in ("garbled", "truncated")
-
-    def as_dict(self) -> dict[str, str]:
-        return {"kind": self.kind, "position": self.position, "message": self.message}
-
-    def __str__(self) -> str:
-        return f"{self.position}: {self.kind}: {self.message}"
 
 
 @dataclass
@@ -150,48 +115,6 @@ class Trace:
 
     def problem_messages(self) -> list[str]:
         return [f"{self.path}: {p}" for p in self.problems]
-
-
-class _Lines:
-    """A text file handed to a python-can reader, counting the lines the reader takes.
-
-    ``consumed`` holds (line number, text) of the lines taken since the last
-    :meth:`take`, so the caller sees which lines gave no frame.
-    """
-
-    def __init__(self, f: io.TextIOBase, name: str) -> None:
-        self._f = f
-        self.name = name
-        self.line = 0
-        self.consumed: list[tuple[int, str]] = []
-        self.last_text = ""
-
-    def __iter__(self) -> _Lines:
-        return self
-
-    def __next__(self) -> str:
-        text = next(self._f)
-        self.line += 1
-        self.last_text = text
-        self.consumed.append((self.line, text))
-        return text
-
-    def readline(self, *_: Any) -> str:
-        try:
-            return next(self)
-        except StopIteration:
-            return ""
-
-    def take(self) -> list[tuple[int, str]]:
-        taken, self.consumed = self.consumed, []
-        return taken
-
-    @property
-    def closed(self) -> bool:
-        return self._f.closed
-
-    def close(self) -> None:
-        self._f.close()
 
 
 def _suffix(path: Path) -> tuple[str, bool]:
@@ -241,7 +164,7 @@ class TraceStream:
         path, suffix = self.path, self.suffix
         try:
             with _QuietCanLogs():
-                for msg, position in (_text_frames if suffix in TEXT_FORMATS else _binary_frames)(self, self._gz):
+                for msg, position in (text_frames if suffix in TEXT_FORMATS else _binary_frames)(self, self._gz):
                     self.count += 1
                     self.last_position = position
                     yield msg, position
@@ -252,8 +175,8 @@ class TraceStream:
         except (OSError, EOFError, ValueError, struct.error, zlib.error) as exc:
             where = f"{self.position_unit} {self.last_position + 1}" if self.last_position is not None else None
             if not self.count:
-                raise TraceError(path, where, f"not a readable {suffix} trace: {_reason(exc)}") from None
-            self.problems.append(Problem("garbled", where or "start", f"{_reason(exc)}; reading stopped there"))
+                raise TraceError(path, where, f"not a readable {suffix} trace: {reason(exc)}") from None
+            self.problems.append(Problem("garbled", where or "start", f"{reason(exc)}; reading stopped there"))
         if self.require_frames and not self.count:
             if self.fatal_problems:
                 raise TraceError(path, self.fatal_problems[0].position, self.fatal_problems[0].message)
@@ -276,11 +199,6 @@ def read_trace(path: str | Path, *, require_frames: bool = True) -> Trace:
         frames.append(msg)
         positions.append(position)
     return trace
-
-
-def _reason(exc: BaseException) -> str:
-    text = str(exc) or type(exc).__name__
-    return text if len(text) < 200 else text[:200] + "..."
 
 
 class _QuietCanLogs(logging.Handler):
@@ -310,85 +228,6 @@ class _QuietCanLogs(logging.Handler):
         for logger, propagate, _level in self._saved:
             logger.removeHandler(self)
             logger.propagate = propagate
-
-
-def _text_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
-    path, suffix = trace.path, trace.suffix
-    raw = gzip.open(path, "rt", encoding="utf-8", errors="replace") if gz else \
-        open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 - the reader closes it
-    lines = _Lines(raw, str(path))
-    ignorable = _IGNORABLE[suffix]
-    reader = candump_frames(lines) if suffix == ".log" else MESSAGE_READERS[suffix](lines)
-    garbled: list[Problem] = []
-    asc_blocks = {"begin": 0, "end": 0}
-
-    def check_skipped(taken: list[tuple[int, str]]) -> None:
-        for number, text in taken:
-            stripped = text.strip()
-            if suffix == ".asc":
-                low = stripped.lower()
-                if low.startswith("begin triggerblock"):
-                    asc_blocks["begin"] += 1
-                elif low.startswith("end triggerblock"):
-                    asc_blocks["end"] += 1
-            if ignorable.match(stripped):
-                continue
-            garbled.append(_cut_line(number, text) if not text.endswith("\n") else
-                           Problem("garbled", f"line {number}", f"not a frame line: {stripped[:80]!r}"))
-
-    try:
-        for msg in reader:
-            taken = lines.take()
-            check_skipped(taken[:-1])
-            number, text = taken[-1] if taken else (lines.line, "")
-            if text and not text.endswith("\n"):  # a frame python-can made of a part of a line
-                garbled.append(_cut_line(number, text))
-                continue
-            if not _finite(msg.timestamp):
-                garbled.append(Problem("garbled", f"line {number}", f"timestamp {msg.timestamp!r}: {text.strip()[:80]!r}"))
-                continue
-            yield msg, number
-    except (ValueError, IndexError, KeyError, TypeError, struct.error, UnicodeError, EOFError, OSError,
-            zlib.error, gzip.BadGzipFile) as exc:
-        taken = lines.take()
-        check_skipped(taken[:-1])
-        number, text = taken[-1] if taken else (lines.line, lines.last_text)
-        if isinstance(exc, (EOFError, gzip.BadGzipFile, zlib.error)) or (isinstance(exc, OSError) and gz):
-            garbled.append(Problem("truncated" if isinstance(exc, EOFError) else "garbled", f"line {number}",
-                                   f"compressed stream broken: {_reason(exc)}; reading stopped there"))
-        elif text and not text.endswith("\n"):
-            garbled.append(_cut_line(number, text))
-        else:
-            garbled.append(Problem("garbled", f"line {number}",
-                                   f"cannot parse line {text.strip()[:80]!r} ({_reason(exc)}); reading stopped there"))
-        if not trace.count and number <= 1 + (suffix == ".csv"):
-            lines.close()
-            raise TraceError(path, f"line {number}", f"not a {suffix} trace: {garbled[-1].message}") from None
-    else:
-        check_skipped(lines.take())
-        if lines.last_text and not lines.last_text.endswith("\n") and not any(p.fatal for p in garbled):
-            garbled.append(Problem("note", f"line {lines.line}",
-                                   "last line has no newline: the file may have been cut there"))
-    finally:
-        lines.close()
-    if suffix == ".asc" and asc_blocks["begin"] > asc_blocks["end"] and not any(p.fatal for p in garbled):
-        garbled.append(Problem("truncated", "end of file",
-                               "no 'End TriggerBlock': the recording was cut off (writer never stopped)"))
-    trace.problems.extend(garbled[:MAX_PROBLEMS])
-    if len(garbled) > MAX_PROBLEMS:
-        rest = garbled[MAX_PROBLEMS:]
-        trace.problems.append(Problem(rest[0].kind, f"{rest[0].position} to {rest[-1].position}",
-                                      f"{len(rest)} more lines like the above"))
-
-
-def _cut_line(number: int, text: str) -> Problem:
-    """The file's last line without its newline: every writer ends its lines, so the file was cut in this one."""
-    return Problem("truncated", f"line {number}",
-                   f"incomplete last line {text.strip()[:80]!r} (no newline: the file was cut in it); not used")
-
-
-def _finite(t: Any) -> bool:
-    return isinstance(t, (int, float)) and math.isfinite(t)
 
 
 def _binary_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int]]:
@@ -429,7 +268,7 @@ def _blf_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int
         try:
             reader = can.BLFReader(raw)
         except (struct.error, BLFParseError, EOFError, OSError) as exc:
-            raise TraceError(path, "byte 0", f"not a BLF file (no 'LOGG' file header): {_reason(exc)}") from None
+            raise TraceError(path, "byte 0", f"not a BLF file (no 'LOGG' file header): {reason(exc)}") from None
         header_size, header_objects = reader.file_size, reader.object_count
         index = 0
         try:
@@ -439,7 +278,7 @@ def _blf_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int
         except (BLFParseError, zlib.error, struct.error, EOFError, OSError, ValueError) as exc:
             offset = raw.tell() if not raw.closed else "?"
             trace.problems.append(Problem("garbled", f"frame {index} (byte {offset})",
-                                          f"broken object or container: {_reason(exc) or 'bad object signature'}; "
+                                          f"broken object or container: {reason(exc) or 'bad object signature'}; "
                                           f"reading stopped there"))
             return
         if getattr(reader, "_tail", b""):

@@ -300,7 +300,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         end, now = resumed
         return end is not None and now < end + core.stale_s and (
             core.encoder_time_s is None or core.encoder_time_s < end
-            or core.pressure_time_s is None or core.pressure_time_s < end)
+            or core.inputs.pressure_time_s is None or core.inputs.pressure_time_s < end)
 
     if commands_in_trace:
         core.frame_waiting = waiting_after_gap
@@ -401,7 +401,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
                     # live daemon's own clock said so; a loaded recorder may stamp two frames closer together).
                     # The live daemon sent it, so it had not finished, whatever the recorded clock says of a run
                     # that ends on the wall clock
-                    sent = core.last_command_time_s
+                    sent = core.output.time_s
                     # a microsecond beyond the period: epoch timestamps are floats 0.24 us apart, so sent + period
                     # minus sent may come out below the period and on_tick would not send
                     when = now if sent is None or now - sent >= core.period_s else sent + core.period_s + 1e-6

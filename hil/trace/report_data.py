@@ -195,7 +195,7 @@ class ReportSeries:
             if self._first_active is None:
                 self._first_active = (k, t)
             self._last_active = (k, t)
-        self.samples.add((ts, x, xd, (x - xd) * 1e3, int(core.state), core.p1_Pa / BAR_Pa, core.p2_Pa / BAR_Pa))
+        self.samples.add((ts, x, xd, (x - xd) * 1e3, int(core.state), core.inputs.p1_Pa / BAR_Pa, core.inputs.p2_Pa / BAR_Pa))
         self._knots.add(ts, k, t)
         if self._prev_ts is not None:  # a clock going backwards (counted by the replay's tally) draws as 0
             self.loop.record(max(ts - self._prev_ts, 0.0))
