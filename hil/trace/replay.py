@@ -305,7 +305,9 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     if commands_in_trace:
         core.frame_waiting = waiting_after_gap
     watchdog_sends = commands_in_trace and not timer  # a command in a silence is the watchdog's (sensor trigger)
-    fed_since_command = [True]  # a received frame was fed since the latest recorded command
+    #: a received frame fed since the latest recorded command was answered with a command (its control step's, or
+    #: the zero of a fault it latched): the next recorded command is that answer, not the watchdog's
+    answered = [True]
     accepted, t_s, tracking, encoder_message = codec.accepted, core.t_s, core.tracking, core.encoder_message
     on_sample = observer.sample if observer is not None else None
     watch_samples = keep or on_sample is not None  # who needs to know which frames were accepted samples
@@ -326,7 +328,6 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     def feed(i: int, msg: can.Message, position: int, transmit: bool) -> None:
         """One received frame the live filters pass: the watchdog up to it, the timer's deadlines, the frame."""
         nonlocal last, seen, next_tick
-        fed_since_command[0] = True
         if core.finished:
             run.frames_after_finish += 1  # the live loop stopped here too
             return
@@ -356,6 +357,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         grew = tracking.n > n_steps
         if cmd is not None:
             emit(cmd, now, i, position, "frame", grew)
+            answered[0] = True
         if watch_samples and accepted[encoder_message] > n_enc:
             if keep:
                 run.samples.append((i, len(t_s) - 1 if grew else -1, int(core.state)))
@@ -364,6 +366,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         cmd = core.on_tick(now)
         if cmd is not None:
             emit(cmd, now, None, None, "tick", False)
+            answered[0] = True
         if now >= last:
             last, next_tick = now, now + tick
 
@@ -394,8 +397,9 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             if key == cmd_key and not msg.is_error_frame:
                 if held:
                     release(False)
-                if watchdog_sends and not fed_since_command[0]:
-                    # no received frame since the command before: no control step sent this one, the live runner's
+                if watchdog_sends and not answered[0]:
+                    # no received frame since the command before was answered (none came, or only frames that
+                    # trigger nothing, such as the valve's status): no control step sent this one, the live runner's
                     # receive timeout woke on_tick, which did (a latched fault's zero, one a period): the watchdog
                     # runs when it ran, not on a grid, and a period after the last command at the earliest (the
                     # live daemon's own clock said so; a loaded recorder may stamp two frames closer together).
@@ -407,7 +411,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
                     when = now if sent is None or now - sent >= core.period_s else sent + core.period_s + 1e-6
                     emit(core.on_tick(when), when, None, None, "tick", False)
                     next_tick = when + tick
-                fed_since_command[0] = False
+                answered[0] = False
                 match.recorded(Recorded(bytes(msg.data), i, position, now))
                 if keep:
                     run.recorded.append(i)
