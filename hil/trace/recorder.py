@@ -1,7 +1,8 @@
 """Record every frame a process sees or sends, with python-can's writers (format by file suffix).
 
 ``.log`` (candump -L), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.txt`` and, where
-its dependency is installed, ``.mf4``: whatever ``can.Logger`` writes.  Writing
+its optional dependency asammdf is installed (``vccs-hil[mf4]``), ``.mf4``: whatever
+``can.Logger`` writes (MF4 with its writes batched: :mod:`hil.trace.mf4`).  Writing
 happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
@@ -31,7 +32,11 @@ class TraceRecorder:
         except ValueError as exc:  # unknown suffix
             raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
         except NotImplementedError as exc:  # .mf4 without asammdf
-            raise ValueError(f"{self.path}: cannot record this format here: {exc}") from None
+            raise ValueError(f"{self.path}: cannot record this format here: {exc} "
+                             f"(pip install 'vccs-hil[mf4]')") from None
+        if isinstance(self._writer, can.MF4Writer):
+            from hil.trace.mf4 import batch_writes
+            batch_writes(self._writer)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.frames = 0
         self._thread = threading.Thread(target=self._drain, name="trace-recorder", daemon=True)
