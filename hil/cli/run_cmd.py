@@ -18,6 +18,8 @@ from hil.daemon.operator import COMMANDS
 from hil.daemon.runner import BusRunner
 from hil.daemon import build
 from hil.realtime import apply_realtime, freeze_gc
+from hil.errors import ConfigError, TraceError
+from hil.trace.mf4 import add_daemon_channels
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
 __all__ = ["add_daemon_options", "add_parser", "daemon_config", "run"]
@@ -55,7 +57,25 @@ def add_daemon_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
     p.add_argument("--duration", type=positive(), metavar="S",
                    help="seconds of closed loop, then stop (default: until signalled)")
-    p.add_argument("--record", type=Path, metavar="FILE", help="record every frame seen or sent (.log .asc .blf .csv ...)")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="record every frame seen or sent (.log .asc .blf .csv ...; .mf4 adds the decoded channels x, "
+                        "x_d, e, u, p1, p2, state: needs vccs-hil[mf4])")
+
+
+def _add_channels(path: Path) -> None:
+    """The physical channels beside the raw frames of a `hil run --record` .mf4 (hil.trace.mf4), once the loop has
+    stopped; what keeps them from being the live run's is said on stderr."""
+    try:
+        added = add_daemon_channels(path)
+    except (TraceError, ConfigError) as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return
+    for line in added.problems:
+        print(f"hil run: {line}", file=sys.stderr)
+    c = added.comparison
+    if c["commands_recorded"] and c["mismatches"]:
+        print(f"hil run: {path}: the replay that made its physical channels differs from the run in {c['mismatches']} "
+              f"of {c['commands_recorded']} commands: they are the replayed core's", file=sys.stderr)
 
 
 def daemon_config(args: argparse.Namespace) -> DaemonConfig:
@@ -71,7 +91,11 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=quiet - 10 * args.verbose, stream=sys.stderr,
                         format="hil run: %(levelname)s %(name)s: %(message)s")
     core = build.build_daemon(cfg, duration_s=args.duration)
-    recorder = TraceRecorder(args.record) if args.record else None
+    try:
+        recorder = TraceRecorder(args.record) if args.record else None
+    except (ValueError, OSError) as exc:
+        print(f"hil run: refusing to start: --record: {exc}", file=sys.stderr)
+        return 2
     # Real-time settings before the bus opens: mlockall and gc.freeze take milliseconds,
     # and frames queued meanwhile would be stale on the first receive.
     realtime = apply_realtime(cfg.daemon.realtime)
@@ -108,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None:  # the sidecar hil replay reproduces the run from
         write_meta(args.record, daemon_run_meta(cfg, config_path=args.config, duration_s=args.duration,
                                                 summary=summary, frames=recorder.frames))
+        if args.record.suffix.lower() == ".mf4":
+            _add_channels(args.record)
     if args.summary:
         args.summary.write_text(jsonout.dumps(summary) + "\n")
     if args.json:
