@@ -31,7 +31,7 @@ from hil.schema import load_yaml
 from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.daemon.runner import BusRunner
-from hil.trace.reader import FORMATS, TraceError, TraceStream, meta_path, read_meta, read_trace
+from hil.trace.reader import FORMATS, TraceStream, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
 from hil.trace.replay import run_core
 from hil.trace.settings import replay_settings
@@ -44,13 +44,6 @@ LAWS, CASES, GOLDEN_SUFFIXES = ("pid", "rc", "ardsc"), (1, 2), (".log", ".blf")
 GOLDEN = sorted(p for p in DATA.iterdir() if p.suffix in GOLDEN_SUFFIXES)
 REFERENCE = DATA / "lockstep_ardsc_case2.blf"
 COMMANDS = 2520   # 2.5 s lock-step: 19 inactive + 2501 active control steps (t = 0 ... 2.5 s)
-
-try:
-    import asammdf  # noqa: F401
-    HAVE_MF4 = True
-except ImportError:
-    HAVE_MF4 = False
-
 
 def replay_file(path: Path, **overrides) -> dict:
     return result(run_core(read_trace(path), replay_settings(path, **overrides)))
@@ -104,9 +97,8 @@ def test_python_can_has_the_claimed_formats():
         assert suffix in MESSAGE_READERS and suffix in MESSAGE_WRITERS, suffix
 
 
-# .mf4 is not claimed here: it needs asammdf, which this project does not install
-# (test_mf4_without_asammdf_is_a_clear_error checks the message a user gets instead).
-@pytest.mark.parametrize("suffix", [s for s in FORMATS if s != ".mf4"])
+# .mf4 needs asammdf (the test extra installs it; tests/test_mf4.py checks the message a user without it gets)
+@pytest.mark.parametrize("suffix", FORMATS)
 def test_round_trip_of_every_format(tmp_path, suffix):
     path = tmp_path / f"t{suffix}"
     frames = [can.Message(timestamp=100.0 + 0.001 * i, arbitration_id=0x110, is_extended_id=False,
@@ -124,16 +116,6 @@ def test_round_trip_of_every_format(tmp_path, suffix):
     assert sum(m.is_fd for m in trace.frames) == (fd == "fd")
     assert any(m.is_extended_id and m.arbitration_id == 0x110 for m in trace.frames)
     assert not trace.fatal_problems
-
-
-def test_mf4_without_asammdf_is_a_clear_error(tmp_path):
-    if HAVE_MF4:
-        pytest.skip("asammdf is installed")
-    with pytest.raises(ValueError, match="asammdf"):
-        TraceRecorder(tmp_path / "t.mf4")
-    (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    ")
-    with pytest.raises(TraceError, match="asammdf"):
-        read_trace(tmp_path / "t.mf4")
 
 
 # ---------------------------------------------------------------- golden

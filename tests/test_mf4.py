@@ -1,0 +1,171 @@
+"""ASAM MDF 4 recordings (``--record run.mf4``): the raw frames as the .log of the same run holds them, read back by
+python-can's MF4Reader; the daemon's physical channels beside them, with units, read back by asammdf; `hil replay
+run.mf4` bit-exact.  asammdf is in the test extra: without it these tests fail, they do not skip."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import asammdf
+import can
+import numpy as np
+import pytest
+
+import hil.tools.bench.replay as bench_replay
+from hil.cli.main import main
+from hil.codec import Codec
+from hil.daemon.build import daemon_config
+from hil.resources import DEFAULT_DAEMON_CONFIG
+from hil.trace import mf4
+from hil.trace.reader import TraceError, meta_path, read_meta, read_trace
+from hil.trace.recorder import TraceRecorder
+from hil.trace.replay import run_core
+from hil.trace.settings import replay_settings
+from tests.procs import hil, require_private_netns
+
+DURATION_S = 2.5
+
+
+class _BothFormats:
+    """A TraceRecorder that writes every frame to FILE.log and FILE.mf4: one run, two recordings."""
+
+    def __init__(self, path):
+        self._recorders = [TraceRecorder(path.with_suffix(s)) for s in (".log", ".mf4")]
+
+    def rx(self, msg: can.Message) -> None:
+        for r in self._recorders:
+            r.rx(msg)
+
+    def close(self) -> None:
+        for r in self._recorders:
+            r.close()
+
+    @property
+    def frames(self) -> int:
+        return self._recorders[0].frames
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(.log, .mf4) of one lock-step closed loop of the real emulator and core (no bus: the replay benchmark's
+    synthesizer), the .mf4 with the sidecar of the .log and its physical channels added as `hil run` adds them."""
+    log = tmp_path_factory.mktemp("mf4") / "run.log"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bench_replay, "TraceRecorder", _BothFormats)
+        bench_replay.synthesize(log, DURATION_S)
+    path = log.with_suffix(".mf4")
+    shutil.copy(meta_path(log), meta_path(path))
+    added = mf4.add_daemon_channels(path)
+    assert added.exact, added
+    return log, path
+
+
+def _fields(msg: can.Message) -> tuple:
+    return (msg.arbitration_id, msg.is_extended_id, bytes(msg.data), msg.is_rx, msg.is_error_frame,
+            msg.is_remote_frame, msg.is_fd)
+
+
+def test_the_mf4_holds_the_frames_of_the_log_of_the_same_run(run):
+    log, path = run
+    a, b = read_trace(log), read_trace(path)
+    assert not a.problems and not b.problems
+    assert len(b.frames) == len(a.frames) > 3 * DURATION_S * 1000
+    assert len(a.frames) % mf4.BATCH_FRAMES  # a last, partial batch was written when the writer stopped
+    assert [_fields(m) for m in b.frames] == [_fields(m) for m in a.frames]
+    assert b.has_direction and sum(not m.is_rx for m in b.frames) > DURATION_S * 1000
+    # candump -L keeps microseconds; MDF 4 the offset from its start time as a float64 (here sub-microsecond)
+    assert max(abs(x.timestamp - y.timestamp) for x, y in zip(a.frames, b.frames)) <= 0.5e-6
+
+
+def test_the_mf4_has_the_daemons_physical_channels_with_units(run):
+    log, path = run
+    cfg = daemon_config(DEFAULT_DAEMON_CONFIG, controller="ardsc", lockstep=True)
+    smap, codec = cfg.signals, Codec(cfg.dbc_path)
+    mdf = asammdf.MDF(path)
+    try:
+        start = mdf.header.start_time.timestamp()
+        got = {name: mdf.get(name, raw=True) for name in mf4.DAEMON_CHANNELS}
+    finally:
+        mdf.close()
+    assert {name: s.unit for name, s in got.items()} == {name: u for name, (u, _) in mf4.DAEMON_CHANNELS.items()}
+    assert {got["x_m"].unit, got["u_V"].unit, got["p1_Pa"].unit} == {"m", "V", "Pa"}
+
+    # x, p1, p2 at each received encoder frame, decoded from the .log by a codec of the test's own
+    frames = read_trace(log).frames
+    enc, prs, cmd = (codec.key(n) for n in (smap.encoder_message, smap.sensors.p1_Pa.message, smap.command_message))
+    ts, x, p1, p2, cmd_ts, u = [], [], [], [], [], []
+    p = (math.nan, math.nan)
+    for m in frames:
+        key = (m.arbitration_id, m.is_extended_id)
+        if m.is_rx and key == prs:
+            sig = codec.message(smap.sensors.p1_Pa.message).decode(bytes(m.data))
+            p = (smap.sensors.p1_Pa.to_si(sig[smap.sensors.p1_Pa.signal]),
+                 smap.sensors.p2_Pa.to_si(sig[smap.sensors.p2_Pa.signal]))
+        elif m.is_rx and key == enc:
+            sig = codec.message(smap.encoder_message).decode(bytes(m.data))
+            ts.append(m.timestamp)
+            x.append(smap.sensors.position_m.to_si(sig[smap.sensors.position_m.signal]))
+            p1.append(p[0])
+            p2.append(p[1])
+        elif not m.is_rx and key == cmd:
+            sig = codec.message(smap.command_message).decode(bytes(m.data))
+            cmd_ts.append(m.timestamp)
+            u.append(smap.command.valve_V.to_si(sig[smap.command.valve_V.signal]))
+    np.testing.assert_allclose(got["x_m"].timestamps + start, ts, rtol=0, atol=0.5e-6)
+    np.testing.assert_allclose(got["u_V"].timestamps + start, cmd_ts, rtol=0, atol=0.5e-6)
+    assert got["x_m"].samples.tolist() == x
+    assert got["p1_Pa"].samples.tolist() == p1 and got["p2_Pa"].samples.tolist() == p2
+    assert got["u_V"].samples.tolist() == u and max(map(abs, u)) > 1.0
+
+    # x_d and e: the replay of the .log (its core keeps every active step)
+    core = run_core(read_trace(log), replay_settings(log)).core
+    xd, e = got["x_d_m"].samples, got["e_m"].samples
+    active = ~np.isnan(xd)
+    assert xd[active].tolist() == list(core.xd_m) and len(core.xd_m) > 0.9 * DURATION_S * 1000
+    assert e[active].tolist() == [a - b for a, b in zip(core.x_m, core.xd_m)]
+    states = got["state"].samples
+    assert set(states[~active].tolist()) == {1} and set(states[active].tolist()) == {2}  # inactive, then active
+    assert np.flatnonzero(active)[0] == cfg.daemon.activate_after_frames - 1
+
+
+def test_hil_replay_of_the_mf4_is_bit_exact(run, capsys):
+    _, path = run
+    status = main(["replay", str(path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert status == 0 and out["mismatches"] == 0 and out["commands_compared"] > DURATION_S * 1000
+    assert out["commands_sha256"] == read_meta(path)["result"]["commands_sha256"]
+
+
+def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch, capsys):
+    """What python-can does when asammdf is not installed (its module's ``asammdf`` is None), on an installed one."""
+    monkeypatch.setattr(can.io.mf4, "asammdf", None)
+    with pytest.raises(ValueError, match=r"t\.mf4: .*asammdf.*vccs-hil\[mf4\]"):
+        TraceRecorder(tmp_path / "t.mf4")
+    (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    ")
+    with pytest.raises(TraceError, match=r"t\.mf4: .*asammdf"):
+        read_trace(tmp_path / "t.mf4")
+    assert main(["run", "--record", str(tmp_path / "run.mf4"), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "hil run: refusing to start: --record:" in err and "asammdf" in err and "Traceback" not in err
+
+
+@pytest.mark.netns
+def test_demo_records_mf4_with_channels_and_replays_bit_exact(tmp_path, capsys):
+    require_private_netns()
+    path = tmp_path / "run.mf4"
+    proc = hil("demo", "--lockstep", "--duration", str(DURATION_S), "--record", str(path), "--json", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    demo = json.loads(proc.stdout)
+    mdf = asammdf.MDF(path)
+    try:
+        x, u = mdf.get("x_m"), mdf.get("u_V")
+    finally:
+        mdf.close()
+    assert (x.unit, u.unit) == ("m", "V")
+    assert len(u) == demo["frames"]["sent"]["ValveCommand"]
+    status = main(["replay", str(path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert status == 0
+    assert out["mismatches"] == 0 and out["commands_compared"] == len(u)
+    assert out["commands_sha256"] == demo["commands_sha256"] and out["total"] == demo["total"]
