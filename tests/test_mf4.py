@@ -72,6 +72,7 @@ def test_the_mf4_holds_the_frames_of_the_log_of_the_same_run(run):
     assert not a.problems and not b.problems
     assert len(b.frames) == len(a.frames) > 3 * DURATION_S * 1000
     assert len(a.frames) % mf4.BATCH_FRAMES  # a last, partial batch was written when the writer stopped
+    assert not path.with_name(path.name + ".spool").exists()  # the live spool, removed once written
     assert [_fields(m) for m in b.frames] == [_fields(m) for m in a.frames]
     assert b.has_direction and sum(not m.is_rx for m in b.frames) > DURATION_S * 1000
     # candump -L keeps microseconds; MDF 4 the offset from its start time as a float64 (here sub-microsecond)

@@ -1,12 +1,14 @@
-"""ASAM MDF 4 recordings (``--record run.mf4``): python-can's MF4Writer for the raw frames, made fast enough to
-record live, and the daemon's decoded physical channels added beside them when the recording closes.
+"""ASAM MDF 4 recordings (``--record run.mf4``): python-can's MF4Writer for the raw frames, kept out of the live
+loop's way, and the daemon's decoded physical channels added beside them when the recording closes.
 
-Why batching: python-can 4.6's MF4Writer hands asammdf one record per frame (``MDF.extend``), about 120-280 us
-of C code holding the GIL each time, so at ~3,000 frames/s the recorder thread would take a whole core from
-the control loop and fall behind.  :func:`batch_writes` puts a shim between the writer and its ``MDF`` that
-keeps python-can's own records (the writer fills a fresh one per frame) and extends each channel group with
-:data:`BATCH_FRAMES` of them at once; the file is the same, the cost per frame that of python-can's own
-record building.
+Why a spool: python-can 4.6's MF4Writer hands asammdf one record per frame (``MDF.extend``), 160-184 us a frame
+measured here (C code holding the GIL), against 2.8 us for candump .log: at ~3,000 frames/s the recorder thread
+would take half a core and hold the GIL beside the 1 kHz loop.  Batched (:data:`BATCH_FRAMES` records per
+``extend``) it is 16-18 us a frame, python-can's own record building, and still doubled the loop's p99 latency
+in real-time demos.  So a live recording writes each frame as one packed record to ``FILE.spool`` beside it
+(:class:`SpooledMF4`: about as cheap as .log, lossless: float64 timestamp, ID, flags, data), and only when the
+recording closes are the spooled frames handed to python-can's MF4Writer, batched, and the spool removed.
+The writer is made when the recording starts (its start time, and a missing asammdf refused at once).
 
 Why a replay: the live core keeps no per-sample record (its memory must not grow with the run).  Replaying
 the recorded frames through a fresh core (:func:`hil.trace.replay.run_core`) is bit-exact by design, so the
@@ -18,14 +20,18 @@ asammdf is an optional dependency (``pip install 'vccs-hil[mf4]'``); it is impor
 """
 from __future__ import annotations
 
+import logging
 import math
+import struct
 from array import array
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
+from can.util import channel2int
 
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import State
@@ -35,12 +41,15 @@ from hil.trace.reader import TraceStream
 from hil.trace.replay import run_core
 from hil.trace.settings import replay_settings
 
-__all__ = ["BATCH_FRAMES", "DAEMON_CHANNELS", "ChannelsAdded", "DaemonChannels", "add_daemon_channels",
-           "batch_writes"]
+__all__ = ["BATCH_FRAMES", "DAEMON_CHANNELS", "ChannelsAdded", "DaemonChannels", "SpooledMF4", "add_daemon_channels",
+           "spooled_frames"]
 
-#: records handed to asammdf per channel group at once: under 1 us per frame instead of 120-280 us, and a
-#: flush short enough (~0.1 ms) not to hold up the control loop
-BATCH_FRAMES = 256
+#: records handed to asammdf per channel group at once (under 1 us a frame instead of 160-184 us)
+BATCH_FRAMES = 4096
+#: one spooled frame: timestamp (epoch s), arbitration ID, flags (_FLAGS), bus channel, DLC, data length; the data
+_SPOOL_HEAD = struct.Struct("<dIBBBB")
+_FLAGS = ("is_extended_id", "is_rx", "is_error_frame", "is_remote_frame", "is_fd", "bitrate_switch",
+          "error_state_indicator")
 
 #: the channels added to a daemon's recording: name -> (unit, what it is)
 DAEMON_CHANNELS: dict[str, tuple[str, str]] = {
@@ -50,7 +59,7 @@ DAEMON_CHANNELS: dict[str, tuple[str, str]] = {
     "p1_Pa": ("Pa", "chamber pressure p1 the core held at this sample"),
     "p2_Pa": ("Pa", "chamber pressure p2 the core held at this sample"),
     "state": ("", "lifecycle state of the daemon core after this sample"),
-    "u_V": ("V", "valve command SpoolCommand of each sent ValveCommand frame"),
+    "u_V": ("V", "valve command of each sent command frame (the signal map's command.valve_V)"),
 }
 _SAMPLE_CHANNELS = ("x_m", "x_d_m", "e_m", "p1_Pa", "p2_Pa")
 
@@ -86,10 +95,42 @@ class _BatchedMDF:
         return getattr(self._mdf, name)
 
 
-def batch_writes(writer: can.MF4Writer, frames: int = BATCH_FRAMES) -> None:
-    """Make ``writer`` hand its records to asammdf ``frames`` at a time (see the module docstring); the frames
-    still pending are written when the writer stops."""
-    writer._mdf = _BatchedMDF(writer._mdf, frames)
+class SpooledMF4(can.Listener):
+    """A python-can MF4Writer fed from a spool: live frames go to ``FILE.spool`` (a few us each), the writer gets
+    them all when :meth:`stop` runs (see the module docstring).  A process killed before that leaves an empty
+    ``FILE`` and its spool."""
+
+    def __init__(self, writer: can.MF4Writer, path: str | Path) -> None:
+        self._writer = writer
+        self.spool = Path(path).with_name(Path(path).name + ".spool")
+        self._f = open(self.spool, "wb")  # noqa: SIM115 - closed in stop()
+        self._pack, self._write = _SPOOL_HEAD.pack, self._f.write
+
+    def on_message_received(self, msg: can.Message) -> None:
+        flags = sum(1 << i for i, name in enumerate(_FLAGS) if getattr(msg, name))
+        data = bytes(msg.data)
+        self._write(self._pack(msg.timestamp, msg.arbitration_id, flags, channel2int(msg.channel) or 0, msg.dlc,
+                               len(data)) + data)
+
+    def stop(self) -> None:
+        self._f.close()
+        writer = self._writer
+        writer._mdf = _BatchedMDF(writer._mdf, BATCH_FRAMES)
+        for msg in spooled_frames(self.spool):
+            writer.on_message_received(msg)
+        writer.stop()
+        self.spool.unlink()
+
+
+def spooled_frames(path: str | Path) -> Iterator[can.Message]:
+    """The frames of a :class:`SpooledMF4` spool, as they were given to it."""
+    head = _SPOOL_HEAD.size
+    with open(path, "rb") as f:
+        while record := f.read(head):
+            timestamp, arbitration_id, flags, channel, dlc, length = _SPOOL_HEAD.unpack(record)
+            kinds = {name: bool(flags >> i & 1) for i, name in enumerate(_FLAGS)}
+            yield can.Message(timestamp=timestamp, arbitration_id=arbitration_id, channel=channel, dlc=dlc,
+                              data=f.read(length), check=False, **kinds)
 
 
 class DaemonChannels:
@@ -147,10 +188,8 @@ class DaemonChannels:
 
 @dataclass
 class ChannelsAdded:
-    """What :func:`add_daemon_channels` did: the channels' sample counts and the replay's verdict."""
+    """What :func:`add_daemon_channels` found: the replay's verdict and the file's damage."""
 
-    samples: int
-    commands: int
     comparison: dict[str, Any]     # hil replay's: commands_recorded/computed/compared, mismatches, ...
     problems: list[str]            # damage the reading found (one line each, naming the file)
 
@@ -163,14 +202,21 @@ class ChannelsAdded:
 def add_daemon_channels(path: str | Path) -> ChannelsAdded:
     """Add the daemon's physical channels (:data:`DAEMON_CHANNELS`) to ``path``, a closed `hil run --record` .mf4
     with its sidecar: the recorded frames are replayed through a fresh core, two channel groups (encoder samples,
-    valve commands) appended on the raw frames' time base, and the file replaced.  TraceError names the file
-    when it cannot be read or written."""
+    valve commands) appended on the raw frames' time base, and the file replaced (the replayed core logs nothing:
+    it would repeat the live run's faults).  TraceError names the file when it cannot be read or written."""
     from asammdf import MDF
+    from asammdf.blocks.utils import MdfException
 
     path = Path(path)
     stream = TraceStream(path)
     observer = DaemonChannels()
-    run = run_core(stream, replay_settings(path), keep=False, observer=observer)
+    daemon_log = logging.getLogger("hil.daemon")  # the replayed core's faults: the live run has logged them
+    level = daemon_log.level
+    daemon_log.setLevel(logging.CRITICAL)
+    try:
+        run = run_core(stream, replay_settings(path), keep=False, observer=observer)
+    finally:
+        daemon_log.setLevel(level)
     tmp = path.with_name(path.stem + ".partial.mf4")
     try:
         mdf = MDF(path)
@@ -178,12 +224,12 @@ def add_daemon_channels(path: str | Path) -> ChannelsAdded:
             sample_signals, command_signals = observer.signals(mdf.header.start_time.timestamp())
             mdf.append(sample_signals, comment="hil daemon core at each encoder sample it accepted (bit-exact "
                                                "replay of this file's frames)")
-            mdf.append(command_signals, comment="hil daemon valve commands as sent (decoded ValveCommand frames)")
+            mdf.append(command_signals, comment="hil daemon valve commands as sent (decoded command frames)")
             written = mdf.save(tmp, overwrite=True, compression=2)
         finally:
             mdf.close()
         Path(written).replace(path)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, MdfException) as exc:
         tmp.unlink(missing_ok=True)
         raise TraceError(path, None, f"cannot add the physical channels: {exc}") from None
-    return ChannelsAdded(len(observer.sample_ts), len(observer.u_V), run.comparison(), stream.problem_messages())
+    return ChannelsAdded(run.comparison(), stream.problem_messages())

@@ -2,7 +2,7 @@
 
 ``.log`` (candump -L), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.txt`` and, where
 its optional dependency asammdf is installed (``vccs-hil[mf4]``), ``.mf4``: whatever
-``can.Logger`` writes (MF4 with its writes batched: :mod:`hil.trace.mf4`).  Writing
+``can.Logger`` writes (MF4 spooled while live, written at close: :mod:`hil.trace.mf4`).  Writing
 happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
@@ -34,9 +34,9 @@ class TraceRecorder:
         except NotImplementedError as exc:  # .mf4 without asammdf
             raise ValueError(f"{self.path}: cannot record this format here: {exc} "
                              f"(pip install 'vccs-hil[mf4]')") from None
-        if isinstance(self._writer, can.MF4Writer):
-            from hil.trace.mf4 import batch_writes
-            batch_writes(self._writer)
+        if isinstance(self._writer, can.MF4Writer):  # spooled while live, written at close: hil.trace.mf4
+            from hil.trace.mf4 import SpooledMF4
+            self._writer = SpooledMF4(self._writer, self.path)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.frames = 0
         self._thread = threading.Thread(target=self._drain, name="trace-recorder", daemon=True)
