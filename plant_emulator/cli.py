@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object on stdout")
     p.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary (JSON) to FILE")
     p.add_argument("--record", type=Path, metavar="FILE",
-                   help="record every frame sent and received (.log .asc .blf .csv .trc, by suffix; python-can)")
+                   help="record every frame sent and received (.log .asc .blf .csv .trc .mf4, by suffix; python-can; "
+                        ".mf4 needs vccs-hil[mf4])")
     p.add_argument("--faults", type=Path, metavar="FILE",
                    help="fault scenario YAML (docs/reliability.md); overrides the config's `faults:`")
     p.add_argument("--ready-file", type=Path, metavar="FILE",

@@ -4,8 +4,8 @@ loop's way, and the daemon's decoded physical channels added beside them when th
 Why a spool: python-can 4.6's MF4Writer hands asammdf one record per frame (``MDF.extend``), 160-184 us a frame
 measured here (C code holding the GIL), against 2.8 us for candump .log: at ~3,000 frames/s the recorder thread
 would take half a core and hold the GIL beside the 1 kHz loop.  Batched (:data:`BATCH_FRAMES` records per
-``extend``) it is 16-18 us a frame, python-can's own record building, and still doubled the loop's p99 latency
-in real-time demos.  So a live recording writes each frame as one packed record to ``FILE.spool`` beside it
+``extend``) it is 16-18 us a frame, python-can's own record building, and still tripled the loop's p99
+latency or more in real-time demos.  So a live recording writes each frame as one packed record to ``FILE.spool`` beside it
 (:class:`SpooledMF4`: about as cheap as .log, lossless: float64 timestamp, ID, flags, data), and only when the
 recording closes are the spooled frames handed to python-can's MF4Writer, batched, and the spool removed.
 The writer is made when the recording starts (its start time, and a missing asammdf refused at once).
