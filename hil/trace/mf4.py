@@ -163,8 +163,8 @@ class DaemonChannels:
         s["x_m"].append(core.position_m)
         s["x_d_m"].append(core.last_reference_m if stepped else math.nan)
         s["e_m"].append(core.last_error_m if stepped else math.nan)
-        s["p1_Pa"].append(core.p1_Pa)
-        s["p2_Pa"].append(core.p2_Pa)
+        s["p1_Pa"].append(core.inputs.p1_Pa)
+        s["p2_Pa"].append(core.inputs.p2_Pa)
         self.state.append(int(core.state))
 
     def pair(self, *_: Any) -> None:
