@@ -19,7 +19,8 @@ from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 __all__ = ["UNIX_PATH_MAX", "Adaptation", "ControllerConfig", "CylinderGeometry", "DaemonSettings", "Disturbance",
            "DscGains", "EstimatorConfig", "GainSet", "LimitsConfig", "load_section", "load_sim_config",
            "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory",
-           "PROFILES", "parse_profile", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "StepsProfile"]
+           "PROFILES", "parse_profile", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "SequenceProfile",
+           "StepsProfile"]
 
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
 UNIX_PATH_MAX = 107
@@ -176,9 +177,17 @@ class FileProfile:
     path: str
 
 
+@dataclass(frozen=True)
+class SequenceProfile:
+    """A test sequence (hil.control.sequence: its segments joined in order, their pass criteria left to `hil test`);
+    ``path`` relative to the config file (made absolute when the file is read)."""
+
+    path: str
+
+
 #: the profile kinds of ``trajectory.profile``, by their ``kind:``
 PROFILES: dict[str, type] = {"steps": StepsProfile, "ramp": RampProfile, "multisine": MultiSineProfile,
-                             "chirp": ChirpProfile, "file": FileProfile}
+                             "chirp": ChirpProfile, "file": FileProfile, "sequence": SequenceProfile}
 
 
 def parse_profile(value: Any, file: str | Path, key: str) -> Any:
@@ -188,8 +197,8 @@ def parse_profile(value: Any, file: str | Path, key: str) -> Any:
         raise ConfigError(file, f"{key}.kind" if isinstance(value, dict) else key,
                           "a profile: kind one of " + ", ".join(PROFILES) + " (none: the sine above)", got)
     profile = build(PROFILES[value["kind"]], {k: v for k, v in value.items() if k != "kind"}, file, key)
-    if isinstance(profile, FileProfile) and not Path(profile.path).is_absolute():  # relative to its config file
-        profile = FileProfile(str((Path(file).parent / profile.path).resolve()))
+    if isinstance(profile, (FileProfile, SequenceProfile)) and not Path(profile.path).is_absolute():
+        profile = type(profile)(str((Path(file).parent / profile.path).resolve()))  # relative to its config file
     return profile
 
 

@@ -9,7 +9,7 @@ import yaml
 
 from hil.cli.main import main
 from hil.schema import ConfigError
-from hil.tools.sequence import load_sequence
+from hil.control.sequence import load_sequence
 from tests.procs import ROOT, strict_json
 
 ACCEPTANCE = ROOT / "config" / "sequences" / "acceptance.yaml"

@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
                     controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
-                    bus=args.bus, record=args.record, faults=args.faults)
+                    bus=args.bus, record=args.record, faults=args.faults,
+                    sequence=args.sequence)
     monitor = start_monitor(args) if args.monitor else None
     try:
         progress = (lambda _f: None) if monitor else Progress(f"hil demo ({args.controller}, case {args.case})")

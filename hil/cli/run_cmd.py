@@ -57,6 +57,9 @@ def add_daemon_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bus", metavar="PROFILE", help="bus profile: " + ", ".join(profile_names()) + ", or a YAML path")
     p.add_argument("--duration", type=positive(), metavar="S",
                    help="seconds of closed loop, then stop (default: until signalled)")
+    p.add_argument("--sequence", type=Path, metavar="FILE",
+                   help="follow a test sequence (config/sequences/*.yaml; `hil test --lockstep` judges it) instead of "
+                        "the config's trajectory: trajectory.profile of kind sequence")
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every frame seen or sent (.log .asc .blf .csv ...; .mf4 adds the decoded channels x, "
                         "x_d, e, u, p1, p2, state: needs vccs-hil[mf4])")
@@ -82,7 +85,8 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
     """The daemon config with the command-line overrides applied."""
     return build.daemon_config(args.config, controller=args.controller, gains=args.gains, lockstep=args.lockstep,
                                listen_only=getattr(args, "listen_only", False),
-                               control_socket=getattr(args, "control_socket", None), bus=args.bus)
+                               control_socket=getattr(args, "control_socket", None), bus=args.bus,
+                               sequence=args.sequence)
 
 
 def run(args: argparse.Namespace) -> int:

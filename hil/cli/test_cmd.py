@@ -1,14 +1,19 @@
-"""`hil test SEQUENCE.yaml`: a rig engineer's test sequence, offline, with a verdict per segment and overall."""
+"""`hil test SEQUENCE.yaml`: a rig engineer's test sequence - offline, over the bus against the emulator in lock-step,
+or judged from a recording of the daemon that followed it (on the rig) - with a verdict per segment and overall."""
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import tempfile
 from pathlib import Path
 
-from hil.cli.output import print_json
+from hil.cli.output import Progress, print_json
 from hil.config import load_sim_config
 from hil.control import LAWS
 from hil.control.profiles import Capability, check_profile
+from hil.errors import TraceError
+from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.schema import ConfigError, Raw
 
@@ -17,17 +22,25 @@ __all__ = ["add_parser", "run"]
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "test", help="run a test sequence (segments with pass criteria) offline: verdicts, JUnit XML, JSON, pictures",
-        description="Run a test sequence (hil/tools/sequence.py: holds, moves, step series, ramps, sines, chirps, "
+        "test", help="run a test sequence (segments with pass criteria) offline, in lock-step or from a recording: "
+                     "verdicts, JUnit XML, JSON, pictures",
+        description="Run a test sequence (hil/control/sequence.py: holds, moves, step series, ramps, sines, chirps, "
                     "multisines, CSV drive cycles, each with pass criteria) through the offline closed loop of "
                     "`hil sim` (the true plant of the emulator config, the daemon config's law and gains). The "
-                    "whole sequence is checked against what the cylinder can follow before it runs. Prints a "
-                    "verdict per segment and overall; --out DIR writes result.json, junit.xml and a picture "
-                    "per segment.",
+                    "whole sequence is checked against what the cylinder can follow before it runs. --lockstep runs "
+                    "it over the bus instead: the daemon (hil run --sequence) against plant-emulator, "
+                    "deterministic, its recording replayed bit-exact for the figures. --trace judges a recording of "
+                    "a daemon that followed the sequence (hil run --sequence F --record run.log, e.g. on the rig). "
+                    "Prints a verdict per segment and overall; --out DIR writes result.json, junit.xml and a "
+                    "picture per segment (with --lockstep also the recording, run.log).",
         epilog="examples:\n"
                "  hil test config/sequences/acceptance.yaml --gains tuned --out report/\n"
-               "  hil test config/sequences/acceptance.yaml --controller pid --json\n\n"
-               "exit status: 0 every criterion met, 1 a criterion failed, 2 the sequence or a config refused",
+               "  hil test config/sequences/acceptance.yaml --controller pid --json\n"
+               "  hil test config/sequences/acceptance.yaml --lockstep --gains tuned --out report/\n"
+               "  hil run --config rig.yaml --sequence config/sequences/acceptance.yaml --record run.log  # the rig\n"
+               "  hil test config/sequences/acceptance.yaml --trace run.log --out report/\n\n"
+               "exit status: 0 every criterion met, 1 a criterion failed or the run did not end clean, 2 the "
+               "sequence, a config or the recording refused",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sequence", type=Path, help="the sequence YAML")
     p.add_argument("--config", type=Path, default=DEFAULT_DAEMON_CONFIG, help="daemon YAML (default: %(default)s)")
@@ -35,14 +48,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=LAWS, help="control law (default: the config's)")
     p.add_argument("--gains", help="gain set in controller.gain_sets (default: the config's)")
     p.add_argument("--case", type=int, choices=(1, 2), default=1, help="disturbance: 1 none (default), 2 the paper's")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--lockstep", action="store_true",
+                     help="over the bus: hil run --sequence against plant-emulator in lock-step (udp_multicast in a "
+                          "private network namespace, as hil demo)")
+    how.add_argument("--trace", type=Path, metavar="FILE",
+                     help="judge a recording of hil run --sequence (its sidecar names law, gains and sequence)")
+    p.add_argument("--bus", metavar="PROFILE", help="with --lockstep: both processes' bus profile (default: the config's)")
     p.add_argument("--out", type=Path, metavar="DIR", help="write result.json, junit.xml and segment_NN_KIND.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.tools.sequence import evaluate, load_sequence
-    from hil.tools.sim import run_offline
+    from hil.control.sequence import load_sequence
+    from hil.tools.sequence import evaluate
     seq = load_sequence(args.sequence)
     sim, plant = load_sim_config(args.config, args.plant_config)
     if sim.limits is not None:
@@ -51,18 +71,33 @@ def run(args: argparse.Namespace) -> int:
             t, what, value = problem
             raise ConfigError(seq.source, "segments", f"a sequence the cylinder can follow: at t = {t:.3f} s "
                               f"({seq.profile.segment(t)}) {what}", Raw(f"{value:.4g}"))
-    rec = run_offline(sim, plant, law=args.controller, case=args.case, gains=args.gains, duration_s=seq.duration_s,
-                      profile=seq.profile)
-    segments = evaluate(seq, rec.t_s, rec.x_m, rec.xd_m)
-    result = {"sequence": seq.source, "sequence_name": seq.name, "controller": rec.controller, "gains": rec.gains,
-              "case": rec.case, "config": str(args.config), "duration_s": seq.duration_s,
-              "passed": all(s["passed"] for s in segments), "segments": segments}
+    result = {"sequence": seq.source, "sequence_name": seq.name}
+    if args.lockstep or args.trace:
+        record = args.trace or _lockstep_run(args, seq.duration_s)
+        if record is None:
+            return 1
+        try:
+            controller, gains, t_s, x_m, xd_m = _replayed(record, seq.source)
+        except TraceError as exc:
+            print(f"hil test: {exc}", file=sys.stderr)
+            return 2
+        result |= {"run": "recording" if args.trace else "lock-step", "trace": str(record), "controller": controller,
+                   "gains": gains, "case": args.case if args.lockstep else None}
+    else:
+        from hil.tools.sim import run_offline
+        rec = run_offline(sim, plant, law=args.controller, case=args.case, gains=args.gains, duration_s=seq.duration_s,
+                          profile=seq.profile)
+        t_s, x_m, xd_m = rec.t_s, rec.x_m, rec.xd_m
+        result |= {"run": "offline", "controller": rec.controller, "gains": rec.gains, "case": rec.case}
+    segments = evaluate(seq, t_s, x_m, xd_m)
+    result |= {"config": str(args.config), "duration_s": seq.duration_s, "passed": all(s["passed"] for s in segments),
+               "segments": segments}
     if args.out:
         from hil.tools.verdicts import junit_xml, write_pictures
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "result.json").write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
         (args.out / "junit.xml").write_text(junit_xml(result))
-        result["pictures"] = [str(p) for p in write_pictures(result, rec.t_s, rec.x_m, rec.xd_m, args.out)]
+        result["pictures"] = [str(p) for p in write_pictures(result, t_s, x_m, xd_m, args.out)]
     if args.json:
         print_json(result)
     else:
@@ -70,8 +105,53 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result["passed"] else 1
 
 
+def _lockstep_run(args: argparse.Namespace, duration_s: float) -> Path | None:
+    """The daemon following the sequence against the emulator in lock-step: its recording (in --out, else in a
+    folder of its own, left for a look); None (the logs and why printed) when the run did not end clean."""
+    from hil.tools.experiment import PairSpec, run_pair
+    from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
+    from hil.transport.netns import reexec_in_private_netns
+    cfg = load_daemon_config(args.config)
+    if is_ip_multicast(resolve_profile(args.bus, "--bus") if args.bus else cfg.bus) and not only_loopback():
+        reexec_in_private_netns()  # does not return
+    workdir = args.out or Path(tempfile.mkdtemp(prefix="hil-test-"))
+    spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=duration_s,
+                    controller=args.controller or cfg.controller.law, case=args.case, gains=args.gains, lockstep=True,
+                    bus=args.bus, record=workdir / "run.log", sequence=args.sequence)
+    pair = run_pair(spec, workdir, Progress(f"hil test --lockstep ({spec.controller}, case {args.case})"))
+    if pair.complete and pair.dae_status == 0 and pair.emu_status == 0 and pair.cut_at_s is None:
+        return spec.record
+    for name, text in pair.logs.items():
+        sys.stderr.write(f"--- {name} log ---\n{text}")
+    cut = ", stopped at the wall-clock limit" if pair.cut_at_s is not None else ""
+    print(f"hil test: the lock-step run did not end clean (daemon exit {pair.dae_status}, emulator exit "
+          f"{pair.emu_status}{cut}); logs above, files in {workdir}", file=sys.stderr)
+    return None
+
+
+def _replayed(record: Path, sequence: str) -> tuple[str, str, list[float], list[float], list[float]]:
+    """(law, gains, t, x, x_d) of every active control step of a recording of the sequence, replayed bit-exact as
+    `hil replay` does; a TraceError when the recording is of another reference or does not replay exactly."""
+    from hil.trace.reader import TraceStream
+    from hil.trace.replay import run_core
+    from hil.trace.settings import replay_settings
+    settings = replay_settings(record)
+    followed = settings.meta.get("sequence")
+    if followed is None or Path(followed).resolve() != Path(sequence).resolve():
+        raise TraceError(record, None, f"not a recording of hil run --sequence {sequence} (its sidecar names "
+                                       f"{followed or 'no sequence'})")
+    run = run_core(TraceStream(record), settings, keep=True)
+    mismatches = run.comparison()["mismatches"]
+    if mismatches:
+        raise TraceError(record, None, f"the replay differs from the recording in {mismatches} commands, so its "
+                                       "figures would not be the run's (`hil replay` shows where)")
+    core = run.core
+    return core.controller.name, core.cfg.controller.gains, list(core.t_s), list(core.x_m), list(core.xd_m)
+
+
 def _table(result: dict) -> str:
-    lines = [f"{result['sequence_name']}: {result['controller']} / gains {result['gains']}, case {result['case']}, "
+    case = "" if result["case"] is None else f", case {result['case']}"
+    lines = [f"{result['sequence_name']} ({result['run']}): {result['controller']} / gains {result['gains']}{case}, "
              f"{result['duration_s']:g} s"]
     for seg in result["segments"]:
         mark = "-" if not seg["criteria"] else ("pass" if seg["passed"] else "FAIL")

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.config import (ChirpProfile, ControllerConfig, FileProfile, LimitsConfig, MultiSineProfile, RampProfile,
-                        StepsProfile, Trajectory)
+                        SequenceProfile, StepsProfile, Trajectory)
 from hil.errors import ConfigError
 from hil.schema import Raw
 
@@ -265,8 +265,12 @@ def make_profile(tr: Trajectory) -> Profile:
     return _sine(tr) if tr.profile is None else profile_of(tr.profile)
 
 
-def profile_of(p: StepsProfile | RampProfile | MultiSineProfile | ChirpProfile | FileProfile) -> Profile:
+def profile_of(p: StepsProfile | RampProfile | MultiSineProfile | ChirpProfile | FileProfile | SequenceProfile) \
+        -> Profile:
     """The profile a profile section describes (one of hil.config.PROFILES)."""
+    if isinstance(p, SequenceProfile):
+        from hil.control.sequence import load_sequence  # it builds its segments with this module
+        return load_sequence(p.path).profile
     if isinstance(p, StepsProfile):
         return _steps(p)
     if isinstance(p, RampProfile):

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from hil.config import SequenceProfile
 from hil.control import make_controller
 from hil.daemon.core import DaemonCore
 from hil.process_config import DaemonConfig, load_daemon_config
@@ -21,9 +22,10 @@ __all__ = ["build_daemon", "daemon_config"]
 
 def daemon_config(path: str | Path, *, controller: str | None = None, gains: str | None = None,
                   lockstep: bool = False, listen_only: bool = False, control_socket: str | None = None,
-                  bus: str | None = None) -> DaemonConfig:
+                  bus: str | None = None, sequence: str | Path | None = None) -> DaemonConfig:
     """The daemon config of ``path`` with overrides: law, gain set (an unknown name is a ConfigError
-    naming the choices), lock-step, listen-only, operator socket, bus profile (name or YAML path)."""
+    naming the choices), lock-step, listen-only, operator socket, bus profile (name or YAML path), a test
+    sequence as the trajectory's profile (checked as the config's own profile is, before anything moves)."""
     cfg = load_daemon_config(path)
     ctl = cfg.controller
     if controller:
@@ -38,6 +40,11 @@ def daemon_config(path: str | Path, *, controller: str | None = None, gains: str
         cfg = replace(cfg, daemon=replace(cfg.daemon, control_socket=control_socket))
         for _key, expected, got in cfg.daemon.validate():
             raise ConfigError("command line", "--control-socket", expected, got)
+    if sequence is not None:
+        profile = SequenceProfile(str(Path(sequence).resolve()))
+        cfg = replace(cfg, trajectory=replace(cfg.trajectory, profile=profile))
+        for _key, expected, got in cfg.validate():
+            raise ConfigError(str(sequence), "--sequence", expected, got)
     if bus:
         cfg = cfg.with_bus(resolve_profile(bus, "--bus", "bus"), "command line", "--bus")
     return cfg

@@ -38,6 +38,7 @@ class PairSpec:
     record: Path | None = None     # the daemon's --record
     wall_limit_s: float | None = None  # stop the daemon (SIGTERM) after this long; None: see limit_s
     faults: Path | None = None     # a fault scenario for the emulator (--faults)
+    sequence: Path | None = None   # a test sequence the daemon follows (--sequence)
 
     @property
     def limit_s(self) -> float:
@@ -82,7 +83,8 @@ def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -
     dae_cmd = [sys.executable, "-m", "hil.cli.main", "run", "--config", str(spec.config),
                "--duration", str(spec.duration_s), "--summary", str(dae_json), "--controller", spec.controller,
                *(["--gains", spec.gains] if spec.gains else []),
-               *(["--record", str(spec.record.resolve())] if spec.record else []), *common]
+               *(["--record", str(spec.record.resolve())] if spec.record else []),
+               *(["--sequence", str(spec.sequence.resolve())] if spec.sequence else []), *common]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(workdir / "emulator.log", "w") as emu_log, open(workdir / "daemon.log", "w") as dae_log:
         emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=emu_log, env=env)

@@ -5,7 +5,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
-from hil.tools.sequence import CRITERIA
+from hil.control.sequence import CRITERIA
 
 __all__ = ["junit_xml", "write_pictures"]
 

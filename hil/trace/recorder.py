@@ -16,6 +16,7 @@ from typing import Any
 
 import can
 from hil import jsonout
+from hil.config import SequenceProfile
 
 __all__ = ["daemon_run_meta", "TraceRecorder", "write_meta"]
 
@@ -121,6 +122,8 @@ def daemon_run_meta(cfg: Any, *, config_path: str | Path, duration_s: float | No
         "lockstep": bool(cfg.lockstep),
         "duration_s": duration_s,               # None: ran until signalled
         "trigger": cfg.daemon.trigger,
+        #: the run's trajectory a test sequence (`--sequence`, or the config's own): its file, for the replay
+        "sequence": cfg.trajectory.profile.path if isinstance(cfg.trajectory.profile, SequenceProfile) else None,
         "config": str(config_path),
         "config_sha256": _sha256(config_path),
         "dbc_sha256": _sha256(cfg.dbc_path),

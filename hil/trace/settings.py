@@ -58,6 +58,7 @@ _META_KEYS: dict[str, tuple[Any, str]] = {
     "lockstep": (lambda v: isinstance(v, bool), "true or false"),
     "duration_s": (_is_duration, "a finite number of seconds > 0, or null"),
     "trigger": (lambda v: v in ("sensor", "timer"), "sensor or timer"),
+    "sequence": (lambda v: v is None or isinstance(v, str), "the path of a test sequence, or null"),
     "result": (lambda v: isinstance(v, dict) and all(isinstance(v.get(k, {}), dict) for k in ("steady", "total"))
                and isinstance(v.get("commands_sha256", ""), str), "the recorded run's summary (an object)"),
 }
@@ -128,7 +129,10 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
     if duration is None and sources["duration_s"] != "command line":
         sources["duration_s"] = "sidecar" if "duration_s" in meta else "none"
     trig = pick("trigger", trigger, meta.get("trigger"))
-    cfg = daemon_config(config_path, controller=law, gains=gain_set, lockstep=bool(lock))
+    sequence = meta.get("sequence")  # the run followed a test sequence (hil run --sequence)
+    if sequence is not None:
+        sources["sequence"] = "sidecar"
+    cfg = daemon_config(config_path, controller=law, gains=gain_set, lockstep=bool(lock), sequence=sequence)
     if lock is not None and bool(lock) != cfg.lockstep:
         cfg = replace(cfg, lockstep=bool(lock))
     if trig is not None and trig != cfg.daemon.trigger:
