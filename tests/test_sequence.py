@@ -1,4 +1,5 @@
-"""Test sequences (hil/tools/sequence.py) and `hil test`: segments, criteria, verdicts, JUnit XML, pictures."""
+"""Test sequences (hil/control/sequence.py, hil/tools/sequence.py) and `hil test`: segments, criteria, verdicts, JUnit
+XML, pictures; offline, in lock-step over the bus and from a recording."""
 from __future__ import annotations
 
 import json
@@ -8,9 +9,10 @@ import pytest
 import yaml
 
 from hil.cli.main import main
+from hil.daemon.build import daemon_config
 from hil.schema import ConfigError
 from hil.control.sequence import load_sequence
-from tests.procs import ROOT, strict_json
+from tests.procs import ROOT, hil, require_private_netns, strict_json
 
 ACCEPTANCE = ROOT / "config" / "sequences" / "acceptance.yaml"
 
@@ -89,3 +91,63 @@ def test_the_acceptance_sequence_passes_with_ardsc_and_fails_with_pid(tmp_path, 
     pictures = sorted(p.name for p in (tmp_path / "ardsc").glob("segment_*.png"))
     assert pictures == ["segment_01_hold.png", "segment_02_steps.png", "segment_03_move.png", "segment_04_chirp.png",
                         "segment_05_sine.png", "segment_06_file.png", "segment_07_hold.png"]
+
+
+#: a short sequence for the bus: hold, two steps, a chirp (7.3 s)
+SHORT = [{"kind": "hold", "duration_s": 0.5},
+         {"kind": "steps", "levels_m": [0.0, 0.01], "hold_s": 1.0, "transition_s": 0.3,
+          "pass": {"overshoot_pct_max": 5.0, "settling_s_max": 0.8}},
+         {"kind": "chirp", "amplitude_m": 0.0005, "f0_Hz": 1.0, "f1_Hz": 30.0, "duration_s": 4.0, "taper_s": 0.5,
+          "pass": {"bandwidth_Hz_min": 8.0}}]
+
+
+@pytest.mark.netns
+def test_a_sequence_over_the_bus_in_lockstep_is_judged_from_its_bit_exact_replay(tmp_path):
+    """hil test --lockstep: the daemon follows the sequence (hil run --sequence) against the emulator; the
+    recording judged again with --trace gives the same figures to the bit."""
+    require_private_netns()
+    seq, out = _sequence(tmp_path, SHORT, transition_s=0.5), tmp_path / "out"
+    proc = hil("test", str(seq), "--lockstep", "--out", str(out), "--json")
+    assert proc.returncode == 0, proc.stderr
+    live = strict_json(proc.stdout)
+    assert (live["run"], live["controller"], live["passed"]) == ("lock-step", "ardsc", True)
+    chirp = next(s for s in live["segments"] if s["kind"] == "chirp")
+    assert chirp["figures"]["frequency_response"]["bandwidth_Hz"] > 10.0, chirp
+    meta = json.loads((out / "run.log.meta.json").read_text())
+    assert meta["sequence"] == str(seq.resolve()) and meta["lockstep"] is True
+    again = hil("test", str(seq), "--trace", str(out / "run.log"), "--json")
+    assert again.returncode == 0, again.stderr
+    judged = strict_json(again.stdout)
+    assert judged["run"] == "recording" and judged["segments"] == live["segments"]
+
+
+def test_a_recording_of_another_reference_is_refused(capsys):
+    trace = ROOT / "tests" / "data" / "lockstep_ardsc_case1.log"
+    assert main(["test", str(ACCEPTANCE), "--trace", str(trace)]) == 2
+    err = capsys.readouterr().err
+    assert f"{trace}: not a recording of hil run --sequence {ACCEPTANCE}" in err and "names no sequence" in err
+
+
+def test_hil_run_refuses_a_sequence_the_cylinder_cannot_follow(tmp_path):
+    path = _sequence(tmp_path, [{"kind": "hold", "duration_s": 0.5},
+                                {"kind": "move", "to_m": 0.25, "duration_s": 0.2, "name": "too fast"}])
+    with pytest.raises(ConfigError) as info:
+        daemon_config(ROOT / "config" / "daemon.yaml", sequence=path)
+    assert info.value.file == str(path) and info.value.key == "--sequence"
+    assert "segment too fast" in str(info.value) and "speed" in str(info.value)
+
+
+def test_compare_runs_every_law_on_the_sequence_with_one_bode_plot(tmp_path, capsys):
+    seq, out = _sequence(tmp_path, SHORT, transition_s=0.5), tmp_path / "out"
+    assert main(["test", str(seq), "--compare", "--out", str(out), "--json"]) == 1  # PID fails: not all pass
+    result = strict_json(capsys.readouterr().out)
+    assert [r["controller"] for r in result["compare"]] == ["pid", "rc", "ardsc"]
+    assert [r["passed"] for r in result["compare"]] == [False, True, True] and result["passed"] is False
+    assert result["bode"] == str(out / "bode.png") and (out / "bode.png").stat().st_size > 10_000
+    assert all((out / law / "junit.xml").exists() for law in ("pid", "rc", "ardsc"))
+
+
+def test_compare_of_a_recording_is_refused(capsys):
+    trace = ROOT / "tests" / "data" / "lockstep_ardsc_case1.log"
+    assert main(["test", str(ACCEPTANCE), "--compare", "--trace", str(trace)]) == 2
+    assert "--compare: expected offline or --lockstep runs" in capsys.readouterr().err

@@ -7,6 +7,7 @@ import json
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from hil.cli.output import Progress, print_json
 from hil.config import load_sim_config
@@ -17,7 +18,13 @@ from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.schema import ConfigError, Raw
 
+if TYPE_CHECKING:
+    from hil.control.sequence import TestSequence
+
 __all__ = ["add_parser", "run"]
+
+#: a run's samples: time from the sequence's start (s), x (m), x_d (m)
+Series = tuple[list[float], list[float], list[float]]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -37,6 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                "  hil test config/sequences/acceptance.yaml --gains tuned --out report/\n"
                "  hil test config/sequences/acceptance.yaml --controller pid --json\n"
                "  hil test config/sequences/acceptance.yaml --lockstep --gains tuned --out report/\n"
+               "  hil test config/sequences/acceptance.yaml --compare --lockstep --out report/   # PID, RC, ARDSC\n"
                "  hil run --config rig.yaml --sequence config/sequences/acceptance.yaml --record run.log  # the rig\n"
                "  hil test config/sequences/acceptance.yaml --trace run.log --out report/\n\n"
                "exit status: 0 every criterion met, 1 a criterion failed or the run did not end clean, 2 the "
@@ -55,6 +63,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     how.add_argument("--trace", type=Path, metavar="FILE",
                      help="judge a recording of hil run --sequence (its sidecar names law, gains and sequence)")
     p.add_argument("--bus", metavar="PROFILE", help="with --lockstep: both processes' bus profile (default: the config's)")
+    p.add_argument("--compare", action="store_true",
+                   help="run it with each law (pid, rc, ardsc; offline or --lockstep): each law's report in DIR/LAW, "
+                        "the chirp's Bode plot of all three in DIR/bode.png, a verdict per law")
     p.add_argument("--out", type=Path, metavar="DIR", help="write result.json, junit.xml and segment_NN_KIND.png")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
@@ -62,7 +73,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.control.sequence import load_sequence
-    from hil.tools.sequence import evaluate
     seq = load_sequence(args.sequence)
     sim, plant = load_sim_config(args.config, args.plant_config)
     if sim.limits is not None:
@@ -71,42 +81,104 @@ def run(args: argparse.Namespace) -> int:
             t, what, value = problem
             raise ConfigError(seq.source, "segments", f"a sequence the cylinder can follow: at t = {t:.3f} s "
                               f"({seq.profile.segment(t)}) {what}", Raw(f"{value:.4g}"))
-    result = {"sequence": seq.source, "sequence_name": seq.name}
-    if args.lockstep or args.trace:
-        record = args.trace or _lockstep_run(args, seq.duration_s)
-        if record is None:
-            return 1
+    if args.compare and args.trace:
+        raise ConfigError("command line", "--compare", "offline or --lockstep runs (a recording is one law's)",
+                          Raw("--trace"))
+    judged = {}
+    for law in LAWS if args.compare else (args.controller,):
+        out = args.out / law if args.compare and args.out else args.out
         try:
-            controller, gains, t_s, x_m, xd_m = _replayed(record, seq.source)
-        except TraceError as exc:
+            one = _judged(args, seq, sim, plant, law, out)
+        except TraceError as exc:  # a recording of another reference, or one that does not replay exactly
             print(f"hil test: {exc}", file=sys.stderr)
             return 2
+        if one is None:
+            return 1
+        judged[law] = one
+    results = [result for result, _ in judged.values()]
+    if args.compare:
+        result = {"sequence": seq.source, "sequence_name": seq.name, "run": results[0]["run"], "compare": results,
+                  "passed": all(r["passed"] for r in results)}
+        if args.out:
+            result["bode"] = _bode(seq, judged, args.out / "bode.png")
+    else:
+        result = results[0]
+    if args.json:
+        print_json(result)
+    else:
+        print("\n\n".join(_table(r) for r in results))
+        if args.compare:
+            print("\n" + _comparison(result))
+    return 0 if result["passed"] else 1
+
+
+def _judged(args: argparse.Namespace, seq: TestSequence, sim: Any, plant: Any, law: str | None,
+            out: Path | None) -> tuple[dict[str, Any], Series] | None:
+    """One law's run of the sequence (offline, lock-step or the recording) with its verdicts, and its samples;
+    written to ``out`` when given.  None: the lock-step run did not end clean (said why)."""
+    from hil.tools.sequence import evaluate
+    result: dict[str, Any] = {"sequence": seq.source, "sequence_name": seq.name}
+    if args.lockstep or args.trace:
+        record = args.trace or _lockstep_run(args, law, seq.duration_s, out)
+        if record is None:
+            return None
+        controller, gains, t_s, x_m, xd_m = _replayed(record, seq.source)
         result |= {"run": "recording" if args.trace else "lock-step", "trace": str(record), "controller": controller,
                    "gains": gains, "case": args.case if args.lockstep else None}
     else:
         from hil.tools.sim import run_offline
-        rec = run_offline(sim, plant, law=args.controller, case=args.case, gains=args.gains, duration_s=seq.duration_s,
+        rec = run_offline(sim, plant, law=law, case=args.case, gains=args.gains, duration_s=seq.duration_s,
                           profile=seq.profile)
         t_s, x_m, xd_m = rec.t_s, rec.x_m, rec.xd_m
         result |= {"run": "offline", "controller": rec.controller, "gains": rec.gains, "case": rec.case}
     segments = evaluate(seq, t_s, x_m, xd_m)
     result |= {"config": str(args.config), "duration_s": seq.duration_s, "passed": all(s["passed"] for s in segments),
                "segments": segments}
-    if args.out:
+    if out:
         from hil.tools.verdicts import junit_xml, write_pictures
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "result.json").write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
-        (args.out / "junit.xml").write_text(junit_xml(result))
-        result["pictures"] = [str(p) for p in write_pictures(result, t_s, x_m, xd_m, args.out)]
-    if args.json:
-        print_json(result)
-    else:
-        print(_table(result))
-    return 0 if result["passed"] else 1
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.json").write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
+        (out / "junit.xml").write_text(junit_xml(result))
+        result["pictures"] = [str(p) for p in write_pictures(result, t_s, x_m, xd_m, out)]
+    return result, (t_s, x_m, xd_m)
 
 
-def _lockstep_run(args: argparse.Namespace, duration_s: float) -> Path | None:
-    """The daemon following the sequence against the emulator in lock-step: its recording (in --out, else in a
+def _bode(seq: TestSequence, judged: dict[str, tuple[dict[str, Any], Series]], path: Path) -> str | None:
+    """The first chirp segment's x / x_d of every law in one Bode plot; None when the sequence has no chirp."""
+    import bisect
+
+    from hil.tools.frequency import frequency_response
+    from hil.tools.plots import plot_bode
+    chirp = next((s for s in seq.segments if s.profile.band_Hz is not None), None)
+    if chirp is None:
+        return None
+    responses = {}
+    for result, (t_s, x_m, xd_m) in judged.values():
+        lo, hi = bisect.bisect_left(t_s, chirp.start_s), bisect.bisect_left(t_s, chirp.end_s)
+        responses[result["controller"]] = frequency_response(
+            [t - chirp.start_s for t in t_s[lo:hi]], xd_m[lo:hi], x_m[lo:hi], f_lo_Hz=chirp.profile.band_Hz[0],
+            f_hi_Hz=chirp.profile.band_Hz[1])
+    run = judged[next(iter(judged))][0]["run"]
+    return str(plot_bode(responses, path, title=f"closed loop x / x_d, {chirp.name} ({run})"))
+
+
+def _comparison(result: dict[str, Any]) -> str:
+    """One line per law: verdict, criteria met, and the chirp's -3 dB bandwidth."""
+    lines = [f"{result['sequence_name']} ({result['run']}), the laws side by side:"]
+    for r in result["compare"]:
+        judged = [v for s in r["segments"] for v in s["criteria"]]
+        chirp = next((s for s in r["segments"] if "frequency_response" in s["figures"]), None)
+        bw = chirp["figures"]["frequency_response"]["bandwidth_Hz"] if chirp else None
+        band = "" if chirp is None else "  bandwidth " + ("beyond the sweep" if bw is None else f"{bw:.2f} Hz")
+        lines.append(f"  {r['controller']:<6}{'PASSED' if r['passed'] else 'FAILED':<8}"
+                     f"{sum(v['passed'] for v in judged)} of {len(judged)} criteria met{band}")
+    if result.get("bode"):
+        lines.append(f"  Bode plot: {result['bode']}")
+    return "\n".join(lines)
+
+
+def _lockstep_run(args: argparse.Namespace, law: str | None, duration_s: float, out: Path | None) -> Path | None:
+    """The daemon following the sequence against the emulator in lock-step: its recording (in ``out``, else in a
     folder of its own, left for a look); None (the logs and why printed) when the run did not end clean."""
     from hil.tools.experiment import PairSpec, run_pair
     from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
@@ -114,9 +186,9 @@ def _lockstep_run(args: argparse.Namespace, duration_s: float) -> Path | None:
     cfg = load_daemon_config(args.config)
     if is_ip_multicast(resolve_profile(args.bus, "--bus") if args.bus else cfg.bus) and not only_loopback():
         reexec_in_private_netns()  # does not return
-    workdir = args.out or Path(tempfile.mkdtemp(prefix="hil-test-"))
+    workdir = out or Path(tempfile.mkdtemp(prefix="hil-test-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=duration_s,
-                    controller=args.controller or cfg.controller.law, case=args.case, gains=args.gains, lockstep=True,
+                    controller=law or cfg.controller.law, case=args.case, gains=args.gains, lockstep=True,
                     bus=args.bus, record=workdir / "run.log", sequence=args.sequence)
     pair = run_pair(spec, workdir, Progress(f"hil test --lockstep ({spec.controller}, case {args.case})"))
     if pair.complete and pair.dae_status == 0 and pair.emu_status == 0 and pair.cut_at_s is None:

@@ -112,6 +112,12 @@ def plot_bode(responses: dict[str, FrequencyResponse], path: str | Path, *, titl
     mag.set_ylabel("|x / x_d| [dB]")
     ph.set_ylabel("phase [deg]")
     ph.set_xlabel("frequency [Hz]")
+    # a law that does not follow the sweep (an unwrapped phase running to thousands of degrees) must not squash the
+    # others: the view holds a loop's phase range, what lies beyond it runs off the axes
+    lo, hi = ph.get_ylim()
+    ph.set_ylim(max(lo, -450.0), min(hi, 90.0))
+    lo, hi = mag.get_ylim()
+    mag.set_ylim(max(lo, -40.0), min(hi, 20.0))
     mag.legend(fontsize=8)
     mag.set_title(title)
     for a in (mag, ph):
