@@ -107,6 +107,17 @@ controller:
         eps3_N2_per_s: 1.0e5
         disturbance_bound_m_s2: 0.2
       ardsc: *tuned_dsc
+  # gains a person may change on the running daemon (hil ctl list / get / set), each within [min, max]; a
+  # change ramps in over ramp_s while active (no jump in the command) and is recorded (replay follows it)
+  tuning:
+    ramp_s: 0.5
+    parameters:
+      law.kp_V_per_m: {min: 0.0, max: 2000.0}
+      law.ki_V_per_m_s: {min: 0.0, max: 10000.0}
+      law.kd_V_s_per_m: {min: 0.0, max: 200.0}
+      law.k1_per_s: {min: 5.0, max: 100.0}
+      law.k2_per_s: {min: 5.0, max: 100.0}
+      law.k3_m_per_s_sqrtPa: {min: 0.001, max: 0.05}
 
 # x_d(t) of eq (35): 0.3 sin(0.4*pi*t) m.
 trajectory:

@@ -9,17 +9,18 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterator, Literal
 
-from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, between, build, check, load_yaml
+from hil.schema import NON_NEGATIVE, POSITIVE, ConfigError, Raw, between, build, check, load_yaml
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 
 __all__ = ["UNIX_PATH_MAX", "Adaptation", "ControllerConfig", "CylinderGeometry", "DaemonSettings", "Disturbance",
            "DscGains", "EstimatorConfig", "GainSet", "LimitsConfig", "load_section", "load_sim_config",
            "PidGains", "PlantParams", "PlantSection", "Problems", "RealtimeConfig", "SimSection", "Trajectory",
-           "PROFILES", "parse_profile", "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "SequenceProfile",
+           "PROFILES", "parse_profile", "TUNABLE_NAMES", "TunableRange", "Tuning",
+           "ChirpProfile", "FileProfile", "MultiSineProfile", "RampProfile", "SequenceProfile",
            "StepsProfile"]
 
 #: longest AF_UNIX socket path in bytes (sun_path is 108 bytes with the terminating NUL)
@@ -238,6 +239,36 @@ class DscGains:
 
 
 @dataclass(frozen=True)
+class TunableRange:
+    """What `hil ctl set` accepts for one parameter: a value in [min, max], in the parameter's own unit."""
+
+    min: float
+    max: float
+
+    def validate(self) -> Problems:
+        if not self.min < self.max:
+            yield "max", f"a bound above min ({self.min:g})", self.max
+
+
+#: the names `controller.tuning.parameters` may hold: ``law.`` and a gain of one of the laws
+TUNABLE_NAMES = tuple(f"law.{f.name}" for cls in (PidGains, DscGains) for f in fields(cls))
+
+
+@dataclass(frozen=True)
+class Tuning:
+    """The gains `hil ctl set` may change on a running daemon, each within its range; a change is ramped in over
+    ``ramp_s`` from the value in force, so the command does not jump (hil.daemon.tuning)."""
+
+    ramp_s: float = check(POSITIVE, default=0.5)
+    parameters: dict[str, TunableRange] = field(default_factory=dict)
+
+    def validate(self) -> Problems:
+        for name in self.parameters:
+            if name not in TUNABLE_NAMES:
+                yield f"parameters.{name}", "a gain of a law: " + ", ".join(TUNABLE_NAMES), Raw("an unknown name")
+
+
+@dataclass(frozen=True)
 class GainSet:
     pid: PidGains
     rc: DscGains
@@ -270,6 +301,7 @@ class ControllerConfig:
     geometry: CylinderGeometry
     adaptation: Adaptation
     gain_sets: dict[str, GainSet]
+    tuning: Tuning = field(default_factory=Tuning)
 
     def validate(self) -> Problems:
         if self.gains not in self.gain_sets:

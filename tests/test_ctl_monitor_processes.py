@@ -12,6 +12,7 @@ import signal
 import stat
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,9 @@ import yaml
 
 from hil.cli.ctl_cmd import request
 from hil.resources import DEFAULT_DAEMON_CONFIG
-from hil.trace.reader import read_trace
+from hil.trace.reader import TraceStream, read_trace
+from hil.trace.replay import run_core
+from hil.trace.settings import replay_settings
 from tests.procs import hil, require_private_netns, start
 
 pytestmark = pytest.mark.netns
@@ -66,9 +69,9 @@ class Pair:
         proc = hil("ctl", "--socket", str(self.sock), "--json", *args, timeout=60)
         return proc.returncode, json.loads(proc.stdout) if proc.stdout.strip() else {}, proc.stderr
 
-    def ask(self, command: str) -> dict:
+    def ask(self, command: str, **arguments: object) -> dict:
         """The same request through hil ctl's client function, in this process (quicker than a process)."""
-        return request(str(self.sock), command, timeout_s=30.0)
+        return request(str(self.sock), command, timeout_s=30.0, **arguments)
 
     def status_until(self, ok, timeout_s: float = 30.0) -> dict:
         end = time.monotonic() + timeout_s
@@ -210,3 +213,55 @@ def test_listen_only_daemon_sends_zero_frames_counted_by_another_process(tmp_pat
     assert not [f for f in trace.frames if f.arbitration_id in (0x100, 0x210)]  # ValveCommand, ControllerStatus
     daemon = json.loads(pair.dae_json.read_text())
     assert daemon["frames"]["sent"] == {} and daemon["suppressed"] > 0
+
+
+def test_a_gain_tuned_live_ramps_in_without_a_jump_and_the_replay_follows_it(tmp_path):
+    """hil ctl set on a running lock-step daemon: refused outside the config's range or for a gain it does not mark
+    tunable; accepted, ramped in over controller.tuning.ramp_s, shown by get, list and status, and logged in the
+    recording's sidecar at its control step, so that hil replay computes the same commands bit for bit."""
+    record = tmp_path / "run.log"
+    pair = Pair(tmp_path, _config(tmp_path), "--lockstep", "--duration", "20", "--record", str(record))
+    try:
+        code, listing, _ = pair.ctl("list")
+        assert code == 0 and listing["ramp_s"] == 0.5 and listing["changes"] == []
+        assert listing["parameters"]["law.k1_per_s"] == {"value": 20.0, "min": 5.0, "max": 100.0, "ramping_to": None}
+        assert "law.kp_V_per_m" not in listing["parameters"]  # PID's gain, not ARDSC's
+        code, reply, err = pair.ctl("set", "law.k1_per_s", "500")
+        assert code == 1 and "law.k1_per_s = 500 is outside its range [5, 100]" in reply["reason"] and "refused" in err
+        code, reply, _ = pair.ctl("set", "law.tau2_s", "0.02")
+        assert code == 1 and "'law.tau2_s' is not tunable in this daemon (ardsc)" in reply["reason"]
+        bad = pair.ask("set", name="law.k1_per_s")  # a request without its value: the socket refuses it
+        assert not bad["ok"] and 'expected {"cmd": "set", "name": ..., "value": ...}' in bad["reason"]
+        pair.status_until(lambda s: s["state"] == "active" and s["counts"]["sent"]["ValveCommand"] > 1000)
+        code, reply, _ = pair.ctl("set", "law.k1_per_s", "50")
+        assert code == 0 and "ramped over 0.5 s from 20" in reply["message"], reply
+        status = pair.status_until(lambda s: s["tuning"]["gains"]["law.k1_per_s"] == 50.0)
+        assert status["tuning"]["changes"] == 1 and status["auto_start"] is True  # tuning takes no control over
+        code, got, _ = pair.ctl("get", "law.k1_per_s")
+        assert code == 0 and (got["value"], got["ramping_to"]) == (50.0, None)
+        assert pair.dae.wait(120) == 0
+        pair.emu.send_signal(signal.SIGTERM)
+        pair.emu.wait(30)
+    finally:
+        pair.kill()
+    meta = json.loads(record.with_name(record.name + ".meta.json").read_text())
+    (change,) = meta["tuning"]
+    assert (change["name"], change["value"], change["ramp"]) == ("law.k1_per_s", 50.0, True) and change["step"] > 1000
+    settings = replay_settings(record)
+    followed = run_core(TraceStream(record), settings, keep=True)
+    assert followed.comparison()["mismatches"] == 0 and followed.core.controller.gains.k1_per_s == 50.0
+    # without the change the replay parts from the recording from that step on: the change took effect, smoothly
+    untuned = run_core(TraceStream(record), replace(settings, tuning=[]), keep=True)
+    assert untuned.comparison()["mismatches"] > 1000
+    step, u_tuned, u_untuned = change["step"], followed.core.u_V, untuned.core.u_V
+    assert u_tuned[:step] == u_untuned[:step]
+    apart = max(abs(a - b) for a, b in zip(u_tuned[step:], u_untuned[step:]))
+
+    def steepest(u: list[float]) -> float:  # the largest step-to-step change of the command around the change
+        return max(abs(u[k + 1] - u[k]) for k in range(step - 5, step + 50))
+    print(f"command step-to-step around the change: {steepest(u_tuned) * 1e3:.3f} mV tuned, "
+          f"{steepest(u_untuned) * 1e3:.3f} mV untuned; the two runs up to {apart * 1e3:.3f} mV apart")
+    # no jump: the command moves no faster than the untuned one did; the same change applied at once jumps
+    instant = run_core(TraceStream(record), replace(settings, tuning=[{**change, "ramp": False}]), keep=True).core.u_V
+    print(f"applied at once instead: {steepest(instant) * 1e3:.3f} mV")
+    assert steepest(u_tuned) <= 1.5 * steepest(u_untuned) < 0.1 * steepest(instant) and apart > steepest(u_untuned)

@@ -23,7 +23,7 @@ from hil.codec import Codec
 from hil.process_config import load_daemon_config
 from hil.daemon.operator_socket import ControlError, ControlServer, Request
 from hil.daemon.lifecycle import State
-from hil.daemon.operator import COMMANDS
+from hil.daemon.operator import ARGUMENTS, COMMANDS
 from hil.daemon.runner import BusRunner
 from hil.control.reference import StopRamp
 from tests.inproc import run_inproc
@@ -78,7 +78,7 @@ def test_socket_is_0660_whatever_the_umask_and_removed_on_close(tmp_path):
 def test_requests_reach_the_loop_and_replies_come_back(tmp_path):
     import threading
 
-    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS)
+    server = ControlServer(tmp_path / "ctl.sock", commands=COMMANDS, arguments=ARGUMENTS)
     try:
         loop = threading.Thread(target=_serve_one, args=(server, {"ok": True, "cmd": "arm", "state": "inactive"}))
         loop.start()
@@ -88,7 +88,11 @@ def test_requests_reach_the_loop_and_replies_come_back(tmp_path):
             sock.connect(str(server.path))
             stream = sock.makefile("rwb")
             for line, expected in ((b"nonsense\n", "not JSON"), (b'{"cmd": "fly"}\n', 'unknown command "fly"'),
-                                   (b'{"cmd": "arm", "force": true}\n', 'expected {"cmd": NAME}')):
+                                   (b'{"cmd": "arm", "force": true}\n', 'expected {"cmd": "arm"} with no other key'),
+                                   (b'{"cmd": "set", "name": "law.k1_per_s"}\n',
+                                    'expected {"cmd": "set", "name": ..., "value": ...} with no other key'),
+                                   (b'{"cmd": "get", "name": ["law"]}\n', '"name": a parameter name (a string)'),
+                                   (b'{"cmd": ["status"]}\n', 'unknown command ["status"]')):
                 stream.write(line)
                 stream.flush()
                 reply = json.loads(stream.readline())

@@ -15,7 +15,7 @@ from typing import Any
 from hil import jsonout
 from hil.cli.output import positive
 from hil.daemon.operator_socket import DEFAULT_CONTROL_SOCKET
-from hil.daemon.operator import COMMANDS
+from hil.daemon.operator import ARGUMENTS, COMMANDS
 
 __all__ = ["EPILOG", "EXIT_NO_DAEMON", "EXIT_OK", "EXIT_REFUSED", "add_parser", "readable", "request", "run"]
 
@@ -29,10 +29,17 @@ commands:
   stop     the reference comes to rest over daemon.stop_ramp_s, then zero valve, inactive, disarmed
   estop    latch fault operator_estop: zero command at once (any state)
   reset    leave a latched fault for inactive, disarmed
+  list     the gains controller.tuning marks tunable: value in force, range, changes so far
+  get NAME one of them
+  set NAME VALUE
+           change it from the next control step (ramped over controller.tuning.ramp_s while active,
+           so the command does not jump; refused outside its range); recorded, so replay follows
 
 examples:
   hil ctl status
   hil ctl arm && hil ctl start
+  hil ctl list
+  hil ctl set law.k1_per_s 40
   hil ctl --socket /tmp/hil.sock stop
   hil ctl status --json | jq .position_mm
 
@@ -42,11 +49,13 @@ exit status: 0 done, 1 refused (reason on stderr), 2 no daemon at the socket
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("ctl", help="operator control of a running daemon: status, arm, start, stop, estop, reset",
+    p = sub.add_parser("ctl", help="operator control of a running daemon: status, arm, start, stop, estop, reset, "
+                                   "list, get, set (gains tuned live)",
                        description="Send one operator command to a running `hil run` over its control socket "
                                    "and print the daemon's reply.",
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("cmd", choices=COMMANDS, metavar="COMMAND", help=" | ".join(COMMANDS))
+    p.add_argument("arguments", nargs="*", metavar="ARG", help="get: NAME; set: NAME VALUE")
     p.add_argument("--socket", default=DEFAULT_CONTROL_SOCKET, metavar="PATH",
                    help="the daemon's control socket (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print the daemon's reply as it came (one JSON object)")
@@ -54,8 +63,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
-    """Send one command to the daemon at ``path``; its reply. OSError when nobody listens or answers."""
+def request(path: str, command: str, timeout_s: float = 5.0, **arguments: Any) -> dict[str, Any]:
+    """Send one command (with its arguments, hil.daemon.operator.ARGUMENTS) to the daemon at ``path``; its reply.
+    OSError when nobody listens or answers."""
     end = time.monotonic() + timeout_s
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
         sock.settimeout(timeout_s)
@@ -68,7 +78,7 @@ def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
                     raise TimeoutError("the daemon's listen backlog stayed full") from None
                 time.sleep(0.005)
         try:
-            sock.sendall(json.dumps({"cmd": command}).encode() + b"\n")
+            sock.sendall(json.dumps({"cmd": command, **arguments}).encode() + b"\n")
         except BrokenPipeError:
             pass  # refused at once (busy): the daemon's reason is already in this socket's receive buffer
         with sock.makefile("rb") as stream:
@@ -78,9 +88,26 @@ def request(path: str, command: str, timeout_s: float = 5.0) -> dict[str, Any]:
     return json.loads(line)
 
 
+def _arguments(command: str, given: list[str]) -> dict[str, Any]:
+    """The command's arguments from the command line (a value as a number); SystemExit with usage otherwise."""
+    names = ARGUMENTS.get(command, ())
+    if len(given) != len(names):
+        shown = " ".join(n.upper() for n in names)
+        raise SystemExit(f"hil ctl {command}: expected {'no arguments' if not names else shown}, got "
+                         f"{' '.join(given) or 'none'} (hil ctl --help)")
+    out: dict[str, Any] = dict(zip(names, given))
+    if "value" in out:
+        try:
+            out["value"] = float(out["value"])
+        except ValueError:
+            raise SystemExit(f"hil ctl set: VALUE must be a number, got {out['value']!r}") from None
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    arguments = _arguments(args.cmd, args.arguments)
     try:
-        reply = request(args.socket, args.cmd, args.timeout)
+        reply = request(args.socket, args.cmd, args.timeout, **arguments)
     except PermissionError:
         print(f"hil ctl: permission denied on {args.socket}: the socket is mode 0660, so this user needs to be its "
               "owner or in its group (deploy/README.md)", file=sys.stderr)
@@ -117,7 +144,19 @@ def readable(reply: dict[str, Any]) -> str:
         lines.append(reply["message"])
     if reply.get("cmd") == "status" and reply.get("ok"):
         lines += _status_lines(reply)
+    if reply.get("cmd") == "list" and reply.get("ok"):
+        lines += [_gain_line(name, g) for name, g in reply["parameters"].items()] or \
+            ["no tunable gains (controller.tuning.parameters)"]
+        lines += [f"changed at control step {c['step']}: {c['name']} -> {c['value']:g}"
+                  + (" (ramped)" if c["ramp"] else "") for c in reply["changes"]]
+    if reply.get("cmd") == "get" and reply.get("ok"):
+        lines.append(_gain_line(reply["name"], reply))
     return "\n".join(lines)
+
+
+def _gain_line(name: str, g: dict[str, Any]) -> str:
+    ramp = f", ramping to {g['ramping_to']:g}" if g.get("ramping_to") is not None else ""
+    return f"{name} = {g['value']:g} (range {g['min']:g} .. {g['max']:g}{ramp})"
 
 
 def _status_lines(r: dict[str, Any]) -> list[str]:
@@ -136,6 +175,10 @@ def _status_lines(r: dict[str, Any]) -> list[str]:
                  + "; sent " + (", ".join(f"{n} {k}" for n, k in c["sent"].items()) or "nothing"))
     lines.append(f"rejected {', '.join(f'{n} {k}' for n, k in c['rejected'].items()) or 'none'}; overruns "
                  f"{c['overruns']}, missed samples {c['missed_samples']}, tx errors {c['tx_errors']}")
+    tuning = r.get("tuning") or {}
+    if tuning.get("gains"):
+        lines.append("tunable gains: " + ", ".join(f"{n} {v:g}" for n, v in tuning["gains"].items())
+                     + f" ({tuning['changes']} changed live)")
     lines.append(f"auto start {'on' if r['auto_start'] else 'off'}, listen-only {'on' if r['listen_only'] else 'off'}, "
                  f"up {r['uptime_s']:.1f} s, faults so far {len(r['faults'])}")
     return lines

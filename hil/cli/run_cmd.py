@@ -14,7 +14,7 @@ from hil.process_config import DaemonConfig
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.control import LAWS
 from hil.daemon.operator_socket import ControlError, ControlServer
-from hil.daemon.operator import COMMANDS
+from hil.daemon.operator import ARGUMENTS, COMMANDS
 from hil.daemon.runner import BusRunner
 from hil.daemon import build
 from hil.realtime import apply_realtime, freeze_gc
@@ -105,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     realtime = apply_realtime(cfg.daemon.realtime)
     realtime["gc_frozen"] = freeze_gc(cfg.daemon.realtime)
     try:  # before the bus: a second daemon must not touch the bus at all
-        control = ControlServer(cfg.daemon.control_socket, commands=COMMANDS) if cfg.daemon.control_socket else None
+        control = ControlServer(cfg.daemon.control_socket, commands=COMMANDS, arguments=ARGUMENTS) \
+            if cfg.daemon.control_socket else None
     except ControlError as exc:
         print(f"hil run: refusing to start: {exc}", file=sys.stderr)
         return 2

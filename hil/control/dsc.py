@@ -57,19 +57,26 @@ class DscController(Controller):
         super().__init__(period_s=period_s, u_max_V=u_max_V)
         self.name = "ardsc" if adaptive else "rc"
         self.gains, self.geometry, self.adaptation, self.adaptive = gains, geometry, adaptation, adaptive
-        g, geo = gains, geometry
+        geo = geometry
         lo, hi = adaptation.theta_min, adaptation.theta_max
         self._constants = array([
-            g.k1_per_s, g.k2_per_s, g.k3_m_per_s_sqrtPa, g.tau2_s, g.tau3_s, g.eps2_m2_per_s3, g.eps3_N2_per_s,
-            g.disturbance_bound_m_s2, geo.area_cap_m2, geo.area_rod_m2, geo.supply_pressure_Pa,
-            geo.volume_offset_m, geo.volume_cap_0_m3, geo.volume_rod_0_m3,
-            math.exp(-period_s / g.tau2_s), math.exp(-period_s / g.tau3_s),
+            *[0.0] * 8, geo.area_cap_m2, geo.area_rod_m2, geo.supply_pressure_Pa,
+            geo.volume_offset_m, geo.volume_cap_0_m3, geo.volume_rod_0_m3, 0.0, 0.0,
             *(b - a for a, b in zip(lo, hi)), *adaptation.gamma, *lo, *hi,
             period_s, 1.0 if adaptive else 0.0, u_max_V])
+        self._gains_changed()
         self._state = array([0.0] * 9)
         self.reset()
         _step(array([*adaptation.theta_initial, 0.0, 0.0, 0.0]), self._constants, 0.0, 0.0, 1.0e6, 1.0e6, 0.0,
               0.0)  # compile (or load the cached code) now, not in the first control period
+
+    def _gains_changed(self) -> None:
+        """The gains' entries of the constant array, and the filters' decay per period from tau2, tau3."""
+        g, c = self.gains, self._constants
+        for i, value in enumerate((g.k1_per_s, g.k2_per_s, g.k3_m_per_s_sqrtPa, g.tau2_s, g.tau3_s, g.eps2_m2_per_s3,
+                                   g.eps3_N2_per_s, g.disturbance_bound_m_s2)):
+            c[C_K1 + i] = value
+        c[C_DECAY2], c[C_DECAY3] = math.exp(-self.period_s / g.tau2_s), math.exp(-self.period_s / g.tau3_s)
 
     def reset(self) -> None:
         st = self._state

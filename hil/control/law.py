@@ -5,7 +5,9 @@ vectors of six, and the step runs 1000 times a second in the daemon.
 """
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
+from typing import Any
 
 __all__ = ["Controller"]
 
@@ -14,6 +16,7 @@ class Controller(ABC):
     """A control law: measurement and reference in, valve command (V) out."""
 
     name: str = ""
+    gains: Any  # the law's gains, a frozen dataclass of hil.config (PidGains, DscGains)
 
     def __init__(self, *, period_s: float, u_max_V: float) -> None:
         if period_s <= 0 or u_max_V <= 0:
@@ -37,6 +40,21 @@ class Controller(ABC):
     def theta_hat(self) -> tuple[float, ...]:
         """Current parameter estimates of eq (6); empty for laws that have none."""
         return ()
+
+    @property
+    def parameters(self) -> dict[str, float]:
+        """The gains in force, by field name (each carries its unit in the name)."""
+        return dataclasses.asdict(self.gains)
+
+    def set_parameter(self, name: str, value: float) -> None:
+        """Change one gain from the next step on (the internal state is kept: hil.daemon.tuning ramps a change)."""
+        if name not in self.parameters:
+            raise KeyError(f"{self.name} has no gain {name!r}: one of {', '.join(self.parameters)}")
+        self.gains = dataclasses.replace(self.gains, **{name: value})
+        self._gains_changed()
+
+    def _gains_changed(self) -> None:
+        """Hook: a law that keeps derived constants of its gains recomputes them here."""
 
     def saturate(self, u_V: float) -> float:
         u_max = self.u_max_V

@@ -22,6 +22,7 @@ from hil.daemon.lifecycle import FaultCode, Lifecycle, State
 from hil.daemon.output import CommandOutput
 from hil.daemon.supervisor import Fault, Supervisor
 from hil.daemon.timebase import EncoderTimebase
+from hil.daemon.tuning import Tuner
 from hil.metrics import TrackingRecord
 from hil.codec.binding import SignalBinding
 from hil.codec.signals import SignalMap
@@ -69,6 +70,7 @@ class DaemonCore:
         geo = cfg.controller.geometry
         self._a1, self._a2 = geo.area_cap_m2, geo.area_rod_m2
         self.estimator = VelocityEstimator.for_config(cfg.controller, cfg.estimator)
+        self.tuner = Tuner(cfg.controller.tuning, controller)  # gains changed live (hil ctl set), logged per step
         #: the reference's profile (trajectory.profile, else eq (35)), and the positions it spans (an operator
         #: stop rests inside them)
         self.profile = make_profile(cfg.trajectory)
@@ -354,6 +356,8 @@ class DaemonCore:
                 self.activate(x)
                 self.active_since_s = now_s
                 steps, state = 0, State.ACTIVE
+        if self.tuner.busy:
+            self.tuner.on_step(self.samples_active, state is State.ACTIVE)
         if state is State.ACTIVE:
             if steps > 1:
                 step_through_gap(self.controller.step, self.reference.sample, (self._x_law_m, self._v_law_m_s),

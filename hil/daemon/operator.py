@@ -13,9 +13,12 @@ command, and a ``message`` (done) or a ``reason`` (refused, nothing changed).
   valve is zeroed and the daemon is inactive and disarmed.
 - ``estop``: any state: latch ``operator_estop``, zero command at once.
 - ``reset``: fault -> inactive, disarmed; refused when not in fault.
+- ``list``, ``get NAME``, ``set NAME VALUE``: the gains ``controller.tuning``
+  marks tunable, with their ranges; a set is checked and applied from the next
+  control step (hil.daemon.tuning).
 
-Any command but ``status`` ends ``daemon.auto_start`` for the rest of the
-run: once an operator has taken over, only an operator starts the loop.
+Any of arm, start, stop, estop and reset ends ``daemon.auto_start`` for the rest
+of the run: once an operator has taken over, only an operator starts the loop.
 """
 from __future__ import annotations
 
@@ -30,9 +33,13 @@ from hil.errors import Refused
 if TYPE_CHECKING:
     from hil.daemon.core import DaemonCore
 
-__all__ = ["COMMANDS", "Operator"]
+__all__ = ["ARGUMENTS", "COMMANDS", "OBSERVING", "Operator"]
 
-COMMANDS = ("status", "arm", "start", "stop", "estop", "reset")
+COMMANDS = ("status", "arm", "start", "stop", "estop", "reset", "list", "get", "set")
+#: the keys each command takes beside "cmd" (the socket refuses others): the gain's name, and its new value
+ARGUMENTS: dict[str, tuple[str, ...]] = {"get": ("name",), "set": ("name", "value")}
+#: commands that leave the lifecycle to itself (daemon.auto_start stays as it is)
+OBSERVING = ("status", "list", "get", "set")
 
 
 class Operator:
@@ -42,17 +49,17 @@ class Operator:
         self.core = core
         self.bus_counts = bus_counts  # what the loop counts on the bus (sent, suppressed, errors), for status
 
-    def apply(self, command: str, now_s: float) -> dict[str, Any]:
-        """Apply one command (a name in COMMANDS) at loop time ``now_s``; the reply to send."""
-        if command != "status":
+    def apply(self, command: str, now_s: float, arguments: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Apply one command (a name in COMMANDS, with its ARGUMENTS) at loop time ``now_s``; the reply to send."""
+        if command not in OBSERVING:
             self.core.operator_takes_over()
         try:
-            message = getattr(self, "_" + command)(now_s)
+            message = getattr(self, "_" + command)(now_s, **(arguments or {}))
         except Refused as refusal:
             return {**self._head(command, False), "reason": str(refusal)}
         reply = self._head(command, True)
-        if command == "status":
-            reply.update(self._status(now_s))
+        if isinstance(message, dict):
+            reply.update(message)
         else:
             reply["message"] = message
         return reply
@@ -62,6 +69,19 @@ class Operator:
         snapshot = self.core.snapshot(now_s)
         snapshot["counts"].update(self.bus_counts())
         return snapshot
+
+    def _list(self, _now_s: float) -> dict[str, Any]:
+        tuner = self.core.tuner
+        return {"parameters": tuner.values(), "ramp_s": tuner.ramp_s, "changes": list(tuner.log)}
+
+    def _get(self, _now_s: float, name: str) -> dict[str, Any]:
+        values = self.core.tuner.values()
+        if name not in values:
+            raise Refused(f"{name!r} is not tunable in this daemon: tunable are {', '.join(values) or 'none'}")
+        return {"name": name, **values[name]}
+
+    def _set(self, _now_s: float, name: str, value: Any) -> str:
+        return self.core.tuner.request(name, value, ramp=self.core.state is State.ACTIVE)
 
     def _arm(self, _now_s: float) -> str:
         self._refuse_listen_only("armed")

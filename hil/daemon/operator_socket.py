@@ -20,7 +20,8 @@ its reply tells what the loop really did.  A request the loop has not taken
 when its client's wait ends (``reply_timeout_s``) is withdrawn: it is never
 applied later, when nobody is waiting for it.
 
-Protocol: ``{"cmd": "start"}`` in, a JSON object out on one line, e.g.
+Protocol: ``{"cmd": "start"}`` in (a command with arguments carries them as keys of its own, e.g.
+``{"cmd": "set", "name": "law.k1_per_s", "value": 40}``), a JSON object out on one line, e.g.
 ``{"ok": false, "cmd": "start", "state": "inactive", "reason": "not armed: ..."}``.
 A connection may send several requests.  There is no network listener.
 
@@ -40,7 +41,7 @@ import stat
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -72,10 +73,11 @@ THREAD_STACK_BYTES = 512 * 1024
 class Request:
     """One checked request on its way to the control loop, and the loop's reply on its way back."""
 
-    __slots__ = ("command", "reply", "_done", "_lock", "_state")
+    __slots__ = ("command", "arguments", "reply", "_done", "_lock", "_state")
 
-    def __init__(self, command: str) -> None:
+    def __init__(self, command: str, arguments: dict[str, Any] | None = None) -> None:
         self.command = command
+        self.arguments = arguments or {}  # the command's own keys (hil.daemon.operator.ARGUMENTS), checked
         self.reply: dict[str, Any] | None = None
         self._done = threading.Event()
         self._lock = threading.Lock()
@@ -128,9 +130,11 @@ class ControlServer:
     """Listens on ``path``; the control loop pops ``requests`` and answers each one."""
 
     def __init__(self, path: str | Path, *, commands: Collection[str], reply_timeout_s: float = 2.0,
-                 client_timeout_s: float = 10.0) -> None:
+                 client_timeout_s: float = 10.0, arguments: Mapping[str, tuple[str, ...]] | None = None) -> None:
         self.path = Path(path)
         self.commands = tuple(commands)
+        #: command -> the keys it takes beside "cmd" (a gain's name, a value): present, all of them, nothing else
+        self.arguments = dict(arguments or {})
         self.reply_timeout_s = reply_timeout_s
         self.client_timeout_s = client_timeout_s
         #: filled by the socket thread, emptied by the control loop (deque append/popleft are thread-safe)
@@ -249,13 +253,21 @@ class ControlServer:
             obj = json.loads(line)
         except (ValueError, RecursionError):
             return {"ok": False, "reason": 'not JSON: send one object per line, e.g. {"cmd": "status"}'}
-        if not isinstance(obj, dict) or set(obj) != {"cmd"}:
+        if not isinstance(obj, dict) or "cmd" not in obj:
             return {"ok": False, "reason": 'expected {"cmd": NAME} with no other key, got ' + json.dumps(obj)[:200]}
         command = obj["cmd"]
-        if command not in self.commands:
+        if not isinstance(command, str) or command not in self.commands:
             return {"ok": False, "reason": f"unknown command {json.dumps(command)[:100]}: one of "
                                           + ", ".join(self.commands)}
-        request = Request(command)
+        wanted = self.arguments.get(command, ())
+        if set(obj) != {"cmd", *wanted}:
+            keys = "".join(f', "{k}": ...' for k in wanted)
+            return {"ok": False, "reason": f'expected {{"cmd": "{command}"{keys}}} with no other key, got '
+                                          + json.dumps(obj)[:200]}
+        if "name" in wanted and not isinstance(obj["name"], str):
+            return {"ok": False, "cmd": command, "reason": f'"name": a parameter name (a string), got '
+                                                          f"{json.dumps(obj['name'])[:100]}"}
+        request = Request(command, {k: obj[k] for k in wanted})
         self.requests.append(request)
         reply = request.wait(self.reply_timeout_s, gone)
         if reply is None:

@@ -317,7 +317,7 @@ class BusRunner:
 
     def _serve(self, request: Request, now: float) -> None:
         """Apply one operator command; a valve it disabled gets its zero command now."""
-        reply = self.operator.apply(request.command, now)
+        reply = self.operator.apply(request.command, now, request.arguments)
         core = self.core
         if core.output.enabled and not core.lifecycle.commanding:
             self._send(core.command_frame(0.0, now), None)

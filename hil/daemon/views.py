@@ -42,6 +42,7 @@ def snapshot(core: DaemonCore, now_s: float) -> dict:
         "enabled": out.enabled,
         "spool_feedback_V": inp.spool_feedback_V,
         "uptime_s": round(now_s - core.start_s, 3),
+        "tuning": {"gains": {n: g["value"] for n, g in core.tuner.values().items()}, "changes": len(core.tuner.log)},
         "counts": {"received": dict(core.codec.accepted), "rejected": core.codec.rejected_counts(),
                    "overruns": core.overruns, "missed_samples": core.missed_samples},
     }
@@ -90,6 +91,7 @@ def summary(core: DaemonCore) -> dict:
         "overruns": core.overruns,
         "deadline_misses": core.deadline_misses,
         "late_commands": core.late_commands,
+        "tuning": list(core.tuner.log),  # the gains changed live: the sidecar carries them for the replay
     }
 
 

@@ -124,6 +124,7 @@ def daemon_run_meta(cfg: Any, *, config_path: str | Path, duration_s: float | No
         "trigger": cfg.daemon.trigger,
         #: the run's trajectory a test sequence (`--sequence`, or the config's own): its file, for the replay
         "sequence": cfg.trajectory.profile.path if isinstance(cfg.trajectory.profile, SequenceProfile) else None,
+        "tuning": summary.get("tuning") or [],  # gains changed live (hil ctl set): replay applies each at its step
         "config": str(config_path),
         "config_sha256": _sha256(config_path),
         "dbc_sha256": _sha256(cfg.dbc_path),

@@ -30,6 +30,7 @@ class ReplaySettings:
     sources: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)   # the sidecar as read ({} when none or not used)
+    tuning: list[dict[str, Any]] = field(default_factory=list)  # gains changed live in the run, each at its step
 
     def as_dict(self) -> dict[str, Any]:
         c = self.cfg.controller
@@ -48,6 +49,14 @@ def _is_duration(v: Any) -> bool:
     return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0)
 
 
+def _is_change(c: Any) -> bool:
+    """One entry of the sidecar's ``tuning`` (hil.daemon.tuning.Tuner.log)."""
+    return isinstance(c, dict) and set(c) == {"step", "name", "value", "ramp"} and isinstance(c["step"], int) \
+        and not isinstance(c["step"], bool) and c["step"] >= 0 and isinstance(c["name"], str) \
+        and isinstance(c["value"], (int, float)) and not isinstance(c["value"], bool) and math.isfinite(c["value"]) \
+        and isinstance(c["ramp"], bool)
+
+
 #: what each sidecar key replay reads must hold: (test, what a person should have written)
 _META_KEYS: dict[str, tuple[Any, str]] = {
     "config": (lambda v: isinstance(v, str), "a path"),
@@ -59,6 +68,8 @@ _META_KEYS: dict[str, tuple[Any, str]] = {
     "duration_s": (_is_duration, "a finite number of seconds > 0, or null"),
     "trigger": (lambda v: v in ("sensor", "timer"), "sensor or timer"),
     "sequence": (lambda v: v is None or isinstance(v, str), "the path of a test sequence, or null"),
+    "tuning": (lambda v: isinstance(v, list) and all(_is_change(c) for c in v),
+               'a list of {"step": N, "name": "law.NAME", "value": X, "ramp": true/false}'),
     "result": (lambda v: isinstance(v, dict) and all(isinstance(v.get(k, {}), dict) for k in ("steady", "total"))
                and isinstance(v.get("commands_sha256", ""), str), "the recorded run's summary (an object)"),
 }
@@ -140,4 +151,4 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
     if not meta and use_meta:
         warnings.append(f"no sidecar {trace_path.name}.meta.json: settings from {config_path} (and the command line)")
     return ReplaySettings(cfg=cfg, config_path=Path(config_path).resolve(), duration_s=duration, trigger=cfg.daemon.trigger,
-                          sources=sources, warnings=warnings, meta=meta)
+                          sources=sources, warnings=warnings, meta=meta, tuning=list(meta.get("tuning") or []))
