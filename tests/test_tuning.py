@@ -96,3 +96,41 @@ def test_a_bad_tuning_section_names_its_key(parameters, key, expected):
     with pytest.raises(ConfigError) as info:
         build(Tuning, {"parameters": parameters}, "daemon.yaml", "tuning")
     assert info.value.key == key and expected in info.value.expected, str(info.value)
+
+
+def _golden_with(tmp_path, tuning):
+    import json
+    import shutil
+    from tests.procs import ROOT
+    src = ROOT / "tests" / "data" / "lockstep_ardsc_case1.log"
+    trace = tmp_path / src.name
+    shutil.copy(src, trace)
+    meta = json.loads(src.with_name(src.name + ".meta.json").read_text())
+    meta["config"], meta["tuning"] = str(ROOT / "config" / "daemon.yaml"), tuning
+    meta.pop("config_relative", None)
+    trace.with_name(trace.name + ".meta.json").write_text(json.dumps(meta))
+    return trace
+
+
+@pytest.mark.parametrize("tuning, expected", [
+    ([{"step": 10, "name": "law.kp_V_per_m", "value": 1.0, "ramp": False}],
+     "key 'tuning': law.kp_V_per_m is no gain of ardsc"),
+    ([{"step": -1, "name": "law.k1_per_s", "value": 1.0, "ramp": False}], "key 'tuning': expected a list of"),
+    ([{"step": 1, "name": "law.k1_per_s", "value": 1.0}], "key 'tuning': expected a list of"),
+])
+def test_a_sidecar_change_the_replay_cannot_apply_names_the_key(tmp_path, tuning, expected):
+    from hil.errors import TraceError
+    from hil.trace.settings import replay_settings
+    with pytest.raises(TraceError) as info:
+        replay_settings(_golden_with(tmp_path, tuning))
+    assert expected in str(info.value)
+
+
+def test_a_recorded_change_is_applied_by_the_replay(tmp_path):
+    from hil.trace.reader import TraceStream
+    from hil.trace.replay import run_core
+    from hil.trace.settings import replay_settings
+    trace = _golden_with(tmp_path, [{"step": 1000, "name": "law.k1_per_s", "value": 60.0, "ramp": True}])
+    run = run_core(TraceStream(trace), replay_settings(trace), keep=True)
+    first = run.comparison()["first_mismatch"]
+    assert run.core.controller.gains.k1_per_s == 60.0 and first is not None and first["command_index"] > 1000

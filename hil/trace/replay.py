@@ -60,8 +60,7 @@ from hil.codec import Codec
 from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon
 from hil.trace.matching import CommandMatch, Computed, Recorded
-from hil.errors import TraceError
-from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream, meta_path
+from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream
 from hil.trace.settings import ReplaySettings
 
 __all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplayObserver", "ReplayRun", "controller_keys", "received_by_daemon",
@@ -257,12 +256,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
               observer: ReplayObserver | None) -> ReplayRun:
     cfg = settings.cfg
     core = build_daemon(cfg, duration_s=settings.duration_s, keep_steps=keep)
-    gains = core.controller.parameters
-    for change in settings.tuning:  # gains changed live in the run: applied at the same control steps
-        if change["name"].removeprefix("law.") not in gains:
-            raise TraceError(meta_path(source.path), "key 'tuning'", f"{change['name']} is no gain of "
-                             f"{core.controller.name} ({', '.join(gains)}): the run's law was another")
-    core.tuner.schedule(settings.tuning)
+    core.tuner.schedule(settings.tuning)  # gains changed live in the run: applied at the same control steps
     if observer is not None:
         observer.begin(core)
     codec = core.codec

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -148,7 +148,13 @@ def replay_settings(trace_path: str | Path, *, config: Path | None = None, contr
         cfg = replace(cfg, lockstep=bool(lock))
     if trig is not None and trig != cfg.daemon.trigger:
         cfg = replace(cfg, daemon=replace(cfg.daemon, trigger=trig))
+    tuning = list(meta.get("tuning") or [])
+    gains = [f.name for f in fields(getattr(cfg.controller.gain_set(), cfg.controller.law))]
+    for change in tuning:  # a change the replayed law cannot take: the run's law was another
+        if change["name"].removeprefix("law.") not in gains:
+            raise TraceError(meta_path(trace_path), "key 'tuning'", f"{change['name']} is no gain of "
+                             f"{cfg.controller.law} ({', '.join(gains)}): the run's law was another")
     if not meta and use_meta:
         warnings.append(f"no sidecar {trace_path.name}.meta.json: settings from {config_path} (and the command line)")
     return ReplaySettings(cfg=cfg, config_path=Path(config_path).resolve(), duration_s=duration, trigger=cfg.daemon.trigger,
-                          sources=sources, warnings=warnings, meta=meta, tuning=list(meta.get("tuning") or []))
+                          sources=sources, warnings=warnings, meta=meta, tuning=tuning)
