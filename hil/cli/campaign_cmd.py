@@ -1,0 +1,106 @@
+"""`hil campaign`: a Monte-Carlo campaign of offline closed-loop runs over many plants, on Dask."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hil.cli.output import positive, print_json
+from hil.schema import ConfigError, Raw
+
+__all__ = ["add_parser", "run"]
+
+EPILOG = """\
+forms:
+  hil campaign SPEC.yaml [--out DIR] [--workers N | --scheduler ADDRESS] [--resume]
+  hil campaign report DIR [--band-mm 0.5]     the figures and pictures of a campaign's table
+  hil campaign rerun DIR RUN                  one run of the campaign again, alone (its row as JSON)
+
+examples:
+  hil campaign config/campaigns/robustness.yaml --out robustness/          # a local cluster, one worker per core
+  hil campaign config/campaigns/robustness.yaml --out robustness/ --resume # finish an interrupted one
+  hil campaign config/campaigns/robustness.yaml --out robustness/ --scheduler tcp://10.0.0.5:8786
+  hil campaign report robustness/
+
+a cluster of your own (on machines you may use; this project's own runs stay on 127.0.0.1):
+  dask scheduler --host 10.0.0.5 --port 8786 --dashboard-address :0      # on the scheduler machine
+  dask worker tcp://10.0.0.5:8786 --nworkers 8 --nthreads 1               # on each worker machine, with vccs-hil
+                                                                           # installed (pip install 'vccs-hil[campaign]')
+
+exit status: 0 done, 2 the spec, a config or the folder refused
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("campaign", help="a Monte-Carlo campaign over many plants on Dask: results table, report",
+                       description="Run the offline closed loop of `hil sim` for every plant of a spec's design (Table 1 "
+                                   "parameters, the disturbance, a transport delay drawn from one seed) with each of "
+                                   "its laws, on a Dask cluster (a local one of one process per core by default); "
+                                   "each finished task is written at once to DIR/parts/, and DIR/results.parquet holds "
+                                   "one row per run (factors, steady and total error, peak command, time saturated, "
+                                   "final estimates). The table does not depend on the number of workers.",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("target", nargs="+", metavar="SPEC.yaml | report DIR | rerun DIR RUN")
+    p.add_argument("--out", type=Path, metavar="DIR", help="the campaign's folder (default: campaign-NAME)")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--workers", type=positive(int), metavar="N", help="local worker processes (default: one per core)")
+    how.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    p.add_argument("--resume", action="store_true", help="finish the campaign in --out without redoing its runs")
+    p.add_argument("--band-mm", type=positive(), default=0.5, help="report: the band whose share it gives (default 0.5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    form, rest = (args.target[0], args.target[1:]) if args.target[0] in ("report", "rerun") else ("run", args.target)
+    wanted = {"run": 1, "report": 1, "rerun": 2}[form]
+    if len(rest) != wanted:
+        raise ConfigError("command line", form, {"run": "one SPEC.yaml", "report": "report DIR",
+                                                 "rerun": "rerun DIR RUN"}[form], Raw(" ".join(args.target)))
+    if form == "report":
+        from hil.tools.campaign.report import campaign_report, report_text
+        report = campaign_report(Path(rest[0]), band_mm=args.band_mm)
+        print_json(report) if args.json else print(report_text(report))
+        return 0
+    if form == "rerun":
+        return _rerun(Path(rest[0]), rest[1])
+    from hil.tools.campaign.execute import run_campaign
+    from hil.tools.campaign.spec import load_spec
+    spec = load_spec(rest[0])
+    out = args.out or Path(f"campaign-{spec.name}")
+    summary = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                           progress=None if args.json else _progress(spec.name))
+    print_json(summary) if args.json else print(f"{spec.name}: {summary['runs']} runs in {summary['table']} "
+                                                f"({summary['ran_now']} now, {summary['wall_s']:.1f} s)")
+    return 0
+
+
+def _progress(name: str):  # noqa: ANN202 - a callback for run_campaign
+    """A progress line on a terminal's stderr: runs done, the rate and the time left."""
+    def show(done: int, total: int, elapsed_s: float) -> None:
+        if not sys.stderr.isatty():
+            return
+        rate = done / elapsed_s if elapsed_s > 0 else 0.0
+        left = (total - done) / rate if rate > 0 else float("nan")
+        sys.stderr.write(f"\r{name}: {done}/{total} runs, {rate:.1f} runs/s, {left:.0f} s left   ")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+    return show
+
+
+def _rerun(out: Path, run_id: str) -> int:
+    from hil.tools.campaign.execute import run_inputs
+    from hil.tools.campaign.run import run_one
+    from hil.tools.campaign.spec import load_spec
+    meta = json.loads((out / "campaign.json").read_text())
+    spec = load_spec(meta["spec"])
+    if spec.digest() != meta["digest"]:
+        raise ConfigError(meta["spec"], "(spec)", f"the spec and configs the campaign in {out} ran with, unchanged",
+                          Raw("changed since (digest differs)"))
+    runs = run_inputs(spec)
+    if not run_id.isdigit() or int(run_id) >= len(runs):
+        raise ConfigError("command line", "RUN", f"a run id of {out} (0 .. {len(runs) - 1})", run_id)
+    print_json(run_one(runs[int(run_id)]))
+    return 0

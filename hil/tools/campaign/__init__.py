@@ -1,0 +1,1 @@
+"""Campaigns (`hil campaign`): the offline closed loop over many drawn plants, on Dask, into one results table."""

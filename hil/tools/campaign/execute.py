@@ -1,0 +1,128 @@
+"""Running a campaign on Dask (dask.distributed): a local cluster by default, any scheduler by address.
+
+The runs go out in tasks of :data:`RUNS_PER_TASK` (a few hundred ms each, so that scheduling costs little);
+every finished task is written at once as a Parquet part in ``DIR/parts/`` (atomically: a part is there
+whole or not at all), so an interrupted campaign keeps what it finished and ``resume`` runs only the rest.
+At the end the parts become ``DIR/results.parquet``, one row per run in run order, beside ``DIR/campaign.json``
+(the spec, its digest, the package version).  The table does not depend on the number of workers.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ConfigError
+from hil.tools.campaign.run import RunInput, run_batch
+from hil.tools.campaign.spec import CampaignSpec
+
+__all__ = ["RUNS_PER_TASK", "finished_runs", "run_campaign", "run_inputs", "warm_up"]
+
+#: runs per Dask task: a 15 s run takes ~0.08-0.17 s compiled here, so a task lasts ~1 s
+RUNS_PER_TASK = 8
+
+
+def run_inputs(spec: CampaignSpec) -> list[RunInput]:
+    """Every run of the campaign, numbered plant by plant, law by law (the run id is the table's order)."""
+    design = spec.design()
+    names = [f.name for f in spec.factors]
+    out: list[RunInput] = []
+    for p, values in enumerate(design):
+        factors = {n: float(v) for n, v in zip(names, values)}
+        for entry in spec.laws:
+            out.append((len(out), p, entry.law, entry.gains, factors, str(spec.config), str(spec.plant_config),
+                        spec.case, spec.duration_s))
+    return out
+
+
+def finished_runs(out: Path) -> set[int]:
+    """The run ids already in ``out``'s parts."""
+    import pyarrow.parquet as pq
+    done: set[int] = set()
+    for part in sorted((out / "parts").glob("part-*.parquet")):
+        done.update(pq.read_table(part, columns=["run"]).column("run").to_pylist())
+    return done
+
+
+@contextmanager
+def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
+    """A Dask client: of ``scheduler`` (an existing cluster), else of a local cluster of ``workers`` processes,
+    one thread each, on loopback only, no dashboard."""
+    from distributed import Client, LocalCluster
+    if scheduler:
+        with Client(scheduler) as client:
+            yield client
+        return
+    with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                      host="127.0.0.1", dashboard_address=None, worker_dashboard_address=None,
+                      silence_logs=40) as cluster, Client(cluster) as client:
+        yield client
+
+
+def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, scheduler: str | None = None,
+                 resume: bool = False, progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
+    """Run what is not yet in ``out`` (all of it unless ``resume``), then write the table; a summary of the run."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from distributed import as_completed
+    from importlib.metadata import PackageNotFoundError, version
+    parts = out / "parts"
+    meta_file = out / "campaign.json"
+    try:
+        hil_version: str | None = version("vccs-hil")
+    except PackageNotFoundError:
+        hil_version = None
+    meta = {"name": spec.name, "spec": spec.source, "digest": spec.digest(), "runs": spec.runs, "plants": spec.plants,
+            "laws": [f"{e.law}/{e.gains}" for e in spec.laws], "factors": [f.name for f in spec.factors],
+            "vccs-hil": hil_version}
+    if resume:
+        if not meta_file.exists():
+            raise ConfigError(str(out), "--resume", "a campaign folder (campaign.json)", "none there")
+        before = json.loads(meta_file.read_text())
+        if before.get("digest") != meta["digest"]:
+            raise ConfigError(str(out), "--resume", f"the campaign {before.get('spec')} that began here, unchanged",
+                              "another spec or changed configs (digest differs)")
+    elif parts.exists() and any(parts.iterdir()):
+        raise ConfigError(str(out), "--out", "a new folder (or --resume to finish the campaign in it)",
+                          f"{len(list(parts.iterdir()))} parts already there")
+    parts.mkdir(parents=True, exist_ok=True)
+    meta_file.write_text(json.dumps(meta, indent=2) + "\n")
+    done = finished_runs(out) if resume else set()
+    todo = [r for r in run_inputs(spec) if r[0] not in done]
+    tasks = [todo[i:i + RUNS_PER_TASK] for i in range(0, len(todo), RUNS_PER_TASK)]
+    start, finished, compute_s = time.monotonic(), 0, 0.0
+    if tasks:
+        with _client(workers, scheduler) as client:
+            client.run(warm_up, todo[0])  # every worker compiles its kernels (or loads numba's cache) once
+            submitted = time.monotonic()  # the cluster is up: from here on, the runs and their scheduling
+            futures = client.map(run_batch, tasks, pure=False)
+            for future in as_completed(futures):
+                rows = future.result()
+                _write_part(parts, rows, pa, pq)
+                finished += len(rows)
+                if progress is not None:
+                    progress(finished, len(todo), time.monotonic() - submitted)
+            compute_s = time.monotonic() - submitted
+    table = pa.concat_tables([pq.read_table(p) for p in sorted(parts.glob("part-*.parquet"))]).sort_by("run")
+    pq.write_table(table.replace_schema_metadata({"campaign": json.dumps(meta)}), out / "results.parquet")
+    wall = time.monotonic() - start
+    return {"runs": table.num_rows, "ran_now": finished, "resumed_from": len(done), "wall_s": wall,
+            "compute_s": compute_s, "runs_per_s": finished / compute_s if finished and compute_s > 0 else None,
+            "table": str(out / "results.parquet")}
+
+
+def warm_up(run: RunInput) -> None:
+    """A worker's first run, thrown away: its kernels compiled before the clock of the campaign starts."""
+    run_batch([run])
+
+
+def _write_part(parts: Path, rows: list[dict[str, Any]], pa: Any, pq: Any) -> None:
+    """One finished task's rows as ``part-FIRSTRUN.parquet``, written beside and renamed into place."""
+    name = f"part-{rows[0]['run']:07d}.parquet"
+    tmp = parts / (name + ".tmp")
+    pq.write_table(pa.Table.from_pylist(rows), tmp)
+    tmp.replace(parts / name)

@@ -1,0 +1,111 @@
+"""`hil campaign report DIR`: what a control engineer asks of a campaign's table.
+
+Per law: the share of plants inside a band, the percentiles of the steady error, the factor that hurts most
+(ranked by Spearman's rank correlation of the steady error with each factor: a monotone effect, whatever its
+shape), the worst plants with the command that reruns each one alone; as pictures, the distribution of the
+steady error per law and the error against each factor.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BAND_MM", "campaign_report", "report_text"]
+
+BAND_MM = 0.5  # the paper's claim: the steady error of ARDSC within +-0.5 mm (sec. 4)
+ERROR = "steady_abs_max_mm"
+
+
+def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> dict[str, Any]:
+    """The figures of ``out/results.parquet`` per law (and, when matplotlib can draw, ``out/report_*.png``)."""
+    import pyarrow.parquet as pq
+    from scipy.stats import spearmanr
+    table = pq.read_table(out / "results.parquet")
+    meta = json.loads(table.schema.metadata[b"campaign"])
+    columns = table.to_pydict()
+    factors = meta["factors"]
+    laws: dict[str, Any] = {}
+    for label in meta["laws"]:
+        law, gains = label.split("/")
+        rows = [i for i, (a, b) in enumerate(zip(columns["law"], columns["gains"])) if (a, b) == (law, gains)]
+        err = np.array([columns[ERROR][i] for i in rows])
+        ranking = []
+        for name in factors:
+            values = np.array([columns[name][i] for i in rows])
+            rho = float(spearmanr(values, err).statistic) if len(set(values)) > 1 and len(rows) > 2 else math.nan
+            ranking.append({"factor": name, "spearman": rho})
+        ranking.sort(key=lambda r: -abs(r["spearman"]) if math.isfinite(r["spearman"]) else 0.0)
+        order = sorted(rows, key=lambda i: -columns[ERROR][i])[:worst]
+        laws[label] = {
+            "plants": len(rows),
+            f"inside_{band_mm:g}_mm_pct": 100.0 * float(np.mean(err <= band_mm)) if len(err) else None,
+            "steady_abs_max_mm": {"p50": _pct(err, 50), "p95": _pct(err, 95), "max": _pct(err, 100)},
+            "hurts_most": ranking[0]["factor"] if ranking and math.isfinite(ranking[0]["spearman"]) else None,
+            "ranking": ranking,
+            "worst": [{"run": columns["run"][i], "plant": columns["plant"][i], ERROR: columns[ERROR][i],
+                       "factors": {n: columns[n][i] for n in factors},
+                       "rerun": f"hil campaign rerun {out} {columns['run'][i]}"} for i in order],
+        }
+    report = {"campaign": meta["name"], "runs": table.num_rows, "band_mm": band_mm, "laws": laws}
+    report["pictures"] = _pictures(out, columns, meta, band_mm)
+    return report
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def _pictures(out: Path, columns: dict[str, list], meta: dict[str, Any], band_mm: float) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    labels, factors = meta["laws"], meta["factors"]
+    by_law = {lab: [i for i, (a, b) in enumerate(zip(columns["law"], columns["gains"])) if f"{a}/{b}" == lab]
+              for lab in labels}
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    top = max(columns[ERROR]) if columns[ERROR] else 1.0
+    bins = np.logspace(math.log10(max(1e-3, min(columns[ERROR]))), math.log10(max(top, 1e-2)), 40)
+    for lab, rows in by_law.items():
+        ax.hist([columns[ERROR][i] for i in rows], bins=bins, histtype="step", linewidth=1.5, label=lab)
+    ax.axvline(band_mm, color="0.4", linestyle="--", label=f"+-{band_mm:g} mm")
+    ax.set_xscale("log")
+    ax.set_xlabel("steady |e| max [mm]")
+    ax.set_ylabel("plants")
+    ax.set_title(f"{meta['name']}: steady error over {meta['plants']} plants")
+    ax.legend(fontsize=8)
+    paths = [out / "report_distribution.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    if factors:
+        n = len(factors)
+        fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), sharey=True, constrained_layout=True, squeeze=False)
+        for ax, name in zip(axes[0], factors):
+            for lab, rows in by_law.items():
+                ax.scatter([columns[name][i] for i in rows], [columns[ERROR][i] for i in rows], s=4, alpha=0.5,
+                           label=lab)
+            ax.set_yscale("log")
+            ax.set_xlabel(name, fontsize=8)
+        axes[0][0].set_ylabel("steady |e| max [mm]")
+        axes[0][-1].legend(fontsize=7)
+        paths.append(out / "report_factors.png")
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return [str(p) for p in paths]
+
+
+def report_text(report: dict[str, Any]) -> str:
+    band = report["band_mm"]
+    lines = [f"{report['campaign']}: {report['runs']} runs"]
+    for label, law in report["laws"].items():
+        e = law["steady_abs_max_mm"]
+        lines.append(f"  {label:<14} inside +-{band:g} mm: {law[f'inside_{band:g}_mm_pct']:5.1f} % of {law['plants']} "
+                     f"plants; steady |e| p50 {e['p50']:.3f}, p95 {e['p95']:.3f}, max {e['max']:.3f} mm; hurts most: "
+                     f"{law['hurts_most']} (rho {law['ranking'][0]['spearman']:+.2f})" if law["ranking"] else "")
+        for w in law["worst"][:3]:
+            lines.append(f"      worst: run {w['run']} ({w[ERROR]:.3f} mm): {w['rerun']}")
+    lines += [f"  picture: {p}" for p in report["pictures"]]
+    return "\n".join(lines)

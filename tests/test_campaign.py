@@ -1,0 +1,108 @@
+"""Campaigns (hil/tools/campaign): the design from one seed, runs on a local Dask cluster, the Parquet table
+identical whatever the number of workers and after an interrupted campaign is resumed; the report."""
+from __future__ import annotations
+
+import hashlib
+
+import pyarrow.parquet as pq  # the campaign extra (in the test extra: CI installs it)
+import pytest
+import yaml
+
+from hil.cli.main import main
+from hil.errors import ConfigError
+from hil.tools.campaign.execute import finished_runs, run_campaign
+from hil.tools.campaign.spec import load_spec
+from tests.procs import ROOT, strict_json
+
+
+
+def _spec(tmp_path, file="spec.yaml", **changes):
+    data = {"name": "ci", "config": str(ROOT / "config" / "daemon.yaml"),
+            "plant_config": str(ROOT / "config" / "emulator.yaml"), "case": 2, "duration_s": 6.0, "plants": 20,
+            "seed": 11, "laws": [{"law": "pid", "gains": "paper"}, {"law": "ardsc", "gains": "paper"}],
+            "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3]}, "plant.bulk_modulus_Pa": {"relative": [-0.3, 0.3]},
+                        "disturbance.amplitude_N": {"uniform": [0.0, 120.0]}}}
+    data.update(changes)
+    path = tmp_path / file
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_a_40_run_campaign_gives_the_same_table_on_1_and_2_workers_and_after_a_resume(tmp_path):
+    spec = load_spec(_spec(tmp_path))
+    assert spec.runs == 40
+    one = run_campaign(spec, tmp_path / "one", workers=1)
+    two = run_campaign(spec, tmp_path / "two", workers=2)
+    assert one["runs"] == two["runs"] == 40
+    table = pq.read_table(tmp_path / "one" / "results.parquet")
+    assert repr(table.to_pylist()) == repr(pq.read_table(tmp_path / "two" / "results.parquet").to_pylist())
+    assert _sha(tmp_path / "one" / "results.parquet") == _sha(tmp_path / "two" / "results.parquet")
+    assert table.column("run").to_pylist() == list(range(40))
+    assert set(table.column("law").to_pylist()) == {"pid", "ardsc"}
+    # interrupted after its third task: the finished parts stay; --resume runs only the rest
+    class Interrupted(Exception):
+        pass
+
+    def stop_after_three(done, total, elapsed_s):
+        if done >= 12:
+            raise Interrupted
+    with pytest.raises(Interrupted):
+        run_campaign(spec, tmp_path / "cut", workers=2, progress=stop_after_three)
+    kept = finished_runs(tmp_path / "cut")
+    assert 12 <= len(kept) < 40
+    resumed = run_campaign(spec, tmp_path / "cut", workers=2, resume=True)
+    assert resumed["resumed_from"] == len(kept) and resumed["ran_now"] == 40 - len(kept)
+    assert _sha(tmp_path / "cut" / "results.parquet") == _sha(tmp_path / "one" / "results.parquet")
+
+
+def test_the_design_comes_from_the_seed_alone(tmp_path):
+    spec = load_spec(_spec(tmp_path))
+    a, b = spec.design(), load_spec(_spec(tmp_path)).design()
+    assert (a == b).all() and a.shape == (20, 3)
+    column = {f.name: a[:, j] for j, f in enumerate(spec.factors)}
+    mass = column["plant.mass_kg"] / 600.0 - 1.0  # relative to Table 1's 600 kg
+    assert -0.3 <= mass.min() and mass.max() <= 0.3
+    # a Latin hypercube: one plant in each twentieth of every factor's range
+    assert sorted((column["disturbance.amplitude_N"] / 120.0 * 20).astype(int).tolist()) == list(range(20))
+    assert not (load_spec(_spec(tmp_path, seed=12)).design() == a).all()
+
+
+@pytest.mark.parametrize("changes, key, expected", [
+    ({"factors": {"plant.mas_kg": {"relative": [-0.3, 0.3]}}}, "factors.plant.mas_kg", "a factor: one of plant.mass_kg"),
+    ({"factors": {"plant.mass_kg": {"gauss": [1, 2]}}}, "factors.plant.mass_kg", "one distribution"),
+    ({"factors": {"plant.mass_kg": {"uniform": [700, 500]}}}, "factors.plant.mass_kg.uniform", "low < high"),
+    ({"factors": {"delay_periods": {"choice": [0, 1.5]}}}, "factors.delay_periods", "whole numbers"),
+    ({"laws": [{"law": "ardsc", "gains": "fast"}]}, "laws[0].gains", "a gain set of the config"),
+    ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol"),
+])
+def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
+    with pytest.raises(ConfigError) as info:
+        load_spec(_spec(tmp_path, **changes))
+    assert info.value.key == key and expected in info.value.expected, str(info.value)
+
+
+def test_resume_refuses_another_campaign_and_a_new_one_refuses_a_used_folder(tmp_path, capsys):
+    out = tmp_path / "out"
+    small = _spec(tmp_path, plants=2)
+    assert main(["campaign", str(small), "--out", str(out), "--workers", "1", "--json"]) == 0
+    assert strict_json(capsys.readouterr().out)["runs"] == 4
+    assert main(["campaign", str(small), "--out", str(out), "--workers", "1"]) == 2
+    assert "--out: expected a new folder (or --resume" in capsys.readouterr().err
+    assert main(["campaign", str(_spec(tmp_path, "other.yaml", plants=2, seed=99)), "--out", str(out), "--resume"]) == 2
+    assert "digest differs" in capsys.readouterr().err
+    assert main(["campaign", "report", str(out), "--json"]) == 0
+    report = strict_json(capsys.readouterr().out)
+    assert set(report["laws"]) == {"pid/paper", "ardsc/paper"} and report["laws"]["ardsc/paper"]["plants"] == 2
+    assert all((out / p).name in report["pictures"][i] for i, p in enumerate(["report_distribution.png",
+                                                                              "report_factors.png"]))
+    worst = report["laws"]["pid/paper"]["worst"][0]
+    assert main(["campaign", "rerun", str(out), str(worst["run"])]) == 0
+    again = strict_json(capsys.readouterr().out)
+    assert again["steady_abs_max_mm"] == worst["steady_abs_max_mm"]  # the same run, alone, to the bit
+    _spec(tmp_path, plants=2, seed=99)  # the campaign's own spec changed since: its runs are no longer its own
+    assert main(["campaign", "rerun", str(out), "0"]) == 2
+    assert "changed since (digest differs)" in capsys.readouterr().err
