@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from hil.cli.output import positive, print_json
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _progress(name: str):  # noqa: ANN202 - a callback for run_campaign
+def _progress(name: str) -> Callable[[int, int, float], None]:
     """A progress line on a terminal's stderr: runs done, the rate and the time left."""
     def show(done: int, total: int, elapsed_s: float) -> None:
         if not sys.stderr.isatty():

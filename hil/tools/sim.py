@@ -95,7 +95,7 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     if abs(plant_cfg.plant.step_s - sim.controller.period_s) > 1e-12:
         raise ValueError(f"plant.step_s ({plant_cfg.plant.step_s}) must equal controller.period_s "
                          f"({sim.controller.period_s}) offline: one plant step per control period")
-    profile = profile or make_profile(sim.trajectory)  # a test sequence brings its own (hil.tools.sequence)
+    profile = profile or make_profile(sim.trajectory)  # a test sequence brings its own (hil.control.sequence)
     reference = Reference(profile, start_m=plant.x_m, ramp_s=0.0)
     rec = RunRecord(controller.name, case, gains or sim.controller.gains, sim.controller.period_s,
                     theta_true=plant_cfg.plant.theta, delay_periods=delay_periods, moves=profile.moves,

@@ -102,9 +102,10 @@ def report_text(report: dict[str, Any]) -> str:
     lines = [f"{report['campaign']}: {report['runs']} runs"]
     for label, law in report["laws"].items():
         e = law["steady_abs_max_mm"]
+        hurts = f"; hurts most: {law['hurts_most']} (rho {law['ranking'][0]['spearman']:+.2f})" \
+            if law["hurts_most"] else ""
         lines.append(f"  {label:<14} inside +-{band:g} mm: {law[f'inside_{band:g}_mm_pct']:5.1f} % of {law['plants']} "
-                     f"plants; steady |e| p50 {e['p50']:.3f}, p95 {e['p95']:.3f}, max {e['max']:.3f} mm; hurts most: "
-                     f"{law['hurts_most']} (rho {law['ranking'][0]['spearman']:+.2f})" if law["ranking"] else "")
+                     f"plants; steady |e| p50 {e['p50']:.3f}, p95 {e['p95']:.3f}, max {e['max']:.3f} mm{hurts}")
         for w in law["worst"][:3]:
             lines.append(f"      worst: run {w['run']} ({w[ERROR]:.3f} mm): {w['rerun']}")
     lines += [f"  picture: {p}" for p in report["pictures"]]

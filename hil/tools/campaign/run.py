@@ -41,8 +41,8 @@ def run_one(run: RunInput) -> dict[str, Any]:
     steady, total = bands["steady"], bands["total"]
     u_max = sim.controller.u_max_V
     saturated = sum(1 for u in rec.u_V if abs(u) >= u_max * (1.0 - 1e-9))
-    position = sim.limits
-    trips = 0 if position is None else sum(1 for x in rec.x_m if not position.position_min_m <= x <= position.position_max_m)
+    limits = sim.limits  # samples outside the soft limits: where a live daemon would have latched a limit fault
+    trips = 0 if limits is None else sum(1 for x in rec.x_m if not limits.position_min_m <= x <= limits.position_max_m)
     row: dict[str, Any] = {"run": run_id, "plant": plant_index, "law": law, "gains": gains, **factors,
                            "steady_e_min_mm": steady["e_min_mm"], "steady_e_max_mm": steady["e_max_mm"],
                            "steady_e_rms_mm": steady["e_rms_mm"],
