@@ -66,6 +66,10 @@ class FakeController:
         # the widest counter step accepted: a real-time emulator that was not scheduled for a few periods
         # catches up and its frames of those instants are lost (their counters skipped), by design
         self.codec = Codec(DBC, max_counter_delta=15)
+        #: the same frames with their CRC checked but not their counter: after a stall of 16 periods or more the
+        #: 4-bit counter has wrapped to the step the codec reads as a repeat (the emulator catches up by design)
+        self._wrapped = Codec(DBC, e2e={n: ("Crc", None) for n in ("EncoderPosition", "CylinderPressures", "ValveStatus")})
+        self._last_s: dict[int, float] = {}
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.order: list[str] = []
 
@@ -87,7 +91,12 @@ class FakeController:
         if msg is None:
             return None
         decoded = self.codec.decode(msg)
-        assert decoded is not None, (msg, self.codec.rejected)
+        gap_s = msg.timestamp - self._last_s.get(msg.arbitration_id, msg.timestamp)
+        self._last_s[msg.arbitration_id] = msg.timestamp
+        if decoded is None and self.codec.last_rejection[1] in ("counter_repeat", "counter_skip") \
+                and gap_s >= 15.5 * PERIOD:
+            decoded = self._wrapped.decode(msg)  # a stall of the emulator (or of this test) wrapped the counter
+        assert decoded is not None, (msg, self.codec.rejected, f"{gap_s * 1e3:.1f} ms after the last one")
         self.order.append(decoded[0])
         return decoded[0], decoded[1], bytes(msg.data)
 
