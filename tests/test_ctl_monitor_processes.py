@@ -255,13 +255,12 @@ def test_a_gain_tuned_live_ramps_in_without_a_jump_and_the_replay_follows_it(tmp
     assert untuned.comparison()["mismatches"] > 1000
     step, u_tuned, u_untuned = change["step"], followed.core.u_V, untuned.core.u_V
     assert u_tuned[:step] == u_untuned[:step]
-    apart = max(abs(a - b) for a, b in zip(u_tuned[step:], u_untuned[step:]))
-
-    def steepest(u: list[float]) -> float:  # the largest step-to-step change of the command around the change
-        return max(abs(u[k + 1] - u[k]) for k in range(step - 5, step + 50))
-    print(f"command step-to-step around the change: {steepest(u_tuned) * 1e3:.3f} mV tuned, "
-          f"{steepest(u_untuned) * 1e3:.3f} mV untuned; the two runs up to {apart * 1e3:.3f} mV apart")
-    # no jump: the command moves no faster than the untuned one did; the same change applied at once jumps
     instant = run_core(TraceStream(record), replace(settings, tuning=[{**change, "ramp": False}]), keep=True).core.u_V
-    print(f"applied at once instead: {steepest(instant) * 1e3:.3f} mV")
-    assert steepest(u_tuned) <= 1.5 * steepest(u_untuned) < 0.1 * steepest(instant) and apart > steepest(u_untuned)
+
+    def apart(u: list[float], steps: int) -> float:  # how far the command is from the untuned run's, first steps
+        return max(abs(a - b) for a, b in zip(u[step:step + steps], u_untuned[step:step + steps]))
+    print(f"command apart from the untuned run over the first 5 steps: ramped {apart(u_tuned, 5) * 1e3:.4f} mV, "
+          f"applied at once {apart(instant, 5) * 1e3:.4f} mV; ramped, after 0.5 s {apart(u_tuned, 500) * 1e3:.3f} mV")
+    # no jump: in the first steps the ramped change moves the command by a sliver of what the whole change at once
+    # does from the same state (about 1/500 at first); by the end of the ramp it has taken effect
+    assert apart(u_tuned, 5) <= 0.05 * apart(instant, 5) + 1e-6 and apart(u_tuned, 500) > 10 * apart(u_tuned, 5)
