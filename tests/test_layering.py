@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: (layer, its packages or modules), lowest first: the table of docs/architecture.md
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("hil", "hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors",
+    ("base", ("hil", "hil.lazy_mf4", "hil.units", "hil.schema", "hil.resources", "hil.jit", "hil.metrics", "hil.errors",
               "hil.jsonout")),
     ("config", ("hil.config",)),
     ("parts", ("hil.codec", "hil.transport", "hil.control", "hil.realtime")),

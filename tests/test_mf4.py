@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
 
 import asammdf
 import can
@@ -139,7 +140,8 @@ def test_hil_replay_of_the_mf4_is_bit_exact(run, capsys):
 
 
 def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch, capsys):
-    """What python-can does when asammdf is not installed (its module's ``asammdf`` is None), on an installed one."""
+    """asammdf not installed, on an installed one: ``import asammdf`` fails and python-can's module has none."""
+    monkeypatch.setitem(sys.modules, "asammdf", None)
     monkeypatch.setattr(can.io.mf4, "asammdf", None)
     with pytest.raises(ValueError, match=r"t\.mf4: .*asammdf.*vccs-hil\[mf4\]"):
         TraceRecorder(tmp_path / "t.mf4")

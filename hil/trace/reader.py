@@ -46,6 +46,7 @@ import can
 from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
+from hil.lazy_mf4 import load_mf4_backend
 from hil.trace.problems import MAX_PROBLEMS, Problem, reason
 from hil.trace.text_reader import text_frames
 
@@ -170,7 +171,7 @@ class TraceStream:
                     yield msg, position
         except TraceError:
             raise
-        except NotImplementedError as exc:  # python-can: the optional dependency (asammdf) is missing
+        except (ImportError, NotImplementedError) as exc:  # .mf4: the optional dependency (asammdf) is missing
             raise TraceError(path, None, f"cannot read {suffix} here: {exc}") from None
         except (OSError, EOFError, ValueError, struct.error, zlib.error) as exc:
             where = f"{self.position_unit} {self.last_position + 1}" if self.last_position is not None else None
@@ -238,6 +239,8 @@ def _binary_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, 
         return
     if gz:
         raise TraceError(path, None, f"gzipped {suffix} is not supported; unpack it first")
+    if suffix == ".mf4":
+        load_mf4_backend()
     if suffix == ".db":
         import sqlite3
         try:

@@ -17,6 +17,7 @@ from typing import Any
 import can
 from hil import jsonout
 from hil.config import SequenceProfile
+from hil.lazy_mf4 import load_mf4_backend
 
 __all__ = ["daemon_run_meta", "TraceRecorder", "write_meta"]
 
@@ -29,10 +30,12 @@ class TraceRecorder:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
+            if self.path.suffix.lower() == ".mf4":
+                load_mf4_backend()
             self._writer = can.Logger(str(self.path))
         except ValueError as exc:  # unknown suffix
             raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
-        except NotImplementedError as exc:  # .mf4 without asammdf
+        except (ImportError, NotImplementedError) as exc:  # .mf4 without asammdf
             raise ValueError(f"{self.path}: cannot record this format here: {exc} "
                              f"(pip install 'vccs-hil[mf4]')") from None
         if isinstance(self._writer, can.MF4Writer):  # spooled while live, written at close: hil.trace.mf4
