@@ -47,6 +47,7 @@ from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
 from hil.lazy_mf4 import load_mf4_backend
+from hil.trace import prefetch
 from hil.trace.problems import MAX_PROBLEMS, Problem, reason
 from hil.trace.text_reader import text_frames
 
@@ -162,6 +163,11 @@ class TraceStream:
         if self._started:
             raise RuntimeError(f"{self.path}: a TraceStream is read once")
         self._started = True
+        if prefetch.worthwhile(self.path):  # a long trace: parsed in a second process (hil.trace.prefetch)
+            return prefetch.prefetched(self, self._frames())
+        return self._frames()
+
+    def _frames(self) -> Iterator[tuple[can.Message, int]]:
         path, suffix = self.path, self.suffix
         try:
             with _QuietCanLogs():

@@ -204,7 +204,9 @@ def main(argv: list[str] | None = None) -> int:
             for run in range(args.runs):
                 for label, tree in trees.items():
                     print(f"{name} ({label}, run {run + 1}) ...", file=sys.stderr, flush=True)
-                    m = measure(argv_, tree=tree)
+                    # each tree with its own shipped config: an older snapshot refuses keys added since (the
+                    # trace's sidecar names this tree's); the commands compared say whether the two agree
+                    m = measure([*argv_, "--config", str(tree / "config" / "daemon.yaml")], tree=tree)
                     r = m.pop("result") or {}
                     m.update({k: r.get(k) for k in ("commands_compared", "mismatches")})
                     out.setdefault(name, {}).setdefault(label, []).append(m)

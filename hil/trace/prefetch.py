@@ -1,0 +1,108 @@
+"""A long trace parsed in a second process while the replayed core runs in this one.
+
+Why: parsing is about a quarter of a replay (2.9 us of 11.9 us a frame for candump -L here), and the core
+cannot start on a frame before it is parsed.  A forked child runs the very same :class:`TraceStream` reading
+(every format, every check and problem of :mod:`hil.trace.reader`) and hands the frames over in batches of
+plain tuples; building a ``can.Message`` from one costs this process 0.8 us.  The pipe blocks the child while
+a batch waits, so memory stays bounded whatever the trace's length.  The frames, their positions, the problems
+and the errors are the ones reading in this process gives (tests/test_prefetch.py).
+
+Used for files of :data:`PREFETCH_MIN_BYTES` or more, when this process may run on two CPUs and has no other
+thread (a fork copies only the calling thread: a lock another thread held would stay held in the child).
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import threading
+from collections.abc import Iterator
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from hil.errors import TraceError
+
+if TYPE_CHECKING:
+    from hil.trace.reader import TraceStream
+
+__all__ = ["BATCH_FRAMES", "PREFETCH_MIN_BYTES", "prefetched", "worthwhile"]
+
+#: smaller files are read in this process (a fork and its pipe cost a few ms; ~100,000 candump lines)
+PREFETCH_MIN_BYTES = 4 << 20
+#: frames handed over at once (about 220 KB pickled for candump frames)
+BATCH_FRAMES = 4096
+
+
+def worthwhile(path: Path) -> bool:
+    """Whether reading ``path`` in a second process pays here (see the module doc)."""
+    try:
+        big = path.stat().st_size >= PREFETCH_MIN_BYTES
+    except OSError:
+        return False
+    return big and len(os.sched_getaffinity(0)) >= 2 and threading.active_count() == 1 and \
+        "fork" in multiprocessing.get_all_start_methods()
+
+
+def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -> Iterator[tuple[can.Message, int]]:
+    """``frames`` (the in-process reading of ``stream``) run in a forked child; what it yields, yielded here,
+    with ``stream``'s count, last position and problems kept as the reading in this process keeps them."""
+    ctx = multiprocessing.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_read, args=(stream, frames, send), name=f"read {stream.path.name}", daemon=True)
+    child.start()
+    send.close()
+    message = can.Message
+    try:
+        while True:
+            kind, payload = receive.recv()
+            if kind == "frames":
+                rows, positions = payload
+                for row, position in zip(rows, positions):
+                    stream.count += 1
+                    stream.last_position = position
+                    yield message(*row), position
+            elif kind == "end":
+                stream.problems.extend(payload)
+                return
+            elif kind == "trace_error":
+                stream.problems.extend(payload[3])
+                raise TraceError(*payload[:3])
+            else:
+                raise RuntimeError(f"{stream.path}: reading it in a second process failed: {payload}")
+    except EOFError:
+        raise RuntimeError(f"{stream.path}: the process reading it ended without a word "
+                           f"(exit code {child.exitcode})") from None
+    finally:
+        receive.close()
+        if child.is_alive():
+            child.kill()  # the replay stopped early (a duration, an error): the rest is not read
+        child.join()
+
+
+def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: Connection) -> None:
+    """The child: batches of the positional fields ``can.Message`` takes (python-can < 5's order, as
+    hil.trace.candump builds them), then the problems, or the error that stopped the reading."""
+    rows: list[tuple[Any, ...]] = []
+    positions: list[int] = []
+    try:
+        for msg, position in frames:
+            rows.append((msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                         msg.is_error_frame, msg.channel, msg.dlc, msg.data, msg.is_fd, msg.is_rx,
+                         msg.bitrate_switch, msg.error_state_indicator))
+            positions.append(position)
+            if len(rows) >= BATCH_FRAMES:
+                send.send(("frames", (rows, positions)))
+                rows, positions = [], []
+        if rows:
+            send.send(("frames", (rows, positions)))
+        send.send(("end", stream.problems))
+    except TraceError as exc:
+        if rows:
+            send.send(("frames", (rows, positions)))
+        send.send(("trace_error", (exc.path, exc.position, exc.reason, stream.problems)))
+    except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent says it and stops
+        send.send(("failed", f"{type(exc).__name__}: {exc}"))
+    finally:
+        send.close()

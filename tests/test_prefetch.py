@@ -1,0 +1,85 @@
+"""A trace read in a second process (hil/trace/prefetch.py) gives what reading it here gives: the frames and
+their positions, the problems, the errors; and a reading stopped early leaves no process behind."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from hil.trace import prefetch
+from hil.trace.reader import TraceError, TraceStream
+
+DATA = Path(__file__).parent / "data"
+
+
+def _fields(msg) -> tuple:
+    return (msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
+            msg.channel, msg.dlc, bytes(msg.data), msg.is_fd, msg.is_rx, msg.bitrate_switch, msg.error_state_indicator)
+
+
+def _read(path: Path, in_child: bool) -> tuple[list, list[str], int, int | None, str | None]:
+    stream = TraceStream(path)
+    frames = prefetch.prefetched(stream, stream._frames()) if in_child else iter(stream)
+    got, error = [], None
+    try:
+        got = [(_fields(m), p) for m, p in frames]
+    except TraceError as exc:
+        error = str(exc)
+    return got, [str(p) for p in stream.problems], stream.count, stream.last_position, error
+
+
+def _damaged(tmp_path: Path, garbage: bool) -> Path:
+    lines = (DATA / "lockstep_ardsc_case2.log").read_text().splitlines(keepends=True)
+    if garbage:
+        lines[2000] = "this is no frame\n"  # reading a .log stops there
+    path = tmp_path / "damaged.log"
+    path.write_text("".join(lines[:6000]) + lines[6000][:20])  # the last line cut
+    return path
+
+
+@pytest.mark.parametrize("name", ["golden .log", "golden .blf", "cut .log", "garbled .log", "not a trace", "empty"])
+def test_read_in_a_second_process_is_what_reading_here_gives(tmp_path, name):
+    path = {"golden .log": DATA / "lockstep_ardsc_case2.log", "golden .blf": DATA / "lockstep_ardsc_case2.blf"}.get(name)
+    if name in ("cut .log", "garbled .log"):
+        path = _damaged(tmp_path, garbage=name == "garbled .log")
+    elif name == "not a trace":
+        path = tmp_path / "junk.blf"
+        path.write_bytes(os.urandom(3000))
+    elif name == "empty":
+        path = tmp_path / "empty.log"
+        path.write_text("\n")
+    here, there = _read(path, in_child=False), _read(path, in_child=True)
+    assert there == here
+    frames, problems, count, _, error = here
+    if name.startswith("golden"):
+        assert count == len(frames) > 5000 and not problems and error is None
+    elif name == "cut .log":
+        assert len(frames) == 6000 and len(problems) == 1 and "incomplete last line" in problems[0] and error is None
+    elif name == "garbled .log":
+        assert len(frames) == 2000 and len(problems) == 1 and "line 2001" in problems[0] and error is None
+    else:
+        assert error is not None and not frames
+
+
+def test_a_reading_stopped_early_ends_its_process():
+    stream = TraceStream(DATA / "lockstep_ardsc_case2.log")
+    frames = prefetch.prefetched(stream, stream._frames())
+    first = [next(frames) for _ in range(10)]
+    children = {p.pid for p in __import__("multiprocessing").active_children()}
+    assert children, "the reading runs in a child process"
+    frames.close()
+    assert not {p.pid for p in __import__("multiprocessing").active_children()} & children
+    assert [p for _, p in first] == list(range(1, 11)) and stream.count == 10
+
+
+def test_only_a_long_trace_is_read_in_a_second_process(tmp_path, monkeypatch):
+    small = tmp_path / "small.log"
+    shutil.copy(DATA / "lockstep_ardsc_case2.log", small)
+    assert small.stat().st_size < prefetch.PREFETCH_MIN_BYTES and not prefetch.worthwhile(small)
+    monkeypatch.setattr(prefetch, "PREFETCH_MIN_BYTES", small.stat().st_size)
+    monkeypatch.setattr(prefetch.threading, "active_count", lambda: 1)
+    assert prefetch.worthwhile(small) == (len(os.sched_getaffinity(0)) >= 2)
+    monkeypatch.setattr(prefetch.threading, "active_count", lambda: 2)  # a fork copies the calling thread only
+    assert not prefetch.worthwhile(small)
