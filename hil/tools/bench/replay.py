@@ -22,6 +22,7 @@ import argparse
 import hashlib
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -128,17 +129,20 @@ def synthesize(path: Path, duration_s: float, *, controller: str = "ardsc", case
 
 
 #: run as the measured child: `hil ARGV`, then its own peak resident memory (VmHWM: the high-water mark of its
-#: memory since exec) to the file ``sys.argv[1]``.  Measured from outside, a child's rusage counts what it
-#: held as a fork of the parent before exec (this benchmark's numba and all: 176 MB for a 41 MB replay)
-_CHILD = ("import atexit, runpy, sys; out = sys.argv.pop(1); "
+#: memory since exec) and that of the largest process it waited for (ru_maxrss of its children: the reader of
+#: hil.trace.prefetch, a fork of it, whose shared pages count twice so) to the file ``sys.argv[1]``.  Measured
+#: from outside, a child's rusage counts what it held as a fork of the parent before exec (this benchmark's numba
+#: and all: 176 MB for a 41 MB replay)
+_CHILD = ("import atexit, resource, runpy, sys; out = sys.argv.pop(1); "
           "atexit.register(lambda: open(out, 'w').write(next(line for line in open('/proc/self/status') "
-          "if line.startswith('VmHWM')))); "
+          "if line.startswith('VmHWM')).split()[1] + ' ' + str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss))); "
           "sys.argv[0] = 'hil'; runpy.run_module('hil.cli.main', run_name='__main__')")
 
 
 def measure(argv: list[str], *, tree: Path = ROOT) -> dict[str, Any]:
-    """Run ``hil ARGV`` on the source tree ``tree``: wall and CPU s (the CPU time is the steadier figure on a
-    shared machine), peak RSS MB (the child's own high-water mark), exit status, its JSON."""
+    """Run ``hil ARGV`` on the source tree ``tree``: wall and CPU s (its own and its reader's, hil.trace.prefetch;
+    the CPU time is the steadier figure on a shared machine), peak RSS MB (the child's own high-water mark, and its
+    reader's), exit status, its JSON."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     with tempfile.NamedTemporaryFile("r", suffix=".hwm") as hwm:
         t0 = time.perf_counter()
@@ -149,13 +153,14 @@ def measure(argv: list[str], *, tree: Path = ROOT) -> dict[str, Any]:
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
         line = hwm.read()
-    peak_kB = int(line.split()[1]) if line.startswith("VmHWM") else None
+    peaks_kB = [int(v) for v in line.split()] if line else [None, None]
     try:
         result = json.loads(out)
     except ValueError:
         result = None
     return {"wall_s": round(wall, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
-            "peak_rss_MB": round(peak_kB / 1024, 1) if peak_kB is not None else None,
+            "peak_rss_MB": round(peaks_kB[0] / 1024, 1) if peaks_kB[0] is not None else None,
+            "reader_peak_rss_MB": round(peaks_kB[1] / 1024, 1) if peaks_kB[1] else None,
             "exit_status": proc.returncode, "result": result}
 
 
@@ -210,9 +215,19 @@ def main(argv: list[str] | None = None) -> int:
                     r = m.pop("result") or {}
                     m.update({k: r.get(k) for k in ("commands_compared", "mismatches")})
                     out.setdefault(name, {}).setdefault(label, []).append(m)
-                    print(f"  {m['wall_s']} s ({m['cpu_s']} s CPU), peak RSS {m['peak_rss_MB']} MB, exit {m['exit_status']}, "
+                    reader = f" (reader process {m['reader_peak_rss_MB']} MB)" if m["reader_peak_rss_MB"] else ""
+                    print(f"  {m['wall_s']} s ({m['cpu_s']} s CPU), peak RSS {m['peak_rss_MB']} MB{reader}, "
+                          f"exit {m['exit_status']}, "
                           f"{m['commands_compared']} commands compared, {m['mismatches']} mismatches",
                           file=sys.stderr, flush=True)
+    if args.baseline_rev:
+        for name, by_tree in [(k, v) for k, v in out.items() if k in commands]:
+            (this, mine), (_, base) = by_tree.items()
+            out.setdefault("speedup", {})[name] = speed = {
+                k: round(statistics.median(b[k] for b in base) / statistics.median(m[k] for m in mine), 2)
+                for k in ("wall_s", "cpu_s")}
+            print(f"{name}: {this} is {speed['wall_s']}x as fast as baseline {args.baseline_rev} in wall time "
+                  f"({speed['cpu_s']}x in CPU time; medians of {args.runs})", file=sys.stderr)
     if args.json:
         print(dumps(out, indent=2))
     return 0
