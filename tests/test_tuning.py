@@ -134,3 +134,11 @@ def test_a_recorded_change_is_applied_by_the_replay(tmp_path):
     run = run_core(TraceStream(trace), replay_settings(trace), keep=True)
     first = run.comparison()["first_mismatch"]
     assert run.core.controller.gains.k1_per_s == 60.0 and first is not None and first["command_index"] > 1000
+
+
+def test_setting_a_gain_the_law_does_not_have_names_the_law_and_its_gains():
+    law = make_controller(CFG.controller, law="pid")
+    before = law.gains
+    with pytest.raises(KeyError, match=r"pid has no gain 'k1_per_s': one of kp_V_per_m, ki_V_per_m_s, kd_V_s_per_m"):
+        law.set_parameter("k1_per_s", 30.0)
+    assert law.gains is before

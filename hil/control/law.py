@@ -47,10 +47,15 @@ class Controller(ABC):
         return dataclasses.asdict(self.gains)
 
     def set_parameter(self, name: str, value: float) -> None:
-        """Change one gain from the next step on (the internal state is kept: hil.daemon.tuning ramps a change)."""
-        if name not in self.parameters:
-            raise KeyError(f"{self.name} has no gain {name!r}: one of {', '.join(self.parameters)}")
-        self.gains = dataclasses.replace(self.gains, **{name: value})
+        """Change one gain from the next step on (the internal state is kept: hil.daemon.tuning ramps a change,
+        calling this every period, so the names are listed only for an unknown one)."""
+        try:
+            self.gains = dataclasses.replace(self.gains, **{name: value})
+        except TypeError:  # replace() passes an unknown name on to the dataclass's __init__, which refuses it
+            names = [f.name for f in dataclasses.fields(self.gains)]
+            if name in names:
+                raise
+            raise KeyError(f"{self.name} has no gain {name!r}: one of {', '.join(names)}") from None
         self._gains_changed()
 
     def _gains_changed(self) -> None:
