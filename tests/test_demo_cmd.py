@@ -51,3 +51,33 @@ def test_a_daemon_stopped_at_the_wall_limit_is_reported_as_cut(tmp_path):
     pair = run_pair(spec, tmp_path, lambda _f: None)
     assert pair.cut_at_s == pytest.approx(4.0) and pair.dae_status == 0
     assert pair.daemon is not None and pair.daemon["duration_s"] < 60.0
+
+
+def test_only_an_ip_multicast_bus_reexecutes_in_a_private_netns(monkeypatch):
+    """The network rule of a pair (hil demo, hil test --lockstep): the --bus profile wins over the config's."""
+    import hil.tools.experiment as experiment
+    calls = []
+    monkeypatch.setattr(experiment, "reexec_in_private_netns", lambda: calls.append("reexec"))
+    experiment.enter_private_netns(None, {"interface": "hil_udp_multicast", "channel": "239.0.0.1"})
+    assert calls == ["reexec"]
+    experiment.enter_private_netns("vcan", {"interface": "hil_udp_multicast", "channel": "239.0.0.1"})
+    experiment.enter_private_netns(None, {"interface": "socketcan", "channel": "vcan0"})
+    assert calls == ["reexec"]
+    experiment.enter_private_netns("udp_multicast_stock", {"interface": "socketcan", "channel": "vcan0"})
+    assert calls == ["reexec", "reexec"]
+
+
+def test_a_pair_without_its_summaries_prints_both_logs_and_why(tmp_path, monkeypatch, capsys):
+    """No processes: run_pair stands in for a daemon that died with a traceback."""
+    import hil.cli.demo_cmd as demo_cmd
+    from hil.cli.main import main
+    from hil.tools.experiment import PairResult
+    isolated = []
+    monkeypatch.setattr(demo_cmd, "enter_private_netns", lambda bus, configured: isolated.append(bus))
+    monkeypatch.setattr(demo_cmd, "run_pair", lambda spec, workdir, progress: PairResult(
+        1, 0, None, {"frames": {}}, {"emulator": "emulator started\n", "daemon": "Traceback (most recent call last)\n"}))
+    assert main(["demo", "--keep", str(tmp_path), "--duration", "1", "--bus", "vcan"]) == 1
+    assert isolated == ["vcan"]
+    err = capsys.readouterr().err
+    assert err == ("--- emulator log ---\nemulator started\n--- daemon log ---\nTraceback (most recent call last)\n"
+                   "hil demo: a process ended without its summary (daemon exit 1, emulator exit 0); logs above\n")

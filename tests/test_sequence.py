@@ -151,3 +151,18 @@ def test_compare_of_a_recording_is_refused(capsys):
     trace = ROOT / "tests" / "data" / "lockstep_ardsc_case1.log"
     assert main(["test", str(ACCEPTANCE), "--compare", "--trace", str(trace)]) == 2
     assert "--compare: expected offline or --lockstep runs" in capsys.readouterr().err
+
+
+def test_a_lockstep_run_that_did_not_end_clean_prints_both_logs_and_why(tmp_path, monkeypatch, capsys):
+    """No processes: run_pair stands in for a daemon stopped at the wall-clock limit (exit 0, summary written)."""
+    import hil.tools.experiment as experiment
+    isolated = []
+    monkeypatch.setattr(experiment, "enter_private_netns", lambda bus, configured: isolated.append(bus))
+    monkeypatch.setattr(experiment, "run_pair", lambda spec, workdir, progress: experiment.PairResult(
+        0, 0, {}, {}, {"emulator": "", "daemon": "slow\n"}, cut_at_s=4.0))
+    seq, out = _sequence(tmp_path, SHORT, transition_s=0.5), tmp_path / "out"
+    assert main(["test", str(seq), "--lockstep", "--bus", "vcan", "--out", str(out)]) == 1
+    assert isolated == ["vcan"]
+    assert capsys.readouterr().err == (
+        "--- emulator log ---\n--- daemon log ---\nslow\nhil test: the lock-step run did not end clean (daemon exit 0, "
+        f"emulator exit 0, stopped at the wall-clock limit); logs above, files in {out}\n")

@@ -14,13 +14,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
 from hil.cli.output import Progress, print_json, results_table
 from hil.cli.run_cmd import add_daemon_options
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_EMULATOR_CONFIG
-from hil.tools.experiment import PairSpec, run_pair
-from hil.transport.netns import reexec_in_private_netns
+from hil.tools.experiment import PairSpec, enter_private_netns, run_pair
 from plant_emulator.faults import load_scenario
 
 __all__ = ["TIMING_FAULTS", "add_parser", "demo_table", "fault_outcome", "merge", "run", "start_monitor",
@@ -69,9 +67,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_daemon_config(args.config)  # refuse a bad config before starting anything
     scenario = load_scenario(args.faults) if args.faults else None
-    profile = resolve_profile(args.bus, "--bus") if args.bus else cfg.bus
-    if is_ip_multicast(profile) and not only_loopback():
-        reexec_in_private_netns()  # does not return
+    enter_private_netns(args.bus, cfg.bus)
     workdir = Path(args.keep or tempfile.mkdtemp(prefix="hil-demo-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=args.duration,
                     controller=args.controller, case=args.case, gains=args.gains, lockstep=args.lockstep,
@@ -84,17 +80,15 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if monitor is not None:
             stop_monitor(monitor)
-    dae_status, emu_status, logs = pair.dae_status, pair.emu_status, pair.logs
+    dae_status, emu_status = pair.dae_status, pair.emu_status
     emulator_exits = scenario is not None and any(e.fault == "exit" for e in scenario.entries)
     if emulator_exits and pair.daemon is not None and pair.emulator is None and emu_status == -signal.SIGKILL:
         pair.emulator = {"frames": {"sent": {}, "received": {}, "rejected": {}}, "faults": None,
                          "exited": "the scenario's exit fault killed the emulator (SIGKILL): no summary"}
         emu_status = 0  # what the scenario asked for
     if not pair.complete:
-        for name, text in logs.items():
-            sys.stderr.write(f"--- {name} log ---\n{text}")
-        print(f"hil demo: a process ended without its summary (daemon exit {dae_status}, emulator exit {emu_status}); "
-              f"logs above", file=sys.stderr)
+        pair.write_logs(sys.stderr)
+        print(f"hil demo: a process ended without its summary ({pair.exits}); logs above", file=sys.stderr)
         return 1
     summary = merge(pair.daemon, pair.emulator, case=args.case, dae_status=dae_status, emu_status=emu_status,
                     encoder_message=cfg.signals.encoder_message)
@@ -106,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(results_table(summary))
         print(demo_table(summary))
-    for name, text in logs.items():
-        if "ERROR" in text or "Traceback" in text:
-            sys.stderr.write(f"--- {name} log ---\n{text}")
+    pair.write_logs(sys.stderr, troubled_only=True)
     hint = None if scenario is not None else timing_fault_hint(summary, args.config)  # a scenario asks for its fault
     if hint:
         print(hint, file=sys.stderr)

@@ -180,12 +180,9 @@ def _comparison(result: dict[str, Any]) -> str:
 def _lockstep_run(args: argparse.Namespace, law: str | None, duration_s: float, out: Path | None) -> Path | None:
     """The daemon following the sequence against the emulator in lock-step: its recording (in ``out``, else in a
     folder of its own, left for a look); None (the logs and why printed) when the run did not end clean."""
-    from hil.tools.experiment import PairSpec, run_pair
-    from hil.transport.bus import is_ip_multicast, only_loopback, resolve_profile
-    from hil.transport.netns import reexec_in_private_netns
+    from hil.tools.experiment import PairSpec, enter_private_netns, run_pair
     cfg = load_daemon_config(args.config)
-    if is_ip_multicast(resolve_profile(args.bus, "--bus") if args.bus else cfg.bus) and not only_loopback():
-        reexec_in_private_netns()  # does not return
+    enter_private_netns(args.bus, cfg.bus)
     workdir = out or Path(tempfile.mkdtemp(prefix="hil-test-"))
     spec = PairSpec(config=args.config, plant_config=args.plant_config, duration_s=duration_s,
                     controller=law or cfg.controller.law, case=args.case, gains=args.gains, lockstep=True,
@@ -193,11 +190,9 @@ def _lockstep_run(args: argparse.Namespace, law: str | None, duration_s: float, 
     pair = run_pair(spec, workdir, Progress(f"hil test --lockstep ({spec.controller}, case {args.case})"))
     if pair.complete and pair.dae_status == 0 and pair.emu_status == 0 and pair.cut_at_s is None:
         return spec.record
-    for name, text in pair.logs.items():
-        sys.stderr.write(f"--- {name} log ---\n{text}")
-    cut = ", stopped at the wall-clock limit" if pair.cut_at_s is not None else ""
-    print(f"hil test: the lock-step run did not end clean (daemon exit {pair.dae_status}, emulator exit "
-          f"{pair.emu_status}{cut}); logs above, files in {workdir}", file=sys.stderr)
+    pair.write_logs(sys.stderr)
+    print(f"hil test: the lock-step run did not end clean ({pair.exits}); logs above, files in {workdir}",
+          file=sys.stderr)
     return None
 
 

@@ -5,8 +5,9 @@
 (``--ready-file``), start ``hil run`` for the given duration, wait for it
 (stopping it when the emulator died or a wall-clock limit passed), then stop
 the emulator with SIGTERM and read both JSON summaries and logs from the work
-directory.  The caller is in charge of the network rule: on udp_multicast it
-must already be inside a private network namespace (hil.transport.netns).
+directory.  The network rule is the caller's: before anything starts it calls
+:func:`enter_private_netns`, which re-executes the command inside a private
+network namespace when the pair's bus is IP multicast (hil.transport.netns).
 """
 from __future__ import annotations
 
@@ -19,8 +20,20 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TextIO
 
-__all__ = ["PairResult", "PairSpec", "run_pair"]
+from hil.transport.bus import is_ip_multicast, resolve_profile
+from hil.transport.netns import reexec_in_private_netns
+
+__all__ = ["PairResult", "PairSpec", "enter_private_netns", "run_pair"]
+
+
+def enter_private_netns(bus: str | None, configured: dict[str, Any]) -> None:
+    """On an IP multicast bus (``bus``: the --bus profile, None: ``configured``, the config's) re-execute this
+    command inside a private network namespace, unless it already runs in one: no datagram may leave the machine,
+    and both processes of the pair inherit the namespace.  Does not return when it re-executes."""
+    if is_ip_multicast(resolve_profile(bus, "--bus") if bus else configured):
+        reexec_in_private_netns()
 
 
 @dataclass(frozen=True)
@@ -68,6 +81,18 @@ class PairResult:
     @property
     def complete(self) -> bool:
         return self.daemon is not None and self.emulator is not None
+
+    @property
+    def exits(self) -> str:
+        """How the two processes ended, for a line that says why a run is not to be trusted."""
+        cut = ", stopped at the wall-clock limit" if self.cut_at_s is not None else ""
+        return f"daemon exit {self.dae_status}, emulator exit {self.emu_status}{cut}"
+
+    def write_logs(self, stream: TextIO, *, troubled_only: bool = False) -> None:
+        """Each process's log under a header line; ``troubled_only``: only those with an ERROR or a traceback."""
+        for name, text in self.logs.items():
+            if not troubled_only or "ERROR" in text or "Traceback" in text:
+                stream.write(f"--- {name} log ---\n{text}")
 
 
 def run_pair(spec: PairSpec, workdir: Path, progress: Callable[[float], None]) -> PairResult:
