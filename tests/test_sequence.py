@@ -137,10 +137,30 @@ def test_hil_run_refuses_a_sequence_the_cylinder_cannot_follow(tmp_path):
     assert "segment too fast" in str(info.value) and "speed" in str(info.value)
 
 
-def test_compare_runs_every_law_on_the_sequence_with_one_bode_plot(tmp_path, capsys):
+def test_compare_runs_every_law_on_the_sequence_with_one_bode_plot(tmp_path, capsys, monkeypatch):
+    """The Bode plot draws the frequency response each law's evaluation estimated: one estimate per law and chirp."""
+    import hil.tools.frequency as frequency
+    import hil.tools.plots as plots
+    estimated, drawn = [], {}
+    estimate, draw = frequency.frequency_response, plots.plot_bode
+
+    def counted(*args, **kwargs):
+        estimated.append(estimate(*args, **kwargs))
+        return estimated[-1]
+
+    def seen(responses, *args, **kwargs):
+        drawn.update(responses)
+        return draw(responses, *args, **kwargs)
+
+    monkeypatch.setattr(frequency, "frequency_response", counted)
+    monkeypatch.setattr(plots, "plot_bode", seen)
     seq, out = _sequence(tmp_path, SHORT, transition_s=0.5), tmp_path / "out"
     assert main(["test", str(seq), "--compare", "--out", str(out), "--json"]) == 1  # PID fails: not all pass
     result = strict_json(capsys.readouterr().out)
+    assert len(estimated) == 3 and list(drawn) == ["pid", "rc", "ardsc"]
+    assert [id(fr) for fr in drawn.values()] == [id(fr) for fr in estimated]  # the same objects, not estimated again
+    assert [fr.bandwidth_Hz for fr in estimated] == [r["segments"][-1]["figures"]["frequency_response"]["bandwidth_Hz"]
+                                                    for r in result["compare"]]
     assert [r["controller"] for r in result["compare"]] == ["pid", "rc", "ardsc"]
     assert [r["passed"] for r in result["compare"]] == [False, True, True] and result["passed"] is False
     assert result["bode"] == str(out / "bode.png") and (out / "bode.png").stat().st_size > 10_000

@@ -20,11 +20,12 @@ from hil.schema import ConfigError, Raw
 
 if TYPE_CHECKING:
     from hil.control.sequence import TestSequence
+    from hil.tools.frequency import FrequencyResponse
 
 __all__ = ["add_parser", "run"]
 
-#: a run's samples: time from the sequence's start (s), x (m), x_d (m)
-Series = tuple[list[float], list[float], list[float]]
+#: a law's run of the sequence: its result (JSON) and each chirp segment's frequency response by segment index
+Judged = tuple[dict[str, Any], dict[int, "FrequencyResponse"]]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -113,9 +114,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _judged(args: argparse.Namespace, seq: TestSequence, sim: Any, plant: Any, law: str | None,
-            out: Path | None) -> tuple[dict[str, Any], Series] | None:
-    """One law's run of the sequence (offline, lock-step or the recording) with its verdicts, and its samples;
-    written to ``out`` when given.  None: the lock-step run did not end clean (said why)."""
+            out: Path | None) -> Judged | None:
+    """One law's run of the sequence (offline, lock-step or the recording) with its verdicts, and its chirps'
+    frequency responses; written to ``out`` when given.  None: the lock-step run did not end clean (said why)."""
     from hil.tools.sequence import evaluate
     result: dict[str, Any] = {"sequence": seq.source, "sequence_name": seq.name}
     if args.lockstep or args.trace:
@@ -131,7 +132,7 @@ def _judged(args: argparse.Namespace, seq: TestSequence, sim: Any, plant: Any, l
                           profile=seq.profile)
         t_s, x_m, xd_m = rec.t_s, rec.x_m, rec.xd_m
         result |= {"run": "offline", "controller": rec.controller, "gains": rec.gains, "case": rec.case}
-    segments = evaluate(seq, t_s, x_m, xd_m)
+    segments, responses = evaluate(seq, t_s, x_m, xd_m)
     result |= {"config": str(args.config), "duration_s": seq.duration_s, "passed": all(s["passed"] for s in segments),
                "segments": segments}
     if out:
@@ -140,24 +141,18 @@ def _judged(args: argparse.Namespace, seq: TestSequence, sim: Any, plant: Any, l
         (out / "result.json").write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
         (out / "junit.xml").write_text(junit_xml(result))
         result["pictures"] = [str(p) for p in write_pictures(result, t_s, x_m, xd_m, out)]
-    return result, (t_s, x_m, xd_m)
+    return result, responses
 
 
-def _bode(seq: TestSequence, judged: dict[str, tuple[dict[str, Any], Series]], path: Path) -> str | None:
-    """The first chirp segment's x / x_d of every law in one Bode plot; None when the sequence has no chirp."""
-    import bisect
-
-    from hil.tools.frequency import frequency_response
+def _bode(seq: TestSequence, judged: dict[str, Judged], path: Path) -> str | None:
+    """The first chirp segment's x / x_d of every law in one Bode plot, as the evaluation estimated it; None when
+    the sequence has no chirp (or no law has samples in it)."""
     from hil.tools.plots import plot_bode
     chirp = next((s for s in seq.segments if s.profile.band_Hz is not None), None)
-    if chirp is None:
+    responses = {result["controller"]: by_segment[chirp.index] for result, by_segment in judged.values()
+                 if chirp is not None and chirp.index in by_segment}
+    if not responses:
         return None
-    responses = {}
-    for result, (t_s, x_m, xd_m) in judged.values():
-        lo, hi = bisect.bisect_left(t_s, chirp.start_s), bisect.bisect_left(t_s, chirp.end_s)
-        responses[result["controller"]] = frequency_response(
-            [t - chirp.start_s for t in t_s[lo:hi]], xd_m[lo:hi], x_m[lo:hi], f_lo_Hz=chirp.profile.band_Hz[0],
-            f_hi_Hz=chirp.profile.band_Hz[1])
     run = judged[next(iter(judged))][0]["run"]
     return str(plot_bode(responses, path, title=f"closed loop x / x_d, {chirp.name} ({run})"))
 

@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import bisect
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.control.sequence import CRITERIA, TestSequence
 from hil.metrics import error_band_mm, step_response
+
+if TYPE_CHECKING:
+    from hil.tools.frequency import FrequencyResponse
 
 __all__ = ["evaluate"]
 
 
 def evaluate(seq: TestSequence, t_s: Sequence[float], x_m: Sequence[float],
-             xd_m: Sequence[float]) -> list[dict[str, Any]]:
-    """Each segment's figures and verdicts from a run's samples (times from the sequence's start)."""
+             xd_m: Sequence[float]) -> tuple[list[dict[str, Any]], dict[int, FrequencyResponse]]:
+    """Each segment's figures and verdicts from a run's samples (times from the sequence's start), and each chirp
+    segment's frequency response by segment index (its summary is in the figures; a Bode plot draws the whole)."""
     from hil.tools.frequency import frequency_response  # scipy only when a sequence is evaluated
     out = []
+    responses = {}
     for seg in seq.segments:
         lo, hi = bisect.bisect_left(t_s, seg.start_s), bisect.bisect_left(t_s, seg.end_s)
         t, x, xd = t_s[lo:hi], x_m[lo:hi], xd_m[lo:hi]
@@ -37,6 +42,7 @@ def evaluate(seq: TestSequence, t_s: Sequence[float], x_m: Sequence[float],
             fr = frequency_response([ti - seg.start_s for ti in t], xd, x, f_lo_Hz=seg.profile.band_Hz[0],
                                     f_hi_Hz=seg.profile.band_Hz[1])
             figures["frequency_response"] = fr.summary()
+            responses[seg.index] = fr
             measured["bandwidth_Hz_min"] = fr.bandwidth_Hz if fr.bandwidth_Hz is not None else seg.profile.band_Hz[1]
         verdicts = []
         for crit, limit in seg.criteria.items():
@@ -48,4 +54,4 @@ def evaluate(seq: TestSequence, t_s: Sequence[float], x_m: Sequence[float],
         out.append({"index": seg.index, "name": seg.name, "kind": seg.kind, "inserted": seg.inserted,
                     "t_start_s": seg.start_s, "t_end_s": seg.end_s, "figures": figures, "criteria": verdicts,
                     "passed": all(v["passed"] for v in verdicts)})
-    return out
+    return out, responses
