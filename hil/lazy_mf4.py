@@ -23,10 +23,12 @@ import sys
 from types import ModuleType
 from typing import Any
 
-__all__ = ["MF4_MODULE", "install", "load_mf4_backend"]
+__all__ = ["MF4_INSTALL", "MF4_MODULE", "install", "load_mf4_backend"]
 
 #: python-can's module that imports asammdf at load time
 MF4_MODULE = "can.io.mf4"
+#: what brings asammdf, which reading and writing .mf4 need: the ``mf4`` extra of pyproject.toml
+MF4_INSTALL = "pip install 'vccs-hil[mf4]'"
 
 
 class _HideAsammdf(importlib.abc.Loader):
@@ -71,8 +73,7 @@ def load_mf4_backend() -> None:
     try:
         import asammdf  # noqa: F401
     except ImportError as exc:
-        raise ImportError(f".mf4 needs the asammdf package, not installed here: pip install 'vccs-hil[mf4]' "
-                          f"({exc})") from None
+        raise ImportError(f".mf4 needs the asammdf package, not installed here: {MF4_INSTALL} ({exc})") from None
     mf4 = importlib.import_module(MF4_MODULE)
     if getattr(mf4, "asammdf", ...) is not None:  # loaded with asammdf (or a python-can that imports it lazily)
         return

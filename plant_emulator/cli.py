@@ -23,7 +23,7 @@ from hil.control.cases import CASES, disturbance_for_case
 from hil.cli.output import print_json
 from hil.realtime import apply_realtime, freeze_gc
 from hil.schema import ConfigError
-from hil.trace.recorder import TraceRecorder
+from hil.trace.recorder import TraceRecorder, check_record
 from plant_emulator.config import DEFAULT_EMULATOR_CONFIG, EmulatorConfig, load_emulator_config
 from plant_emulator.emulator import Emulator
 from plant_emulator.loops import StartupTimeout
@@ -147,6 +147,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format=f"{PROG}: %(levelname)s: %(message)s")
     stop = threading.Event()
     try:
+        if args.record is not None:
+            check_record(args.record)
         cfg = configure(args)
         faults = scenario(args, cfg)
         codec = cfg.make_codec()

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import sys
+import tomllib
 
 import asammdf
 import can
@@ -17,13 +19,15 @@ import hil.tools.bench.replay as bench_replay
 from hil.cli.main import main
 from hil.codec import Codec
 from hil.daemon.build import daemon_config
+from hil.errors import ConfigError
+from hil.lazy_mf4 import MF4_INSTALL
 from hil.resources import DEFAULT_DAEMON_CONFIG
 from hil.trace import mf4
 from hil.trace.reader import TraceError, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
 from hil.trace.replay import run_core
 from hil.trace.settings import replay_settings
-from tests.procs import hil, require_private_netns
+from tests.procs import ROOT, hil, require_private_netns
 
 DURATION_S = 2.5
 
@@ -139,18 +143,53 @@ def test_hil_replay_of_the_mf4_is_bit_exact(run, capsys):
     assert out["commands_sha256"] == read_meta(path)["result"]["commands_sha256"]
 
 
-def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch, capsys):
-    """asammdf not installed, on an installed one: ``import asammdf`` fails and python-can's module has none."""
+def _without_asammdf(monkeypatch: pytest.MonkeyPatch) -> None:
+    """asammdf missing, on an installed one: importing it fails, and python-can's mf4 module (imported with ``can``,
+    when asammdf was there) is as python-can leaves it without asammdf."""
     monkeypatch.setitem(sys.modules, "asammdf", None)
     monkeypatch.setattr(can.io.mf4, "asammdf", None)
-    with pytest.raises(ValueError, match=r"t\.mf4: .*asammdf.*vccs-hil\[mf4\]"):
+
+
+def test_the_install_hint_names_the_extra_that_brings_asammdf():
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    name = re.fullmatch(r"pip install 'vccs-hil\[(\w+)\]'", MF4_INSTALL).group(1)
+    assert any(dep.startswith("asammdf") for dep in extras[name])
+
+
+def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch):
+    _without_asammdf(monkeypatch)
+    with pytest.raises(ConfigError, match=r"--record: expected asammdf installed .*vccs-hil\[mf4\].*t\.mf4"):
         TraceRecorder(tmp_path / "t.mf4")
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its spool
     (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    ")
-    with pytest.raises(TraceError, match=r"t\.mf4: .*asammdf"):
+    with pytest.raises(TraceError, match=r"t\.mf4: cannot read \.mf4 here: .*asammdf.*pip install 'vccs-hil\[mf4\]'"):
         read_trace(tmp_path / "t.mf4")
-    assert main(["run", "--record", str(tmp_path / "run.mf4"), "--duration", "1"]) == 2
-    err = capsys.readouterr().err
-    assert "hil run: refusing to start: --record:" in err and "asammdf" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", [["hil", "run", "--duration", "1"], ["hil", "demo", "--lockstep"],
+                                     ["plant-emulator", "--lockstep"]])
+def test_without_asammdf_a_command_recording_mf4_is_refused_before_anything_starts(tmp_path, monkeypatch, capsys,
+                                                                                    command):
+    """One line naming the option, the file and the extra; no config read, no namespace, no process, no bus."""
+    import hil.cli.demo_cmd as demo_cmd
+    import hil.daemon.build as build
+    import plant_emulator.cli as emulator_cli
+
+    def started(*_args, **_kwargs):
+        raise AssertionError("started before --record was refused")
+
+    for module, name in [(build, "daemon_config"), (demo_cmd, "load_daemon_config"), (demo_cmd, "enter_private_netns"),
+                         (demo_cmd, "run_pair"), (emulator_cli, "configure"), (emulator_cli, "Emulator")]:
+        monkeypatch.setattr(module, name, started)
+    _without_asammdf(monkeypatch)
+    path = tmp_path / "run.mf4"
+    args = [*command[1:], "--record", str(path)]
+    assert (main(args) if command[0] == "hil" else emulator_cli.main(args)) == 2
+    prog = " ".join(command[:2]) if command[0] == "hil" else command[0]
+    assert capsys.readouterr().err == (
+        f"{prog}: refusing to start: command line: --record: expected asammdf installed for an .mf4 recording "
+        f"(pip install 'vccs-hil[mf4]'), got {path}, and asammdf is not installed\n")
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.netns

@@ -19,6 +19,7 @@ from hil.cli.run_cmd import add_daemon_options
 from hil.process_config import load_daemon_config
 from hil.resources import DEFAULT_EMULATOR_CONFIG
 from hil.tools.experiment import PairSpec, enter_private_netns, run_pair
+from hil.trace.recorder import check_record
 from plant_emulator.faults import load_scenario
 
 __all__ = ["TIMING_FAULTS", "add_parser", "demo_table", "fault_outcome", "merge", "run", "start_monitor",
@@ -65,6 +66,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.record:  # the daemon records: refused here, before the emulator starts
+        check_record(args.record)
     cfg = load_daemon_config(args.config)  # refuse a bad config before starting anything
     scenario = load_scenario(args.faults) if args.faults else None
     enter_private_netns(args.bus, cfg.bus)

@@ -20,7 +20,7 @@ from hil.daemon import build
 from hil.realtime import apply_realtime, freeze_gc
 from hil.errors import ConfigError, TraceError
 from hil.trace.mf4 import add_daemon_channels
-from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
+from hil.trace.recorder import TraceRecorder, check_record, daemon_run_meta, write_meta
 
 __all__ = ["add_daemon_options", "add_parser", "daemon_config", "run"]
 
@@ -90,6 +90,8 @@ def daemon_config(args: argparse.Namespace) -> DaemonConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.record:
+        check_record(args.record)
     cfg = daemon_config(args)
     quiet = logging.INFO if cfg.daemon.listen_only else logging.WARNING  # listen-only shows the sensors
     logging.basicConfig(level=quiet - 10 * args.verbose, stream=sys.stderr,

@@ -46,7 +46,7 @@ import can
 from can.io.player import MESSAGE_READERS
 
 from hil.errors import TraceError
-from hil.lazy_mf4 import load_mf4_backend
+from hil.lazy_mf4 import MF4_INSTALL, load_mf4_backend
 from hil.trace import prefetch
 from hil.trace.problems import MAX_PROBLEMS, Problem, reason
 from hil.trace.text_reader import text_frames
@@ -62,7 +62,7 @@ FORMATS: dict[str, str] = {
     ".csv": "python-can CSV; no direction column",
     ".trc": "PEAK PCAN-View trace (version 2.1); direction Rx/Tx per line; no error, remote or FD frames",
     ".db": "python-can SQLite log; no direction column",
-    ".mf4": "ASAM MDF 4 (needs the asammdf package: pip install 'python-can[mf4]')",
+    ".mf4": f"ASAM MDF 4 (needs the asammdf package: {MF4_INSTALL})",
 }
 TEXT_FORMATS = (".log", ".asc", ".csv", ".trc")
 #: formats that store whether a frame was received or sent

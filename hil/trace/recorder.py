@@ -7,6 +7,7 @@ happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import queue
 import threading
@@ -17,11 +18,21 @@ from typing import Any
 import can
 from hil import jsonout
 from hil.config import SequenceProfile
-from hil.lazy_mf4 import load_mf4_backend
+from hil.errors import ConfigError, Raw
+from hil.lazy_mf4 import MF4_INSTALL, load_mf4_backend
 
-__all__ = ["daemon_run_meta", "TraceRecorder", "write_meta"]
+__all__ = ["check_record", "daemon_run_meta", "TraceRecorder", "write_meta"]
 
 _STOP = object()
+
+
+def check_record(path: Path) -> None:
+    """Refuse a ``--record`` file this installation cannot write before anything starts (hil demo would start the
+    emulator, and only its daemon would find asammdf missing): a ConfigError naming the option, file and extra.
+    asammdf is looked for, not imported (0.74 s and ~140 MB: hil/lazy_mf4.py); the recording loads it itself."""
+    if path.suffix.lower() == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise ConfigError("command line", "--record", f"asammdf installed for an .mf4 recording ({MF4_INSTALL})",
+                          Raw(f"{path}, and asammdf is not installed"))
 
 
 class TraceRecorder:
@@ -29,6 +40,7 @@ class TraceRecorder:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        check_record(self.path)
         try:
             if self.path.suffix.lower() == ".mf4":
                 load_mf4_backend()
@@ -36,8 +48,7 @@ class TraceRecorder:
         except ValueError as exc:  # unknown suffix
             raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
         except (ImportError, NotImplementedError) as exc:  # .mf4 without asammdf
-            raise ValueError(f"{self.path}: cannot record this format here: {exc} "
-                             f"(pip install 'vccs-hil[mf4]')") from None
+            raise ValueError(f"{self.path}: cannot record this format here: {exc} ({MF4_INSTALL})") from None
         if isinstance(self._writer, can.MF4Writer):  # spooled while live, written at close: hil.trace.mf4
             from hil.trace.mf4 import SpooledMF4
             self._writer = SpooledMF4(self._writer, self.path)
