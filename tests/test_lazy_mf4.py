@@ -30,7 +30,7 @@ def test_our_modules_import_python_can_without_asammdf():
 
 def test_a_recorded_mf4_is_written_and_read_back_once_the_backend_is_loaded(tmp_path):
     out = _python(f"""
-        import sys
+        import sys, time
         from hil.trace.recorder import TraceRecorder
         from hil.trace.reader import read_trace
         import can
@@ -39,6 +39,9 @@ def test_a_recorded_mf4_is_written_and_read_back_once_the_backend_is_loaded(tmp_
         for i in range(3):
             rec.rx(can.Message(timestamp=1e9 + i * 1e-3, arbitration_id=0x100 + i, data=bytes([i, 7]),
                                is_extended_id=False))
+        while rec.frames < 3:
+            time.sleep(0.01)
+        assert "asammdf" not in sys.modules  # live, the frames are spooled: asammdf only to write the file
         rec.close()
         assert "asammdf" in sys.modules
         assert can.MF4Writer is can.io.mf4.MF4Writer is can.io.logger.MESSAGE_WRITERS[".mf4"]

@@ -22,7 +22,7 @@ from hil.daemon.build import daemon_config
 from hil.errors import ConfigError
 from hil.lazy_mf4 import MF4_INSTALL
 from hil.resources import DEFAULT_DAEMON_CONFIG
-from hil.trace import mf4
+from hil.trace import mf4, mf4_frames
 from hil.trace.reader import TraceError, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
 from hil.trace.replay import run_core
@@ -76,12 +76,51 @@ def test_the_mf4_holds_the_frames_of_the_log_of_the_same_run(run):
     a, b = read_trace(log), read_trace(path)
     assert not a.problems and not b.problems
     assert len(b.frames) == len(a.frames) > 3 * DURATION_S * 1000
-    assert len(a.frames) % mf4.BATCH_FRAMES  # a last, partial batch was written when the writer stopped
-    assert not path.with_name(path.name + ".spool").exists()  # the live spool, removed once written
+    assert len(a.frames) % mf4_frames.BATCH_FRAMES  # a last, partial batch was written when the recording closed
+    assert not mf4_frames.spool_path(path).exists()  # the live spool, removed once written
     assert [_fields(m) for m in b.frames] == [_fields(m) for m in a.frames]
     assert b.has_direction and sum(not m.is_rx for m in b.frames) > DURATION_S * 1000
     # candump -L keeps microseconds; MDF 4 the offset from its start time as a float64 (here sub-microsecond)
     assert max(abs(x.timestamp - y.timestamp) for x, y in zip(a.frames, b.frames)) <= 0.5e-6
+
+
+def _kinds_of_frame(t0: float, n: int) -> list[can.Message]:
+    """``n`` frames of every kind python-can's MF4Writer tells apart: received and sent, standard and extended IDs,
+    error and remote frames, CAN FD with and without BRS and ESI, short data, bus channels 0 to 2 and none."""
+    out = []
+    for i in range(n):
+        kw: dict = {"timestamp": t0 + i * 1e-4 + 1e-7 * (i % 3), "arbitration_id": 0x100 + i % 50,
+                    "data": bytes([i % 256] * 8), "is_rx": bool(i % 2)}
+        kw |= [{}, {"is_extended_id": True, "arbitration_id": 0x18FF0000 + i, "channel": 1},
+               {"is_error_frame": True, "arbitration_id": 0x20000004, "data": bytes(8)},
+               {"is_remote_frame": True, "data": b"", "dlc": 4},
+               {"is_fd": True, "data": bytes(range(12)), "bitrate_switch": True, "channel": 2},
+               {"is_fd": True, "data": bytes(range(64)), "error_state_indicator": True},
+               {"data": b"\x01\x02\x03", "channel": 0}][i % 7]
+        out.append(can.Message(**kw))
+    return out
+
+
+def _read_fields(path) -> list[tuple]:
+    return [(m.timestamp, m.arbitration_id, m.is_extended_id, m.is_rx, m.is_error_frame, m.is_remote_frame, m.is_fd,
+             m.bitrate_switch, m.error_state_indicator, m.dlc, bytes(m.data), m.channel) for m in can.MF4Reader(path)]
+
+
+def test_the_spooled_mf4_reads_back_as_python_cans_own_writer_writes_it(tmp_path):
+    """The file asammdf writes from the spool (no MF4Writer) against python-can's MF4Writer fed the same frames,
+    both read by python-can's MF4Reader: every field and timestamp the same, over more than one batch."""
+    frames = _kinds_of_frame(1.7e9, 2 * mf4_frames.BATCH_FRAMES + 123)
+    spooled = mf4_frames.SpooledMF4(tmp_path / "spooled.mf4")
+    theirs = can.MF4Writer(tmp_path / "theirs.mf4")
+    for msg in frames:
+        spooled.on_message_received(msg)
+        theirs.on_message_received(msg)
+    spooled.stop()
+    theirs.stop()
+    ours = _read_fields(tmp_path / "spooled.mf4")
+    assert len(ours) == len(frames) and ours == _read_fields(tmp_path / "theirs.mf4")
+    assert [t for t, *_ in ours] == [m.timestamp for m in frames]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spooled.mf4", "theirs.mf4"]
 
 
 def test_the_mf4_has_the_daemons_physical_channels_with_units(run):

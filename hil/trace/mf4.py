@@ -1,14 +1,5 @@
-"""ASAM MDF 4 recordings (``--record run.mf4``): python-can's MF4Writer for the raw frames, kept out of the live
-loop's way, and the daemon's decoded physical channels added beside them when the recording closes.
-
-Why a spool: python-can 4.6's MF4Writer hands asammdf one record per frame (``MDF.extend``), 160-184 us a frame
-measured here (C code holding the GIL), against 2.8 us for candump .log: at ~3,000 frames/s the recorder thread
-would take half a core and hold the GIL beside the 1 kHz loop.  Batched (:data:`BATCH_FRAMES` records per
-``extend``) it is 16-18 us a frame, python-can's own record building, and still tripled the loop's p99
-latency or more in real-time demos.  So a live recording writes each frame as one packed record to ``FILE.spool`` beside it
-(:class:`SpooledMF4`: about as cheap as .log, lossless: float64 timestamp, ID, flags, data), and only when the
-recording closes are the spooled frames handed to python-can's MF4Writer, batched, and the spool removed.
-The writer is made when the recording starts (its start time, and a missing asammdf refused at once).
+"""ASAM MDF 4 recordings (``--record run.mf4``): the raw frames (:mod:`hil.trace.mf4_frames`: spooled while live,
+written at close), and the daemon's decoded physical channels added beside them once the recording is closed.
 
 Why a replay: the live core keeps no per-sample record (its memory must not grow with the run).  Replaying
 the recorded frames through a fresh core (:func:`hil.trace.replay.run_core`) is bit-exact by design, so the
@@ -16,22 +7,20 @@ core's position, reference, error, pressures and state at every encoder sample a
 the recording's own clock; the valve command is decoded from the recorded ValveCommand frames.  It runs once,
 after the loop has stopped.
 
-asammdf is an optional dependency (``pip install 'vccs-hil[mf4]'``); it is imported only here, on use.
+asammdf is an optional dependency (``pip install 'vccs-hil[mf4]'``); this package imports it only on use, here and
+in :mod:`hil.trace.mf4_frames`.
 """
 from __future__ import annotations
 
 import logging
 import math
-import struct
 from array import array
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
-from can.util import channel2int
 
 from hil.daemon.core import DaemonCore
 from hil.daemon.lifecycle import State
@@ -41,15 +30,7 @@ from hil.trace.reader import TraceStream
 from hil.trace.replay import run_core
 from hil.trace.settings import replay_settings
 
-__all__ = ["BATCH_FRAMES", "DAEMON_CHANNELS", "ChannelsAdded", "DaemonChannels", "SpooledMF4", "add_daemon_channels",
-           "spooled_frames"]
-
-#: records handed to asammdf per channel group at once (under 1 us a frame instead of 160-184 us)
-BATCH_FRAMES = 4096
-#: one spooled frame: timestamp (epoch s), arbitration ID, flags (_FLAGS), bus channel, DLC, data length; the data
-_SPOOL_HEAD = struct.Struct("<dIBBBB")
-_FLAGS = ("is_extended_id", "is_rx", "is_error_frame", "is_remote_frame", "is_fd", "bitrate_switch",
-          "error_state_indicator")
+__all__ = ["DAEMON_CHANNELS", "ChannelsAdded", "DaemonChannels", "add_daemon_channels"]
 
 #: the channels added to a daemon's recording: name -> (unit, what it is)
 DAEMON_CHANNELS: dict[str, tuple[str, str]] = {
@@ -62,75 +43,6 @@ DAEMON_CHANNELS: dict[str, tuple[str, str]] = {
     "u_V": ("V", "valve command of each sent command frame (the signal map's command.valve_V)"),
 }
 _SAMPLE_CHANNELS = ("x_m", "x_d_m", "e_m", "p1_Pa", "p2_Pa")
-
-
-class _BatchedMDF:
-    """The ``MDF`` of a python-can MF4Writer with ``extend`` batched per channel group; all else passes through."""
-
-    def __init__(self, mdf: Any, frames: int) -> None:
-        self._mdf, self._frames = mdf, frames
-        self._pending: dict[int, list[Any]] = {}  # group index -> [timestamps, records, how many]
-
-    def extend(self, index: int, signals: list[tuple[np.ndarray, Any]]) -> None:
-        (timestamps, _), (records, _) = signals  # what MF4Writer.on_message_received hands over: one frame
-        pending = self._pending.get(index)
-        if pending is None:  # copied into one array each (numpy's concatenate of records costs 25 us a frame)
-            pending = self._pending[index] = [np.empty(self._frames), np.empty(self._frames, records.dtype), 0]
-        n = pending[2]
-        pending[0][n], pending[1][n] = timestamps[0], records[0]
-        pending[2] = n + 1
-        if n + 1 == self._frames:
-            self._flush(index)
-
-    def _flush(self, index: int) -> None:
-        timestamps, records, n = self._pending.pop(index)
-        self._mdf.extend(index, [(timestamps[:n], None), (records[:n], None)])
-
-    def save(self, *args: Any, **kwargs: Any) -> Any:
-        for index in sorted(self._pending):
-            self._flush(index)
-        return self._mdf.save(*args, **kwargs)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._mdf, name)
-
-
-class SpooledMF4(can.Listener):
-    """A python-can MF4Writer fed from a spool: live frames go to ``FILE.spool`` (a few us each), the writer gets
-    them all when :meth:`stop` runs (see the module docstring).  A process killed before that leaves an empty
-    ``FILE`` and its spool."""
-
-    def __init__(self, writer: can.MF4Writer, path: str | Path) -> None:
-        self._writer = writer
-        self.spool = Path(path).with_name(Path(path).name + ".spool")
-        self._f = open(self.spool, "wb")  # noqa: SIM115 - closed in stop()
-        self._pack, self._write = _SPOOL_HEAD.pack, self._f.write
-
-    def on_message_received(self, msg: can.Message) -> None:
-        flags = sum(1 << i for i, name in enumerate(_FLAGS) if getattr(msg, name))
-        data = bytes(msg.data)
-        self._write(self._pack(msg.timestamp, msg.arbitration_id, flags, channel2int(msg.channel) or 0, msg.dlc,
-                               len(data)) + data)
-
-    def stop(self) -> None:
-        self._f.close()
-        writer = self._writer
-        writer._mdf = _BatchedMDF(writer._mdf, BATCH_FRAMES)
-        for msg in spooled_frames(self.spool):
-            writer.on_message_received(msg)
-        writer.stop()
-        self.spool.unlink()
-
-
-def spooled_frames(path: str | Path) -> Iterator[can.Message]:
-    """The frames of a :class:`SpooledMF4` spool, as they were given to it."""
-    head = _SPOOL_HEAD.size
-    with open(path, "rb") as f:
-        while record := f.read(head):
-            timestamp, arbitration_id, flags, channel, dlc, length = _SPOOL_HEAD.unpack(record)
-            kinds = {name: bool(flags >> i & 1) for i, name in enumerate(_FLAGS)}
-            yield can.Message(timestamp=timestamp, arbitration_id=arbitration_id, channel=channel, dlc=dlc,
-                              data=f.read(length), check=False, **kinds)
 
 
 class DaemonChannels:

@@ -1,8 +1,8 @@
 """Record every frame a process sees or sends, with python-can's writers (format by file suffix).
 
-``.log`` (candump -L), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.txt`` and, where
-its optional dependency asammdf is installed (``vccs-hil[mf4]``), ``.mf4``: whatever
-``can.Logger`` writes (MF4 spooled while live, written at close: :mod:`hil.trace.mf4`).  Writing
+``.log`` (candump -L), ``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.txt``: whatever ``can.Logger``
+writes; and, where its optional dependency asammdf is installed (``vccs-hil[mf4]``), ``.mf4``: python-can's
+layout, spooled while live and written with asammdf at close (:mod:`hil.trace.mf4_frames`).  Writing
 happens on a background thread, so the control loop only pays for a queue put.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ import can
 from hil import jsonout
 from hil.config import SequenceProfile
 from hil.errors import ConfigError, Raw
-from hil.lazy_mf4 import MF4_INSTALL, load_mf4_backend
+from hil.lazy_mf4 import MF4_INSTALL
 
 __all__ = ["check_record", "daemon_run_meta", "TraceRecorder", "write_meta"]
 
@@ -41,17 +41,16 @@ class TraceRecorder:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         check_record(self.path)
-        try:
-            if self.path.suffix.lower() == ".mf4":
-                load_mf4_backend()
-            self._writer = can.Logger(str(self.path))
-        except ValueError as exc:  # unknown suffix
-            raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
-        except (ImportError, NotImplementedError) as exc:  # .mf4 without asammdf
-            raise ValueError(f"{self.path}: cannot record this format here: {exc} ({MF4_INSTALL})") from None
-        if isinstance(self._writer, can.MF4Writer):  # spooled while live, written at close: hil.trace.mf4
-            from hil.trace.mf4 import SpooledMF4
-            self._writer = SpooledMF4(self._writer, self.path)
+        if self.path.suffix.lower() == ".mf4":
+            from hil.trace.mf4_frames import SpooledMF4
+            self._writer: can.Listener = SpooledMF4(self.path)
+        else:
+            try:
+                self._writer = can.Logger(str(self.path))
+            except ValueError as exc:  # unknown suffix
+                raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
+            except NotImplementedError as exc:  # FILE.mf4.gz: python-can's MF4Writer, its asammdf not loaded
+                raise ValueError(f"{self.path}: cannot record this format here: {exc} ({MF4_INSTALL})") from None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.frames = 0
         self._thread = threading.Thread(target=self._drain, name="trace-recorder", daemon=True)
