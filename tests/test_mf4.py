@@ -7,6 +7,8 @@ import json
 import math
 import re
 import shutil
+import signal
+import subprocess
 import sys
 import tomllib
 
@@ -229,6 +231,77 @@ def test_without_asammdf_a_command_recording_mf4_is_refused_before_anything_star
         f"{prog}: refusing to start: command line: --record: expected asammdf installed for an .mf4 recording "
         f"(pip install 'vccs-hil[mf4]'), got {path}, and asammdf is not installed\n")
     assert list(tmp_path.iterdir()) == []
+
+
+_KILLED = """
+import os, signal, sys, time
+import can
+from hil.trace.recorder import TraceRecorder
+path, n = sys.argv[1], int(sys.argv[2])
+recorder = TraceRecorder(path)
+for i in range(n):
+    recorder.rx(can.Message(timestamp=1.7e9 + i * 1e-3, arbitration_id=0x100 + i % 3, data=bytes([i % 256] * 8)))
+while recorder.frames < n:  # the recorder thread has handed every frame to the spool's file object
+    time.sleep(0.01)
+os.kill(os.getpid(), signal.SIGKILL)  # never closed: what a crash or kill -9 leaves
+"""
+
+
+def test_a_recording_killed_before_it_closed_is_recovered_from_its_spool(tmp_path, capsys):
+    """A process records 5,000 frames and is killed (SIGKILL) before it closes the recording: no .mf4, the spool
+    of every frame the kernel had (all but the recorder's last write buffer, whole records); hil replay points to
+    hil recover, which writes the .mf4 of them and says what it left out (here a last record cut, as by a write
+    torn in two)."""
+    path, n = tmp_path / "run.mf4", 5000
+    proc = subprocess.run([sys.executable, "-c", _KILLED, str(path), str(n)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    spool = mf4_frames.spool_path(path)
+    assert not path.exists()
+    header, record = len(mf4_frames.SPOOL_TAG) + 8, 16 + 8
+    spooled, rest = divmod(spool.stat().st_size - header, record)
+    assert rest == 0 and n - 8192 // record - 1 <= spooled <= n
+    assert main(["replay", str(path)]) == 2
+    assert f"{path}: not written: its recording was killed before it closed; `hil recover {path}` writes it" \
+        in capsys.readouterr().err
+    with open(spool, "r+b") as f:
+        f.truncate(spool.stat().st_size - 5)
+    assert main(["recover", str(path)]) == 0
+    assert capsys.readouterr().out == f"hil recover: {path}: {spooled - 1} frames written from its spool; a last " \
+                                      f"frame cut short ({record - 5} bytes) left out\n"
+    frames = read_trace(path).frames
+    assert [(m.timestamp, m.arbitration_id, bytes(m.data), m.is_rx) for m in frames] == \
+        [(1.7e9 + i * 1e-3, 0x100 + i % 3, bytes([i % 256] * 8), True) for i in range(spooled - 1)]
+    assert not spool.exists()
+
+
+def test_recover_refuses_what_it_cannot_take_and_names_the_file(tmp_path, capsys, monkeypatch):
+    path, spool = tmp_path / "run.mf4", mf4_frames.spool_path(tmp_path / "run.mf4")
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {path}: no spool to recover it from (run.mf4.spool is not " \
+                                      "there): a recording that closed wrote the file and removed its spool\n"
+    live = mf4_frames.SpooledMF4(path)  # a recording still running
+    live.on_message_received(can.Message(timestamp=1.7e9, arbitration_id=1))
+    assert main(["recover", str(spool)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {spool}: a recording still writes it (its process holds the " \
+                                      "lock): it writes run.mf4 itself when it stops\n"
+    with pytest.raises(ConfigError, match=r"--record: expected no spool of an earlier recording .*`hil recover"):
+        TraceRecorder(path)  # a second recording to the same file would take the first one's spool
+    live.stop()
+    assert read_trace(path).frames[0].arbitration_id == 1 and not spool.exists()
+    spool.write_bytes(b"\x00" * 40)
+    assert main(["recover", str(path)]) == 2
+    assert f"hil recover: {path}: exists already" in capsys.readouterr().err and read_trace(path).frames
+    path.unlink()
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {spool}: not the spool of an .mf4 recording: it does not " \
+                                      f"start with {mf4_frames.SPOOL_TAG!r}\n"
+    assert list(tmp_path.iterdir()) == [spool]  # nothing written, nothing removed
+    _without_asammdf(monkeypatch)
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err.startswith(f"hil recover: {path}: .mf4 needs the asammdf package, not installed "
+                                              f"here: {MF4_INSTALL}")
+    assert list(tmp_path.iterdir()) == [spool]
 
 
 @pytest.mark.netns

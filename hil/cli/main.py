@@ -21,7 +21,7 @@ __all__ = ["PLAIN_KERNELS", "SUBCOMMANDS", "build_parser", "main"]
 #: subcommand -> its module in hil.cli, in the order `hil --help` lists them
 SUBCOMMANDS = {"demo": "demo_cmd", "sim": "sim_cmd", "run": "run_cmd", "ctl": "ctl_cmd", "monitor": "monitor_cmd",
                "bench": "bench_cmd", "doctor": "doctor_cmd", "replay": "replay_cmd", "report": "report_cmd",
-               "test": "test_cmd", "campaign": "campaign_cmd"}
+               "recover": "recover_cmd", "test": "test_cmd", "campaign": "campaign_cmd"}
 
 
 def _modules(names: Sequence[str]) -> list[ModuleType]:

@@ -1,5 +1,5 @@
 """The raw frames of an ASAM MDF 4 recording (``--record run.mf4``): spooled while the loop runs, written with
-asammdf when the recording closes.
+asammdf when the recording closes, or from the spool a killed recording left (:func:`recover_mf4`, `hil recover`).
 
 Why a spool: python-can 4.6's MF4Writer hands asammdf one record per frame (``MDF.extend``), 160-184 us a frame
 measured here (C code holding the GIL), against 2.8 us for candump .log: at ~3,000 frames/s the recorder thread
@@ -17,10 +17,15 @@ MF4Reader reads), each field as its writer fills it, a frame's time the offset f
 (when the recording started).  asammdf is loaded only then (:mod:`hil.lazy_mf4`): a live recording runs without
 its 0.74 s and ~140 MB.
 
-The spool: :data:`SPOOL_TAG`, the start time (float64 epoch s), then per frame a ``_HEAD`` record and the data.
+The spool: :data:`SPOOL_TAG`, the start time (float64 epoch s), then per frame a ``_HEAD`` record and the data;
+everything the file needs, so a process killed while recording (SIGKILL, a crash) loses only what it had not yet
+handed to the kernel (its 8 KiB write buffer at most, about 340 frames of 8 bytes; the buffer hands over whole
+records) and a last record cut in two if a write was torn (a full disk).  The live recording holds an exclusive
+``flock`` on it (the kernel drops it with the process), so a recovery never takes a spool still being written.
 """
 from __future__ import annotations
 
+import fcntl
 import struct
 import time
 from collections.abc import Iterator
@@ -35,7 +40,7 @@ from can.util import channel2int, len2dlc
 from hil.errors import TraceError
 from hil.lazy_mf4 import load_mf4_backend
 
-__all__ = ["BATCH_FRAMES", "SPOOL_TAG", "SpooledMF4", "spool_path", "write_mf4"]
+__all__ = ["BATCH_FRAMES", "SPOOL_TAG", "SpooledMF4", "recover_mf4", "spool_path", "write_mf4"]
 
 #: records handed to asammdf per channel group at once (about 1 us a frame instead of 160-184 us)
 BATCH_FRAMES = 4096
@@ -67,7 +72,8 @@ class SpooledMF4(can.Listener):
 
     def __init__(self, path: str | Path) -> None:
         self.path, self.spool = Path(path), spool_path(path)
-        self._f = open(self.spool, "wb")  # noqa: SIM115 - closed in stop()
+        self._f = open(self.spool, "xb")  # noqa: SIM115 - closed in stop(); never another recording's spool
+        fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held while live: see the module docstring
         self._f.write(SPOOL_TAG + _START.pack(time.time()))
         self._pack, self._write = _HEAD.pack, self._f.write
 
@@ -81,6 +87,32 @@ class SpooledMF4(can.Listener):
         self._f.close()
         write_mf4(self.spool, self.path)
         self.spool.unlink()
+
+
+def recover_mf4(path: str | Path) -> tuple[Path, int, int]:
+    """Write ``path`` (FILE.mf4, or its FILE.mf4.spool named) from the spool a killed recording left beside it, then
+    remove the spool: (the file, frames written, bytes of a record cut short).  TraceError naming the
+    file: no spool, one a live recording still holds, or a ``path`` with content already (never overwritten; the
+    empty one an older version left at the start of a recording is)."""
+    path = Path(path)
+    if path.name.lower().endswith(".mf4.spool"):
+        path = path.with_name(path.name[:-len(".spool")])
+    spool = spool_path(path)
+    if not spool.is_file():
+        raise TraceError(path, None, f"no spool to recover it from ({spool.name} is not there): a recording that "
+                                     "closed wrote the file and removed its spool")
+    if path.exists() and path.stat().st_size:
+        raise TraceError(path, None, f"exists already ({path.stat().st_size} bytes) and is not overwritten: move it "
+                                     f"away to write it from {spool.name}")
+    with open(spool, "rb") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise TraceError(spool, None, "a recording still writes it (its process holds the lock): it writes "
+                                          f"{path.name} itself when it stops") from None
+        frames, cut_bytes = write_mf4(spool, path)
+        spool.unlink()
+    return path, frames, cut_bytes
 
 
 def write_mf4(spool: Path, path: Path) -> tuple[int, int]:

@@ -28,11 +28,19 @@ _STOP = object()
 
 def check_record(path: Path) -> None:
     """Refuse a ``--record`` file this installation cannot write before anything starts (hil demo would start the
-    emulator, and only its daemon would find asammdf missing): a ConfigError naming the option, file and extra.
-    asammdf is looked for, not imported (0.74 s and ~140 MB: hil/lazy_mf4.py); the recording loads it itself."""
-    if path.suffix.lower() == ".mf4" and importlib.util.find_spec("asammdf") is None:
+    emulator, and only its daemon would find asammdf missing), or an .mf4 whose spool a killed recording left (it
+    would be lost): a ConfigError naming the option, the file and what to do.  asammdf is looked for, not imported
+    (0.74 s and ~140 MB: hil/lazy_mf4.py); the recording loads it to write the file."""
+    if path.suffix.lower() != ".mf4":
+        return
+    if importlib.util.find_spec("asammdf") is None:
         raise ConfigError("command line", "--record", f"asammdf installed for an .mf4 recording ({MF4_INSTALL})",
                           Raw(f"{path}, and asammdf is not installed"))
+    from hil.trace.mf4_frames import spool_path
+    spool = spool_path(path)
+    if spool.exists():
+        raise ConfigError("command line", "--record", f"no spool of an earlier recording beside the file (`hil "
+                          f"recover {path}` writes that recording from it)", Raw(f"{path}, and {spool} is there"))
 
 
 class TraceRecorder:
