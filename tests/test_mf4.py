@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
+import signal
+import subprocess
 import sys
+import tomllib
 
 import asammdf
 import can
@@ -17,13 +21,15 @@ import hil.tools.bench.replay as bench_replay
 from hil.cli.main import main
 from hil.codec import Codec
 from hil.daemon.build import daemon_config
+from hil.errors import ConfigError
+from hil.lazy_mf4 import MF4_INSTALL
 from hil.resources import DEFAULT_DAEMON_CONFIG
-from hil.trace import mf4
+from hil.trace import mf4, mf4_frames
 from hil.trace.reader import TraceError, meta_path, read_meta, read_trace
 from hil.trace.recorder import TraceRecorder
 from hil.trace.replay import run_core
 from hil.trace.settings import replay_settings
-from tests.procs import hil, require_private_netns
+from tests.procs import ROOT, hil, require_private_netns
 
 DURATION_S = 2.5
 
@@ -72,12 +78,51 @@ def test_the_mf4_holds_the_frames_of_the_log_of_the_same_run(run):
     a, b = read_trace(log), read_trace(path)
     assert not a.problems and not b.problems
     assert len(b.frames) == len(a.frames) > 3 * DURATION_S * 1000
-    assert len(a.frames) % mf4.BATCH_FRAMES  # a last, partial batch was written when the writer stopped
-    assert not path.with_name(path.name + ".spool").exists()  # the live spool, removed once written
+    assert len(a.frames) % mf4_frames.BATCH_FRAMES  # a last, partial batch was written when the recording closed
+    assert not mf4_frames.spool_path(path).exists()  # the live spool, removed once written
     assert [_fields(m) for m in b.frames] == [_fields(m) for m in a.frames]
     assert b.has_direction and sum(not m.is_rx for m in b.frames) > DURATION_S * 1000
     # candump -L keeps microseconds; MDF 4 the offset from its start time as a float64 (here sub-microsecond)
     assert max(abs(x.timestamp - y.timestamp) for x, y in zip(a.frames, b.frames)) <= 0.5e-6
+
+
+def _kinds_of_frame(t0: float, n: int) -> list[can.Message]:
+    """``n`` frames of every kind python-can's MF4Writer tells apart: received and sent, standard and extended IDs,
+    error and remote frames, CAN FD with and without BRS and ESI, short data, bus channels 0 to 2 and none."""
+    out = []
+    for i in range(n):
+        kw: dict = {"timestamp": t0 + i * 1e-4 + 1e-7 * (i % 3), "arbitration_id": 0x100 + i % 50,
+                    "data": bytes([i % 256] * 8), "is_rx": bool(i % 2)}
+        kw |= [{}, {"is_extended_id": True, "arbitration_id": 0x18FF0000 + i, "channel": 1},
+               {"is_error_frame": True, "arbitration_id": 0x20000004, "data": bytes(8)},
+               {"is_remote_frame": True, "data": b"", "dlc": 4},
+               {"is_fd": True, "data": bytes(range(12)), "bitrate_switch": True, "channel": 2},
+               {"is_fd": True, "data": bytes(range(64)), "error_state_indicator": True},
+               {"data": b"\x01\x02\x03", "channel": 0}][i % 7]
+        out.append(can.Message(**kw))
+    return out
+
+
+def _read_fields(path) -> list[tuple]:
+    return [(m.timestamp, m.arbitration_id, m.is_extended_id, m.is_rx, m.is_error_frame, m.is_remote_frame, m.is_fd,
+             m.bitrate_switch, m.error_state_indicator, m.dlc, bytes(m.data), m.channel) for m in can.MF4Reader(path)]
+
+
+def test_the_spooled_mf4_reads_back_as_python_cans_own_writer_writes_it(tmp_path):
+    """The file asammdf writes from the spool (no MF4Writer) against python-can's MF4Writer fed the same frames,
+    both read by python-can's MF4Reader: every field and timestamp the same, over more than one batch."""
+    frames = _kinds_of_frame(1.7e9, 2 * mf4_frames.BATCH_FRAMES + 123)
+    spooled = mf4_frames.SpooledMF4(tmp_path / "spooled.mf4")
+    theirs = can.MF4Writer(tmp_path / "theirs.mf4")
+    for msg in frames:
+        spooled.on_message_received(msg)
+        theirs.on_message_received(msg)
+    spooled.stop()
+    theirs.stop()
+    ours = _read_fields(tmp_path / "spooled.mf4")
+    assert len(ours) == len(frames) and ours == _read_fields(tmp_path / "theirs.mf4")
+    assert [t for t, *_ in ours] == [m.timestamp for m in frames]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spooled.mf4", "theirs.mf4"]
 
 
 def test_the_mf4_has_the_daemons_physical_channels_with_units(run):
@@ -139,18 +184,124 @@ def test_hil_replay_of_the_mf4_is_bit_exact(run, capsys):
     assert out["commands_sha256"] == read_meta(path)["result"]["commands_sha256"]
 
 
-def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch, capsys):
-    """asammdf not installed, on an installed one: ``import asammdf`` fails and python-can's module has none."""
+def _without_asammdf(monkeypatch: pytest.MonkeyPatch) -> None:
+    """asammdf missing, on an installed one: importing it fails, and python-can's mf4 module (imported with ``can``,
+    when asammdf was there) is as python-can leaves it without asammdf."""
     monkeypatch.setitem(sys.modules, "asammdf", None)
     monkeypatch.setattr(can.io.mf4, "asammdf", None)
-    with pytest.raises(ValueError, match=r"t\.mf4: .*asammdf.*vccs-hil\[mf4\]"):
+
+
+def test_the_install_hint_names_the_extra_that_brings_asammdf():
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    name = re.fullmatch(r"pip install 'vccs-hil\[(\w+)\]'", MF4_INSTALL).group(1)
+    assert any(dep.startswith("asammdf") for dep in extras[name])
+
+
+def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, monkeypatch):
+    _without_asammdf(monkeypatch)
+    with pytest.raises(ConfigError, match=r"--record: expected asammdf installed .*vccs-hil\[mf4\].*t\.mf4"):
         TraceRecorder(tmp_path / "t.mf4")
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its spool
     (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    ")
-    with pytest.raises(TraceError, match=r"t\.mf4: .*asammdf"):
+    with pytest.raises(TraceError, match=r"t\.mf4: cannot read \.mf4 here: .*asammdf.*pip install 'vccs-hil\[mf4\]'"):
         read_trace(tmp_path / "t.mf4")
-    assert main(["run", "--record", str(tmp_path / "run.mf4"), "--duration", "1"]) == 2
-    err = capsys.readouterr().err
-    assert "hil run: refusing to start: --record:" in err and "asammdf" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", [["hil", "run", "--duration", "1"], ["hil", "demo", "--lockstep"],
+                                     ["plant-emulator", "--lockstep"]])
+def test_without_asammdf_a_command_recording_mf4_is_refused_before_anything_starts(tmp_path, monkeypatch, capsys,
+                                                                                    command):
+    """One line naming the option, the file and the extra; no config read, no namespace, no process, no bus."""
+    import hil.cli.demo_cmd as demo_cmd
+    import hil.daemon.build as build
+    import plant_emulator.cli as emulator_cli
+
+    def started(*_args, **_kwargs):
+        raise AssertionError("started before --record was refused")
+
+    for module, name in [(build, "daemon_config"), (demo_cmd, "load_daemon_config"), (demo_cmd, "enter_private_netns"),
+                         (demo_cmd, "run_pair"), (emulator_cli, "configure"), (emulator_cli, "Emulator")]:
+        monkeypatch.setattr(module, name, started)
+    _without_asammdf(monkeypatch)
+    path = tmp_path / "run.mf4"
+    args = [*command[1:], "--record", str(path)]
+    assert (main(args) if command[0] == "hil" else emulator_cli.main(args)) == 2
+    prog = " ".join(command[:2]) if command[0] == "hil" else command[0]
+    assert capsys.readouterr().err == (
+        f"{prog}: refusing to start: command line: --record: expected asammdf installed for an .mf4 recording "
+        f"(pip install 'vccs-hil[mf4]'), got {path}, and asammdf is not installed\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+_KILLED = """
+import os, signal, sys, time
+import can
+from hil.trace.recorder import TraceRecorder
+path, n = sys.argv[1], int(sys.argv[2])
+recorder = TraceRecorder(path)
+for i in range(n):
+    recorder.rx(can.Message(timestamp=1.7e9 + i * 1e-3, arbitration_id=0x100 + i % 3, data=bytes([i % 256] * 8)))
+while recorder.frames < n:  # the recorder thread has handed every frame to the spool's file object
+    time.sleep(0.01)
+os.kill(os.getpid(), signal.SIGKILL)  # never closed: what a crash or kill -9 leaves
+"""
+
+
+def test_a_recording_killed_before_it_closed_is_recovered_from_its_spool(tmp_path, capsys):
+    """A process records 5,000 frames and is killed (SIGKILL) before it closes the recording: no .mf4, the spool
+    of every frame the kernel had (all but the recorder's last write buffer, whole records); hil replay points to
+    hil recover, which writes the .mf4 of them and says what it left out (here a last record cut, as by a write
+    torn in two)."""
+    path, n = tmp_path / "run.mf4", 5000
+    proc = subprocess.run([sys.executable, "-c", _KILLED, str(path), str(n)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    spool = mf4_frames.spool_path(path)
+    assert not path.exists()
+    header, record = len(mf4_frames.SPOOL_TAG) + 8, 16 + 8
+    spooled, rest = divmod(spool.stat().st_size - header, record)
+    assert rest == 0 and n - 8192 // record - 1 <= spooled <= n
+    assert main(["replay", str(path)]) == 2
+    assert f"{path}: not written: its recording was killed before it closed; `hil recover {path}` writes it" \
+        in capsys.readouterr().err
+    with open(spool, "r+b") as f:
+        f.truncate(spool.stat().st_size - 5)
+    assert main(["recover", str(path)]) == 0
+    assert capsys.readouterr().out == f"hil recover: {path}: {spooled - 1} frames written from its spool; a last " \
+                                      f"frame cut short ({record - 5} bytes) left out\n"
+    frames = read_trace(path).frames
+    assert [(m.timestamp, m.arbitration_id, bytes(m.data), m.is_rx) for m in frames] == \
+        [(1.7e9 + i * 1e-3, 0x100 + i % 3, bytes([i % 256] * 8), True) for i in range(spooled - 1)]
+    assert not spool.exists()
+
+
+def test_recover_refuses_what_it_cannot_take_and_names_the_file(tmp_path, capsys, monkeypatch):
+    path, spool = tmp_path / "run.mf4", mf4_frames.spool_path(tmp_path / "run.mf4")
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {path}: no spool to recover it from (run.mf4.spool is not " \
+                                      "there): a recording that closed wrote the file and removed its spool\n"
+    live = mf4_frames.SpooledMF4(path)  # a recording still running
+    live.on_message_received(can.Message(timestamp=1.7e9, arbitration_id=1))
+    assert main(["recover", str(spool)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {spool}: a recording still writes it (its process holds the " \
+                                      "lock): it writes run.mf4 itself when it stops\n"
+    with pytest.raises(ConfigError, match=r"--record: expected no spool of an earlier recording .*`hil recover"):
+        TraceRecorder(path)  # a second recording to the same file would take the first one's spool
+    live.stop()
+    assert read_trace(path).frames[0].arbitration_id == 1 and not spool.exists()
+    spool.write_bytes(b"\x00" * 40)
+    assert main(["recover", str(path)]) == 2
+    assert f"hil recover: {path}: exists already" in capsys.readouterr().err and read_trace(path).frames
+    path.unlink()
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err == f"hil recover: {spool}: not the spool of an .mf4 recording: it does not " \
+                                      f"start with {mf4_frames.SPOOL_TAG!r}\n"
+    assert list(tmp_path.iterdir()) == [spool]  # nothing written, nothing removed
+    _without_asammdf(monkeypatch)
+    assert main(["recover", str(path)]) == 2
+    assert capsys.readouterr().err.startswith(f"hil recover: {path}: .mf4 needs the asammdf package, not installed "
+                                              f"here: {MF4_INSTALL}")
+    assert list(tmp_path.iterdir()) == [spool]
 
 
 @pytest.mark.netns
