@@ -45,6 +45,7 @@ disturbance:
 # What the rig's sensors would report (plant_emulator/physics/sensors.py). The noise is seeded by `seed` above.
 sensors:
   encoder_resolution_m: 1.0e-6       # 1 um, the Position scale of dbc/vccs.dbc
+  encoder_noise_std_m: 0.0           # Gaussian, before quantisation; 0: an incremental encoder counts exactly
   pressure_resolution_Pa: 500.0      # 0.005 bar, the P1/P2 scale of dbc/vccs.dbc
   pressure_noise_std_Pa: 0.0         # Gaussian, before quantisation; e.g. 2000.0 for a noisy transducer
   pressure_full_scale_Pa: 250.0e5    # 250 bar transducer range (and DBC maximum)

@@ -316,13 +316,22 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    """Velocity estimator of the daemon (hil/control/estimator.py): a steady-state Kalman filter."""
+
+    accel_noise_m_s2: float = check(POSITIVE, default=2.0)
+    position_noise_m: float = check(POSITIVE, default=5e-7)
+
+
+@dataclass(frozen=True)
 class SimSection:
     """What `hil sim` takes from the daemon file: the law, its gains and the reference (checked against the soft
-    limits where the file has them)."""
+    limits where the file has them), and the velocity estimator a run with a sensor model puts before the law."""
 
     controller: ControllerConfig
     trajectory: Trajectory
     limits: LimitsConfig | None = None
+    estimator: EstimatorConfig = EstimatorConfig()
 
 
 @dataclass(frozen=True)
@@ -342,16 +351,8 @@ def load_section(cls: type, path: str | Path, keys: tuple[str, ...]) -> Any:
 def load_sim_config(daemon_path: str | Path = DEFAULT_DAEMON_CONFIG,
                     emulator_path: str | Path = DEFAULT_EMULATOR_CONFIG) -> tuple[SimSection, PlantSection]:
     """The controller side and the plant side of an offline run."""
-    return (load_section(SimSection, daemon_path, ("controller", "trajectory", "limits")),
+    return (load_section(SimSection, daemon_path, ("controller", "trajectory", "limits", "estimator")),
             load_section(PlantSection, emulator_path, ("plant", "disturbance")))
-
-
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Velocity estimator of the daemon (hil/control/estimator.py): a steady-state Kalman filter."""
-
-    accel_noise_m_s2: float = check(POSITIVE, default=2.0)
-    position_noise_m: float = check(POSITIVE, default=5e-7)
 
 
 @dataclass(frozen=True)

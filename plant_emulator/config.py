@@ -11,7 +11,7 @@ puts it in).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -70,13 +70,13 @@ class SensorSection:
     """Section ``sensors``: :class:`~plant_emulator.physics.sensors.SensorModelConfig` without its seed (top-level ``seed``)."""
 
     encoder_resolution_m: float = check(POSITIVE, default=SensorModelConfig.encoder_resolution_m)
+    encoder_noise_std_m: float = check(NON_NEGATIVE, default=SensorModelConfig.encoder_noise_std_m)
     pressure_resolution_Pa: float = check(POSITIVE, default=SensorModelConfig.pressure_resolution_Pa)
     pressure_noise_std_Pa: float = check(NON_NEGATIVE, default=SensorModelConfig.pressure_noise_std_Pa)
     pressure_full_scale_Pa: float = check(POSITIVE, default=SensorModelConfig.pressure_full_scale_Pa)
 
     def model_config(self, seed: int) -> SensorModelConfig:
-        return SensorModelConfig(self.encoder_resolution_m, self.pressure_resolution_Pa,
-                                 self.pressure_noise_std_Pa, self.pressure_full_scale_Pa, seed)
+        return SensorModelConfig(**asdict(self), seed=seed)
 
 
 @dataclass(frozen=True)

@@ -10,10 +10,10 @@ import yaml
 
 from hil.cli.main import main
 from hil.errors import ConfigError
-from hil.tools.campaign.execute import finished_runs, run_campaign
+from hil.tools.campaign.execute import finished_runs, run_campaign, run_inputs
+from hil.tools.campaign.run import run_one
 from hil.tools.campaign.spec import load_spec
 from tests.procs import ROOT, strict_json
-
 
 
 def _spec(tmp_path, file="spec.yaml", **changes):
@@ -21,11 +21,17 @@ def _spec(tmp_path, file="spec.yaml", **changes):
             "plant_config": str(ROOT / "config" / "emulator.yaml"), "case": 2, "duration_s": 6.0, "plants": 20,
             "seed": 11, "laws": [{"law": "pid", "gains": "paper"}, {"law": "ardsc", "gains": "paper"}],
             "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3]}, "plant.bulk_modulus_Pa": {"relative": [-0.3, 0.3]},
-                        "disturbance.amplitude_N": {"uniform": [0.0, 120.0]}}}
+                        "disturbance.amplitude_N": {"uniform": [0.0, 120.0]},
+                        "sensors.pressure_noise_std_Pa": {"uniform": [0.0, 2.0e4]}}}
     data.update(changes)
     path = tmp_path / file
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def _rows(tmp_path, file="spec.yaml", **changes):
+    """The rows of a spec's runs, run here one after another (no cluster)."""
+    return [run_one(r) for r in run_inputs(load_spec(_spec(tmp_path, file, **changes)))]
 
 
 def _sha(path):
@@ -62,7 +68,7 @@ def test_a_40_run_campaign_gives_the_same_table_on_1_and_2_workers_and_after_a_r
 def test_the_design_comes_from_the_seed_alone(tmp_path):
     spec = load_spec(_spec(tmp_path))
     a, b = spec.design(), load_spec(_spec(tmp_path)).design()
-    assert (a == b).all() and a.shape == (20, 3)
+    assert (a == b).all() and a.shape == (20, 4)
     column = {f.name: a[:, j] for j, f in enumerate(spec.factors)}
     mass = column["plant.mass_kg"] / 600.0 - 1.0  # relative to Table 1's 600 kg
     assert -0.3 <= mass.min() and mass.max() <= 0.3
@@ -76,6 +82,12 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
     ({"factors": {"plant.mass_kg": {"gauss": [1, 2]}}}, "factors.plant.mass_kg", "one distribution"),
     ({"factors": {"plant.mass_kg": {"uniform": [700, 500]}}}, "factors.plant.mass_kg.uniform", "low < high"),
     ({"factors": {"delay_periods": {"choice": [0, 1.5]}}}, "factors.delay_periods", "whole numbers"),
+    ({"factors": {"plant.step_s": {"relative": [-0.1, 0.1]}}}, "factors.plant.step_s", "a factor: one of"),
+    ({"factors": {"sensors.noise_m": {"uniform": [0, 1]}}}, "factors.sensors.noise_m", "sensors.encoder_noise_std_m"),
+    # a draw the config files would refuse refuses the spec (a normal's low tail, 1 plant in 20 of the hypercube)
+    ({"factors": {"plant.mass_kg": {"normal": [600.0, 400.0]}}}, "factors.plant.mass_kg", "a positive number (plant"),
+    ({"factors": {"sensors.pressure_noise_std_Pa": {"normal": [0.0, 1.0e3]}}}, "factors.sensors.pressure_noise_std_Pa",
+     "a number >= 0 (plant"),
     ({"laws": [{"law": "ardsc", "gains": "fast"}]}, "laws[0].gains", "a gain set of the config"),
     ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol"),
 ])
@@ -106,3 +118,22 @@ def test_resume_refuses_another_campaign_and_a_new_one_refuses_a_used_folder(tmp
     _spec(tmp_path, plants=2, seed=99)  # the campaign's own spec changed since: its runs are no longer its own
     assert main(["campaign", "rerun", str(out), "0"]) == 2
     assert "changed since (digest differs)" in capsys.readouterr().err
+
+
+def test_sensor_noise_reaches_the_law_and_is_seeded_by_the_plant(tmp_path):
+    one_law = {"plants": 2, "laws": [{"law": "ardsc", "gains": "paper"}]}
+    exact = _rows(tmp_path, factors={}, **one_law)
+    noise = {"sensors.encoder_noise_std_m": {"choice": [2.0e-5]}, "sensors.pressure_noise_std_Pa": {"choice": [2.0e4]}}
+    noisy = _rows(tmp_path, factors=noise, **one_law)
+    assert _rows(tmp_path, factors=noise, **one_law) == noisy  # seeded: the same runs again, to the bit
+    # 20 um and 0.2 bar of noise through the daemon's estimator: the steady band's low edge moves by 0.14 mm here
+    # (6 s runs; one 15 s run of hil sim's, noise seed 3: -0.33 .. +0.32 mm becomes -0.30 .. +0.45 mm)
+    assert abs(noisy[0]["steady_e_min_mm"] - exact[0]["steady_e_min_mm"]) > 0.05
+    # the two plants are the same plant here: only their noise differs (a seed of its own each)
+    assert exact[0]["steady_abs_max_mm"] == exact[1]["steady_abs_max_mm"] and "noise_seed" not in exact[0]
+    assert noisy[0]["noise_seed"] != noisy[1]["noise_seed"]
+    assert noisy[0]["steady_abs_max_mm"] != noisy[1]["steady_abs_max_mm"]
+    # the rig's quiet sensors (1 um, 0.005 bar, no noise): the law sees nearly the true state
+    quiet = _rows(tmp_path, factors={"sensors.encoder_resolution_m": {"choice": [1.0e-6]}}, **one_law)
+    assert quiet[0]["steady_abs_max_mm"] != exact[0]["steady_abs_max_mm"]
+    assert abs(quiet[0]["steady_abs_max_mm"] - exact[0]["steady_abs_max_mm"]) < 0.005

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import random
 
 import pytest
 
@@ -15,8 +16,8 @@ from plant_emulator.physics.valve import ValveAmp, ValveAmpConfig
 
 def test_sensor_config_defaults_and_schema_build():
     cfg = SensorModelConfig()
-    assert (cfg.encoder_resolution_m, cfg.pressure_resolution_Pa, cfg.pressure_noise_std_Pa,
-            cfg.pressure_full_scale_Pa, cfg.seed) == (1e-6, 500.0, 0.0, 250e5, 0)
+    assert (cfg.encoder_resolution_m, cfg.encoder_noise_std_m, cfg.pressure_resolution_Pa, cfg.pressure_noise_std_Pa,
+            cfg.pressure_full_scale_Pa, cfg.seed) == (1e-6, 0.0, 500.0, 0.0, 250e5, 0)
     assert build(SensorModelConfig, {}, "emu.yaml", "sensors") == cfg
     cfg = build(SensorModelConfig, {"pressure_noise_std_Pa": 2000, "seed": 7}, "emu.yaml", "sensors")
     assert cfg.pressure_noise_std_Pa == 2000.0 and cfg.seed == 7
@@ -75,6 +76,27 @@ def test_noise_is_reproducible_with_seed_and_differs_with_another():
     first = [m.sample(state) for _ in range(5)]
     m.reset()
     assert [m.sample(state) for _ in range(5)] == first
+
+
+def test_encoder_noise_is_seeded_quantised_and_leaves_the_pressure_noise_as_it_was():
+    state = (0.1, 0.0, 3e6, 6e6)
+    def run(c):
+        m = SensorModel(c)
+        return [m.sample(state) for _ in range(400)]
+
+    pressures = run(SensorModelConfig(pressure_noise_std_Pa=5e3, seed=42))
+    both = run(SensorModelConfig(encoder_noise_std_m=1e-5, pressure_noise_std_Pa=5e3, seed=42))
+    assert both == run(SensorModelConfig(encoder_noise_std_m=1e-5, pressure_noise_std_Pa=5e3, seed=42))
+    x = [s[0] for s in both]
+    assert all(abs(v * 1e6 - round(v * 1e6)) < 1e-6 for v in x)      # still whole micrometres
+    mean = sum(x) / len(x)
+    std = math.sqrt(sum((v - mean) ** 2 for v in x) / (len(x) - 1))
+    assert abs(mean - 0.1) < 4 * 1e-5 / math.sqrt(len(x)) and 0.8e-5 < std < 1.2e-5
+    assert [s[1:] for s in both] != [s[1:] for s in pressures]        # one sequence: the encoder draws first
+    # no encoder noise draws nothing: the pressures take the seed's Gaussians in turn, as before the key existed
+    rng = random.Random(42)
+    assert pressures[:3] == [(0.1, round((3e6 + rng.gauss(0.0, 5e3)) / 500.0) * 500.0,
+                              round((6e6 + rng.gauss(0.0, 5e3)) / 500.0) * 500.0) for _ in range(3)]
 
 
 # -------------------------------------------------------------------- valve

@@ -2,7 +2,10 @@
 
 This is the one place where a control law and the plant model meet: full-state
 feedback (x, v, p1, p2) as in the paper, controller sampled every period with the
-command held in between, plant integrated by ode3 sub-steps.
+command held in between, plant integrated by ode3 sub-steps.  With a sensor model
+(a campaign's sensor factors) the law sees what a rig's daemon would: position and
+pressures as the emulator's sensors report them, velocity from the daemon's
+estimator on those.
 """
 from __future__ import annotations
 
@@ -17,8 +20,10 @@ from hil.config import PlantSection, SimSection
 from hil.control import make_controller
 from hil.metrics import STEADY_FROM_S, step_response, tracking_metrics
 from hil.control.profiles import Profile, make_profile
+from hil.control.estimator import VelocityEstimator
 from hil.control.reference import Reference
-from plant_emulator.physics.plant import Plant
+from plant_emulator.physics.plant import Plant, State
+from plant_emulator.physics.sensors import SensorModel
 
 if TYPE_CHECKING:
     from hil.tools.frequency import FrequencyResponse
@@ -79,13 +84,19 @@ class RunRecord:
 
 def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = None, case: int = 2,
                 gains: str | None = None, duration_s: float = 15.0, delay_periods: int = 0,
-                progress: Callable[[float], None] | None = None, profile: Profile | None = None) -> RunRecord:
+                progress: Callable[[float], None] | None = None, profile: Profile | None = None,
+                sensors: SensorModel | None = None) -> RunRecord:
     """Run one experiment of sec. 4 for ``duration_s`` and return its record.
 
     ``delay_periods``: the command of step k reaches the valve at step k + delay_periods (zero
     before the first), a transport delay: how much of it a gain set tolerates is the margin it
     has for a computer that is late (README, "Beat the paper").  The record keeps the commands
     as computed.
+
+    ``sensors``: the law is fed (x, v, p1, p2) as a rig's daemon would feed it (hil.daemon.core): x, p1, p2 as
+    the sensor model reports them (quantised, noisy: plant_emulator.physics.sensors), v and the x the law sees
+    from the daemon's velocity estimator (``sim.estimator``) on them; None: the true state (the paper's
+    full-state feedback).  The record keeps the true plant state either way: the error is the cylinder's.
     """
     if delay_periods < 0:
         raise ValueError(f"delay_periods must be >= 0, got {delay_periods}")
@@ -105,11 +116,12 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     steps = int(round(duration_s / dt))
     report_every = max(1, steps // 50)
     start = time.perf_counter()
+    measure = _measured(sim, sensors) if sensors is not None else None
     for k in range(steps):
         t = k * dt
         xd, dxd = reference.sample(t)
-        x, v, p1, p2 = plant.x_m, plant.v_m_s, plant.p1_Pa, plant.p2_Pa
-        u = controller.step(x, v, p1, p2, xd, dxd)
+        x, _, p1, p2 = state = plant.state
+        u = controller.step(*(state if measure is None else measure(state)), xd, dxd)
         rec.t_s.append(t)
         rec.xd_m.append(xd)
         rec.x_m.append(x)
@@ -127,3 +139,16 @@ def run_offline(sim: SimSection, plant_cfg: PlantSection, *, law: str | None = N
     if progress is not None:
         progress(1.0)
     return rec
+
+
+def _measured(sim: SimSection, sensors: SensorModel) -> Callable[[State], State]:
+    """The plant state -> what the law sees on a rig: (x_hat, v_hat, p1, p2) of the daemon (hil.daemon.core
+    feeds its estimator the measured position and the measured pressure force, A1 p1 - A2 p2)."""
+    estimator = VelocityEstimator.for_config(sim.controller, sim.estimator)
+    a1, a2 = sim.controller.geometry.area_cap_m2, sim.controller.geometry.area_rod_m2
+
+    def measure(state: State) -> State:
+        x_m, p1_Pa, p2_Pa = sensors.sample(state)
+        x_hat, v_hat = estimator.update(x_m, a1 * p1_Pa - a2 * p2_Pa)
+        return x_hat, v_hat, p1_Pa, p2_Pa
+    return measure

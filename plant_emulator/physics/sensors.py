@@ -1,10 +1,13 @@
 """Sensor model of the emulator: what the rig's encoder and pressure transducers would report.
 
-* Encoder: position rounded to the nearest multiple of ``encoder_resolution_m``
-  (default 1 um).
+* Encoder: optional Gaussian noise (std ``encoder_noise_std_m``, default 0: an
+  incremental encoder reads its count exactly, an analogue position
+  transducer does not; a campaign draws it), then rounded to the nearest multiple of
+  ``encoder_resolution_m`` (default 1 um).
 * Pressure transducers: optional Gaussian noise (std ``pressure_noise_std_Pa``,
-  default 0) drawn from a ``random.Random(seed)`` -- seeded, so a run is
-  reproducible -- then rounded to the nearest multiple of ``pressure_resolution_Pa``
+  default 0) drawn from the same ``random.Random(seed)`` -- seeded, so a run is
+  reproducible; a noise of 0 draws nothing, so the other sensor's sequence stays
+  as it was -- then rounded to the nearest multiple of ``pressure_resolution_Pa``
   (default 500 Pa = 0.005 bar) and clipped to the transducer range
   [0, ``pressure_full_scale_Pa``] (default 250 bar).
 
@@ -26,6 +29,7 @@ class SensorModelConfig:
     """Resolution, noise and range of the emulated sensors (buildable by ``hil.schema.build``)."""
 
     encoder_resolution_m: float = check(POSITIVE, default=1e-6)
+    encoder_noise_std_m: float = check(NON_NEGATIVE, default=0.0)
     pressure_resolution_Pa: float = check(POSITIVE, default=500.0)
     pressure_noise_std_Pa: float = check(NON_NEGATIVE, default=0.0)
     pressure_full_scale_Pa: float = check(POSITIVE, default=250e5)
@@ -57,6 +61,12 @@ class SensorModel:
         """Restart the noise sequence (from ``config.seed`` unless ``seed`` is given)."""
         self._rng = random.Random(self.config.seed if seed is None else seed)
 
+    def _position(self, x_m: float) -> float:
+        std = self.config.encoder_noise_std_m
+        if std > 0.0:
+            x_m += self._rng.gauss(0.0, std)
+        return self._q_x(x_m)
+
     def _pressure(self, p_Pa: float) -> float:
         std = self.config.pressure_noise_std_Pa
         if std > 0.0:
@@ -72,4 +82,4 @@ class SensorModel:
     def sample(self, plant_state: tuple[float, ...]) -> tuple[float, float, float]:
         """(x in m, p1 in Pa, p2 in Pa) as measured, from the plant state (x, v, p1, p2)."""
         x, _v, p1, p2 = plant_state
-        return self._q_x(x), self._pressure(p1), self._pressure(p2)
+        return self._position(x), self._pressure(p1), self._pressure(p2)

@@ -16,11 +16,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hil.errors import ConfigError
 from hil.tools.campaign.run import RunInput, run_batch
 from hil.tools.campaign.spec import CampaignSpec
 
-__all__ = ["RUNS_PER_TASK", "finished_runs", "run_campaign", "run_inputs", "warm_up"]
+__all__ = ["RUNS_PER_TASK", "finished_runs", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
 
 #: runs per Dask task: a 15 s run takes ~0.08-0.17 s compiled here, so a task lasts ~1 s
 RUNS_PER_TASK = 8
@@ -34,9 +36,15 @@ def run_inputs(spec: CampaignSpec) -> list[RunInput]:
     for p, values in enumerate(design):
         factors = {n: float(v) for n, v in zip(names, values)}
         for entry in spec.laws:
-            out.append((len(out), p, entry.law, entry.gains, factors, str(spec.config), str(spec.plant_config),
-                        spec.case, spec.duration_s))
+            out.append(RunInput(len(out), p, entry, factors, str(spec.config), str(spec.plant_config), spec.case,
+                                spec.duration_s, noise_seed(spec.seed, p)))
     return out
+
+
+def noise_seed(seed: int, plant: int) -> int:
+    """The sensor noise's seed of plant ``plant``: a child of the spec's SeedSequence (the design draws from the
+    parent), the same for every law on the plant, whoever runs it."""
+    return int(np.random.SeedSequence(seed, spawn_key=(plant,)).generate_state(1)[0])
 
 
 def finished_runs(out: Path) -> set[int]:
@@ -92,7 +100,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
     parts.mkdir(parents=True, exist_ok=True)
     meta_file.write_text(json.dumps(meta, indent=2) + "\n")
     done = finished_runs(out) if resume else set()
-    todo = [r for r in run_inputs(spec) if r[0] not in done]
+    todo = [r for r in run_inputs(spec) if r.run not in done]
     tasks = [todo[i:i + RUNS_PER_TASK] for i in range(0, len(todo), RUNS_PER_TASK)]
     start, finished, compute_s = time.monotonic(), 0, 0.0
     if tasks:

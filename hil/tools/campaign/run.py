@@ -1,49 +1,148 @@
 """One campaign run, on whichever worker takes it: a plant of the design, one law, the offline closed loop of
 `hil sim`, and the row of figures it gives.  Everything a row holds is a function of its inputs alone (no clock,
-no worker name), so a table does not depend on who ran it."""
+no worker name), so a table does not depend on who ran it.
+
+A run's configs are the base configs with its factor values put in by :func:`configure`, through the same
+checker the configs themselves pass (hil.schema.build and each section's ``validate``): the spec calls it for
+every plant before the campaign starts, so a draw no config would accept refuses the spec, not a worker.
+"""
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from hil.config import PlantSection, SimSection, load_sim_config
 from hil.metrics import tracking_metrics
+from hil.schema import build, load_yaml
+from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["RunInput", "run_batch", "run_one"]
+__all__ = ["Bases", "LawEntry", "RunInput", "configure", "factor_bases", "load_bases", "run_batch", "run_one"]
 
-#: a run's inputs: (run id, plant index, law, gain set, {factor name: value}, base configs, case, duration)
-RunInput = tuple[int, int, str, str, dict[str, float], str, str, int, float]
-
-
-@functools.lru_cache(maxsize=4)
-def _base(config: str, plant_config: str) -> tuple[SimSection, PlantSection]:
-    """The base configs, read once per worker process."""
-    return load_sim_config(Path(config), Path(plant_config))
+#: factors that are no key of a base config
+OTHER_FACTORS = ("delay_periods",)
+#: numbers of the base configs that are no uncertainty: offline, one plant step is one control period
+NOT_FACTORS = ("plant.step_s",)
 
 
-def _plant_of(base: PlantSection, factors: dict[str, float]) -> PlantSection:
-    plant = {k.partition(".")[2]: v for k, v in factors.items() if k.startswith("plant.")}
-    disturbance = {k.partition(".")[2]: v for k, v in factors.items() if k.startswith("disturbance.")}
-    return PlantSection(dataclasses.replace(base.plant, **plant), dataclasses.replace(base.disturbance, **disturbance))
+@dataclass(frozen=True)
+class LawEntry:
+    law: Literal["pid", "rc", "ardsc"]
+    gains: str
+
+
+@dataclass(frozen=True)
+class Bases:
+    """The base configs of a campaign: the controller side, the plant side, the sensors of the plant's file."""
+
+    sim: SimSection
+    plant: PlantSection
+    sensors: SensorModelConfig
+
+
+def load_bases(config: str | Path, plant_config: str | Path) -> Bases:
+    """The base configs of a campaign (the plant config's ``sensors`` as the emulator reads them, without the
+    seed: each plant's noise has its own)."""
+    sim, plant = load_sim_config(config, plant_config)
+    sensors = build(SensorModelConfig, load_yaml(plant_config).get("sensors", {}), plant_config, "sensors")
+    return Bases(sim, plant, sensors)
+
+
+#: a worker reads the base configs once, for all its runs
+_worker_bases = functools.lru_cache(maxsize=4)(load_bases)
+
+
+def factor_bases(bases: Bases) -> dict[str, float]:
+    """Every factor a spec may draw and its base value (what ``relative`` is relative to): the numbers of the
+    plant (``plant.KEY``, ``plant.geometry.KEY``), of the disturbance and of the sensors, and ``delay_periods``."""
+    out = _numbers(dataclasses.asdict(bases.plant)) | _numbers(dataclasses.asdict(bases.sensors), "sensors.")
+    return {n: v for n, v in out.items() if n not in NOT_FACTORS} | {name: 0.0 for name in OTHER_FACTORS}
+
+
+def _numbers(data: dict[str, Any], prefix: str = "") -> dict[str, float]:
+    """The float values of a nested mapping, by dotted key (a level's own before its sections')."""
+    out: dict[str, float] = {}
+    for key, value in sorted(data.items(), key=lambda kv: isinstance(kv[1], dict)):
+        if isinstance(value, dict):
+            out |= _numbers(value, f"{prefix}{key}.")
+        elif isinstance(value, float):
+            out[prefix + key] = value
+    return out
+
+
+@dataclass(frozen=True)
+class RunInput:
+    """What one run needs, whoever runs it (sent to a worker as is)."""
+
+    run: int
+    plant: int
+    entry: LawEntry
+    factors: dict[str, float]
+    config: str
+    plant_config: str
+    case: int
+    duration_s: float
+    noise_seed: int  # the sensor noise's seed, from the spec's seed and the plant alone (hil.tools.campaign.execute)
+
+
+@dataclass(frozen=True)
+class RunConfigs:
+    sim: SimSection
+    plant: PlantSection
+    sensors: SensorModelConfig | None  # None: no sensor factor, the law sees the true state (the paper's runs)
+
+
+def configure(bases: Bases, factors: dict[str, float], noise_seed: int, file: str) -> RunConfigs:
+    """The base configs with ``factors`` put in, each section built and checked as its config file is; a value
+    none would accept is a ConfigError at ``file``, key ``factors.NAME`` (``factors.plant.mass_kg``)."""
+    plant, sensors = bases.plant, None
+    drawn = {n: v for n, v in factors.items() if n.partition(".")[0] in ("plant", "disturbance")}
+    if drawn:
+        plant = build(PlantSection, _put(_plain(bases.plant), drawn), file, "factors")
+    drawn = {n.partition(".")[2]: v for n, v in factors.items() if n.startswith("sensors.")}
+    if drawn:
+        sensors = build(SensorModelConfig, _put(_plain(bases.sensors), drawn) | {"seed": noise_seed}, file,
+                        "factors.sensors")
+    return RunConfigs(bases.sim, plant, sensors)
+
+
+def _plain(obj: Any) -> dict[str, Any]:
+    """A config section as the mapping its YAML would hold (lists, not tuples), for hil.schema.build again."""
+    return json.loads(json.dumps(dataclasses.asdict(obj)))
+
+
+def _put(data: dict[str, Any], values: dict[str, float]) -> dict[str, Any]:
+    """``data`` with each dotted key of ``values`` set."""
+    for key, value in values.items():
+        *path, last = key.split(".")
+        inner = data
+        for part in path:
+            inner = inner[part]
+        inner[last] = value
+    return data
 
 
 def run_one(run: RunInput) -> dict[str, Any]:
     """The figures of one run (SI inside, mm and V in the names at this edge)."""
     from hil.tools.sim import run_offline  # the plant's kernels: imported on the worker
-    run_id, plant_index, law, gains, factors, config, plant_config, case, duration_s = run
-    sim, base = _base(config, plant_config)
-    rec = run_offline(sim, _plant_of(base, factors), law=law, case=case, gains=gains, duration_s=duration_s,
-                      delay_periods=int(factors.get("delay_periods", 0)))
+    from plant_emulator.physics.sensors import SensorModel
+    cfg = configure(_worker_bases(run.config, run.plant_config), run.factors, run.noise_seed, run.config)
+    rec = run_offline(cfg.sim, cfg.plant, law=run.entry.law, case=run.case, gains=run.entry.gains,
+                      duration_s=run.duration_s, delay_periods=int(run.factors.get("delay_periods", 0)),
+                      sensors=None if cfg.sensors is None else SensorModel(cfg.sensors))
     bands = tracking_metrics(rec.t_s, rec.errors_m)
     steady, total = bands["steady"], bands["total"]
-    u_max = sim.controller.u_max_V
+    u_max = cfg.sim.controller.u_max_V
     saturated = sum(1 for u in rec.u_V if abs(u) >= u_max * (1.0 - 1e-9))
-    limits = sim.limits  # samples outside the soft limits: where a live daemon would have latched a limit fault
+    limits = cfg.sim.limits  # samples outside the soft limits: where a live daemon would have latched a limit fault
     trips = 0 if limits is None else sum(1 for x in rec.x_m if not limits.position_min_m <= x <= limits.position_max_m)
-    row: dict[str, Any] = {"run": run_id, "plant": plant_index, "law": law, "gains": gains, **factors,
+    row: dict[str, Any] = {"run": run.run, "plant": run.plant, "law": run.entry.law, "gains": run.entry.gains,
+                           **run.factors,
+                           **({"noise_seed": run.noise_seed} if cfg.sensors is not None else {}),
                            "steady_e_min_mm": steady["e_min_mm"], "steady_e_max_mm": steady["e_max_mm"],
                            "steady_e_rms_mm": steady["e_rms_mm"],
                            "steady_abs_max_mm": max(abs(steady["e_min_mm"]), abs(steady["e_max_mm"])),

@@ -11,12 +11,31 @@ A spec file::
     seed: 20261223                        # one seed: every draw comes from it (numpy SeedSequence)
     sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled
     laws: [{law: pid, gains: paper}, {law: ardsc, gains: tuned}]
-    factors:                              # a factor: a plant key, a disturbance key or delay_periods
+    factors:                              # what is drawn, by name (below) and distribution
       plant.mass_kg: {relative: [-0.3, 0.3]}             # uniform, relative to the base value
       plant.bulk_modulus_Pa: {log_uniform: [4.9e8, 9.1e8]}
       plant.friction_N_s_per_m: {normal: [2000.0, 300.0]}  # mean, standard deviation
+      plant.geometry.supply_pressure_Pa: {relative: [-0.1, 0.0]}
       disturbance.amplitude_N: {uniform: [0.0, 120.0]}
+      sensors.encoder_noise_std_m: {uniform: [0.0, 2.0e-5]}
+      sensors.pressure_noise_std_Pa: {uniform: [0.0, 2.0e4]}
       delay_periods: {choice: [0, 1, 2]}
+
+The factors' names:
+
+* ``plant.KEY``, ``plant.geometry.KEY``, ``disturbance.KEY``: a number of the plant config's ``plant`` or
+  ``disturbance`` section (Table 1, eq (35)): the true plant; the controller keeps its own model.
+* ``sensors.KEY``: a number of the plant config's ``sensors`` section (plant_emulator/physics/sensors.py):
+  ``encoder_resolution_m``, ``encoder_noise_std_m``, ``pressure_resolution_Pa``, ``pressure_noise_std_Pa``,
+  ``pressure_full_scale_Pa``.  With any of them the law sees what a rig's daemon would (hil.tools.sim:
+  position and pressures through the emulator's sensor model, velocity from the daemon's estimator), the rest at
+  the plant config's values; without, the true state (the paper's full-state feedback).  The noise of a plant
+  is seeded from the spec's seed and the plant's number alone (``noise_seed`` in its rows): every law meets the
+  same noise on it, and the table does not depend on the workers.
+* ``delay_periods``: a transport delay of the command, whole control periods, drawn by ``choice``.
+
+Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
+none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
 
 The design (:meth:`CampaignSpec.design`) is made once from the seed, in the process that reads the spec: a
 plant's factor values do not depend on how many workers run the campaign or in which order.
@@ -25,53 +44,18 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from hil.config import Disturbance, PlantParams, load_sim_config
 from hil.errors import ConfigError
-from hil.schema import POSITIVE, Raw, build, check, load_yaml
+from hil.schema import POSITIVE, build, check, load_yaml
+from hil.tools.campaign.factors import Factor, parse_factor
+from hil.tools.campaign.run import LawEntry, configure, factor_bases, load_bases
 
-__all__ = ["DISTRIBUTIONS", "CampaignSpec", "Factor", "LawEntry", "load_spec"]
-
-#: how a factor is drawn from a uniform u in [0, 1): name -> (what its list holds, u -> value)
-DISTRIBUTIONS = ("uniform", "relative", "log_uniform", "normal", "choice")
-#: factors that are neither a plant key nor a disturbance key
-OTHER_FACTORS = ("delay_periods",)
-
-
-@dataclass(frozen=True)
-class LawEntry:
-    law: Literal["pid", "rc", "ardsc"]
-    gains: str
-
-
-@dataclass(frozen=True)
-class Factor:
-    """One uncertain quantity: where it goes (``plant.KEY``, ``disturbance.KEY``, ``delay_periods``) and its law."""
-
-    name: str
-    distribution: str
-    values: tuple[float, ...]
-    base: float  # the base config's value (what ``relative`` is relative to)
-
-    def draw(self, u: np.ndarray) -> np.ndarray:
-        """The factor's values for uniform draws ``u`` in [0, 1) (inverse transform: any design stays a design)."""
-        v = self.values
-        if self.distribution == "uniform":
-            return v[0] + u * (v[1] - v[0])
-        if self.distribution == "relative":
-            return self.base * (1.0 + v[0] + u * (v[1] - v[0]))
-        if self.distribution == "log_uniform":
-            return np.exp(math.log(v[0]) + u * (math.log(v[1]) - math.log(v[0])))
-        if self.distribution == "normal":
-            from scipy.stats import norm
-            return v[0] + v[1] * norm.ppf(np.clip(u, 1e-12, 1.0 - 1e-12))
-        return np.asarray(v)[np.minimum((u * len(v)).astype(int), len(v) - 1)]  # choice
+__all__ = ["CampaignSpec", "load_spec"]
 
 
 @dataclass(frozen=True)
@@ -140,7 +124,8 @@ def load_spec(path: str | Path) -> CampaignSpec:
     file = str(path)
     raw = build(_SpecFile, load_yaml(path), file, "")
     config, plant_config = ((path.parent / p).resolve() for p in (raw.config, raw.plant_config))
-    sim, plant = load_sim_config(config, plant_config)  # a bad base config refuses the campaign before it starts
+    bases = load_bases(config, plant_config)  # a bad base config refuses the campaign before it starts
+    sim = bases.sim
     if raw.case not in (1, 2):
         raise ConfigError(file, "case", "1 or 2 (the paper's cases)", raw.case)
     if not raw.laws:
@@ -149,40 +134,21 @@ def load_spec(path: str | Path) -> CampaignSpec:
         if entry.gains not in sim.controller.gain_sets:
             raise ConfigError(file, f"laws[{i}].gains", "a gain set of the config: " + ", ".join(sim.controller.gain_sets),
                               entry.gains)
-    factors = tuple(_factor(name, spec, plant.plant, plant.disturbance, file) for name, spec in raw.factors.items())
-    return CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
+    known = factor_bases(bases)
+    factors = tuple(parse_factor(name, spec, known, file) for name, spec in raw.factors.items())
+    spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
                         raw.seed, raw.sampling, raw.laws, factors)
+    _check_draws(spec)
+    return spec
 
 
-def _factor(name: str, spec: Any, plant: PlantParams, disturbance: Disturbance, file: str) -> Factor:
-    key = f"factors.{name}"
-    section, _, field = name.partition(".")
-    target = {"plant": plant, "disturbance": disturbance}.get(section)
-    numeric = [f.name for obj in (plant, disturbance) for f in dataclasses.fields(obj)
-               if isinstance(getattr(obj, f.name), float)]
-    if name in OTHER_FACTORS:
-        base = 0.0
-    elif target is None or not isinstance(getattr(target, field, None), float):
-        known = [f"plant.{n}" for n in numeric if hasattr(plant, n)] + \
-            [f"disturbance.{n}" for n in numeric if hasattr(disturbance, n)] + list(OTHER_FACTORS)
-        raise ConfigError(file, key, "a factor: one of " + ", ".join(known), Raw("an unknown name"))
-    else:
-        base = getattr(target, field)
-    if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
-        raise ConfigError(file, key, "one distribution: {uniform | relative | log_uniform: [low, high]}, "
-                                     "{normal: [mean, sd]} or {choice: [values]}", spec)
-    (distribution, values), = spec.items()
-    if not isinstance(values, list) or not values or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
-        raise ConfigError(file, f"{key}.{distribution}", "a list of finite numbers", values)
-    if distribution != "choice" and (len(values) != 2 or not values[0] < values[1] and distribution != "normal"):
-        raise ConfigError(file, f"{key}.{distribution}", "[low, high] with low < high" if distribution != "normal"
-                          else "[mean, sd]", values)
-    if distribution == "normal" and not values[1] > 0:
-        raise ConfigError(file, f"{key}.normal", "[mean, sd] with sd > 0", values)
-    if distribution == "log_uniform" and not values[0] > 0:
-        raise ConfigError(file, f"{key}.log_uniform", "[low, high] with 0 < low", values)
-    if name == "delay_periods" and (distribution != "choice" or not all(float(v).is_integer() and v >= 0
-                                                                         for v in values)):
-        raise ConfigError(file, key, "{choice: [whole numbers of periods >= 0]}", spec)
-    return Factor(name, distribution, tuple(float(v) for v in values), base)
+def _check_draws(spec: CampaignSpec) -> None:
+    """Every plant's configs built as its runs will build them: a draw no config accepts (a negative mass of a
+    normal, a noise below 0) refuses the spec, naming the factor and the plant."""
+    bases = load_bases(spec.config, spec.plant_config)
+    names = [f.name for f in spec.factors]
+    for p, values in enumerate(spec.design()):
+        try:
+            configure(bases, dict(zip(names, map(float, values))), 0, spec.source)
+        except ConfigError as exc:
+            raise ConfigError(exc.file, exc.key, f"{exc.expected} (plant {p} of the design)", exc.got) from None

@@ -1,0 +1,70 @@
+"""A campaign's factors: the uncertain quantities a spec draws, each by a distribution of a uniform u in [0, 1).
+
+Drawing by the inverse transform keeps a design a design: the unit cube a Latin hypercube or a Sobol sequence
+fills becomes the factors' values, whatever their distributions.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.errors import ConfigError, Raw
+
+__all__ = ["DISTRIBUTIONS", "Factor", "parse_factor"]
+
+#: how a factor may be drawn (the spec's ``{distribution: [values]}``)
+DISTRIBUTIONS = ("uniform", "relative", "log_uniform", "normal", "choice")
+#: factors drawn among given whole numbers only
+WHOLE_FACTORS = ("delay_periods",)
+
+
+@dataclass(frozen=True)
+class Factor:
+    """One uncertain quantity: where it goes (a key of :func:`hil.tools.campaign.run.factor_bases`) and its law."""
+
+    name: str
+    distribution: str
+    values: tuple[float, ...]
+    base: float  # the base config's value (what ``relative`` is relative to)
+
+    def draw(self, u: np.ndarray) -> np.ndarray:
+        """The factor's values for uniform draws ``u`` in [0, 1) (inverse transform: any design stays a design)."""
+        v = self.values
+        if self.distribution == "uniform":
+            return v[0] + u * (v[1] - v[0])
+        if self.distribution == "relative":
+            return self.base * (1.0 + v[0] + u * (v[1] - v[0]))
+        if self.distribution == "log_uniform":
+            return np.exp(math.log(v[0]) + u * (math.log(v[1]) - math.log(v[0])))
+        if self.distribution == "normal":
+            from scipy.stats import norm
+            return v[0] + v[1] * norm.ppf(np.clip(u, 1e-12, 1.0 - 1e-12))
+        return np.asarray(v)[np.minimum((u * len(v)).astype(int), len(v) - 1)]  # choice
+
+
+def parse_factor(name: str, spec: Any, bases: dict[str, float], file: str) -> Factor:
+    """The factor ``name: spec`` of a spec file; ``bases`` holds every name a factor may have and its base value."""
+    key = f"factors.{name}"
+    if name not in bases:
+        raise ConfigError(file, key, "a factor: one of " + ", ".join(bases), Raw("an unknown name"))
+    if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
+        raise ConfigError(file, key, "one distribution: {uniform | relative | log_uniform: [low, high]}, "
+                                     "{normal: [mean, sd]} or {choice: [values]}", spec)
+    (distribution, values), = spec.items()
+    if not isinstance(values, list) or not values or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        raise ConfigError(file, f"{key}.{distribution}", "a list of finite numbers", values)
+    if distribution != "choice" and (len(values) != 2 or not values[0] < values[1] and distribution != "normal"):
+        raise ConfigError(file, f"{key}.{distribution}", "[low, high] with low < high" if distribution != "normal"
+                          else "[mean, sd]", values)
+    if distribution == "normal" and not values[1] > 0:
+        raise ConfigError(file, f"{key}.normal", "[mean, sd] with sd > 0", values)
+    if distribution == "log_uniform" and not values[0] > 0:
+        raise ConfigError(file, f"{key}.log_uniform", "[low, high] with 0 < low", values)
+    if name in WHOLE_FACTORS and (distribution != "choice" or not all(float(v).is_integer() and v >= 0
+                                                                       for v in values)):
+        raise ConfigError(file, key, "{choice: [whole numbers of periods >= 0]}", spec)
+    return Factor(name, distribution, tuple(float(v) for v in values), bases[name])
