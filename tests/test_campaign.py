@@ -89,6 +89,19 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
     ({"factors": {"sensors.pressure_noise_std_Pa": {"normal": [0.0, 1.0e3]}}}, "factors.sensors.pressure_noise_std_Pa",
      "a number >= 0 (plant"),
     ({"laws": [{"law": "ardsc", "gains": "fast"}]}, "laws[0].gains", "a gain set of the config"),
+    ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"theta_initial": [1, 1, 1, 1, 1, 1]}}]},
+     "laws[0].adaptation.theta_initial", "one of theta_min, theta_max, gamma"),
+    ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"gamma": [1.0, 2.0]}}]},
+     "laws[0].adaptation.gamma", "a list of 6 numbers"),
+    # the daemon config's own checks: bounds in order, the initial estimates (eq (6)) inside them (eq (7))
+    ({"laws": [{"law": "rc", "gains": "paper", "adaptation": {"theta_max": [1e-3, 6.0, 6.24e5, 2.5e-7, 20.39, 3.06e5]}}]},
+     "laws[0].adaptation.theta_max[0]", "a bound >= theta_min[0]"),
+    ({"laws": [{"law": "rc", "gains": "paper", "adaptation": {"theta_min": [1.8e-3, 4.5, 6.23e5, 1.5e-7, 20.37, 3.05e5]}}]},
+     "laws[0].adaptation.theta_initial[0]", "a value inside [theta_min, theta_max] = [0.0018, 0.0019]"),
+    ({"laws": [{"law": "pid", "gains": "paper", "adaptation": {"gamma": [0, 0, 0, 0, 0, 0]}}]},
+     "laws[0].adaptation", "none on a pid entry"),
+    ({"laws": [{"law": "pid", "gains": "paper"}, {"law": "rc", "gains": "paper", "label": "pid/paper"}]},
+     "laws[1].label", "a label no other entry has"),
     ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol"),
 ])
 def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
@@ -99,23 +112,26 @@ def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
 
 def test_resume_refuses_another_campaign_and_a_new_one_refuses_a_used_folder(tmp_path, capsys):
     out = tmp_path / "out"
-    small = _spec(tmp_path, plants=2)
+    laws = [{"law": "pid", "gains": "paper"}, {"law": "ardsc", "gains": "paper"},
+            {"law": "ardsc", "gains": "paper", "label": "ardsc/wide", "adaptation": WIDE}]
+    small = _spec(tmp_path, plants=2, laws=laws)
     assert main(["campaign", str(small), "--out", str(out), "--workers", "1", "--json"]) == 0
-    assert strict_json(capsys.readouterr().out)["runs"] == 4
+    assert strict_json(capsys.readouterr().out)["runs"] == 6
     assert main(["campaign", str(small), "--out", str(out), "--workers", "1"]) == 2
     assert "--out: expected a new folder (or --resume" in capsys.readouterr().err
     assert main(["campaign", str(_spec(tmp_path, "other.yaml", plants=2, seed=99)), "--out", str(out), "--resume"]) == 2
     assert "digest differs" in capsys.readouterr().err
     assert main(["campaign", "report", str(out), "--json"]) == 0
     report = strict_json(capsys.readouterr().out)
-    assert set(report["laws"]) == {"pid/paper", "ardsc/paper"} and report["laws"]["ardsc/paper"]["plants"] == 2
+    assert list(report["laws"]) == ["pid/paper", "ardsc/paper", "ardsc/wide"]  # two entries of one law/gains, apart
+    assert [law["plants"] for law in report["laws"].values()] == [2, 2, 2]
     assert all((out / p).name in report["pictures"][i] for i, p in enumerate(["report_distribution.png",
                                                                               "report_factors.png"]))
     worst = report["laws"]["pid/paper"]["worst"][0]
     assert main(["campaign", "rerun", str(out), str(worst["run"])]) == 0
     again = strict_json(capsys.readouterr().out)
     assert again["steady_abs_max_mm"] == worst["steady_abs_max_mm"]  # the same run, alone, to the bit
-    _spec(tmp_path, plants=2, seed=99)  # the campaign's own spec changed since: its runs are no longer its own
+    _spec(tmp_path, plants=2, seed=99, laws=laws)  # the campaign's own spec changed since: its runs are no longer its own
     assert main(["campaign", "rerun", str(out), "0"]) == 2
     assert "changed since (digest differs)" in capsys.readouterr().err
 
@@ -137,3 +153,19 @@ def test_sensor_noise_reaches_the_law_and_is_seeded_by_the_plant(tmp_path):
     quiet = _rows(tmp_path, factors={"sensors.encoder_resolution_m": {"choice": [1.0e-6]}}, **one_law)
     assert quiet[0]["steady_abs_max_mm"] != exact[0]["steady_abs_max_mm"]
     assert abs(quiet[0]["steady_abs_max_mm"] - exact[0]["steady_abs_max_mm"]) < 0.005
+
+
+#: eq (7)'s bounds +-40 % about the true theta of Table 1's plant (the shipped ones are +-0.05 % for theta 3..6)
+WIDE = {"theta_min": [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5], "theta_max": [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
+
+
+def test_a_law_entry_runs_with_its_own_adaptation_and_label(tmp_path):
+    laws = [{"law": "ardsc", "gains": "paper"},
+            {"law": "ardsc", "gains": "paper", "label": "ardsc/wide", "adaptation": WIDE | {"gamma": [0.0] * 6}}]
+    base, wide = _rows(tmp_path, plants=1, factors={}, laws=laws)
+    assert (base["label"], wide["label"]) == ("ardsc/paper", "ardsc/wide") and wide["law"] == "ardsc"
+    # Gamma 0 (eq (23)): the estimates stay at theta_initial; the wider bounds raise the robust terms of (18) and
+    # (21) (dth = theta_max - theta_min, hil/control/dsc.py): the command saturates (10 V against 6.1 V) and the
+    # steady error grows (0.45 against 0.17 mm, 6 s runs)
+    assert wide["theta_hat_1"] == 0.0017 != base["theta_hat_1"]
+    assert wide["u_peak_V"] > base["u_peak_V"] + 1.0 and wide["steady_abs_max_mm"] > base["steady_abs_max_mm"]

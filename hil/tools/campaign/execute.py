@@ -85,7 +85,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
     except PackageNotFoundError:
         hil_version = None
     meta = {"name": spec.name, "spec": spec.source, "digest": spec.digest(), "runs": spec.runs, "plants": spec.plants,
-            "laws": [f"{e.law}/{e.gains}" for e in spec.laws], "factors": [f.name for f in spec.factors],
+            "laws": [e.label for e in spec.laws], "factors": [f.name for f in spec.factors],
             "vccs-hil": hil_version}
     if resume:
         if not meta_file.exists():

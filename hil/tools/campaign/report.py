@@ -28,10 +28,11 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     meta = json.loads(table.schema.metadata[b"campaign"])
     columns = table.to_pydict()
     factors = meta["factors"]
+    labels = columns.get("label") or [f"{a}/{b}" for a, b in zip(columns["law"], columns["gains"])]  # a table of
+    # before law entries had labels (vccs-hil 03c423e and older) named each law/gains
+    by_label = {label: [i for i, lab in enumerate(labels) if lab == label] for label in meta["laws"]}
     laws: dict[str, Any] = {}
-    for label in meta["laws"]:
-        law, gains = label.split("/")
-        rows = [i for i, (a, b) in enumerate(zip(columns["law"], columns["gains"])) if (a, b) == (law, gains)]
+    for label, rows in by_label.items():
         err = np.array([columns[ERROR][i] for i in rows])
         ranking = []
         for name in factors:
@@ -51,7 +52,7 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
                        "rerun": f"hil campaign rerun {out} {columns['run'][i]}"} for i in order],
         }
     report = {"campaign": meta["name"], "runs": table.num_rows, "band_mm": band_mm, "laws": laws}
-    report["pictures"] = _pictures(out, columns, meta, band_mm)
+    report["pictures"] = _pictures(out, columns, by_label, meta, band_mm)
     return report
 
 
@@ -59,17 +60,17 @@ def _pct(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
 
-def _pictures(out: Path, columns: dict[str, list], meta: dict[str, Any], band_mm: float) -> list[str]:
+def _pictures(out: Path, columns: dict[str, list], by_label: dict[str, list[int]], meta: dict[str, Any],
+              band_mm: float) -> list[str]:
+    """The steady error's distribution per law entry, and the error against each factor."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    labels, factors = meta["laws"], meta["factors"]
-    by_law = {lab: [i for i, (a, b) in enumerate(zip(columns["law"], columns["gains"])) if f"{a}/{b}" == lab]
-              for lab in labels}
+    factors = meta["factors"]
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
     top = max(columns[ERROR]) if columns[ERROR] else 1.0
     bins = np.logspace(math.log10(max(1e-3, min(columns[ERROR]))), math.log10(max(top, 1e-2)), 40)
-    for lab, rows in by_law.items():
+    for lab, rows in by_label.items():
         ax.hist([columns[ERROR][i] for i in rows], bins=bins, histtype="step", linewidth=1.5, label=lab)
     ax.axvline(band_mm, color="0.4", linestyle="--", label=f"+-{band_mm:g} mm")
     ax.set_xscale("log")
@@ -84,7 +85,7 @@ def _pictures(out: Path, columns: dict[str, list], meta: dict[str, Any], band_mm
         n = len(factors)
         fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), sharey=True, constrained_layout=True, squeeze=False)
         for ax, name in zip(axes[0], factors):
-            for lab, rows in by_law.items():
+            for lab, rows in by_label.items():
                 ax.scatter([columns[name][i] for i in rows], [columns[ERROR][i] for i in rows], s=4, alpha=0.5,
                            label=lab)
             ax.set_yscale("log")

@@ -16,12 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from hil.config import PlantSection, SimSection, load_sim_config
+from hil.config import Adaptation, PlantSection, SimSection, load_sim_config
 from hil.metrics import tracking_metrics
 from hil.schema import build, load_yaml
 from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["Bases", "LawEntry", "RunInput", "configure", "factor_bases", "load_bases", "run_batch", "run_one"]
+__all__ = ["ADAPTATION_KEYS", "Bases", "LawEntry", "RunInput", "configure", "controller_config", "factor_bases",
+           "load_bases", "plant_configs", "run_batch", "run_one"]
 
 #: factors that are no key of a base config
 OTHER_FACTORS = ("delay_periods",)
@@ -29,10 +30,19 @@ OTHER_FACTORS = ("delay_periods",)
 NOT_FACTORS = ("plant.step_s",)
 
 
+#: what a law entry's ``adaptation`` may replace of the base config's: the bounds of eq (7), Gamma of eq (23)
+ADAPTATION_KEYS = ("theta_min", "theta_max", "gamma")
+
+
 @dataclass(frozen=True)
 class LawEntry:
+    """One law of the campaign, run on every plant: its gain set, its name in the table (``label``, default
+    ``law/gains``) and, for RC and ARDSC, what replaces the base config's ``controller.adaptation``."""
+
     law: Literal["pid", "rc", "ardsc"]
     gains: str
+    label: str = ""
+    adaptation: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -96,9 +106,28 @@ class RunConfigs:
     sensors: SensorModelConfig | None  # None: no sensor factor, the law sees the true state (the paper's runs)
 
 
-def configure(bases: Bases, factors: dict[str, float], noise_seed: int, file: str) -> RunConfigs:
-    """The base configs with ``factors`` put in, each section built and checked as its config file is; a value
-    none would accept is a ConfigError at ``file``, key ``factors.NAME`` (``factors.plant.mass_kg``)."""
+def configure(bases: Bases, entry: LawEntry, factors: dict[str, float], noise_seed: int, file: str,
+              key: str = "laws") -> RunConfigs:
+    """The base configs with ``factors`` and the law entry ``key`` put in, each section built and checked as its
+    config file is; a value none would accept is a ConfigError at ``file``, key ``factors.NAME``
+    (``factors.plant.mass_kg``) or ``KEY.adaptation...``."""
+    plant, sensors = plant_configs(bases, factors, noise_seed, file)
+    return RunConfigs(controller_config(bases, entry, file, key), plant, sensors)
+
+
+def controller_config(bases: Bases, entry: LawEntry, file: str, key: str) -> SimSection:
+    """The base controller side with the entry's adaptation (checked by the daemon config's own rules:
+    hil.config.Adaptation)."""
+    if not entry.adaptation:
+        return bases.sim
+    adaptation = build(Adaptation, _plain(bases.sim.controller.adaptation) | entry.adaptation, file,
+                       f"{key}.adaptation")
+    return dataclasses.replace(bases.sim, controller=dataclasses.replace(bases.sim.controller, adaptation=adaptation))
+
+
+def plant_configs(bases: Bases, factors: dict[str, float], noise_seed: int, file: str) \
+        -> tuple[PlantSection, SensorModelConfig | None]:
+    """The plant side of a run: the true plant and disturbance, and the sensors if any is drawn."""
     plant, sensors = bases.plant, None
     drawn = {n: v for n, v in factors.items() if n.partition(".")[0] in ("plant", "disturbance")}
     if drawn:
@@ -107,7 +136,7 @@ def configure(bases: Bases, factors: dict[str, float], noise_seed: int, file: st
     if drawn:
         sensors = build(SensorModelConfig, _put(_plain(bases.sensors), drawn) | {"seed": noise_seed}, file,
                         "factors.sensors")
-    return RunConfigs(bases.sim, plant, sensors)
+    return plant, sensors
 
 
 def _plain(obj: Any) -> dict[str, Any]:
@@ -130,7 +159,7 @@ def run_one(run: RunInput) -> dict[str, Any]:
     """The figures of one run (SI inside, mm and V in the names at this edge)."""
     from hil.tools.sim import run_offline  # the plant's kernels: imported on the worker
     from plant_emulator.physics.sensors import SensorModel
-    cfg = configure(_worker_bases(run.config, run.plant_config), run.factors, run.noise_seed, run.config)
+    cfg = configure(_worker_bases(run.config, run.plant_config), run.entry, run.factors, run.noise_seed, run.config)
     rec = run_offline(cfg.sim, cfg.plant, law=run.entry.law, case=run.case, gains=run.entry.gains,
                       duration_s=run.duration_s, delay_periods=int(run.factors.get("delay_periods", 0)),
                       sensors=None if cfg.sensors is None else SensorModel(cfg.sensors))
@@ -140,7 +169,8 @@ def run_one(run: RunInput) -> dict[str, Any]:
     saturated = sum(1 for u in rec.u_V if abs(u) >= u_max * (1.0 - 1e-9))
     limits = cfg.sim.limits  # samples outside the soft limits: where a live daemon would have latched a limit fault
     trips = 0 if limits is None else sum(1 for x in rec.x_m if not limits.position_min_m <= x <= limits.position_max_m)
-    row: dict[str, Any] = {"run": run.run, "plant": run.plant, "law": run.entry.law, "gains": run.entry.gains,
+    row: dict[str, Any] = {"run": run.run, "plant": run.plant, "label": run.entry.label, "law": run.entry.law,
+                           "gains": run.entry.gains,
                            **run.factors,
                            **({"noise_seed": run.noise_seed} if cfg.sensors is not None else {}),
                            "steady_e_min_mm": steady["e_min_mm"], "steady_e_max_mm": steady["e_max_mm"],

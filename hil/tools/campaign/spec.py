@@ -51,9 +51,10 @@ from typing import Any, Literal
 import numpy as np
 
 from hil.errors import ConfigError
-from hil.schema import POSITIVE, build, check, load_yaml
+from hil.schema import POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
-from hil.tools.campaign.run import LawEntry, configure, factor_bases, load_bases
+from hil.tools.campaign.run import ADAPTATION_KEYS, Bases, LawEntry, controller_config, factor_bases, load_bases, \
+    plant_configs
 
 __all__ = ["CampaignSpec", "load_spec"]
 
@@ -125,21 +126,36 @@ def load_spec(path: str | Path) -> CampaignSpec:
     raw = build(_SpecFile, load_yaml(path), file, "")
     config, plant_config = ((path.parent / p).resolve() for p in (raw.config, raw.plant_config))
     bases = load_bases(config, plant_config)  # a bad base config refuses the campaign before it starts
-    sim = bases.sim
     if raw.case not in (1, 2):
         raise ConfigError(file, "case", "1 or 2 (the paper's cases)", raw.case)
     if not raw.laws:
         raise ConfigError(file, "laws", "at least one {law: ..., gains: ...}", [])
-    for i, entry in enumerate(raw.laws):
-        if entry.gains not in sim.controller.gain_sets:
-            raise ConfigError(file, f"laws[{i}].gains", "a gain set of the config: " + ", ".join(sim.controller.gain_sets),
-                              entry.gains)
+    laws = tuple(_entry(i, entry, bases, file) for i, entry in enumerate(raw.laws))
+    labels = [e.label for e in laws]
+    for i, label in enumerate(labels):
+        if label in labels[:i]:
+            raise ConfigError(file, f"laws[{i}].label", "a label no other entry has (default law/gains)", label)
     known = factor_bases(bases)
     factors = tuple(parse_factor(name, spec, known, file) for name, spec in raw.factors.items())
     spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
-                        raw.seed, raw.sampling, raw.laws, factors)
+                        raw.seed, raw.sampling, laws, factors)
     _check_draws(spec)
     return spec
+
+
+def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
+    """The entry checked, with its label."""
+    key, gain_sets = f"laws[{i}]", bases.sim.controller.gain_sets
+    if entry.gains not in gain_sets:
+        raise ConfigError(file, f"{key}.gains", "a gain set of the config: " + ", ".join(gain_sets), entry.gains)
+    for name in entry.adaptation or {}:
+        if name not in ADAPTATION_KEYS:
+            raise ConfigError(file, f"{key}.adaptation.{name}", "one of " + ", ".join(ADAPTATION_KEYS) +
+                              " (eq (7)'s bounds, eq (23)'s Gamma; the estimates are factors)", Raw("an unknown key"))
+    if entry.adaptation is not None and entry.law == "pid":
+        raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
+    controller_config(bases, entry, file, key)  # the daemon config's checks of the adaptation
+    return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
 
 
 def _check_draws(spec: CampaignSpec) -> None:
@@ -149,6 +165,6 @@ def _check_draws(spec: CampaignSpec) -> None:
     names = [f.name for f in spec.factors]
     for p, values in enumerate(spec.design()):
         try:
-            configure(bases, dict(zip(names, map(float, values))), 0, spec.source)
+            plant_configs(bases, dict(zip(names, map(float, values))), 0, spec.source)
         except ConfigError as exc:
             raise ConfigError(exc.file, exc.key, f"{exc.expected} (plant {p} of the design)", exc.got) from None
