@@ -8,6 +8,7 @@ rig engineer sees the one line to fix.  Every field's type hint is the schema;
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -103,7 +104,7 @@ def build(cls: type, data: Any, file: str | Path, key: str) -> Any:
     """Build dataclass ``cls`` from ``data``; every unknown, missing or bad key raises ConfigError."""
     if not isinstance(data, Mapping):
         raise ConfigError(file, key, f"a mapping ({cls.__name__})", data)
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     flds = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for name in data:
         if name not in flds:
@@ -123,6 +124,13 @@ def build(cls: type, data: Any, file: str | Path, key: str) -> Any:
         for sub, expected, got in validate():
             raise ConfigError(file, _join(key, sub), expected, got)
     return obj
+
+
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> dict[str, Any]:
+    """A schema class's field types, resolved once: typing.get_type_hints compiles every string annotation
+    again on each call (half the time of building a small section)."""
+    return typing.get_type_hints(cls)
 
 
 def _join(key: str, name: str) -> str:

@@ -169,3 +169,24 @@ def test_a_law_entry_runs_with_its_own_adaptation_and_label(tmp_path):
     # steady error grows (0.45 against 0.17 mm, 6 s runs)
     assert wide["theta_hat_1"] == 0.0017 != base["theta_hat_1"]
     assert wide["u_peak_V"] > base["u_peak_V"] + 1.0 and wide["steady_abs_max_mm"] > base["steady_abs_max_mm"]
+
+
+def test_initial_estimates_are_factors_inside_each_entrys_bounds(tmp_path):
+    theta_1 = {"estimate.theta_1": {"relative": [-0.3, 0.3]}}
+    with pytest.raises(ConfigError) as info:  # the shipped bounds of theta_1 are 0.0017 -12 % .. +12 %
+        load_spec(_spec(tmp_path, factors=theta_1, laws=[{"law": "rc", "gains": "paper"}]))
+    assert info.value.key == "factors.estimate.theta_1", str(info.value)
+    assert "[0.0015, 0.0019] (the base config's controller.adaptation, for laws[0], eq (7); plant" in \
+        info.value.expected
+    wide_theta_1 = WIDE | {"theta_max": [0.0018, *WIDE["theta_max"][1:]]}
+    with pytest.raises(ConfigError) as info:
+        load_spec(_spec(tmp_path, factors=theta_1, laws=[{"law": "rc", "gains": "paper", "adaptation": wide_theta_1}]))
+    assert info.value.key == "factors.estimate.theta_1" and "[0.001, 0.0018] (laws[0].adaptation, eq (7); plant" in \
+        info.value.expected
+    drawn = theta_1 | {"estimate.theta_5": {"relative": [-0.3, 0.3]}}
+    laws = [{"law": "rc", "gains": "paper", "adaptation": WIDE}, {"law": "ardsc", "gains": "paper", "adaptation": WIDE}]
+    rc, ardsc = _rows(tmp_path, plants=1, factors=drawn, laws=laws)
+    # RC keeps its estimates (no adaptation): its final ones are the drawn initial ones; ARDSC starts from them
+    assert (rc["theta_hat_1"], rc["theta_hat_5"]) == (rc["estimate.theta_1"], rc["estimate.theta_5"])
+    assert rc["estimate.theta_1"] != 0.0017 and ardsc["estimate.theta_5"] == rc["estimate.theta_5"]
+    assert ardsc["theta_hat_5"] != ardsc["estimate.theta_5"]

@@ -21,11 +21,13 @@ from hil.metrics import tracking_metrics
 from hil.schema import build, load_yaml
 from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["ADAPTATION_KEYS", "Bases", "LawEntry", "RunInput", "configure", "controller_config", "factor_bases",
+__all__ = ["ADAPTATION_KEYS", "ESTIMATE", "Bases", "LawEntry", "RunInput", "configure", "controller_config", "factor_bases",
            "load_bases", "plant_configs", "run_batch", "run_one"]
 
 #: factors that are no key of a base config
 OTHER_FACTORS = ("delay_periods",)
+#: the controller's initial estimates theta_initial of eq (6) (sec. 4), ``estimate.theta_1`` .. ``_6``
+ESTIMATE = "estimate.theta_"
 #: numbers of the base configs that are no uncertainty: offline, one plant step is one control period
 NOT_FACTORS = ("plant.step_s",)
 
@@ -68,8 +70,10 @@ _worker_bases = functools.lru_cache(maxsize=4)(load_bases)
 
 def factor_bases(bases: Bases) -> dict[str, float]:
     """Every factor a spec may draw and its base value (what ``relative`` is relative to): the numbers of the
-    plant (``plant.KEY``, ``plant.geometry.KEY``), of the disturbance and of the sensors, and ``delay_periods``."""
+    plant (``plant.KEY``, ``plant.geometry.KEY``), of the disturbance and of the sensors, the controller's initial
+    estimates and ``delay_periods``."""
     out = _numbers(dataclasses.asdict(bases.plant)) | _numbers(dataclasses.asdict(bases.sensors), "sensors.")
+    out |= {f"{ESTIMATE}{i + 1}": v for i, v in enumerate(bases.sim.controller.adaptation.theta_initial)}
     return {n: v for n, v in out.items() if n not in NOT_FACTORS} | {name: 0.0 for name in OTHER_FACTORS}
 
 
@@ -112,16 +116,18 @@ def configure(bases: Bases, entry: LawEntry, factors: dict[str, float], noise_se
     config file is; a value none would accept is a ConfigError at ``file``, key ``factors.NAME``
     (``factors.plant.mass_kg``) or ``KEY.adaptation...``."""
     plant, sensors = plant_configs(bases, factors, noise_seed, file)
-    return RunConfigs(controller_config(bases, entry, file, key), plant, sensors)
+    return RunConfigs(controller_config(bases, entry, factors, file, key), plant, sensors)
 
 
-def controller_config(bases: Bases, entry: LawEntry, file: str, key: str) -> SimSection:
-    """The base controller side with the entry's adaptation (checked by the daemon config's own rules:
-    hil.config.Adaptation)."""
-    if not entry.adaptation:
+def controller_config(bases: Bases, entry: LawEntry, factors: dict[str, float], file: str, key: str) -> SimSection:
+    """The base controller side with the entry's adaptation and the drawn initial estimates, checked by the daemon
+    config's own rules (hil.config.Adaptation: the estimates inside the bounds of eq (7))."""
+    estimates = {int(n.removeprefix(ESTIMATE)) - 1: v for n, v in factors.items() if n.startswith(ESTIMATE)}
+    if not entry.adaptation and not estimates:
         return bases.sim
-    adaptation = build(Adaptation, _plain(bases.sim.controller.adaptation) | entry.adaptation, file,
-                       f"{key}.adaptation")
+    data = _plain(bases.sim.controller.adaptation) | (entry.adaptation or {})
+    data["theta_initial"] = [estimates.get(i, v) for i, v in enumerate(data["theta_initial"])]
+    adaptation = build(Adaptation, data, file, f"{key}.adaptation")
     return dataclasses.replace(bases.sim, controller=dataclasses.replace(bases.sim.controller, adaptation=adaptation))
 
 
@@ -140,8 +146,15 @@ def plant_configs(bases: Bases, factors: dict[str, float], noise_seed: int, file
 
 
 def _plain(obj: Any) -> dict[str, Any]:
-    """A config section as the mapping its YAML would hold (lists, not tuples), for hil.schema.build again."""
-    return json.loads(json.dumps(dataclasses.asdict(obj)))
+    """A config section as the mapping its YAML would hold (lists, not tuples), for hil.schema.build again: a
+    fresh one each call (the caller changes it)."""
+    return json.loads(_as_json(obj))
+
+
+@functools.lru_cache(maxsize=16)
+def _as_json(obj: Any) -> str:
+    """A base section's JSON, made once (dataclasses.asdict of the plant took 0.2 ms, a fifth of a check)."""
+    return json.dumps(dataclasses.asdict(obj))
 
 
 def _put(data: dict[str, Any], values: dict[str, float]) -> dict[str, Any]:

@@ -10,7 +10,14 @@ A spec file::
     plants: 1000                          # plants drawn; each is run with every entry of laws
     seed: 20261223                        # one seed: every draw comes from it (numpy SeedSequence)
     sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled
-    laws: [{law: pid, gains: paper}, {law: ardsc, gains: tuned}]
+    laws:                                 # each run on every plant; label: its name in the table (default law/gains)
+      - {law: pid, gains: paper}
+      - {law: ardsc, gains: tuned}
+      - law: ardsc                        # adaptation: replaces the base config's theta_min, theta_max (eq (7))
+        gains: tuned                      # and gamma (eq (23)), any of them, for this entry (RC and ARDSC)
+        label: ardsc/wide
+        adaptation: {theta_min: [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5],
+                     theta_max: [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
     factors:                              # what is drawn, by name (below) and distribution
       plant.mass_kg: {relative: [-0.3, 0.3]}             # uniform, relative to the base value
       plant.bulk_modulus_Pa: {log_uniform: [4.9e8, 9.1e8]}
@@ -19,6 +26,7 @@ A spec file::
       disturbance.amplitude_N: {uniform: [0.0, 120.0]}
       sensors.encoder_noise_std_m: {uniform: [0.0, 2.0e-5]}
       sensors.pressure_noise_std_Pa: {uniform: [0.0, 2.0e4]}
+      estimate.theta_1: {relative: [-0.1, 0.1]}
       delay_periods: {choice: [0, 1, 2]}
 
 The factors' names:
@@ -32,6 +40,10 @@ The factors' names:
   the plant config's values; without, the true state (the paper's full-state feedback).  The noise of a plant
   is seeded from the spec's seed and the plant's number alone (``noise_seed`` in its rows): every law meets the
   same noise on it, and the table does not depend on the workers.
+* ``estimate.theta_1`` .. ``estimate.theta_6``: the controller's initial estimates of theta (eq (6); the base
+  config's controller.adaptation.theta_initial, sec. 4), e.g. ``{relative: [-0.1, 0.1]}``; each must lie
+  inside the bounds of eq (7) of every law entry (its ``adaptation`` or the base config's).  RC keeps them, ARDSC
+  starts from them; with sensor factors the daemon's velocity estimator uses theta_1 and theta_2 of them too.
 * ``delay_periods``: a transport delay of the command, whole control periods, drawn by ``choice``.
 
 Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
@@ -53,8 +65,8 @@ import numpy as np
 from hil.errors import ConfigError
 from hil.schema import POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
-from hil.tools.campaign.run import ADAPTATION_KEYS, Bases, LawEntry, controller_config, factor_bases, load_bases, \
-    plant_configs
+from hil.tools.campaign.run import ADAPTATION_KEYS, ESTIMATE, Bases, LawEntry, controller_config, factor_bases, \
+    load_bases, plant_configs
 
 __all__ = ["CampaignSpec", "load_spec"]
 
@@ -154,17 +166,35 @@ def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
                               " (eq (7)'s bounds, eq (23)'s Gamma; the estimates are factors)", Raw("an unknown key"))
     if entry.adaptation is not None and entry.law == "pid":
         raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
-    controller_config(bases, entry, file, key)  # the daemon config's checks of the adaptation
+    controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the adaptation
     return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
 
 
 def _check_draws(spec: CampaignSpec) -> None:
     """Every plant's configs built as its runs will build them: a draw no config accepts (a negative mass of a
-    normal, a noise below 0) refuses the spec, naming the factor and the plant."""
+    normal, a noise below 0, an initial estimate outside an entry's bounds) refuses the spec, naming the factor
+    and the plant."""
     bases = load_bases(spec.config, spec.plant_config)
     names = [f.name for f in spec.factors]
+    estimates = any(n.startswith(ESTIMATE) for n in names)
     for p, values in enumerate(spec.design()):
+        factors = dict(zip(names, map(float, values)))
         try:
-            plant_configs(bases, dict(zip(names, map(float, values))), 0, spec.source)
+            plant_configs(bases, factors, 0, spec.source)
+            for i, entry in enumerate(spec.laws if estimates else ()):
+                controller_config(bases, entry, factors, spec.source, f"laws[{i}]")
         except ConfigError as exc:
-            raise ConfigError(exc.file, exc.key, f"{exc.expected} (plant {p} of the design)", exc.got) from None
+            raise _in_plant(exc, p, spec) from None
+
+
+def _in_plant(exc: ConfigError, plant: int, spec: CampaignSpec) -> ConfigError:
+    """``exc`` of a plant's configs, keyed by the factor that drew the value where one did (an initial estimate
+    outside an entry's bounds: ``factors.estimate.theta_N``, not ``laws[i].adaptation.theta_initial[N-1]``)."""
+    entry, _, index = exc.key.partition(".adaptation.theta_initial[")
+    name = f"{ESTIMATE}{int(index.rstrip(']')) + 1}" if index else ""
+    if name not in [f.name for f in spec.factors]:
+        return ConfigError(exc.file, exc.key, f"{exc.expected} (plant {plant} of the design)", exc.got)
+    own = spec.laws[int(entry.removeprefix("laws[").rstrip("]"))].adaptation
+    bounds = f"{entry}.adaptation" if own else f"the base config's controller.adaptation, for {entry}"
+    return ConfigError(exc.file, f"factors.{name}", f"{exc.expected} ({bounds}, eq (7); plant {plant} of the design)",
+                       exc.got)
