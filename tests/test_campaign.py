@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 
+import numpy as np
 import pyarrow.parquet as pq  # the campaign extra (in the test extra: CI installs it)
 import pytest
 import yaml
@@ -27,6 +28,9 @@ def _spec(tmp_path, file="spec.yaml", **changes):
     path = tmp_path / file
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+STEPS = {"kind": "steps", "levels_m": [0.0, 0.05, -0.05, 0.0], "hold_s": 1.5, "transition_s": 0.5}
 
 
 def _rows(tmp_path, file="spec.yaml", **changes):
@@ -89,6 +93,16 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
     ({"factors": {"sensors.pressure_noise_std_Pa": {"normal": [0.0, 1.0e3]}}}, "factors.sensors.pressure_noise_std_Pa",
      "a number >= 0 (plant"),
     ({"laws": [{"law": "ardsc", "gains": "fast"}]}, "laws[0].gains", "a gain set of the config"),
+    ({"trajectories": {"steps": STEPS}}, "trajectories", "a factor trajectory"),
+    ({"trajectories": {"config": STEPS}, "factors": {"trajectory": {"choice": ["config"]}}}, "trajectories.config",
+     "another name (config is the base config's trajectory)"),
+    ({"trajectories": {"steps": STEPS}, "factors": {"trajectory": {"choice": ["config", "stairs"]}}},
+     "factors.trajectory.choice", "a list of different names among config, steps"),
+    ({"trajectories": {"steps": STEPS}, "factors": {"trajectory": {"uniform": [0, 1]}}}, "factors.trajectory",
+     "{choice: [names]} among config, steps"),
+    # checked as the daemon checks its trajectory.profile: 0.5 m leaves the soft limits
+    ({"trajectories": {"far": STEPS | {"levels_m": [0.0, 0.5]}}, "factors": {"trajectory": {"choice": ["far"]}}},
+     "trajectories.far", "a reference the cylinder can follow"),
     ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"theta_initial": [1, 1, 1, 1, 1, 1]}}]},
      "laws[0].adaptation.theta_initial", "one of theta_min, theta_max, gamma"),
     ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"gamma": [1.0, 2.0]}}]},
@@ -190,3 +204,50 @@ def test_initial_estimates_are_factors_inside_each_entrys_bounds(tmp_path):
     assert (rc["theta_hat_1"], rc["theta_hat_5"]) == (rc["estimate.theta_1"], rc["estimate.theta_5"])
     assert rc["estimate.theta_1"] != 0.0017 and ardsc["estimate.theta_5"] == rc["estimate.theta_5"]
     assert ardsc["theta_hat_5"] != ardsc["estimate.theta_5"]
+
+
+def test_the_trajectory_is_a_factor_among_named_profiles(tmp_path):
+    one_law = {"laws": [{"law": "ardsc", "gains": "paper"}]}
+    sine = _rows(tmp_path, plants=1, factors={}, **one_law)[0]
+    # two plants of a Latin hypercube in one factor of two names: one plant each
+    rows = _rows(tmp_path, plants=2, factors={"trajectory": {"choice": ["config", "steps"]}},
+                 trajectories={"steps": STEPS}, **one_law)
+    by_name = {r["trajectory"]: r for r in rows}
+    assert set(by_name) == {"config", "steps"}
+    assert by_name["config"]["steady_abs_max_mm"] == sine["steady_abs_max_mm"]  # the base config's sine, to the bit
+    # the steps' last move (-50 to 0 mm over 5.5 .. 6 s) lies in the steady window (t >= 5 s): 0.75 mm against
+    # the sine's 0.17 mm
+    assert by_name["steps"]["steady_abs_max_mm"] > 2.0 * sine["steady_abs_max_mm"]
+    # a file profile (relative to the spec): its file is part of the campaign's digest (a resume must refuse it)
+    (tmp_path / "cycle.csv").write_text("time_s,position_m\n0.0,0.0\n2.0,0.02\n4.0,0.0\n")
+    file_spec = _spec(tmp_path, plants=1, factors={"trajectory": {"choice": ["cycle"]}},
+                      trajectories={"cycle": {"kind": "file", "path": "cycle.csv"}}, **one_law)
+    digest = load_spec(file_spec).digest()
+    (tmp_path / "cycle.csv").write_text("time_s,position_m\n0.0,0.0\n2.0,0.03\n4.0,0.0\n")
+    assert load_spec(file_spec).digest() != digest
+
+
+def test_the_report_ranks_a_factor_of_names_by_the_correlation_ratio_of_ranks(tmp_path):
+    import json
+
+    import pyarrow as pa
+    from scipy.stats import spearmanr
+
+    from hil.tools.campaign.report import campaign_report
+    rng = np.random.default_rng(5)
+    names = ["config", "steps"] * 20
+    noise = rng.random(40)
+    err = [0.1 + n + (0.5 if name == "steps" else 0.0) for name, n in zip(names, noise)]  # steps hurt
+    mass = rng.random(40) * 100 + 550
+    rows = {"run": list(range(40)), "plant": list(range(40)), "label": ["ardsc/paper"] * 40, "law": ["ardsc"] * 40,
+            "gains": ["paper"] * 40, "trajectory": names, "plant.mass_kg": mass.tolist(), "steady_abs_max_mm": err}
+    meta = {"name": "t", "laws": ["ardsc/paper"], "factors": ["plant.mass_kg", "trajectory"], "plants": 40}
+    table = pa.Table.from_pydict(rows).replace_schema_metadata({"campaign": json.dumps(meta)})
+    pq.write_table(table, tmp_path / "results.parquet")
+    law = campaign_report(tmp_path)["laws"]["ardsc/paper"]
+    assert law["hurts_most"] == "trajectory" and [r["factor"] for r in law["ranking"]] == ["trajectory",
+                                                                                         "plant.mass_kg"]
+    # for two names, eta is |rho| of the error against the names as 0 and 1
+    indicator = [1.0 if n == "steps" else 0.0 for n in names]
+    assert law["ranking"][0]["eta"] == pytest.approx(abs(spearmanr(indicator, err).statistic), rel=1e-12)
+    assert law["ranking"][1]["spearman"] == pytest.approx(spearmanr(mass, err).statistic, rel=1e-12)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from hil.errors import ConfigError
-from hil.tools.campaign.run import RunInput, run_batch
+from hil.tools.campaign.run import BASE_TRAJECTORY, TRAJECTORY, RunInput, run_batch
 from hil.tools.campaign.spec import CampaignSpec
 
 __all__ = ["RUNS_PER_TASK", "finished_runs", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
@@ -30,14 +30,13 @@ RUNS_PER_TASK = 8
 
 def run_inputs(spec: CampaignSpec) -> list[RunInput]:
     """Every run of the campaign, numbered plant by plant, law by law (the run id is the table's order)."""
-    design = spec.design()
-    names = [f.name for f in spec.factors]
     out: list[RunInput] = []
-    for p, values in enumerate(design):
-        factors = {n: float(v) for n, v in zip(names, values)}
+    for p, values in enumerate(spec.design()):
+        factors = {f.name: f.labels[int(v)] if f.labels else float(v) for f, v in zip(spec.factors, values)}
+        profile = spec.trajectories.get(str(factors.get(TRAJECTORY, BASE_TRAJECTORY)))
         for entry in spec.laws:
             out.append(RunInput(len(out), p, entry, factors, str(spec.config), str(spec.plant_config), spec.case,
-                                spec.duration_s, noise_seed(spec.seed, p)))
+                                spec.duration_s, noise_seed(spec.seed, p), profile))
     return out
 
 

@@ -29,6 +29,7 @@ class Factor:
     distribution: str
     values: tuple[float, ...]
     base: float  # the base config's value (what ``relative`` is relative to)
+    labels: tuple[str, ...] = ()  # a choice among names (the trajectory): the names its values 0, 1, ... index
 
     def draw(self, u: np.ndarray) -> np.ndarray:
         """The factor's values for uniform draws ``u`` in [0, 1) (inverse transform: any design stays a design)."""
@@ -45,11 +46,15 @@ class Factor:
         return np.asarray(v)[np.minimum((u * len(v)).astype(int), len(v) - 1)]  # choice
 
 
-def parse_factor(name: str, spec: Any, bases: dict[str, float], file: str) -> Factor:
-    """The factor ``name: spec`` of a spec file; ``bases`` holds every name a factor may have and its base value."""
+def parse_factor(name: str, spec: Any, bases: dict[str, float], named: dict[str, tuple[str, ...]],
+                 file: str) -> Factor:
+    """The factor ``name: spec`` of a spec file; ``bases`` holds every numeric factor and its base value, ``named``
+    every factor drawn among names and the names it may take."""
     key = f"factors.{name}"
+    if name in named:
+        return _named(name, spec, named[name], file)
     if name not in bases:
-        raise ConfigError(file, key, "a factor: one of " + ", ".join(bases), Raw("an unknown name"))
+        raise ConfigError(file, key, "a factor: one of " + ", ".join([*bases, *named]), Raw("an unknown name"))
     if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
         raise ConfigError(file, key, "one distribution: {uniform | relative | log_uniform: [low, high]}, "
                                      "{normal: [mean, sd]} or {choice: [values]}", spec)
@@ -68,3 +73,15 @@ def parse_factor(name: str, spec: Any, bases: dict[str, float], file: str) -> Fa
                                                                        for v in values)):
         raise ConfigError(file, key, "{choice: [whole numbers of periods >= 0]}", spec)
     return Factor(name, distribution, tuple(float(v) for v in values), bases[name])
+
+
+def _named(name: str, spec: Any, names: tuple[str, ...], file: str) -> Factor:
+    """A factor drawn among names: its values are the names' places in its list."""
+    key = f"factors.{name}"
+    if not isinstance(spec, dict) or list(spec) != ["choice"]:
+        raise ConfigError(file, key, f"{{choice: [names]}} among {', '.join(names)}", spec)
+    chosen = spec["choice"]
+    if not isinstance(chosen, list) or not chosen or not all(n in names for n in chosen) or \
+            len(set(chosen)) != len(chosen):
+        raise ConfigError(file, f"{key}.choice", f"a list of different names among {', '.join(names)}", chosen)
+    return Factor(name, "choice", tuple(float(i) for i in range(len(chosen))), 0.0, tuple(chosen))

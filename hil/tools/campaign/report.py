@@ -1,9 +1,10 @@
 """`hil campaign report DIR`: what a control engineer asks of a campaign's table.
 
-Per law: the share of plants inside a band, the percentiles of the steady error, the factor that hurts most
-(ranked by Spearman's rank correlation of the steady error with each factor: a monotone effect, whatever its
-shape), the worst plants with the command that reruns each one alone; as pictures, the distribution of the
-steady error per law and the error against each factor.
+Per law entry: the share of plants inside a band, the percentiles of the steady error, the factor that hurts
+most (ranked by Spearman's rank correlation of the steady error with each factor: a monotone effect, whatever
+its shape; a factor of names by the correlation ratio of the error's ranks), the worst plants with the command
+that reruns each one alone; as pictures, the distribution of the steady error per law entry and the error
+against each factor.
 """
 from __future__ import annotations
 
@@ -23,7 +24,6 @@ ERROR = "steady_abs_max_mm"
 def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> dict[str, Any]:
     """The figures of ``out/results.parquet`` per law (and, when matplotlib can draw, ``out/report_*.png``)."""
     import pyarrow.parquet as pq
-    from scipy.stats import spearmanr
     table = pq.read_table(out / "results.parquet")
     meta = json.loads(table.schema.metadata[b"campaign"])
     columns = table.to_pydict()
@@ -34,18 +34,14 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     laws: dict[str, Any] = {}
     for label, rows in by_label.items():
         err = np.array([columns[ERROR][i] for i in rows])
-        ranking = []
-        for name in factors:
-            values = np.array([columns[name][i] for i in rows])
-            rho = float(spearmanr(values, err).statistic) if len(set(values)) > 1 and len(rows) > 2 else math.nan
-            ranking.append({"factor": name, "spearman": rho})
-        ranking.sort(key=lambda r: -abs(r["spearman"]) if math.isfinite(r["spearman"]) else 0.0)
+        ranking = [{"factor": name, **_association([columns[name][i] for i in rows], err)} for name in factors]
+        ranking.sort(key=lambda r: -_strength(r))
         order = sorted(rows, key=lambda i: -columns[ERROR][i])[:worst]
         laws[label] = {
             "plants": len(rows),
             f"inside_{band_mm:g}_mm_pct": 100.0 * float(np.mean(err <= band_mm)) if len(err) else None,
             "steady_abs_max_mm": {"p50": _pct(err, 50), "p95": _pct(err, 95), "max": _pct(err, 100)},
-            "hurts_most": ranking[0]["factor"] if ranking and math.isfinite(ranking[0]["spearman"]) else None,
+            "hurts_most": ranking[0]["factor"] if ranking and _strength(ranking[0]) > 0 else None,
             "ranking": ranking,
             "worst": [{"run": columns["run"][i], "plant": columns["plant"][i], ERROR: columns[ERROR][i],
                        "factors": {n: columns[n][i] for n in factors},
@@ -54,6 +50,26 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     report = {"campaign": meta["name"], "runs": table.num_rows, "band_mm": band_mm, "laws": laws}
     report["pictures"] = _pictures(out, columns, by_label, meta, band_mm)
     return report
+
+
+def _association(values: list[Any], err: np.ndarray) -> dict[str, float]:
+    """How closely the steady error follows a factor, from ranks (a monotone effect, whatever its shape):
+    Spearman's rho for a number; for a name (the trajectory) the correlation ratio of the error's ranks among the
+    names' groups, eta = sqrt(H / (n - 1)) with Kruskal-Wallis' H (ties corrected), which is |rho| for two names."""
+    from scipy.stats import kruskal, spearmanr
+    named = bool(values) and isinstance(values[0], str)
+    if len(set(values)) < 2 or len(set(err.tolist())) < 2:
+        return {"eta" if named else "spearman": math.nan}
+    if named:
+        groups = [err[[v == name for v in values]] for name in sorted(set(values))]
+        return {"eta": math.sqrt(float(kruskal(*groups).statistic) / (len(err) - 1))}
+    return {"spearman": float(spearmanr(values, err).statistic)}
+
+
+def _strength(entry: dict[str, Any]) -> float:
+    """An association's size for the ranking (0 where it has none)."""
+    value = entry.get("spearman", entry.get("eta"))
+    return abs(value) if math.isfinite(value) else 0.0
 
 
 def _pct(values: np.ndarray, q: float) -> float | None:
@@ -103,8 +119,9 @@ def report_text(report: dict[str, Any]) -> str:
     lines = [f"{report['campaign']}: {report['runs']} runs"]
     for label, law in report["laws"].items():
         e = law["steady_abs_max_mm"]
-        hurts = f"; hurts most: {law['hurts_most']} (rho {law['ranking'][0]['spearman']:+.2f})" \
-            if law["hurts_most"] else ""
+        top = law["ranking"][0] if law["hurts_most"] else {}
+        hurts = f"; hurts most: {top['factor']} (rho {top['spearman']:+.2f})" if "spearman" in top else \
+            f"; hurts most: {top['factor']} (eta {top['eta']:.2f})" if top else ""
         lines.append(f"  {label:<14} inside +-{band:g} mm: {law[f'inside_{band:g}_mm_pct']:5.1f} % of {law['plants']} "
                      f"plants; steady |e| p50 {e['p50']:.3f}, p95 {e['p95']:.3f}, max {e['max']:.3f} mm{hurts}")
         for w in law["worst"][:3]:

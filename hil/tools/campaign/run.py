@@ -21,13 +21,15 @@ from hil.metrics import tracking_metrics
 from hil.schema import build, load_yaml
 from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["ADAPTATION_KEYS", "ESTIMATE", "Bases", "LawEntry", "RunInput", "configure", "controller_config", "factor_bases",
-           "load_bases", "plant_configs", "run_batch", "run_one"]
+__all__ = ["ADAPTATION_KEYS", "BASE_TRAJECTORY", "ESTIMATE", "TRAJECTORY", "Bases", "LawEntry", "RunInput",
+           "configure", "controller_config", "factor_bases", "load_bases", "plant_configs", "run_batch", "run_one"]
 
 #: factors that are no key of a base config
 OTHER_FACTORS = ("delay_periods",)
 #: the controller's initial estimates theta_initial of eq (6) (sec. 4), ``estimate.theta_1`` .. ``_6``
 ESTIMATE = "estimate.theta_"
+#: the reference, a factor drawn among the spec's ``trajectories`` and the base config's own (this name)
+TRAJECTORY, BASE_TRAJECTORY = "trajectory", "config"
 #: numbers of the base configs that are no uncertainty: offline, one plant step is one control period
 NOT_FACTORS = ("plant.step_s",)
 
@@ -95,12 +97,13 @@ class RunInput:
     run: int
     plant: int
     entry: LawEntry
-    factors: dict[str, float]
+    factors: dict[str, float | str]  # a number each, a name for the trajectory
     config: str
     plant_config: str
     case: int
     duration_s: float
     noise_seed: int  # the sensor noise's seed, from the spec's seed and the plant alone (hil.tools.campaign.execute)
+    profile: Any = None  # the trajectory's profile section (hil.config.PROFILES); None: the base config's reference
 
 
 @dataclass(frozen=True)
@@ -170,12 +173,15 @@ def _put(data: dict[str, Any], values: dict[str, float]) -> dict[str, Any]:
 
 def run_one(run: RunInput) -> dict[str, Any]:
     """The figures of one run (SI inside, mm and V in the names at this edge)."""
+    from hil.control.profiles import profile_of
     from hil.tools.sim import run_offline  # the plant's kernels: imported on the worker
     from plant_emulator.physics.sensors import SensorModel
-    cfg = configure(_worker_bases(run.config, run.plant_config), run.entry, run.factors, run.noise_seed, run.config)
+    numbers = {n: v for n, v in run.factors.items() if isinstance(v, float)}
+    cfg = configure(_worker_bases(run.config, run.plant_config), run.entry, numbers, run.noise_seed, run.config)
     rec = run_offline(cfg.sim, cfg.plant, law=run.entry.law, case=run.case, gains=run.entry.gains,
-                      duration_s=run.duration_s, delay_periods=int(run.factors.get("delay_periods", 0)),
-                      sensors=None if cfg.sensors is None else SensorModel(cfg.sensors))
+                      duration_s=run.duration_s, delay_periods=int(numbers.get("delay_periods", 0)),
+                      sensors=None if cfg.sensors is None else SensorModel(cfg.sensors),
+                      profile=None if run.profile is None else profile_of(run.profile))
     bands = tracking_metrics(rec.t_s, rec.errors_m)
     steady, total = bands["steady"], bands["total"]
     u_max = cfg.sim.controller.u_max_V

@@ -28,6 +28,9 @@ A spec file::
       sensors.pressure_noise_std_Pa: {uniform: [0.0, 2.0e4]}
       estimate.theta_1: {relative: [-0.1, 0.1]}
       delay_periods: {choice: [0, 1, 2]}
+      trajectory: {choice: [config, small_steps]}       # among the trajectories below and the base config's
+    trajectories:                         # named references, each as the daemon config's trajectory.profile
+      small_steps: {kind: steps, levels_m: [0.0, 0.05, -0.05, 0.0], hold_s: 1.5, transition_s: 0.5}
 
 The factors' names:
 
@@ -45,6 +48,11 @@ The factors' names:
   inside the bounds of eq (7) of every law entry (its ``adaptation`` or the base config's).  RC keeps them, ARDSC
   starts from them; with sensor factors the daemon's velocity estimator uses theta_1 and theta_2 of them too.
 * ``delay_periods``: a transport delay of the command, whole control periods, drawn by ``choice``.
+* ``trajectory``: the reference, by ``choice`` among the names of ``trajectories`` (each a profile of
+  hil/control/profiles.py, checked as the daemon checks its trajectory.profile: the soft limits, the valve,
+  the supply; a file's path relative to the spec) and ``config``, the base config's trajectory.  Its column holds
+  the name; the report ranks it by the correlation ratio of the error's ranks (Kruskal-Wallis), the numbers'
+  factors by Spearman's rho (the same measure for two names).
 
 Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
 none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
@@ -62,11 +70,13 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hil.config import parse_profile
+from hil.control.profiles import refusal
 from hil.errors import ConfigError
 from hil.schema import POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
-from hil.tools.campaign.run import ADAPTATION_KEYS, ESTIMATE, Bases, LawEntry, controller_config, factor_bases, \
-    load_bases, plant_configs
+from hil.tools.campaign.run import ADAPTATION_KEYS, BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, \
+    controller_config, factor_bases, load_bases, plant_configs
 
 __all__ = ["CampaignSpec", "load_spec"]
 
@@ -83,6 +93,7 @@ class _SpecFile:
     case: int = check(default=2)
     duration_s: float = check(POSITIVE, default=15.0)
     sampling: Literal["random", "latin_hypercube", "sobol"] = "latin_hypercube"
+    trajectories: dict[str, Any] = check(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -100,6 +111,7 @@ class CampaignSpec:
     sampling: str
     laws: tuple[LawEntry, ...]
     factors: tuple[Factor, ...]
+    trajectories: dict[str, Any]  # name -> a profile section (hil.config.PROFILES), for the factor trajectory
 
     @property
     def runs(self) -> int:
@@ -123,6 +135,8 @@ class CampaignSpec:
     def digest(self) -> str:
         """A hash of what decides the results (a resumed campaign must be the same one)."""
         fields = dataclasses.asdict(self) | {"config": _sha256(self.config), "plant_config": _sha256(self.plant_config)}
+        fields |= {f"trajectories.{n}.file": _sha256(Path(t.path)) for n, t in self.trajectories.items()
+                   if hasattr(t, "path")}  # a file profile's or a sequence's own file
         fields.pop("source")
         return hashlib.sha256(repr(sorted(fields.items())).encode()).hexdigest()
 
@@ -147,10 +161,14 @@ def load_spec(path: str | Path) -> CampaignSpec:
     for i, label in enumerate(labels):
         if label in labels[:i]:
             raise ConfigError(file, f"laws[{i}].label", "a label no other entry has (default law/gains)", label)
-    known = factor_bases(bases)
-    factors = tuple(parse_factor(name, spec, known, file) for name, spec in raw.factors.items())
+    trajectories = {name: _trajectory(name, value, bases, file) for name, value in raw.trajectories.items()}
+    if trajectories and TRAJECTORY not in raw.factors:
+        raise ConfigError(file, "trajectories", f"a factor {TRAJECTORY}: {{choice: [names]}} that draws them",
+                          Raw("none"))
+    named = {TRAJECTORY: (BASE_TRAJECTORY, *trajectories)}
+    factors = tuple(parse_factor(name, spec, factor_bases(bases), named, file) for name, spec in raw.factors.items())
     spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
-                        raw.seed, raw.sampling, laws, factors)
+                        raw.seed, raw.sampling, laws, factors, trajectories)
     _check_draws(spec)
     return spec
 
@@ -168,6 +186,21 @@ def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
         raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
     controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the adaptation
     return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
+
+
+def _trajectory(name: str, value: Any, bases: Bases, file: str) -> Any:
+    """A named reference of ``trajectories``: a profile as the daemon config's trajectory.profile, checked as the
+    daemon checks its own (against the soft limits, the valve and the supply) where the config has limits."""
+    key = f"trajectories.{name}"
+    if name == BASE_TRAJECTORY:
+        raise ConfigError(file, key, f"another name ({BASE_TRAJECTORY} is the base config's trajectory)", name)
+    profile = parse_profile(value, file, key)
+    sim = bases.sim
+    problem = None if sim.limits is None else \
+        refusal(dataclasses.replace(sim.trajectory, profile=profile), sim.limits, sim.controller)
+    if problem is not None:
+        raise ConfigError(file, key, problem[1], problem[2])
+    return profile
 
 
 def _check_draws(spec: CampaignSpec) -> None:
