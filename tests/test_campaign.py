@@ -26,7 +26,7 @@ def _spec(tmp_path, file="spec.yaml", **changes):
                         "sensors.pressure_noise_std_Pa": {"uniform": [0.0, 2.0e4]}}}
     data.update(changes)
     path = tmp_path / file
-    path.write_text(yaml.safe_dump(data))
+    path.write_text(yaml.safe_dump(data, sort_keys=False))  # the factors in the order written
     return path
 
 
@@ -116,7 +116,20 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
      "laws[0].adaptation", "none on a pid entry"),
     ({"laws": [{"law": "pid", "gains": "paper"}, {"law": "rc", "gains": "paper", "label": "pid/paper"}]},
      "laws[1].label", "a label no other entry has"),
-    ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol"),
+    ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol, grid"),
+    ({"plants": None}, "plants", "this key to be set (how many plants latin_hypercube draws)"),
+    ({"factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3}}}, "factors.plant.mass_kg.levels",
+     "levels only with sampling: grid"),
+    ({"factors": {"plant.mass_kg": {"grid": [500.0, 600.0]}}}, "factors.plant.mass_kg.grid", "sampling: grid"),
+    ({"sampling": "grid", "plants": None, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3]}}},
+     "factors.plant.mass_kg", "levels: N beside the relative (sampling: grid), or {grid: [values]}"),
+    ({"sampling": "grid", "plants": None, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 0}}},
+     "factors.plant.mass_kg.levels", "a whole number of levels >= 1"),
+    ({"sampling": "grid", "plants": None, "factors": {"delay_periods": {"choice": [0, 1], "levels": 2}}},
+     "factors.delay_periods.levels", "no levels beside a choice"),
+    ({"sampling": "grid", "plants": 20, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3},
+                                                    "delay_periods": {"grid": [0, 1]}}},
+     "plants", "the grid's 3 x 2 = 6 plants (or no plants key)"),
 ])
 def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
     with pytest.raises(ConfigError) as info:
@@ -251,3 +264,23 @@ def test_the_report_ranks_a_factor_of_names_by_the_correlation_ratio_of_ranks(tm
     indicator = [1.0 if n == "steps" else 0.0 for n in names]
     assert law["ranking"][0]["eta"] == pytest.approx(abs(spearmanr(indicator, err).statistic), rel=1e-12)
     assert law["ranking"][1]["spearman"] == pytest.approx(spearmanr(mass, err).statistic, rel=1e-12)
+
+
+def test_a_grid_is_the_full_factorial_of_the_factors_levels(tmp_path):
+    factors = {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3},
+               "plant.friction_N_s_per_m": {"normal": [3150.0, 300.0], "levels": 2},
+               "disturbance.amplitude_N": {"grid": [0.0, 120.0]},
+               "trajectory": {"choice": ["config", "steps"]}}
+    spec = load_spec(_spec(tmp_path, sampling="grid", plants=None, factors=factors, trajectories={"steps": STEPS}))
+    assert spec.plants == 3 * 2 * 2 * 2 and spec.runs == 48
+    design = spec.design()
+    assert design[:, 0].tolist() == pytest.approx([420.0] * 8 + [600.0] * 8 + [780.0] * 8)  # -30 %, 0, +30 %
+    # a normal's two levels: its quartiles, 3150 -+ 0.674 sd
+    assert sorted(set(design[:, 1].round(6))) == pytest.approx([3150.0 - 202.35, 3150.0 + 202.35], abs=0.01)
+    assert design[:4, 2:].tolist() == [[0.0, 0.0], [0.0, 1.0], [120.0, 0.0], [120.0, 1.0]]  # the last one fastest
+    assert len({tuple(row) for row in design.tolist()}) == 24  # every combination once
+    assert load_spec(_spec(tmp_path, sampling="grid", plants=24, factors=factors,
+                           trajectories={"steps": STEPS})).plants == 24
+    runs = run_inputs(spec)
+    assert [r.factors["trajectory"] for r in runs[:8:2]] == ["config", "steps", "config", "steps"]
+    assert {r.factors["disturbance.amplitude_N"] for r in runs} == {0.0, 120.0}

@@ -9,7 +9,7 @@ A spec file::
     duration_s: 15.0
     plants: 1000                          # plants drawn; each is run with every entry of laws
     seed: 20261223                        # one seed: every draw comes from it (numpy SeedSequence)
-    sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled
+    sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled; grid below
     laws:                                 # each run on every plant; label: its name in the table (default law/gains)
       - {law: pid, gains: paper}
       - {law: ardsc, gains: tuned}
@@ -54,6 +54,11 @@ The factors' names:
   the name; the report ranks it by the correlation ratio of the error's ranks (Kruskal-Wallis), the numbers'
   factors by Spearman's rho (the same measure for two names).
 
+``sampling: grid`` is the full factorial of the factors' levels (the last factor's changing fastest): a choice's
+values, ``{grid: [values]}``, or ``levels: N`` beside a distribution (``plant.mass_kg: {relative: [-0.3, 0.3],
+levels: 3}``: both ends and the points evenly between, -30 %, 0, +30 %; a normal's N quantiles at the middles of
+N equally likely parts); ``plants`` is the product, or must equal it.  The seed still seeds the sensor noise.
+
 Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
 none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
 
@@ -64,6 +69,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -73,7 +80,7 @@ import numpy as np
 from hil.config import parse_profile
 from hil.control.profiles import refusal
 from hil.errors import ConfigError
-from hil.schema import POSITIVE, Raw, build, check, load_yaml
+from hil.schema import NOTHING, POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
 from hil.tools.campaign.run import ADAPTATION_KEYS, BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, \
     controller_config, factor_bases, load_bases, plant_configs
@@ -85,14 +92,14 @@ __all__ = ["CampaignSpec", "load_spec"]
 class _SpecFile:
     config: str
     plant_config: str
-    plants: int = check(POSITIVE)
     seed: int = check()
     laws: tuple[LawEntry, ...] = check()
     factors: dict[str, Any] = check()
+    plants: int | None = check(POSITIVE, default=None)  # a grid's own: the product of its levels
     name: str = ""
     case: int = check(default=2)
     duration_s: float = check(POSITIVE, default=15.0)
-    sampling: Literal["random", "latin_hypercube", "sobol"] = "latin_hypercube"
+    sampling: Literal["random", "latin_hypercube", "sobol", "grid"] = "latin_hypercube"
     trajectories: dict[str, Any] = check(default_factory=dict)
 
 
@@ -120,6 +127,8 @@ class CampaignSpec:
     def design(self) -> np.ndarray:
         """plants x factors: every plant's factor values, drawn from the seed (the same on every machine)."""
         n, d = self.plants, len(self.factors)
+        if self.sampling == "grid":  # the full factorial, the last factor's levels changing fastest
+            return np.array(list(itertools.product(*(f.grid() for f in self.factors))), dtype=float).reshape(n, d)
         rng = np.random.default_rng(np.random.SeedSequence(self.seed))
         if not d:
             return np.empty((n, 0))
@@ -166,9 +175,10 @@ def load_spec(path: str | Path) -> CampaignSpec:
         raise ConfigError(file, "trajectories", f"a factor {TRAJECTORY}: {{choice: [names]}} that draws them",
                           Raw("none"))
     named = {TRAJECTORY: (BASE_TRAJECTORY, *trajectories)}
-    factors = tuple(parse_factor(name, spec, factor_bases(bases), named, file) for name, spec in raw.factors.items())
-    spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
-                        raw.seed, raw.sampling, laws, factors, trajectories)
+    factors = tuple(parse_factor(name, spec, factor_bases(bases), named, raw.sampling, file)
+                    for name, spec in raw.factors.items())
+    spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s,
+                        _plants(raw, factors, file), raw.seed, raw.sampling, laws, factors, trajectories)
     _check_draws(spec)
     return spec
 
@@ -186,6 +196,20 @@ def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
         raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
     controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the adaptation
     return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
+
+
+def _plants(raw: _SpecFile, factors: tuple[Factor, ...], file: str) -> int:
+    """How many plants: the spec's, or a grid's product of its factors' levels (which ``plants`` must equal)."""
+    if raw.sampling != "grid":
+        if raw.plants is None:
+            raise ConfigError(file, "plants", f"this key to be set (how many plants {raw.sampling} draws)", NOTHING)
+        return raw.plants
+    sizes = [len(f.grid()) for f in factors]
+    product = math.prod(sizes)
+    if raw.plants not in (None, product):
+        raise ConfigError(file, "plants", f"the grid's {' x '.join(map(str, sizes)) or '1'} = {product} plants "
+                                          "(or no plants key)", raw.plants)
+    return product
 
 
 def _trajectory(name: str, value: Any, bases: Bases, file: str) -> Any:
