@@ -1,4 +1,5 @@
-"""Strict JSON at every edge (hil.jsonout): a figure that does not exist is null, never NaN."""
+"""Strict JSON at every edge (hil.jsonout): a figure that does not exist is null, never NaN; and what the commands
+print for a person beside it (hil.cli.output: the results table, the progress line)."""
 from __future__ import annotations
 
 import io
@@ -8,7 +9,7 @@ import math
 import pytest
 
 from hil import jsonout
-from hil.cli.output import print_json, results_table
+from hil.cli.output import Progress, print_json, results_table
 from hil.trace.recorder import write_meta
 from tests.procs import strict_json
 
@@ -49,3 +50,28 @@ def test_the_golden_sidecars_are_strict_json():
     for path in sorted((ROOT / "tests" / "data").glob("*.meta.json")):
         strict_json(path.read_text())
         assert "NaN" not in path.read_text() and json.loads(path.read_text())["result"]
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_counts_with_the_rate_and_the_time_left():
+    out = _Terminal()
+    bar = Progress("robustness", out, unit="runs")
+    bar.count(0, 4000, 0.0)
+    bar.count(1000, 4000, 80.0)   # 12.5 runs/s: 3000 more take 4 min
+    bar.count(4000, 4000, 400.0)
+    lines = out.getvalue().split("\r")[1:]
+    assert lines[0].endswith("0/4000 runs, 0.0 runs/s, time left unknown\x1b[K")
+    assert "[#######.......................]  25.0%  1000/4000 runs, 12.5 runs/s, 4:00 left" in lines[1]
+    assert lines[2].endswith("4000/4000 runs, 10.0 runs/s, 0:00 left\x1b[K\n")
+    Progress("x", out).count(1, 10, 1.0)
+    assert out.getvalue().endswith("1/10, 1.0/s, 0:09 left\x1b[K")  # no unit: none shown
+    long = _Terminal()
+    Progress("x", long, unit="runs").count(1, 6000, 1.0)  # 5999 s
+    assert "1:39:59 left" in long.getvalue()
+    quiet = io.StringIO()  # not a terminal (a pipe, a log): nothing drawn
+    Progress("x", quiet, unit="runs").count(1, 2, 1.0)
+    assert quiet.getvalue() == ""

@@ -3,11 +3,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from collections.abc import Callable
 from pathlib import Path
 
-from hil.cli.output import positive, print_json
+from hil.cli.output import Progress, positive, print_json
 from hil.schema import ConfigError, Raw
 
 __all__ = ["add_parser", "run"]
@@ -71,24 +69,10 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(rest[0])
     out = args.out or Path(f"campaign-{spec.name}")
     summary = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                           progress=None if args.json else _progress(spec.name))
+                           progress=None if args.json else Progress(spec.name, unit="runs").count)
     print_json(summary) if args.json else print(f"{spec.name}: {summary['runs']} runs in {summary['table']} "
                                                 f"({summary['ran_now']} now, {summary['wall_s']:.1f} s)")
     return 0
-
-
-def _progress(name: str) -> Callable[[int, int, float], None]:
-    """A progress line on a terminal's stderr: runs done, the rate and the time left."""
-    def show(done: int, total: int, elapsed_s: float) -> None:
-        if not sys.stderr.isatty():
-            return
-        rate = done / elapsed_s if elapsed_s > 0 else 0.0
-        left = (total - done) / rate if rate > 0 else float("nan")
-        sys.stderr.write(f"\r{name}: {done}/{total} runs, {rate:.1f} runs/s, {left:.0f} s left   ")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-    return show
 
 
 def _rerun(out: Path, run_id: str) -> int:

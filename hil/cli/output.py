@@ -49,21 +49,40 @@ def _figure(value: float | None, spec: str) -> str:
 
 
 class Progress:
-    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal: a fraction done, or (:meth:`count`)
+    a count done in a time, with the rate and the time left at that rate."""
 
-    def __init__(self, label: str, stream: TextIO | None = None) -> None:
+    def __init__(self, label: str, stream: TextIO | None = None, *, unit: str = "") -> None:
         self.label = label
+        self.unit = f" {unit}" if unit else ""
         self.stream = stream or sys.stderr
         self.enabled = self.stream.isatty()
 
     def __call__(self, fraction: float) -> None:
+        self._draw(fraction, "")
+
+    def count(self, done: int, total: int, elapsed_s: float) -> None:
+        """``done`` of ``total`` after ``elapsed_s``: the bar, the rate per second, the time left at that rate."""
+        rate = done / elapsed_s if elapsed_s > 0 else 0.0
+        left = f"{_clock((total - done) / rate)} left" if rate > 0 else "time left unknown"
+        self._draw(done / total if total else 1.0, f"  {done}/{total}{self.unit}, {rate:.1f}{self.unit}/s, {left}")
+
+    def _draw(self, fraction: float, tail: str) -> None:
         if not self.enabled:
             return
         filled = int(fraction * 30)
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f}%")
+        # \x1b[K clears what a longer line drawn before left on the right
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f}%{tail}\x1b[K")
         if fraction >= 1.0:
             self.stream.write("\n")
         self.stream.flush()
+
+
+def _clock(seconds: float) -> str:
+    """A duration as a person reads it on a clock: 0:07, 12:30, 2:05:00."""
+    minutes, s = divmod(int(math.ceil(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{s:02d}" if hours else f"{minutes}:{s:02d}"
 
 
 def positive(kind: type = float) -> Callable[[str], Any]:
