@@ -34,8 +34,10 @@ exit status: 0 done, 2 the spec, a config or the folder refused
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("campaign", help="a Monte-Carlo campaign over many plants on Dask: results table, report",
                        description="Run the offline closed loop of `hil sim` for every plant of a spec's design (Table 1 "
-                                   "parameters, the disturbance, a transport delay drawn from one seed) with each of "
-                                   "its laws, on a Dask cluster (a local one of one process per core by default); "
+                                   "parameters, the disturbance, the sensors' resolution and noise, the initial "
+                                   "estimates, a transport delay, the reference, drawn from one seed or a grid; the "
+                                   "keys: hil/tools/campaign/spec.py) with each of its law entries, on a Dask "
+                                   "cluster (a local one of one process per core by default); "
                                    "each finished task is written at once to DIR/parts/, and DIR/results.parquet holds "
                                    "one row per run (factors, steady and total error, peak command, time saturated, "
                                    "final estimates). The table does not depend on the number of workers.",
