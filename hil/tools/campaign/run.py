@@ -32,8 +32,6 @@ ESTIMATE = "estimate.theta_"
 TRAJECTORY, BASE_TRAJECTORY = "trajectory", "config"
 #: numbers of the base configs that are no uncertainty: offline, one plant step is one control period
 NOT_FACTORS = ("plant.step_s",)
-
-
 #: what a law entry's ``adaptation`` may replace of the base config's: the bounds of eq (7), Gamma of eq (23)
 ADAPTATION_KEYS = ("theta_min", "theta_max", "gamma")
 
@@ -108,6 +106,8 @@ class RunInput:
 
 @dataclass(frozen=True)
 class RunConfigs:
+    """A run's configs: the base ones with its factors and its law entry put in."""
+
     sim: SimSection
     plant: PlantSection
     sensors: SensorModelConfig | None  # None: no sensor factor, the law sees the true state (the paper's runs)

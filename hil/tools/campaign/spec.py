@@ -95,7 +95,7 @@ class _SpecFile:
     seed: int = check()
     laws: tuple[LawEntry, ...] = check()
     factors: dict[str, Any] = check()
-    plants: int | None = check(POSITIVE, default=None)  # a grid's own: the product of its levels
+    plants: int | None = check(POSITIVE, default=None)  # sampling: grid: the product of the levels, or omitted
     name: str = ""
     case: int = check(default=2)
     duration_s: float = check(POSITIVE, default=15.0)
