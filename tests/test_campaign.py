@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import hashlib
 
+import numpy as np
 import pyarrow.parquet as pq  # the campaign extra (in the test extra: CI installs it)
 import pytest
 import yaml
 
 from hil.cli.main import main
 from hil.errors import ConfigError
-from hil.tools.campaign.execute import finished_runs, run_campaign
+from hil.tools.campaign.execute import finished_runs, run_campaign, run_inputs
+from hil.tools.campaign.run import run_one
 from hil.tools.campaign.spec import load_spec
 from tests.procs import ROOT, strict_json
-
 
 
 def _spec(tmp_path, file="spec.yaml", **changes):
@@ -21,11 +22,20 @@ def _spec(tmp_path, file="spec.yaml", **changes):
             "plant_config": str(ROOT / "config" / "emulator.yaml"), "case": 2, "duration_s": 6.0, "plants": 20,
             "seed": 11, "laws": [{"law": "pid", "gains": "paper"}, {"law": "ardsc", "gains": "paper"}],
             "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3]}, "plant.bulk_modulus_Pa": {"relative": [-0.3, 0.3]},
-                        "disturbance.amplitude_N": {"uniform": [0.0, 120.0]}}}
+                        "disturbance.amplitude_N": {"uniform": [0.0, 120.0]},
+                        "sensors.pressure_noise_std_Pa": {"uniform": [0.0, 2.0e4]}}}
     data.update(changes)
     path = tmp_path / file
-    path.write_text(yaml.safe_dump(data))
+    path.write_text(yaml.safe_dump(data, sort_keys=False))  # the factors in the order written
     return path
+
+
+STEPS = {"kind": "steps", "levels_m": [0.0, 0.05, -0.05, 0.0], "hold_s": 1.5, "transition_s": 0.5}
+
+
+def _rows(tmp_path, file="spec.yaml", **changes):
+    """The rows of a spec's runs, run here one after another (no cluster)."""
+    return [run_one(r) for r in run_inputs(load_spec(_spec(tmp_path, file, **changes)))]
 
 
 def _sha(path):
@@ -62,7 +72,7 @@ def test_a_40_run_campaign_gives_the_same_table_on_1_and_2_workers_and_after_a_r
 def test_the_design_comes_from_the_seed_alone(tmp_path):
     spec = load_spec(_spec(tmp_path))
     a, b = spec.design(), load_spec(_spec(tmp_path)).design()
-    assert (a == b).all() and a.shape == (20, 3)
+    assert (a == b).all() and a.shape == (20, 4)
     column = {f.name: a[:, j] for j, f in enumerate(spec.factors)}
     mass = column["plant.mass_kg"] / 600.0 - 1.0  # relative to Table 1's 600 kg
     assert -0.3 <= mass.min() and mass.max() <= 0.3
@@ -76,8 +86,50 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
     ({"factors": {"plant.mass_kg": {"gauss": [1, 2]}}}, "factors.plant.mass_kg", "one distribution"),
     ({"factors": {"plant.mass_kg": {"uniform": [700, 500]}}}, "factors.plant.mass_kg.uniform", "low < high"),
     ({"factors": {"delay_periods": {"choice": [0, 1.5]}}}, "factors.delay_periods", "whole numbers"),
+    ({"factors": {"plant.step_s": {"relative": [-0.1, 0.1]}}}, "factors.plant.step_s", "a factor: one of"),
+    ({"factors": {"sensors.noise_m": {"uniform": [0, 1]}}}, "factors.sensors.noise_m", "sensors.encoder_noise_std_m"),
+    # a draw the config files would refuse refuses the spec (a normal's low tail, 1 plant in 20 of the hypercube)
+    ({"factors": {"plant.mass_kg": {"normal": [600.0, 400.0]}}}, "factors.plant.mass_kg", "a positive number (plant"),
+    ({"factors": {"sensors.pressure_noise_std_Pa": {"normal": [0.0, 1.0e3]}}}, "factors.sensors.pressure_noise_std_Pa",
+     "a number >= 0 (plant"),
     ({"laws": [{"law": "ardsc", "gains": "fast"}]}, "laws[0].gains", "a gain set of the config"),
-    ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol"),
+    ({"trajectories": {"steps": STEPS}}, "trajectories", "a factor trajectory"),
+    ({"trajectories": {"config": STEPS}, "factors": {"trajectory": {"choice": ["config"]}}}, "trajectories.config",
+     "another name (config is the base config's trajectory)"),
+    ({"trajectories": {"steps": STEPS}, "factors": {"trajectory": {"choice": ["config", "stairs"]}}},
+     "factors.trajectory.choice", "a list of different names among config, steps"),
+    ({"trajectories": {"steps": STEPS}, "factors": {"trajectory": {"uniform": [0, 1]}}}, "factors.trajectory",
+     "{choice: [names]} among config, steps"),
+    # checked as the daemon checks its trajectory.profile: 0.5 m leaves the soft limits
+    ({"trajectories": {"far": STEPS | {"levels_m": [0.0, 0.5]}}, "factors": {"trajectory": {"choice": ["far"]}}},
+     "trajectories.far", "a reference the cylinder can follow"),
+    ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"theta_initial": [1, 1, 1, 1, 1, 1]}}]},
+     "laws[0].adaptation.theta_initial", "one of theta_min, theta_max, gamma"),
+    ({"laws": [{"law": "ardsc", "gains": "paper", "adaptation": {"gamma": [1.0, 2.0]}}]},
+     "laws[0].adaptation.gamma", "a list of 6 numbers"),
+    # the daemon config's own checks: bounds in order, the initial estimates (eq (6)) inside them (eq (7))
+    ({"laws": [{"law": "rc", "gains": "paper", "adaptation": {"theta_max": [1e-3, 6.0, 6.24e5, 2.5e-7, 20.39, 3.06e5]}}]},
+     "laws[0].adaptation.theta_max[0]", "a bound >= theta_min[0]"),
+    ({"laws": [{"law": "rc", "gains": "paper", "adaptation": {"theta_min": [1.8e-3, 4.5, 6.23e5, 1.5e-7, 20.37, 3.05e5]}}]},
+     "laws[0].adaptation.theta_initial[0]", "a value inside [theta_min, theta_max] = [0.0018, 0.0019]"),
+    ({"laws": [{"law": "pid", "gains": "paper", "adaptation": {"gamma": [0, 0, 0, 0, 0, 0]}}]},
+     "laws[0].adaptation", "none on a pid entry"),
+    ({"laws": [{"law": "pid", "gains": "paper"}, {"law": "rc", "gains": "paper", "label": "pid/paper"}]},
+     "laws[1].label", "a label no other entry has"),
+    ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol, grid"),
+    ({"plants": None}, "plants", "this key to be set (how many plants latin_hypercube draws)"),
+    ({"factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3}}}, "factors.plant.mass_kg.levels",
+     "levels only with sampling: grid"),
+    ({"factors": {"plant.mass_kg": {"grid": [500.0, 600.0]}}}, "factors.plant.mass_kg.grid", "sampling: grid"),
+    ({"sampling": "grid", "plants": None, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3]}}},
+     "factors.plant.mass_kg", "levels: N beside the relative (sampling: grid), or {grid: [values]}"),
+    ({"sampling": "grid", "plants": None, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 0}}},
+     "factors.plant.mass_kg.levels", "a whole number of levels >= 1"),
+    ({"sampling": "grid", "plants": None, "factors": {"delay_periods": {"choice": [0, 1], "levels": 2}}},
+     "factors.delay_periods.levels", "no levels beside a choice"),
+    ({"sampling": "grid", "plants": 20, "factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3},
+                                                    "delay_periods": {"grid": [0, 1]}}},
+     "plants", "the grid's 3 x 2 = 6 plants (or no plants key)"),
 ])
 def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
     with pytest.raises(ConfigError) as info:
@@ -87,22 +139,148 @@ def test_a_bad_spec_names_its_key(tmp_path, changes, key, expected):
 
 def test_resume_refuses_another_campaign_and_a_new_one_refuses_a_used_folder(tmp_path, capsys):
     out = tmp_path / "out"
-    small = _spec(tmp_path, plants=2)
+    laws = [{"law": "pid", "gains": "paper"}, {"law": "ardsc", "gains": "paper"},
+            {"law": "ardsc", "gains": "paper", "label": "ardsc/wide", "adaptation": WIDE}]
+    small = _spec(tmp_path, plants=2, laws=laws)
     assert main(["campaign", str(small), "--out", str(out), "--workers", "1", "--json"]) == 0
-    assert strict_json(capsys.readouterr().out)["runs"] == 4
+    assert strict_json(capsys.readouterr().out)["runs"] == 6
     assert main(["campaign", str(small), "--out", str(out), "--workers", "1"]) == 2
     assert "--out: expected a new folder (or --resume" in capsys.readouterr().err
     assert main(["campaign", str(_spec(tmp_path, "other.yaml", plants=2, seed=99)), "--out", str(out), "--resume"]) == 2
     assert "digest differs" in capsys.readouterr().err
     assert main(["campaign", "report", str(out), "--json"]) == 0
     report = strict_json(capsys.readouterr().out)
-    assert set(report["laws"]) == {"pid/paper", "ardsc/paper"} and report["laws"]["ardsc/paper"]["plants"] == 2
+    assert list(report["laws"]) == ["pid/paper", "ardsc/paper", "ardsc/wide"]  # two entries of one law/gains, apart
+    assert [law["plants"] for law in report["laws"].values()] == [2, 2, 2]
     assert all((out / p).name in report["pictures"][i] for i, p in enumerate(["report_distribution.png",
                                                                               "report_factors.png"]))
     worst = report["laws"]["pid/paper"]["worst"][0]
     assert main(["campaign", "rerun", str(out), str(worst["run"])]) == 0
     again = strict_json(capsys.readouterr().out)
     assert again["steady_abs_max_mm"] == worst["steady_abs_max_mm"]  # the same run, alone, to the bit
-    _spec(tmp_path, plants=2, seed=99)  # the campaign's own spec changed since: its runs are no longer its own
+    _spec(tmp_path, plants=2, seed=99, laws=laws)  # the campaign's own spec changed since: its runs are no longer its own
     assert main(["campaign", "rerun", str(out), "0"]) == 2
     assert "changed since (digest differs)" in capsys.readouterr().err
+
+
+def test_sensor_noise_reaches_the_law_and_is_seeded_by_the_plant(tmp_path):
+    one_law = {"plants": 2, "laws": [{"law": "ardsc", "gains": "paper"}]}
+    exact = _rows(tmp_path, factors={}, **one_law)
+    noise = {"sensors.encoder_noise_std_m": {"choice": [2.0e-5]}, "sensors.pressure_noise_std_Pa": {"choice": [2.0e4]}}
+    noisy = _rows(tmp_path, factors=noise, **one_law)
+    assert _rows(tmp_path, factors=noise, **one_law) == noisy  # seeded: the same runs again, to the bit
+    # 20 um and 0.2 bar of noise through the daemon's estimator: the steady band's low edge moves by 0.14 mm here
+    # (6 s runs; one 15 s run of hil sim's, noise seed 3: -0.33 .. +0.32 mm becomes -0.30 .. +0.45 mm)
+    assert abs(noisy[0]["steady_e_min_mm"] - exact[0]["steady_e_min_mm"]) > 0.05
+    # the two plants are the same plant here: only their noise differs (a seed of its own each)
+    assert exact[0]["steady_abs_max_mm"] == exact[1]["steady_abs_max_mm"] and "noise_seed" not in exact[0]
+    assert noisy[0]["noise_seed"] != noisy[1]["noise_seed"]
+    assert noisy[0]["steady_abs_max_mm"] != noisy[1]["steady_abs_max_mm"]
+    # the rig's quiet sensors (1 um, 0.005 bar, no noise): the law sees nearly the true state
+    quiet = _rows(tmp_path, factors={"sensors.encoder_resolution_m": {"choice": [1.0e-6]}}, **one_law)
+    assert quiet[0]["steady_abs_max_mm"] != exact[0]["steady_abs_max_mm"]
+    assert abs(quiet[0]["steady_abs_max_mm"] - exact[0]["steady_abs_max_mm"]) < 0.005
+
+
+#: eq (7)'s bounds +-40 % about the true theta of Table 1's plant (the shipped ones are +-0.05 % for theta 3..6)
+WIDE = {"theta_min": [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5], "theta_max": [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
+
+
+def test_a_law_entry_runs_with_its_own_adaptation_and_label(tmp_path):
+    laws = [{"law": "ardsc", "gains": "paper"},
+            {"law": "ardsc", "gains": "paper", "label": "ardsc/wide", "adaptation": WIDE | {"gamma": [0.0] * 6}}]
+    base, wide = _rows(tmp_path, plants=1, factors={}, laws=laws)
+    assert (base["label"], wide["label"]) == ("ardsc/paper", "ardsc/wide") and wide["law"] == "ardsc"
+    # Gamma 0 (eq (23)): the estimates stay at theta_initial; the wider bounds raise the robust terms of (18) and
+    # (21) (dth = theta_max - theta_min, hil/control/dsc.py): the command saturates (10 V against 6.1 V) and the
+    # steady error grows (0.45 against 0.17 mm, 6 s runs)
+    assert wide["theta_hat_1"] == 0.0017 != base["theta_hat_1"]
+    assert wide["u_peak_V"] > base["u_peak_V"] + 1.0 and wide["steady_abs_max_mm"] > base["steady_abs_max_mm"]
+
+
+def test_initial_estimates_are_factors_inside_each_entrys_bounds(tmp_path):
+    theta_1 = {"estimate.theta_1": {"relative": [-0.3, 0.3]}}
+    with pytest.raises(ConfigError) as info:  # the shipped bounds of theta_1 are 0.0017 -12 % .. +12 %
+        load_spec(_spec(tmp_path, factors=theta_1, laws=[{"law": "rc", "gains": "paper"}]))
+    assert info.value.key == "factors.estimate.theta_1", str(info.value)
+    assert "[0.0015, 0.0019] (the base config's controller.adaptation, for laws[0], eq (7); plant" in \
+        info.value.expected
+    wide_theta_1 = WIDE | {"theta_max": [0.0018, *WIDE["theta_max"][1:]]}
+    with pytest.raises(ConfigError) as info:
+        load_spec(_spec(tmp_path, factors=theta_1, laws=[{"law": "rc", "gains": "paper", "adaptation": wide_theta_1}]))
+    assert info.value.key == "factors.estimate.theta_1" and "[0.001, 0.0018] (laws[0].adaptation, eq (7); plant" in \
+        info.value.expected
+    drawn = theta_1 | {"estimate.theta_5": {"relative": [-0.3, 0.3]}}
+    laws = [{"law": "rc", "gains": "paper", "adaptation": WIDE}, {"law": "ardsc", "gains": "paper", "adaptation": WIDE}]
+    rc, ardsc = _rows(tmp_path, plants=1, factors=drawn, laws=laws)
+    # RC keeps its estimates (no adaptation): its final ones are the drawn initial ones; ARDSC starts from them
+    assert (rc["theta_hat_1"], rc["theta_hat_5"]) == (rc["estimate.theta_1"], rc["estimate.theta_5"])
+    assert rc["estimate.theta_1"] != 0.0017 and ardsc["estimate.theta_5"] == rc["estimate.theta_5"]
+    assert ardsc["theta_hat_5"] != ardsc["estimate.theta_5"]
+
+
+def test_the_trajectory_is_a_factor_among_named_profiles(tmp_path):
+    one_law = {"laws": [{"law": "ardsc", "gains": "paper"}]}
+    sine = _rows(tmp_path, plants=1, factors={}, **one_law)[0]
+    # two plants of a Latin hypercube in one factor of two names: one plant each
+    rows = _rows(tmp_path, plants=2, factors={"trajectory": {"choice": ["config", "steps"]}},
+                 trajectories={"steps": STEPS}, **one_law)
+    by_name = {r["trajectory"]: r for r in rows}
+    assert set(by_name) == {"config", "steps"}
+    assert by_name["config"]["steady_abs_max_mm"] == sine["steady_abs_max_mm"]  # the base config's sine, to the bit
+    # the steps' last move (-50 to 0 mm over 5.5 .. 6 s) lies in the steady window (t >= 5 s): 0.75 mm against
+    # the sine's 0.17 mm
+    assert by_name["steps"]["steady_abs_max_mm"] > 2.0 * sine["steady_abs_max_mm"]
+    # a file profile (relative to the spec): its file is part of the campaign's digest (a resume must refuse it)
+    (tmp_path / "cycle.csv").write_text("time_s,position_m\n0.0,0.0\n2.0,0.02\n4.0,0.0\n")
+    file_spec = _spec(tmp_path, plants=1, factors={"trajectory": {"choice": ["cycle"]}},
+                      trajectories={"cycle": {"kind": "file", "path": "cycle.csv"}}, **one_law)
+    digest = load_spec(file_spec).digest()
+    (tmp_path / "cycle.csv").write_text("time_s,position_m\n0.0,0.0\n2.0,0.03\n4.0,0.0\n")
+    assert load_spec(file_spec).digest() != digest
+
+
+def test_the_report_ranks_a_factor_of_names_by_the_correlation_ratio_of_ranks(tmp_path):
+    import json
+
+    import pyarrow as pa
+    from scipy.stats import spearmanr
+
+    from hil.tools.campaign.report import campaign_report
+    rng = np.random.default_rng(5)
+    names = ["config", "steps"] * 20
+    noise = rng.random(40)
+    err = [0.1 + n + (0.5 if name == "steps" else 0.0) for name, n in zip(names, noise)]  # steps hurt
+    mass = rng.random(40) * 100 + 550
+    rows = {"run": list(range(40)), "plant": list(range(40)), "label": ["ardsc/paper"] * 40, "law": ["ardsc"] * 40,
+            "gains": ["paper"] * 40, "trajectory": names, "plant.mass_kg": mass.tolist(), "steady_abs_max_mm": err}
+    meta = {"name": "t", "laws": ["ardsc/paper"], "factors": ["plant.mass_kg", "trajectory"], "plants": 40}
+    table = pa.Table.from_pydict(rows).replace_schema_metadata({"campaign": json.dumps(meta)})
+    pq.write_table(table, tmp_path / "results.parquet")
+    law = campaign_report(tmp_path)["laws"]["ardsc/paper"]
+    assert law["hurts_most"] == "trajectory" and [r["factor"] for r in law["ranking"]] == ["trajectory",
+                                                                                         "plant.mass_kg"]
+    # for two names, eta is |rho| of the error against the names as 0 and 1
+    indicator = [1.0 if n == "steps" else 0.0 for n in names]
+    assert law["ranking"][0]["eta"] == pytest.approx(abs(spearmanr(indicator, err).statistic), rel=1e-12)
+    assert law["ranking"][1]["spearman"] == pytest.approx(spearmanr(mass, err).statistic, rel=1e-12)
+
+
+def test_a_grid_is_the_full_factorial_of_the_factors_levels(tmp_path):
+    factors = {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3},
+               "plant.friction_N_s_per_m": {"normal": [3150.0, 300.0], "levels": 2},
+               "disturbance.amplitude_N": {"grid": [0.0, 120.0]},
+               "trajectory": {"choice": ["config", "steps"]}}
+    spec = load_spec(_spec(tmp_path, sampling="grid", plants=None, factors=factors, trajectories={"steps": STEPS}))
+    assert spec.plants == 3 * 2 * 2 * 2 and spec.runs == 48
+    design = spec.design()
+    assert design[:, 0].tolist() == pytest.approx([420.0] * 8 + [600.0] * 8 + [780.0] * 8)  # -30 %, 0, +30 %
+    # a normal's two levels: its quartiles, 3150 -+ 0.674 sd
+    assert sorted(set(design[:, 1].round(6))) == pytest.approx([3150.0 - 202.35, 3150.0 + 202.35], abs=0.01)
+    assert design[:4, 2:].tolist() == [[0.0, 0.0], [0.0, 1.0], [120.0, 0.0], [120.0, 1.0]]  # the last one fastest
+    assert len({tuple(row) for row in design.tolist()}) == 24  # every combination once
+    assert load_spec(_spec(tmp_path, sampling="grid", plants=24, factors=factors,
+                           trajectories={"steps": STEPS})).plants == 24
+    runs = run_inputs(spec)
+    assert [r.factors["trajectory"] for r in runs[:8:2]] == ["config", "steps", "config", "steps"]
+    assert {r.factors["disturbance.amplitude_N"] for r in runs} == {0.0, 120.0}

@@ -3,11 +3,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from collections.abc import Callable
 from pathlib import Path
 
-from hil.cli.output import positive, print_json
+from hil.cli.output import Progress, positive, print_json
 from hil.schema import ConfigError, Raw
 
 __all__ = ["add_parser", "run"]
@@ -36,8 +34,10 @@ exit status: 0 done, 2 the spec, a config or the folder refused
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("campaign", help="a Monte-Carlo campaign over many plants on Dask: results table, report",
                        description="Run the offline closed loop of `hil sim` for every plant of a spec's design (Table 1 "
-                                   "parameters, the disturbance, a transport delay drawn from one seed) with each of "
-                                   "its laws, on a Dask cluster (a local one of one process per core by default); "
+                                   "parameters, the disturbance, the sensors' resolution and noise, the initial "
+                                   "estimates, a transport delay, the reference, drawn from one seed or a grid; the "
+                                   "keys: hil/tools/campaign/spec.py) with each of its law entries, on a Dask "
+                                   "cluster (a local one of one process per core by default); "
                                    "each finished task is written at once to DIR/parts/, and DIR/results.parquet holds "
                                    "one row per run (factors, steady and total error, peak command, time saturated, "
                                    "final estimates). The table does not depend on the number of workers.",
@@ -71,24 +71,10 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(rest[0])
     out = args.out or Path(f"campaign-{spec.name}")
     summary = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                           progress=None if args.json else _progress(spec.name))
+                           progress=None if args.json else Progress(spec.name, unit="runs").count)
     print_json(summary) if args.json else print(f"{spec.name}: {summary['runs']} runs in {summary['table']} "
                                                 f"({summary['ran_now']} now, {summary['wall_s']:.1f} s)")
     return 0
-
-
-def _progress(name: str) -> Callable[[int, int, float], None]:
-    """A progress line on a terminal's stderr: runs done, the rate and the time left."""
-    def show(done: int, total: int, elapsed_s: float) -> None:
-        if not sys.stderr.isatty():
-            return
-        rate = done / elapsed_s if elapsed_s > 0 else 0.0
-        left = (total - done) / rate if rate > 0 else float("nan")
-        sys.stderr.write(f"\r{name}: {done}/{total} runs, {rate:.1f} runs/s, {left:.0f} s left   ")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-    return show
 
 
 def _rerun(out: Path, run_id: str) -> int:

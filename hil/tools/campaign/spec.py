@@ -9,14 +9,58 @@ A spec file::
     duration_s: 15.0
     plants: 1000                          # plants drawn; each is run with every entry of laws
     seed: 20261223                        # one seed: every draw comes from it (numpy SeedSequence)
-    sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled
-    laws: [{law: pid, gains: paper}, {law: ardsc, gains: tuned}]
-    factors:                              # a factor: a plant key, a disturbance key or delay_periods
+    sampling: latin_hypercube             # random | latin_hypercube | sobol: how the unit cube is filled; grid below
+    laws:                                 # each run on every plant; label: its name in the table (default law/gains)
+      - {law: pid, gains: paper}
+      - {law: ardsc, gains: tuned}
+      - law: ardsc                        # adaptation: replaces the base config's theta_min, theta_max (eq (7))
+        gains: tuned                      # and gamma (eq (23)), any of them, for this entry (RC and ARDSC)
+        label: ardsc/wide
+        adaptation: {theta_min: [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5],
+                     theta_max: [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
+    factors:                              # what is drawn, by name (below) and distribution
       plant.mass_kg: {relative: [-0.3, 0.3]}             # uniform, relative to the base value
       plant.bulk_modulus_Pa: {log_uniform: [4.9e8, 9.1e8]}
       plant.friction_N_s_per_m: {normal: [2000.0, 300.0]}  # mean, standard deviation
+      plant.geometry.supply_pressure_Pa: {relative: [-0.1, 0.0]}
       disturbance.amplitude_N: {uniform: [0.0, 120.0]}
+      sensors.encoder_noise_std_m: {uniform: [0.0, 2.0e-5]}
+      sensors.pressure_noise_std_Pa: {uniform: [0.0, 2.0e4]}
+      estimate.theta_1: {relative: [-0.1, 0.1]}
       delay_periods: {choice: [0, 1, 2]}
+      trajectory: {choice: [config, small_steps]}       # among the trajectories below and the base config's
+    trajectories:                         # named references, each as the daemon config's trajectory.profile
+      small_steps: {kind: steps, levels_m: [0.0, 0.05, -0.05, 0.0], hold_s: 1.5, transition_s: 0.5}
+
+The factors' names:
+
+* ``plant.KEY``, ``plant.geometry.KEY``, ``disturbance.KEY``: a number of the plant config's ``plant`` or
+  ``disturbance`` section (Table 1, eq (35)): the true plant; the controller keeps its own model.
+* ``sensors.KEY``: a number of the plant config's ``sensors`` section (plant_emulator/physics/sensors.py):
+  ``encoder_resolution_m``, ``encoder_noise_std_m``, ``pressure_resolution_Pa``, ``pressure_noise_std_Pa``,
+  ``pressure_full_scale_Pa``.  With any of them the law sees what a rig's daemon would (hil.tools.sim:
+  position and pressures through the emulator's sensor model, velocity from the daemon's estimator), the rest at
+  the plant config's values; without, the true state (the paper's full-state feedback).  The noise of a plant
+  is seeded from the spec's seed and the plant's number alone (``noise_seed`` in its rows): every law meets the
+  same noise on it, and the table does not depend on the workers.
+* ``estimate.theta_1`` .. ``estimate.theta_6``: the controller's initial estimates of theta (eq (6); the base
+  config's controller.adaptation.theta_initial, sec. 4), e.g. ``{relative: [-0.1, 0.1]}``; each must lie
+  inside the bounds of eq (7) of every law entry (its ``adaptation`` or the base config's).  RC keeps them, ARDSC
+  starts from them; with sensor factors the daemon's velocity estimator uses theta_1 and theta_2 of them too.
+* ``delay_periods``: a transport delay of the command, whole control periods, drawn by ``choice``.
+* ``trajectory``: the reference, by ``choice`` among the names of ``trajectories`` (each a profile of
+  hil/control/profiles.py, checked as the daemon checks its trajectory.profile: the soft limits, the valve,
+  the supply; a file's path relative to the spec) and ``config``, the base config's trajectory.  Its column holds
+  the name; the report ranks it by the correlation ratio of the error's ranks (Kruskal-Wallis), the numbers'
+  factors by Spearman's rho (the same measure for two names).
+
+``sampling: grid`` is the full factorial of the factors' levels (the last factor's changing fastest): a choice's
+values, ``{grid: [values]}``, or ``levels: N`` beside a distribution (``plant.mass_kg: {relative: [-0.3, 0.3],
+levels: 3}``: both ends and the points evenly between, -30 %, 0, +30 %; a normal's N quantiles at the middles of
+N equally likely parts); ``plants`` is the product, or must equal it.  The seed still seeds the sensor noise.
+
+Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
+none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
 
 The design (:meth:`CampaignSpec.design`) is made once from the seed, in the process that reads the spec: a
 plant's factor values do not depend on how many workers run the campaign or in which order.
@@ -25,6 +69,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,60 +77,30 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.config import Disturbance, PlantParams, load_sim_config
+from hil.config import parse_profile
+from hil.control.profiles import refusal
 from hil.errors import ConfigError
-from hil.schema import POSITIVE, Raw, build, check, load_yaml
+from hil.schema import NOTHING, POSITIVE, Raw, build, check, load_yaml
+from hil.tools.campaign.factors import Factor, parse_factor
+from hil.tools.campaign.run import ADAPTATION_KEYS, BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, \
+    controller_config, factor_bases, load_bases, plant_configs
 
-__all__ = ["DISTRIBUTIONS", "CampaignSpec", "Factor", "LawEntry", "load_spec"]
-
-#: how a factor is drawn from a uniform u in [0, 1): name -> (what its list holds, u -> value)
-DISTRIBUTIONS = ("uniform", "relative", "log_uniform", "normal", "choice")
-#: factors that are neither a plant key nor a disturbance key
-OTHER_FACTORS = ("delay_periods",)
-
-
-@dataclass(frozen=True)
-class LawEntry:
-    law: Literal["pid", "rc", "ardsc"]
-    gains: str
-
-
-@dataclass(frozen=True)
-class Factor:
-    """One uncertain quantity: where it goes (``plant.KEY``, ``disturbance.KEY``, ``delay_periods``) and its law."""
-
-    name: str
-    distribution: str
-    values: tuple[float, ...]
-    base: float  # the base config's value (what ``relative`` is relative to)
-
-    def draw(self, u: np.ndarray) -> np.ndarray:
-        """The factor's values for uniform draws ``u`` in [0, 1) (inverse transform: any design stays a design)."""
-        v = self.values
-        if self.distribution == "uniform":
-            return v[0] + u * (v[1] - v[0])
-        if self.distribution == "relative":
-            return self.base * (1.0 + v[0] + u * (v[1] - v[0]))
-        if self.distribution == "log_uniform":
-            return np.exp(math.log(v[0]) + u * (math.log(v[1]) - math.log(v[0])))
-        if self.distribution == "normal":
-            from scipy.stats import norm
-            return v[0] + v[1] * norm.ppf(np.clip(u, 1e-12, 1.0 - 1e-12))
-        return np.asarray(v)[np.minimum((u * len(v)).astype(int), len(v) - 1)]  # choice
+__all__ = ["CampaignSpec", "load_spec"]
 
 
 @dataclass(frozen=True)
 class _SpecFile:
     config: str
     plant_config: str
-    plants: int = check(POSITIVE)
     seed: int = check()
     laws: tuple[LawEntry, ...] = check()
     factors: dict[str, Any] = check()
+    plants: int | None = check(POSITIVE, default=None)  # sampling: grid: the product of the levels, or omitted
     name: str = ""
     case: int = check(default=2)
     duration_s: float = check(POSITIVE, default=15.0)
-    sampling: Literal["random", "latin_hypercube", "sobol"] = "latin_hypercube"
+    sampling: Literal["random", "latin_hypercube", "sobol", "grid"] = "latin_hypercube"
+    trajectories: dict[str, Any] = check(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -103,6 +118,7 @@ class CampaignSpec:
     sampling: str
     laws: tuple[LawEntry, ...]
     factors: tuple[Factor, ...]
+    trajectories: dict[str, Any]  # name -> a profile section (hil.config.PROFILES), for the factor trajectory
 
     @property
     def runs(self) -> int:
@@ -111,6 +127,8 @@ class CampaignSpec:
     def design(self) -> np.ndarray:
         """plants x factors: every plant's factor values, drawn from the seed (the same on every machine)."""
         n, d = self.plants, len(self.factors)
+        if self.sampling == "grid":  # the full factorial, the last factor's levels changing fastest
+            return np.array(list(itertools.product(*(f.grid() for f in self.factors))), dtype=float).reshape(n, d)
         rng = np.random.default_rng(np.random.SeedSequence(self.seed))
         if not d:
             return np.empty((n, 0))
@@ -126,6 +144,8 @@ class CampaignSpec:
     def digest(self) -> str:
         """A hash of what decides the results (a resumed campaign must be the same one)."""
         fields = dataclasses.asdict(self) | {"config": _sha256(self.config), "plant_config": _sha256(self.plant_config)}
+        fields |= {f"trajectories.{n}.file": _sha256(Path(t.path)) for n, t in self.trajectories.items()
+                   if hasattr(t, "path")}  # a file profile's or a sequence's own file
         fields.pop("source")
         return hashlib.sha256(repr(sorted(fields.items())).encode()).hexdigest()
 
@@ -140,49 +160,98 @@ def load_spec(path: str | Path) -> CampaignSpec:
     file = str(path)
     raw = build(_SpecFile, load_yaml(path), file, "")
     config, plant_config = ((path.parent / p).resolve() for p in (raw.config, raw.plant_config))
-    sim, plant = load_sim_config(config, plant_config)  # a bad base config refuses the campaign before it starts
+    bases = load_bases(config, plant_config)  # a bad base config refuses the campaign before it starts
     if raw.case not in (1, 2):
         raise ConfigError(file, "case", "1 or 2 (the paper's cases)", raw.case)
     if not raw.laws:
         raise ConfigError(file, "laws", "at least one {law: ..., gains: ...}", [])
-    for i, entry in enumerate(raw.laws):
-        if entry.gains not in sim.controller.gain_sets:
-            raise ConfigError(file, f"laws[{i}].gains", "a gain set of the config: " + ", ".join(sim.controller.gain_sets),
-                              entry.gains)
-    factors = tuple(_factor(name, spec, plant.plant, plant.disturbance, file) for name, spec in raw.factors.items())
-    return CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s, raw.plants,
-                        raw.seed, raw.sampling, raw.laws, factors)
+    laws = tuple(_entry(i, entry, bases, file) for i, entry in enumerate(raw.laws))
+    labels = [e.label for e in laws]
+    for i, label in enumerate(labels):
+        if label in labels[:i]:
+            raise ConfigError(file, f"laws[{i}].label", "a label no other entry has (default law/gains)", label)
+    trajectories = {name: _trajectory(name, value, bases, file) for name, value in raw.trajectories.items()}
+    if trajectories and TRAJECTORY not in raw.factors:
+        raise ConfigError(file, "trajectories", f"a factor {TRAJECTORY}: {{choice: [names]}} that draws them",
+                          Raw("none"))
+    named = {TRAJECTORY: (BASE_TRAJECTORY, *trajectories)}
+    factors = tuple(parse_factor(name, spec, factor_bases(bases), named, raw.sampling, file)
+                    for name, spec in raw.factors.items())
+    spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s,
+                        _plants(raw, factors, file), raw.seed, raw.sampling, laws, factors, trajectories)
+    _check_draws(spec)
+    return spec
 
 
-def _factor(name: str, spec: Any, plant: PlantParams, disturbance: Disturbance, file: str) -> Factor:
-    key = f"factors.{name}"
-    section, _, field = name.partition(".")
-    target = {"plant": plant, "disturbance": disturbance}.get(section)
-    numeric = [f.name for obj in (plant, disturbance) for f in dataclasses.fields(obj)
-               if isinstance(getattr(obj, f.name), float)]
-    if name in OTHER_FACTORS:
-        base = 0.0
-    elif target is None or not isinstance(getattr(target, field, None), float):
-        known = [f"plant.{n}" for n in numeric if hasattr(plant, n)] + \
-            [f"disturbance.{n}" for n in numeric if hasattr(disturbance, n)] + list(OTHER_FACTORS)
-        raise ConfigError(file, key, "a factor: one of " + ", ".join(known), Raw("an unknown name"))
-    else:
-        base = getattr(target, field)
-    if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
-        raise ConfigError(file, key, "one distribution: {uniform | relative | log_uniform: [low, high]}, "
-                                     "{normal: [mean, sd]} or {choice: [values]}", spec)
-    (distribution, values), = spec.items()
-    if not isinstance(values, list) or not values or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
-        raise ConfigError(file, f"{key}.{distribution}", "a list of finite numbers", values)
-    if distribution != "choice" and (len(values) != 2 or not values[0] < values[1] and distribution != "normal"):
-        raise ConfigError(file, f"{key}.{distribution}", "[low, high] with low < high" if distribution != "normal"
-                          else "[mean, sd]", values)
-    if distribution == "normal" and not values[1] > 0:
-        raise ConfigError(file, f"{key}.normal", "[mean, sd] with sd > 0", values)
-    if distribution == "log_uniform" and not values[0] > 0:
-        raise ConfigError(file, f"{key}.log_uniform", "[low, high] with 0 < low", values)
-    if name == "delay_periods" and (distribution != "choice" or not all(float(v).is_integer() and v >= 0
-                                                                         for v in values)):
-        raise ConfigError(file, key, "{choice: [whole numbers of periods >= 0]}", spec)
-    return Factor(name, distribution, tuple(float(v) for v in values), base)
+def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
+    """The entry checked, with its label."""
+    key, gain_sets = f"laws[{i}]", bases.sim.controller.gain_sets
+    if entry.gains not in gain_sets:
+        raise ConfigError(file, f"{key}.gains", "a gain set of the config: " + ", ".join(gain_sets), entry.gains)
+    for name in entry.adaptation or {}:
+        if name not in ADAPTATION_KEYS:
+            raise ConfigError(file, f"{key}.adaptation.{name}", "one of " + ", ".join(ADAPTATION_KEYS) +
+                              " (eq (7)'s bounds, eq (23)'s Gamma; the estimates are factors)", Raw("an unknown key"))
+    if entry.adaptation is not None and entry.law == "pid":
+        raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
+    controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the adaptation
+    return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
+
+
+def _plants(raw: _SpecFile, factors: tuple[Factor, ...], file: str) -> int:
+    """How many plants: the spec's, or a grid's product of its factors' levels (which ``plants`` must equal)."""
+    if raw.sampling != "grid":
+        if raw.plants is None:
+            raise ConfigError(file, "plants", f"this key to be set (how many plants {raw.sampling} draws)", NOTHING)
+        return raw.plants
+    sizes = [len(f.grid()) for f in factors]
+    product = math.prod(sizes)
+    if raw.plants not in (None, product):
+        raise ConfigError(file, "plants", f"the grid's {' x '.join(map(str, sizes)) or '1'} = {product} plants "
+                                          "(or no plants key)", raw.plants)
+    return product
+
+
+def _trajectory(name: str, value: Any, bases: Bases, file: str) -> Any:
+    """A named reference of ``trajectories``: a profile as the daemon config's trajectory.profile, checked as the
+    daemon checks its own (against the soft limits, the valve and the supply) where the config has limits."""
+    key = f"trajectories.{name}"
+    if name == BASE_TRAJECTORY:
+        raise ConfigError(file, key, f"another name ({BASE_TRAJECTORY} is the base config's trajectory)", name)
+    profile = parse_profile(value, file, key)
+    sim = bases.sim
+    problem = None if sim.limits is None else \
+        refusal(dataclasses.replace(sim.trajectory, profile=profile), sim.limits, sim.controller)
+    if problem is not None:
+        raise ConfigError(file, key, problem[1], problem[2])
+    return profile
+
+
+def _check_draws(spec: CampaignSpec) -> None:
+    """Every plant's configs built as its runs will build them: a draw no config accepts (a negative mass of a
+    normal, a noise below 0, an initial estimate outside an entry's bounds) refuses the spec, naming the factor
+    and the plant."""
+    bases = load_bases(spec.config, spec.plant_config)
+    names = [f.name for f in spec.factors]
+    estimates = any(n.startswith(ESTIMATE) for n in names)
+    for p, values in enumerate(spec.design()):
+        factors = dict(zip(names, map(float, values)))
+        try:
+            plant_configs(bases, factors, 0, spec.source)
+            for i, entry in enumerate(spec.laws if estimates else ()):
+                controller_config(bases, entry, factors, spec.source, f"laws[{i}]")
+        except ConfigError as exc:
+            raise _in_plant(exc, p, spec) from None
+
+
+def _in_plant(exc: ConfigError, plant: int, spec: CampaignSpec) -> ConfigError:
+    """``exc`` of a plant's configs, keyed by the factor that drew the value where one did (an initial estimate
+    outside an entry's bounds: ``factors.estimate.theta_N``, not ``laws[i].adaptation.theta_initial[N-1]``)."""
+    entry, _, index = exc.key.partition(".adaptation.theta_initial[")
+    name = f"{ESTIMATE}{int(index.rstrip(']')) + 1}" if index else ""
+    if name not in [f.name for f in spec.factors]:
+        return ConfigError(exc.file, exc.key, f"{exc.expected} (plant {plant} of the design)", exc.got)
+    own = spec.laws[int(entry.removeprefix("laws[").rstrip("]"))].adaptation
+    bounds = f"{entry}.adaptation" if own else f"the base config's controller.adaptation, for {entry}"
+    return ConfigError(exc.file, f"factors.{name}", f"{exc.expected} ({bounds}, eq (7); plant {plant} of the design)",
+                       exc.got)
