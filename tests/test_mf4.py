@@ -207,6 +207,12 @@ def test_without_asammdf_recording_and_reading_mf4_are_clear_errors(tmp_path, mo
         read_trace(tmp_path / "t.mf4")
 
 
+def test_a_gzipped_mf4_is_refused_with_what_to_record_instead(tmp_path):
+    with pytest.raises(ConfigError, match=r"--record: expected an \.mf4 file as it is \(not gzipped; \.log\.gz"):
+        TraceRecorder(tmp_path / "t.mf4.gz")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("command", [["hil", "run", "--duration", "1"], ["hil", "demo", "--lockstep"],
                                      ["plant-emulator", "--lockstep"]])
 def test_without_asammdf_a_command_recording_mf4_is_refused_before_anything_starts(tmp_path, monkeypatch, capsys,

@@ -31,6 +31,9 @@ def check_record(path: Path) -> None:
     emulator, and only its daemon would find asammdf missing), or an .mf4 whose spool a killed recording left (it
     would be lost): a ConfigError naming the option, the file and what to do.  asammdf is looked for, not imported
     (0.74 s and ~140 MB: hil/lazy_mf4.py); the recording loads it to write the file."""
+    if [s.lower() for s in path.suffixes[-2:]] == [".mf4", ".gz"]:
+        raise ConfigError("command line", "--record", "an .mf4 file as it is (not gzipped; .log.gz or .asc.gz for a "
+                                                      "compressed trace)", Raw(str(path)))
     if path.suffix.lower() != ".mf4":
         return
     if importlib.util.find_spec("asammdf") is None:
@@ -57,8 +60,6 @@ class TraceRecorder:
                 self._writer = can.Logger(str(self.path))
             except ValueError as exc:  # unknown suffix
                 raise ValueError(f"{self.path}: cannot record this format: {exc}") from None
-            except NotImplementedError as exc:  # FILE.mf4.gz: python-can's MF4Writer, its asammdf not loaded
-                raise ValueError(f"{self.path}: cannot record this format here: {exc} ({MF4_INSTALL})") from None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self.frames = 0
         self._thread = threading.Thread(target=self._drain, name="trace-recorder", daemon=True)
