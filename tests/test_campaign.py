@@ -284,3 +284,17 @@ def test_a_grid_is_the_full_factorial_of_the_factors_levels(tmp_path):
     runs = run_inputs(spec)
     assert [r.factors["trajectory"] for r in runs[:8:2]] == ["config", "steps", "config", "steps"]
     assert {r.factors["disturbance.amplitude_N"] for r in runs} == {0.0, 120.0}
+
+
+@pytest.mark.parametrize("runs, workers", [(200, 2), (200, 1), (7, 4), (1, 2), (4000, 2)])
+def test_tasks_shrink_towards_the_end_so_no_worker_waits_long_for_the_last(runs, workers):
+    from hil.tools.campaign.execute import RUNS_PER_TASK, TAIL_ROUNDS, tasks_of
+    tasks = tasks_of(list(range(runs)), workers)
+    sizes = [len(t) for t in tasks]
+    assert [r for t in tasks for r in t] == list(range(runs))  # every run once, in order
+    assert sizes == sorted(sizes, reverse=True) and max(sizes) <= RUNS_PER_TASK and sizes[-1] == 1
+    for i, size in enumerate(sizes):  # none holds more than its share of what was left
+        left = sum(sizes[i:])
+        assert size <= max(1, -(-left // (TAIL_ROUNDS * workers)))
+    if runs == 200 and workers == 2:  # 22 full tasks, then 6, 5, 4, 3, 2 and four of one run
+        assert sizes[:22] == [RUNS_PER_TASK] * 22 and sizes[22:] == [6, 5, 4, 3, 2, 1, 1, 1, 1]

@@ -1,6 +1,7 @@
 """Running a campaign on Dask (dask.distributed): a local cluster by default, any scheduler by address.
 
-The runs go out in tasks of :data:`RUNS_PER_TASK` (a few hundred ms each, so that scheduling costs little);
+The runs go out in tasks of up to :data:`RUNS_PER_TASK` (about a second each, so that scheduling costs little),
+smaller towards the end (:func:`tasks_of`: no worker waits long for the last one);
 every finished task is written at once as a Parquet part in ``DIR/parts/`` (atomically: a part is there
 whole or not at all), so an interrupted campaign keeps what it finished and ``resume`` runs only the rest.
 At the end the parts become ``DIR/results.parquet``, one row per run in run order, beside ``DIR/campaign.json``
@@ -22,10 +23,24 @@ from hil.errors import ConfigError
 from hil.tools.campaign.run import BASE_TRAJECTORY, TRAJECTORY, RunInput, run_batch
 from hil.tools.campaign.spec import CampaignSpec
 
-__all__ = ["RUNS_PER_TASK", "finished_runs", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
+__all__ = ["RUNS_PER_TASK", "TAIL_ROUNDS", "finished_runs", "tasks_of", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
 
 #: runs per Dask task: a 15 s run takes ~0.08-0.17 s compiled here, so a task lasts ~1 s
 RUNS_PER_TASK = 8
+#: a task holds at most 1 / (TAIL_ROUNDS x workers) of the runs still to go (guided self-scheduling)
+TAIL_ROUNDS = 2
+
+
+def tasks_of(runs: list[RunInput], workers: int) -> list[list[RunInput]]:
+    """``runs`` in order, in tasks of :data:`RUNS_PER_TASK` while many remain, then smaller down to one run: with
+    equal tasks the last round kept one worker busy for a whole task while the others waited (200 runs in tasks
+    of 8 on 2 workers: 13 rounds, the last one half idle).  A run is ~0.1 s, still worth a task of its own."""
+    tasks, i = [], 0
+    while i < len(runs):
+        size = max(1, min(RUNS_PER_TASK, -(-(len(runs) - i) // (TAIL_ROUNDS * max(1, workers)))))
+        tasks.append(runs[i:i + size])
+        i += size
+    return tasks
 
 
 def run_inputs(spec: CampaignSpec) -> list[RunInput]:
@@ -100,10 +115,10 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
     meta_file.write_text(json.dumps(meta, indent=2) + "\n")
     done = finished_runs(out) if resume else set()
     todo = [r for r in run_inputs(spec) if r.run not in done]
-    tasks = [todo[i:i + RUNS_PER_TASK] for i in range(0, len(todo), RUNS_PER_TASK)]
     start, finished, compute_s = time.monotonic(), 0, 0.0
-    if tasks:
+    if todo:
         with _client(workers, scheduler) as client:
+            tasks = tasks_of(todo, len(client.scheduler_info()["workers"]))
             client.run(warm_up, todo[0])  # every worker compiles its kernels (or loads numba's cache) once
             submitted = time.monotonic()  # the cluster is up: from here on, the runs and their scheduling
             futures = client.map(run_batch, tasks, pure=False)
