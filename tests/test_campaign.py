@@ -11,7 +11,7 @@ import yaml
 
 from hil.cli.main import main
 from hil.errors import ConfigError
-from hil.tools.campaign.execute import finished_runs, run_campaign, run_inputs
+from hil.tools.campaign.execute import QUIET_WORKERS, finished_runs, run_campaign, run_inputs
 from hil.tools.campaign.run import run_one
 from hil.tools.campaign.spec import load_spec
 from tests.procs import ROOT, strict_json
@@ -298,3 +298,15 @@ def test_tasks_shrink_towards_the_end_so_no_worker_waits_long_for_the_last(runs,
         assert size <= max(1, -(-left // (TAIL_ROUNDS * workers)))
     if runs == 200 and workers == 2:  # 22 full tasks, then 6, 5, 4, 3, 2 and four of one run
         assert sizes[:22] == [RUNS_PER_TASK] * 22 and sizes[22:] == [6, 5, 4, 3, 2, 1, 1, 1, 1]
+
+
+def _worker_settings() -> tuple:
+    import dask
+    return tuple(dask.config.get(k) for k in sorted(QUIET_WORKERS))
+
+
+def test_the_local_clusters_workers_run_with_the_profiler_and_monitors_turned_down():
+    from hil.tools.campaign.execute import _client
+    with _client(1, None) as client:
+        settings = set(client.run(_worker_settings).values())
+    assert settings == {tuple(QUIET_WORKERS[k] for k in sorted(QUIET_WORKERS))}

@@ -31,6 +31,15 @@ RUNS_PER_TASK = 8
 TAIL_ROUNDS = 2
 
 
+#: what a worker does beside its tasks, turned down for the local cluster (its dashboard is off, so nobody reads
+#: its profiles): Dask's statistical profiler walks every thread's stack every 10 ms holding the GIL, and the
+#: memory and system monitors poll psutil every 0.1 s and 0.5 s.  With the defaults a worker took 5-17 % more CPU
+#: for the same runs than a bare loop (its other threads 0.2-0.4 s per 6.5 s of runs), with these 0-5 %.  Workers
+#: of a cluster of your own take the same as environment variables (docs: hil campaign --help)
+QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.worker.memory.monitor-interval": "1s",
+                 "distributed.admin.system-monitor.interval": "5s"}
+
+
 def tasks_of(runs: list[RunInput], workers: int) -> list[list[RunInput]]:
     """``runs`` in order, in tasks of :data:`RUNS_PER_TASK` while many remain, then smaller down to one run: with
     equal tasks the last round kept one worker busy for a whole task while the others waited (200 runs in tasks
@@ -74,14 +83,15 @@ def finished_runs(out: Path) -> set[int]:
 def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
     """A Dask client: of ``scheduler`` (an existing cluster), else of a local cluster of ``workers`` processes,
     one thread each, on loopback only, no dashboard."""
+    import dask
     from distributed import Client, LocalCluster
     if scheduler:
         with Client(scheduler) as client:
             yield client
         return
-    with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                      host="127.0.0.1", dashboard_address=None, worker_dashboard_address=None,
-                      silence_logs=40) as cluster, Client(cluster) as client:
+    with dask.config.set(QUIET_WORKERS), LocalCluster(
+            n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address=None, worker_dashboard_address=None, silence_logs=40) as cluster, Client(cluster) as client:
         yield client
 
 
