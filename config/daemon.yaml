@@ -107,6 +107,33 @@ controller:
         eps3_N2_per_s: 1.0e5
         disturbance_bound_m_s2: 0.2
       ardsc: *tuned_dsc
+    # "robust": for a rig known only within +-30 % (mass, friction, bulk modulus, flow gain, leakage; the
+    # campaign config/campaigns/robustness.yaml): eq (7)'s bounds hold that whole box, so the estimates may go
+    # where the plant is; the robust terms grow with the bounds' widths (dth^2), so eps2/eps3 rise and k3 falls
+    # with theta5_min (the s3 pole k3 G theta5/theta5_min where the tuned set has it). Over the campaign's
+    # 1,000 plants ARDSC stays inside +-0.5 mm on every one (docs/control.md, "Robustness"). Only the ratio
+    # theta5/theta3 = kq/A1 is identifiable on a tracking run (beta scales theta3, theta5, theta6 alike): theta3
+    # and theta6 adapt slowly (Gamma 1), theta5 ten times faster than the sec. 4 rate. Less delay margin than
+    # "tuned" on light plants: with a 10 ms late command its mass estimate may run to its bound.
+    robust:
+      pid: {kp_V_per_m: 500.0, ki_V_per_m_s: 3000.0, kd_V_s_per_m: 50.0}
+      rc: &robust_dsc
+        k1_per_s: 50.0
+        k2_per_s: 30.0
+        k3_m_per_s_sqrtPa: 0.0075     # 0.015 x 9.98 / 20.37 (theta5_min, tuned -> robust)
+        tau2_s: 0.004
+        tau3_s: 0.02
+        eps2_m2_per_s3: 10.0          # dth1, dth2 ~3x wider: h2^2 ~10x
+        eps3_N2_per_s: 1.0e10         # 1e5 chatters on the valve's rails with these bounds
+        disturbance_bound_m_s2: 0.3   # D of eq (8): 120 N / 420 kg = 0.29 m/s^2 (the campaign's worst)
+      ardsc: *robust_dsc
+      adaptation:
+        theta_initial: [0.0017, 5.25, 6.2345e5, 2.0e-7, 20.3791, 3.0536e5]   # sec. 4, as above
+        # the range of each theta_i over m, b, beta, Ci, kq each +-30 % of Table 1, rounded outward:
+        # 1/m: 1/780..1/420; b/m: 2205/780..4095/420; beta A1, beta A2: beta 140..260 MPa; beta Ci, beta kq: 0.49..1.69 x
+        theta_min: [1.28e-3, 2.82, 4.36e5, 9.7e-8, 9.98, 2.13e5]
+        theta_max: [2.39e-3, 9.76, 8.11e5, 3.39e-7, 34.45, 3.98e5]
+        gamma: [1.0e-6, 1000.0, 1.0, 1.0e-16, 1.0e-6, 1.0]
   # gains a person may change on the running daemon (hil ctl list / get / set), each within [min, max]; a
   # change ramps in over ramp_s while active (no jump in the command) and is recorded (replay follows it)
   tuning:

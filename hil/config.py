@@ -269,13 +269,6 @@ class Tuning:
 
 
 @dataclass(frozen=True)
-class GainSet:
-    pid: PidGains
-    rc: DscGains
-    ardsc: DscGains
-
-
-@dataclass(frozen=True)
 class Adaptation:
     """Parameter estimates of eq (6): initial values, bounds of eq (7) and the rates Gamma of eq (23)."""
 
@@ -290,6 +283,18 @@ class Adaptation:
                 yield f"theta_max[{i}]", f"a bound >= theta_min[{i}] ({lo:g})", hi
             elif not lo <= x0 <= hi:
                 yield f"theta_initial[{i}]", f"a value inside [theta_min, theta_max] = [{lo:g}, {hi:g}]", x0
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """One set of gains per law; ``adaptation``: the eq (7) bounds and the rates of eq (23) this set was tuned with
+    (the DSC laws' robust terms scale with the bounds' widths, so gains and bounds go together), None: the
+    controller's own ``adaptation``."""
+
+    pid: PidGains
+    rc: DscGains
+    ardsc: DscGains
+    adaptation: Adaptation | None = None
 
 
 @dataclass(frozen=True)
@@ -313,6 +318,11 @@ class ControllerConfig:
             return self.gain_sets[name]
         except KeyError:
             raise ConfigError("controller", "gains", "one of " + ", ".join(self.gain_sets), name) from None
+
+    def adaptation_of(self, gains: str | None = None) -> Adaptation:
+        """The estimates, bounds and rates the DSC laws run with under the gain set ``gains`` (default: the
+        config's): the set's own ``adaptation``, else the controller's."""
+        return self.gain_set(gains).adaptation or self.adaptation
 
 
 @dataclass(frozen=True)

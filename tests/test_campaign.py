@@ -198,12 +198,22 @@ def test_a_law_entry_runs_with_its_own_adaptation_and_label(tmp_path):
     assert wide["u_peak_V"] > base["u_peak_V"] + 1.0 and wide["steady_abs_max_mm"] > base["steady_abs_max_mm"]
 
 
+
+def test_a_gain_set_brings_its_bounds_and_an_entrys_adaptation_still_wins(tmp_path):
+    """gains: robust runs with the set's own eq (7) bounds (config/daemon.yaml); an entry's adaptation replaces them."""
+    laws = [{"law": "ardsc", "gains": "robust"},
+            {"law": "ardsc", "gains": "robust", "label": "ardsc/frozen", "adaptation": {"gamma": [0.0] * 6}}]
+    robust, frozen = _rows(tmp_path, plants=1, factors={}, laws=laws)
+    assert robust["theta_hat_5"] != 20.3791 and frozen["theta_hat_5"] == 20.3791  # Gamma 0: the estimates stay
+    assert not 20.37 <= robust["theta_hat_5"] <= 20.39  # outside the controller's own bounds: the set's were used
+
+
 def test_initial_estimates_are_factors_inside_each_entrys_bounds(tmp_path):
     theta_1 = {"estimate.theta_1": {"relative": [-0.3, 0.3]}}
     with pytest.raises(ConfigError) as info:  # the shipped bounds of theta_1 are 0.0017 -12 % .. +12 %
         load_spec(_spec(tmp_path, factors=theta_1, laws=[{"law": "rc", "gains": "paper"}]))
     assert info.value.key == "factors.estimate.theta_1", str(info.value)
-    assert "[0.0015, 0.0019] (the base config's controller.adaptation, for laws[0], eq (7); plant" in \
+    assert "[0.0015, 0.0019] (the adaptation of laws[0]'s gain set (or the controller's), eq (7); plant" in \
         info.value.expected
     wide_theta_1 = WIDE | {"theta_max": [0.0018, *WIDE["theta_max"][1:]]}
     with pytest.raises(ConfigError) as info:

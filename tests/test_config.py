@@ -82,6 +82,10 @@ CASES = [
     ("unknown law", DEFAULT_DAEMON_CONFIG,
      lambda d: d["controller"].__setitem__("law", "lqr"),
      "controller.law: expected one of pid, rc, ardsc, got 'lqr'"),
+    ("a gain set's estimate outside its own bounds", DEFAULT_DAEMON_CONFIG,
+     lambda d: d["controller"]["gain_sets"]["robust"]["adaptation"]["theta_max"].__setitem__(4, 20.0),
+     "controller.gain_sets.robust.adaptation.theta_initial[4]: expected a value inside [theta_min, theta_max] = "
+     "[9.98, 20]"),
     ("unknown gain set", DEFAULT_DAEMON_CONFIG,
      lambda d: d["controller"].__setitem__("gains", "fast"),
      "controller.gains: expected the name of a set in gain_sets"),
@@ -228,3 +232,15 @@ def test_an_inline_bus_profile_is_checked_like_any_section(tmp_path):
     with pytest.raises(ConfigError, match=r"daemon\.yaml: bus\.channel: expected a can\.Bus argument: a number, "
                                           r"a string \(at most 256 characters\), true, false or null, got a list of 3"):
         resolve_profile({"interface": "virtual", "channel": [[1] * 10] * 3}, "daemon.yaml")
+
+
+def test_a_gain_set_runs_the_dsc_laws_with_its_own_bounds_and_rates(sim_config):
+    """The robust set carries eq (7)'s bounds for +-30 % plants; the others run with the controller's."""
+    from hil.control import make_controller
+    ctl = sim_config[0].controller
+    robust = make_controller(ctl, law="ardsc", gains="robust")
+    paper = make_controller(ctl, law="ardsc", gains="paper")
+    assert robust.adaptation is ctl.gain_sets["robust"].adaptation is ctl.adaptation_of("robust")
+    assert robust.adaptation.theta_min[4] == 9.98 and robust.adaptation.gamma[4] == 1.0e-6
+    assert paper.adaptation is ctl.adaptation is ctl.adaptation_of("paper")
+    assert robust.step(0.0, 0.0, 4.5e6, 4.5e6, 0.001, 0.0) != paper.step(0.0, 0.0, 4.5e6, 4.5e6, 0.001, 0.0)

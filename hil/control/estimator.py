@@ -65,7 +65,7 @@ class VelocityEstimator:
     def for_config(cls, controller: ControllerConfig, estimator: EstimatorConfig) -> VelocityEstimator:
         """The daemon's filter: its control period, the initial estimates of theta1 and theta2 (eq (6)),
         the noise of the config's ``estimator`` section."""
-        th = controller.adaptation.theta_initial
+        th = controller.adaptation_of().theta_initial
         return cls(period_s=controller.period_s, theta1=th[0], theta2=th[1],
                    accel_noise_m_s2=estimator.accel_noise_m_s2, position_noise_m=estimator.position_noise_m)
 

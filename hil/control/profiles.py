@@ -298,7 +298,7 @@ class Capability:
 
     @classmethod
     def of(cls, limits: LimitsConfig, controller: ControllerConfig) -> Capability:
-        th = controller.adaptation.theta_initial
+        th = controller.adaptation_of().theta_initial  # the running gain set's model of the plant
         geo, u = controller.geometry, controller.u_max_V
         flow = th[4] * u * math.sqrt(geo.supply_pressure_Pa)  # beta kq u sqrt(ps): over beta A gives the speed
         return cls(limits.position_min_m, limits.position_max_m, flow / th[2], flow / th[5],

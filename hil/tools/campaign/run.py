@@ -32,14 +32,14 @@ ESTIMATE = "estimate.theta_"
 TRAJECTORY, BASE_TRAJECTORY = "trajectory", "config"
 #: numbers of the base configs that are no uncertainty: offline, one plant step is one control period
 NOT_FACTORS = ("plant.step_s",)
-#: what a law entry's ``adaptation`` may replace of the base config's: the bounds of eq (7), Gamma of eq (23)
+#: what a law entry's ``adaptation`` may replace of its gain set's (or the controller's): eq (7)'s bounds, eq (23)'s Gamma
 ADAPTATION_KEYS = ("theta_min", "theta_max", "gamma")
 
 
 @dataclass(frozen=True)
 class LawEntry:
     """One law of the campaign, run on every plant: its gain set, its name in the table (``label``, default
-    ``law/gains``) and, for RC and ARDSC, what replaces the base config's ``controller.adaptation``."""
+    ``law/gains``) and, for RC and ARDSC, what replaces the adaptation of its gain set (or the controller's)."""
 
     law: Literal["pid", "rc", "ardsc"]
     gains: str
@@ -128,10 +128,13 @@ def controller_config(bases: Bases, entry: LawEntry, factors: dict[str, float], 
     estimates = {int(n.removeprefix(ESTIMATE)) - 1: v for n, v in factors.items() if n.startswith(ESTIMATE)}
     if not entry.adaptation and not estimates:
         return bases.sim
-    data = _plain(bases.sim.controller.adaptation) | (entry.adaptation or {})
+    ctrl = bases.sim.controller
+    data = _plain(ctrl.adaptation_of(entry.gains)) | (entry.adaptation or {})
     data["theta_initial"] = [estimates.get(i, v) for i, v in enumerate(data["theta_initial"])]
     adaptation = build(Adaptation, data, file, f"{key}.adaptation")
-    return dataclasses.replace(bases.sim, controller=dataclasses.replace(bases.sim.controller, adaptation=adaptation))
+    gain_set = dataclasses.replace(ctrl.gain_set(entry.gains), adaptation=adaptation)  # the law's, whatever the set had
+    return dataclasses.replace(bases.sim, controller=dataclasses.replace(
+        ctrl, adaptation=adaptation, gain_sets=ctrl.gain_sets | {entry.gains: gain_set}))
 
 
 def plant_configs(bases: Bases, factors: dict[str, float], noise_seed: int, file: str) \

@@ -252,6 +252,6 @@ def _in_plant(exc: ConfigError, plant: int, spec: CampaignSpec) -> ConfigError:
     if name not in [f.name for f in spec.factors]:
         return ConfigError(exc.file, exc.key, f"{exc.expected} (plant {plant} of the design)", exc.got)
     own = spec.laws[int(entry.removeprefix("laws[").rstrip("]"))].adaptation
-    bounds = f"{entry}.adaptation" if own else f"the base config's controller.adaptation, for {entry}"
+    bounds = f"{entry}.adaptation" if own else f"the adaptation of {entry}'s gain set (or the controller's)"
     return ConfigError(exc.file, f"factors.{name}", f"{exc.expected} ({bounds}, eq (7); plant {plant} of the design)",
                        exc.got)
