@@ -116,6 +116,11 @@ def test_the_design_comes_from_the_seed_alone(tmp_path):
      "laws[0].adaptation", "none on a pid entry"),
     ({"laws": [{"law": "pid", "gains": "paper"}, {"law": "rc", "gains": "paper", "label": "pid/paper"}]},
      "laws[1].label", "a label no other entry has"),
+    # a law entry's own gain_overrides, checked as the daemon config checks its gain sets
+    ({"laws": [{"law": "ardsc", "gains": "paper", "gain_overrides": {"kp_V_per_m": 400.0}}]},
+     "laws[0].gain_overrides.kp_V_per_m", "one of the known keys (disturbance_bound_m_s2"),
+    ({"laws": [{"law": "ardsc", "gains": "paper", "gain_overrides": {"tau2_s": 0.0}}]},
+     "laws[0].gain_overrides.tau2_s", "a positive number"),
     ({"sampling": "halton"}, "sampling", "one of random, latin_hypercube, sobol, grid"),
     ({"plants": None}, "plants", "this key to be set (how many plants latin_hypercube draws)"),
     ({"factors": {"plant.mass_kg": {"relative": [-0.3, 0.3], "levels": 3}}}, "factors.plant.mass_kg.levels",
@@ -198,13 +203,29 @@ def test_a_law_entry_runs_with_its_own_adaptation_and_label(tmp_path):
     assert wide["u_peak_V"] > base["u_peak_V"] + 1.0 and wide["steady_abs_max_mm"] > base["steady_abs_max_mm"]
 
 
-
 def test_a_gain_set_brings_its_bounds_and_an_entrys_adaptation_still_wins(tmp_path):
     """gains: robust runs with the set's own eq (7) bounds (config/daemon.yaml); an entry's adaptation replaces them."""
     laws = [{"law": "ardsc", "gains": "robust"},
             {"law": "ardsc", "gains": "robust", "label": "ardsc/frozen", "adaptation": {"gamma": [0.0] * 6}}]
     robust, frozen = _rows(tmp_path, plants=1, factors={}, laws=laws)
     assert robust["theta_hat_5"] != 20.3791 and frozen["theta_hat_5"] == 20.3791  # Gamma 0: the estimates stay
+    assert not 20.37 <= robust["theta_hat_5"] <= 20.39  # outside the controller's own bounds: the set's were used
+
+
+def test_a_law_entrys_gain_overrides_change_only_its_own_gains(tmp_path):
+    laws = [{"law": "ardsc", "gains": "tuned", "label": "ardsc/k1=70", "gain_overrides": {"k1_per_s": 70}},
+            {"law": "ardsc", "gains": "tuned"}]
+    faster, base = _rows(tmp_path, plants=1, factors={}, laws=laws)
+    assert faster["label"] == "ardsc/k1=70" and faster["gains"] == "tuned"
+    # a faster s1, a smaller error (README): 0.030 against 0.035 mm here (6 s runs), for 9.2 V of peak command
+    # against 6.9 V
+    assert faster["steady_abs_max_mm"] < base["steady_abs_max_mm"] and faster["u_peak_V"] > base["u_peak_V"]
+    # the next entry of the same set runs with the config's gains, as it does alone
+    alone, = _rows(tmp_path, "alone.yaml", plants=1, factors={}, laws=laws[1:])
+    assert alone["steady_abs_max_mm"] == base["steady_abs_max_mm"]
+    # a set's own eq (7) bounds stay with its overridden gains (config/daemon.yaml's robust set)
+    robust, = _rows(tmp_path, "robust.yaml", plants=1, factors={},
+                    laws=[{"law": "ardsc", "gains": "robust", "gain_overrides": {"k1_per_s": 60.0}}])
     assert not 20.37 <= robust["theta_hat_5"] <= 20.39  # outside the controller's own bounds: the set's were used
 
 

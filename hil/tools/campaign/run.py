@@ -16,13 +16,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from hil.config import Adaptation, PlantSection, SimSection, load_sim_config
+from hil.config import Adaptation, GainSet, PlantSection, SimSection, load_sim_config
+from hil.errors import ConfigError, Raw
 from hil.metrics import tracking_metrics
 from hil.schema import build, load_yaml
 from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["ADAPTATION_KEYS", "BASE_TRAJECTORY", "ESTIMATE", "TRAJECTORY", "Bases", "LawEntry", "RunInput",
-           "configure", "controller_config", "factor_bases", "load_bases", "plant_configs", "run_batch", "run_one"]
+__all__ = ["ADAPTATION_KEYS", "BASE_TRAJECTORY", "ESTIMATE", "TRAJECTORY", "Bases", "LawEntry",
+           "RunInput", "check_entry", "configure", "controller_config", "entry_gain_set", "factor_bases", "load_bases",
+           "plant_configs", "run_batch", "run_one"]
 
 #: factors that are no key of a base config
 OTHER_FACTORS = ("delay_periods",)
@@ -38,13 +40,15 @@ ADAPTATION_KEYS = ("theta_min", "theta_max", "gamma")
 
 @dataclass(frozen=True)
 class LawEntry:
-    """One law of the campaign, run on every plant: its gain set, its name in the table (``label``, default
-    ``law/gains``) and, for RC and ARDSC, what replaces the adaptation of its gain set (or the controller's)."""
+    """One law of the campaign, run on every plant: its gain set and the gains of it that ``gain_overrides``
+    replaces for this entry, its name in the table (``label``, default ``law/gains``) and, for RC and ARDSC, what
+    replaces the adaptation of its gain set (or the controller's)."""
 
     law: Literal["pid", "rc", "ardsc"]
     gains: str
     label: str = ""
     adaptation: dict[str, Any] | None = None
+    gain_overrides: dict[str, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -123,18 +127,48 @@ def configure(bases: Bases, entry: LawEntry, factors: dict[str, float], noise_se
 
 
 def controller_config(bases: Bases, entry: LawEntry, factors: dict[str, float], file: str, key: str) -> SimSection:
-    """The base controller side with the entry's adaptation and the drawn initial estimates, checked by the daemon
-    config's own rules (hil.config.Adaptation: the estimates inside the bounds of eq (7))."""
-    estimates = {int(n.removeprefix(ESTIMATE)) - 1: v for n, v in factors.items() if n.startswith(ESTIMATE)}
-    if not entry.adaptation and not estimates:
-        return bases.sim
+    """The base controller side with the entry's gains and adaptation and the drawn initial estimates, checked by
+    the daemon config's own rules (hil.config.DscGains, PidGains; hil.config.Adaptation: the estimates inside the
+    bounds of eq (7))."""
     ctrl = bases.sim.controller
-    data = _plain(ctrl.adaptation_of(entry.gains)) | (entry.adaptation or {})
-    data["theta_initial"] = [estimates.get(i, v) for i, v in enumerate(data["theta_initial"])]
-    adaptation = build(Adaptation, data, file, f"{key}.adaptation")
-    gain_set = dataclasses.replace(ctrl.gain_set(entry.gains), adaptation=adaptation)  # the law's, whatever the set had
+    gain_set = ctrl.gain_set(entry.gains)
+    if entry.gain_overrides:
+        gain_set = entry_gain_set(gain_set, entry.law, entry.gain_overrides, file, f"{key}.gain_overrides")
+    estimates = {int(n.removeprefix(ESTIMATE)) - 1: v for n, v in factors.items() if n.startswith(ESTIMATE)}
+    adaptation = ctrl.adaptation
+    if entry.adaptation or estimates:
+        data = _plain(ctrl.adaptation_of(entry.gains)) | (entry.adaptation or {})
+        data["theta_initial"] = [estimates.get(i, v) for i, v in enumerate(data["theta_initial"])]
+        adaptation = build(Adaptation, data, file, f"{key}.adaptation")
+        gain_set = dataclasses.replace(gain_set, adaptation=adaptation)  # the law's, whatever the set had
+    if gain_set is ctrl.gain_set(entry.gains):
+        return bases.sim
     return dataclasses.replace(bases.sim, controller=dataclasses.replace(
         ctrl, adaptation=adaptation, gain_sets=ctrl.gain_sets | {entry.gains: gain_set}))
+
+
+def check_entry(entry: LawEntry, bases: Bases, file: str, key: str) -> LawEntry:
+    """The law entry ``key`` of ``file`` checked (its gain set, its gains and adaptation by the daemon config's
+    rules), with its label."""
+    gain_sets = bases.sim.controller.gain_sets
+    if entry.gains not in gain_sets:
+        raise ConfigError(file, f"{key}.gains", "a gain set of the config: " + ", ".join(gain_sets), entry.gains)
+    for name in entry.adaptation or {}:
+        if name not in ADAPTATION_KEYS:
+            raise ConfigError(file, f"{key}.adaptation.{name}", "one of " + ", ".join(ADAPTATION_KEYS) +
+                              " (eq (7)'s bounds, eq (23)'s Gamma; the estimates are factors)", Raw("an unknown key"))
+    if entry.adaptation is not None and entry.law == "pid":
+        raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
+    controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the gains and the adaptation
+    return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
+
+
+def entry_gain_set(gain_set: GainSet, law: str, overrides: dict[str, float], file: str, key: str) -> GainSet:
+    """``gain_set`` with ``overrides`` put into the gains of ``law``, built by the checker of the daemon config's
+    controller.gain_sets (hil.schema.build of the law's gains class): an unknown gain or a value the daemon would
+    refuse is a ConfigError at ``key``."""
+    gains = getattr(gain_set, law)
+    return dataclasses.replace(gain_set, **{law: build(type(gains), _plain(gains) | overrides, file, key)})
 
 
 def plant_configs(bases: Bases, factors: dict[str, float], noise_seed: int, file: str) \

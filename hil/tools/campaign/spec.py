@@ -18,6 +18,7 @@ A spec file::
         label: ardsc/wide
         adaptation: {theta_min: [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5],
                      theta_max: [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
+      - {law: ardsc, gains: tuned, label: ardsc/k1=70, gain_overrides: {k1_per_s: 70.0}}  # these gains of the set
     factors:                              # what is drawn, by name (below) and distribution
       plant.mass_kg: {relative: [-0.3, 0.3]}             # uniform, relative to the base value
       plant.bulk_modulus_Pa: {log_uniform: [4.9e8, 9.1e8]}
@@ -59,6 +60,9 @@ values, ``{grid: [values]}``, or ``levels: N`` beside a distribution (``plant.ma
 levels: 3}``: both ends and the points evenly between, -30 %, 0, +30 %; a normal's N quantiles at the middles of
 N equally likely parts); ``plants`` is the product, or must equal it.  The seed still seeds the sensor noise.
 
+A law entry's ``gain_overrides`` replace gains of its set for that entry, checked as the daemon config checks
+controller.gain_sets.
+
 Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
 none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
 
@@ -82,7 +86,7 @@ from hil.control.profiles import refusal
 from hil.errors import ConfigError
 from hil.schema import NOTHING, POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
-from hil.tools.campaign.run import ADAPTATION_KEYS, BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, \
+from hil.tools.campaign.run import BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, check_entry, \
     controller_config, factor_bases, load_bases, plant_configs
 
 __all__ = ["CampaignSpec", "load_spec"]
@@ -165,7 +169,7 @@ def load_spec(path: str | Path) -> CampaignSpec:
         raise ConfigError(file, "case", "1 or 2 (the paper's cases)", raw.case)
     if not raw.laws:
         raise ConfigError(file, "laws", "at least one {law: ..., gains: ...}", [])
-    laws = tuple(_entry(i, entry, bases, file) for i, entry in enumerate(raw.laws))
+    laws = tuple(check_entry(entry, bases, file, f"laws[{i}]") for i, entry in enumerate(raw.laws))
     labels = [e.label for e in laws]
     for i, label in enumerate(labels):
         if label in labels[:i]:
@@ -181,21 +185,6 @@ def load_spec(path: str | Path) -> CampaignSpec:
                         _plants(raw, factors, file), raw.seed, raw.sampling, laws, factors, trajectories)
     _check_draws(spec)
     return spec
-
-
-def _entry(i: int, entry: LawEntry, bases: Bases, file: str) -> LawEntry:
-    """The entry checked, with its label."""
-    key, gain_sets = f"laws[{i}]", bases.sim.controller.gain_sets
-    if entry.gains not in gain_sets:
-        raise ConfigError(file, f"{key}.gains", "a gain set of the config: " + ", ".join(gain_sets), entry.gains)
-    for name in entry.adaptation or {}:
-        if name not in ADAPTATION_KEYS:
-            raise ConfigError(file, f"{key}.adaptation.{name}", "one of " + ", ".join(ADAPTATION_KEYS) +
-                              " (eq (7)'s bounds, eq (23)'s Gamma; the estimates are factors)", Raw("an unknown key"))
-    if entry.adaptation is not None and entry.law == "pid":
-        raise ConfigError(file, f"{key}.adaptation", "none on a pid entry (PID has no estimates)", entry.adaptation)
-    controller_config(bases, entry, {}, file, key)  # the daemon config's checks of the adaptation
-    return dataclasses.replace(entry, label=entry.label or f"{entry.law}/{entry.gains}")
 
 
 def _plants(raw: _SpecFile, factors: tuple[Factor, ...], file: str) -> int:
