@@ -43,7 +43,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "cluster (a local one of one process per core by default); "
                                    "each finished task is written at once to DIR/parts/, and DIR/results.parquet holds "
                                    "one row per run (factors, steady and total error, peak command, time saturated, "
-                                   "final estimates). The table does not depend on the number of workers.",
+                                   "final estimates). The table does not depend on the number of workers. A spec "
+                                   "with a search section (hil/tools/campaign/search.py) runs candidate gain sets "
+                                   "on the same plants and ranks them: DIR/gain_set.yaml holds the winner, "
+                                   "DIR/search.png the objective per candidate.",
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("target", nargs="+", metavar="SPEC.yaml | report DIR | rerun DIR RUN")
     p.add_argument("--out", type=Path, metavar="DIR", help="the campaign's folder (default: campaign-NAME)")
@@ -51,7 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     how.add_argument("--workers", type=positive(int), metavar="N", help="local worker processes (default: one per core)")
     how.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--resume", action="store_true", help="finish the campaign in --out without redoing its runs")
-    p.add_argument("--band-mm", type=positive(), default=0.5, help="report: the band whose share it gives (default 0.5)")
+    p.add_argument("--band-mm", type=positive(), default=0.5,
+                   help="report, a search's ranking: the band whose share they give (default 0.5)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -63,9 +67,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("command line", form, {"run": "one SPEC.yaml", "report": "report DIR",
                                                  "rerun": "rerun DIR RUN"}[form], Raw(" ".join(args.target)))
     if form == "report":
+        from hil.tools.campaign.ranking import ranking_text, search_result
         from hil.tools.campaign.report import campaign_report, report_text
         report = campaign_report(Path(rest[0]), band_mm=args.band_mm)
-        print_json(report) if args.json else print(report_text(report))
+        search = search_result(Path(rest[0]), args.band_mm)  # None: no search campaign
+        if search is not None:
+            report["search"] = search
+        print_json(report) if args.json else print(report_text(report) +
+                                                   ("" if search is None else "\n" + ranking_text(search)))
         return 0
     if form == "rerun":
         return _rerun(Path(rest[0]), rest[1])
@@ -75,8 +84,13 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path(f"campaign-{spec.name}")
     summary = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
                            progress=None if args.json else Progress(spec.name, unit="runs").count)
-    print_json(summary) if args.json else print(f"{spec.name}: {summary['runs']} runs in {summary['table']} "
-                                                f"({summary['ran_now']} now, {summary['wall_s']:.1f} s)")
+    lines = [f"{spec.name}: {summary['runs']} runs in {summary['table']} ({summary['ran_now']} now, "
+             f"{summary['wall_s']:.1f} s)"]
+    if spec.search is not None:
+        from hil.tools.campaign.ranking import ranking_text, search_result
+        summary["search"] = search_result(out, args.band_mm)
+        lines.append(ranking_text(summary["search"]))
+    print_json(summary) if args.json else print("\n".join(lines))
     return 0
 
 

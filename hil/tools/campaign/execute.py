@@ -9,6 +9,7 @@ At the end the parts become ``DIR/results.parquet``, one row per run in run orde
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -111,6 +112,8 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
     meta = {"name": spec.name, "spec": spec.source, "digest": spec.digest(), "runs": spec.runs, "plants": spec.plants,
             "laws": [e.label for e in spec.laws], "factors": [f.name for f in spec.factors],
             "vccs-hil": hil_version}
+    if spec.search is not None:  # what the ranking and the winner's file need (hil.tools.campaign.ranking)
+        meta["search"] = dataclasses.asdict(spec.search) | {"case": spec.case, "duration_s": spec.duration_s}
     if resume:
         if not meta_file.exists():
             raise ConfigError(str(out), "--resume", "a campaign folder (campaign.json)", "none there")

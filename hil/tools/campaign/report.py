@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BAND_MM", "campaign_report", "report_text"]
+__all__ = ["BAND_MM", "ERROR", "campaign_report", "error_figures", "report_text"]
 
 BAND_MM = 0.5  # the paper's claim: the steady error of ARDSC within +-0.5 mm (sec. 4)
 ERROR = "steady_abs_max_mm"
@@ -39,8 +39,7 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
         order = sorted(rows, key=lambda i: -columns[ERROR][i])[:worst]
         laws[label] = {
             "plants": len(rows),
-            f"inside_{band_mm:g}_mm_pct": 100.0 * float(np.mean(err <= band_mm)) if len(err) else None,
-            "steady_abs_max_mm": {"p50": _pct(err, 50), "p95": _pct(err, 95), "max": _pct(err, 100)},
+            **error_figures(err, band_mm),
             "hurts_most": ranking[0]["factor"] if ranking and _strength(ranking[0]) > 0 else None,
             "ranking": ranking,
             "worst": [{"run": columns["run"][i], "plant": columns["plant"][i], ERROR: columns[ERROR][i],
@@ -50,6 +49,12 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     report = {"campaign": meta["name"], "runs": table.num_rows, "band_mm": band_mm, "laws": laws}
     report["pictures"] = _pictures(out, columns, by_label, meta, band_mm)
     return report
+
+
+def error_figures(err: np.ndarray, band_mm: float) -> dict[str, Any]:
+    """The share of plants whose steady error is inside +-``band_mm`` and the error's p50, p95 and max."""
+    return {f"inside_{band_mm:g}_mm_pct": 100.0 * float(np.mean(err <= band_mm)) if len(err) else None,
+            ERROR: {"p50": _pct(err, 50), "p95": _pct(err, 95), "max": _pct(err, 100)}}
 
 
 def _association(values: list[Any], err: np.ndarray) -> dict[str, float]:

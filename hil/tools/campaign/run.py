@@ -22,7 +22,7 @@ from hil.metrics import tracking_metrics
 from hil.schema import build, load_yaml
 from plant_emulator.physics.sensors import SensorModelConfig
 
-__all__ = ["ADAPTATION_KEYS", "BASE_TRAJECTORY", "ESTIMATE", "TRAJECTORY", "Bases", "LawEntry",
+__all__ = ["ADAPTATION_KEYS", "BASE_TRAJECTORY", "COSTS", "ESTIMATE", "TRAJECTORY", "Bases", "LawEntry",
            "RunInput", "check_entry", "configure", "controller_config", "entry_gain_set", "factor_bases", "load_bases",
            "plant_configs", "run_batch", "run_one"]
 
@@ -36,6 +36,8 @@ TRAJECTORY, BASE_TRAJECTORY = "trajectory", "config"
 NOT_FACTORS = ("plant.step_s",)
 #: what a law entry's ``adaptation`` may replace of its gain set's (or the controller's): eq (7)'s bounds, eq (23)'s Gamma
 ADAPTATION_KEYS = ("theta_min", "theta_max", "gamma")
+#: a row's figures of which less is better: what a gain search may minimise (hil.tools.campaign.search)
+COSTS = ("steady_abs_max_mm", "steady_e_rms_mm", "total_abs_max_mm", "u_peak_V", "saturated_pct", "soft_limit_steps")
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ A spec file::
         adaptation: {theta_min: [0.001, 3.0, 3.7e5, 1.0e-7, 12.0, 1.8e5],
                      theta_max: [0.0025, 7.5, 8.8e5, 3.0e-7, 29.0, 4.3e5]}
       - {law: ardsc, gains: tuned, label: ardsc/k1=70, gain_overrides: {k1_per_s: 70.0}}  # these gains of the set
+    search: {law: ardsc, gains: tuned, grid: {k1_per_s: [35, 50, 70]}}  # a gain search: hil/tools/campaign/search.py
     factors:                              # what is drawn, by name (below) and distribution
       plant.mass_kg: {relative: [-0.3, 0.3]}             # uniform, relative to the base value
       plant.bulk_modulus_Pa: {log_uniform: [4.9e8, 9.1e8]}
@@ -61,7 +62,7 @@ levels: 3}``: both ends and the points evenly between, -30 %, 0, +30 %; a normal
 N equally likely parts); ``plants`` is the product, or must equal it.  The seed still seeds the sensor noise.
 
 A law entry's ``gain_overrides`` replace gains of its set for that entry, checked as the daemon config checks
-controller.gain_sets.
+controller.gain_sets.  With a ``search`` section, ``laws`` may be left out: its candidates are law entries too.
 
 Every plant's drawn configs pass the checks of the config files themselves before the campaign starts: a draw
 none would accept (a negative mass from a normal) refuses the spec, naming the factor and the plant.
@@ -88,6 +89,7 @@ from hil.schema import NOTHING, POSITIVE, Raw, build, check, load_yaml
 from hil.tools.campaign.factors import Factor, parse_factor
 from hil.tools.campaign.run import BASE_TRAJECTORY, ESTIMATE, TRAJECTORY, Bases, LawEntry, check_entry, \
     controller_config, factor_bases, load_bases, plant_configs
+from hil.tools.campaign.search import Search, SearchSection, parse_search
 
 __all__ = ["CampaignSpec", "load_spec"]
 
@@ -97,14 +99,15 @@ class _SpecFile:
     config: str
     plant_config: str
     seed: int = check()
-    laws: tuple[LawEntry, ...] = check()
     factors: dict[str, Any] = check()
+    laws: tuple[LawEntry, ...] = check(default=())  # may be empty beside a search
     plants: int | None = check(POSITIVE, default=None)  # sampling: grid: the product of the levels, or omitted
     name: str = ""
     case: int = check(default=2)
     duration_s: float = check(POSITIVE, default=15.0)
     sampling: Literal["random", "latin_hypercube", "sobol", "grid"] = "latin_hypercube"
     trajectories: dict[str, Any] = check(default_factory=dict)
+    search: SearchSection | None = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,7 @@ class CampaignSpec:
     laws: tuple[LawEntry, ...]
     factors: tuple[Factor, ...]
     trajectories: dict[str, Any]  # name -> a profile section (hil.config.PROFILES), for the factor trajectory
+    search: Search | None = None  # its candidates are the last entries of laws
 
     @property
     def runs(self) -> int:
@@ -167,13 +171,18 @@ def load_spec(path: str | Path) -> CampaignSpec:
     bases = load_bases(config, plant_config)  # a bad base config refuses the campaign before it starts
     if raw.case not in (1, 2):
         raise ConfigError(file, "case", "1 or 2 (the paper's cases)", raw.case)
-    if not raw.laws:
-        raise ConfigError(file, "laws", "at least one {law: ..., gains: ...}", [])
+    if not raw.laws and raw.search is None:
+        raise ConfigError(file, "laws", "at least one {law: ..., gains: ...} (or a search section)", [])
     laws = tuple(check_entry(entry, bases, file, f"laws[{i}]") for i, entry in enumerate(raw.laws))
-    labels = [e.label for e in laws]
+    search = None if raw.search is None else \
+        parse_search(raw.search, bases, raw.name or path.stem, raw.duration_s, file)
+    searched = () if search is None else search.entries()
+    labels, taken = [e.label for e in laws], {e.label for e in searched}
     for i, label in enumerate(labels):
-        if label in labels[:i]:
-            raise ConfigError(file, f"laws[{i}].label", "a label no other entry has (default law/gains)", label)
+        if label in labels[:i] or label in taken:
+            ours = f"; the search's: {searched[0].label}, {searched[0].label}#N" if searched else ""
+            raise ConfigError(file, f"laws[{i}].label", f"a label no other entry has (default law/gains{ours})", label)
+    laws += searched
     trajectories = {name: _trajectory(name, value, bases, file) for name, value in raw.trajectories.items()}
     if trajectories and TRAJECTORY not in raw.factors:
         raise ConfigError(file, "trajectories", f"a factor {TRAJECTORY}: {{choice: [names]}} that draws them",
@@ -182,7 +191,7 @@ def load_spec(path: str | Path) -> CampaignSpec:
     factors = tuple(parse_factor(name, spec, factor_bases(bases), named, raw.sampling, file)
                     for name, spec in raw.factors.items())
     spec = CampaignSpec(raw.name or path.stem, file, config, plant_config, raw.case, raw.duration_s,
-                        _plants(raw, factors, file), raw.seed, raw.sampling, laws, factors, trajectories)
+                        _plants(raw, factors, file), raw.seed, raw.sampling, laws, factors, trajectories, search)
     _check_draws(spec)
     return spec
 
