@@ -192,3 +192,10 @@ def test_a_bad_search_section_names_its_key(tmp_path, changes, key, expected):
         load_spec(_spec(tmp_path, **changes))
     assert info.value.key == key and expected in info.value.expected, str(info.value)
 
+
+def test_the_shipped_gain_search_spec_is_a_3_x_3_x_3_grid_about_the_tuned_set():
+    spec = load_spec(ROOT / "config" / "campaigns" / "gain_search.yaml")
+    assert spec.search.law == "ardsc" and spec.search.gains == "tuned" and spec.plants == 120
+    # 27 grid points, one of them the tuned set itself (k1 50, k2 30, k3 0.015): run once, as the base
+    assert len(spec.laws) == 27 and spec.laws[0].label == "ardsc/tuned" and spec.laws[0].gain_overrides is None
+    assert {"k1_per_s": 50.0, "k2_per_s": 30.0, "k3_m_per_s_sqrtPa": 0.015} not in spec.search.candidates

@@ -21,6 +21,9 @@ examples:
   hil campaign config/campaigns/robustness.yaml --out robustness/ --resume # finish an interrupted one
   hil campaign config/campaigns/robustness.yaml --out robustness/ --scheduler tcp://10.0.0.5:8786
   hil campaign report robustness/
+  hil campaign config/campaigns/gain_search.yaml --out gain_search/ --workers 2
+      # a robust gain search (the spec's search section): every candidate gain set on the same plants, the
+      # ranking by the objective (default p95 of steady_abs_max_mm), the winner as gain_search/gain_set.yaml
 
 a cluster of your own (on machines you may use; this project's own runs stay on 127.0.0.1):
   dask scheduler --host 10.0.0.5 --port 8786 --dashboard-address :0      # on the scheduler machine
