@@ -196,6 +196,8 @@ def test_a_bad_search_section_names_its_key(tmp_path, changes, key, expected):
 def test_the_shipped_gain_search_spec_is_a_3_x_3_x_3_grid_about_the_tuned_set():
     spec = load_spec(ROOT / "config" / "campaigns" / "gain_search.yaml")
     assert spec.search.law == "ardsc" and spec.search.gains == "tuned" and spec.plants == 120
-    # 27 grid points, one of them the tuned set itself (k1 50, k2 30, k3 0.015): run once, as the base
-    assert len(spec.laws) == 27 and spec.laws[0].label == "ardsc/tuned" and spec.laws[0].gain_overrides is None
+    # 27 grid points, one of them the tuned set itself (k1 50, k2 30, k3 0.015): run once, as the base; the
+    # robust set beside them
+    assert [e.label for e in spec.laws[:2]] == ["ardsc/robust", "ardsc/tuned"] and len(spec.laws) == 28
+    assert spec.laws[1].gain_overrides is None and len(spec.search.candidates) == 27
     assert {"k1_per_s": 50.0, "k2_per_s": 30.0, "k3_m_per_s_sqrtPa": 0.015} not in spec.search.candidates

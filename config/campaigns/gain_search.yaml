@@ -2,14 +2,17 @@
 # k1, k2 and k3 on a 3 x 3 x 3 grid about the tuned set (k1 50 1/s, k2 30 1/s, k3 0.015; README, "Beat the
 # paper"), every candidate and the tuned set itself on the same 120 plants, drawn as config/campaigns/
 # robustness.yaml draws them (mass, friction, bulk modulus, flow gain and leakage each within +-30 % of Table 1,
-# the disturbance amplitude from 0 to 120 N, case 2), 15 s each like sec. 4: 27 x 120 = 3,240 runs, 184 s on
-# 2 workers here. Ranked by the 95th percentile of the steady error over the plants; the winner is written as
-# gain_search/gain_set.yaml (a gain set for controller.gain_sets), the picture as gain_search/search.png.
-# Run once (vccs-hil 8175a39): the winner k1 50, k2 45, k3 0.02 keeps p95 1.24 mm and 57.5 % of the plants inside
-# +-0.5 mm, the tuned set 2.46 mm and 29.2 % (both far from the paper's band: the shipped bounds of eq (7) hold
-# theta 3, 5 and 6 within about 0.2 % of sec. 4's estimates, which these plants leave by tens of %; search.adaptation
-# with wider bounds is the search to run next); the grid's best lies on its edge (k2, k3 at their largest), and
-# k1 70 with k2 45 fails on some plants (p95 5.9-9.2 mm, max up to 13.7 mm).
+# the disturbance amplitude from 0 to 120 N, case 2), 15 s each like sec. 4, and the robust set beside them:
+# 28 x 120 = 3,360 runs, 3-5 minutes on 2 workers here. Ranked by the 95th percentile of the steady error over
+# the plants; the winner is written as gain_search/gain_set.yaml (a gain set for controller.gain_sets), the
+# picture as gain_search/search.png.
+# Run twice, before and after the robust set's commit 388b2be (the same 3,240 search rows to the bit): the
+# winner k1 50, k2 45, k3 0.02 keeps p95 1.24 mm and 57.5 % of the plants inside +-0.5 mm, the tuned set 2.46 mm
+# and 29.2 %; the grid's best lies on its edge (k2, k3 at their largest), and k1 70 with k2 45 fails on some
+# plants (p95 5.9-9.2 mm, max up to 13.7 mm). Gains alone do not make the tuned set robust: its eq (7) bounds
+# hold theta 3, 5 and 6 within about 0.2 % of sec. 4's estimates, which these plants leave by tens of %; the
+# robust set, whose bounds hold the whole box, keeps all 120 plants inside (p95 0.113 mm, max 0.168 mm). The
+# search to run next is about it (search: {gains: robust, ...}).
 # The runs are offline and on time: the search knows nothing of a late command, which is what limits the tuned
 # set on a computer that is not real-time (README). The winner, on Table 1's plant with the command 10 ms late
 # (`hil sim --gains gain_search --delay-ms 10`): -0.33 .. +1.02 mm, the tuned set -0.13 .. +0.18 mm; so add a
@@ -29,6 +32,8 @@ factors:
   plant.flow_gain_m3_per_s_V_sqrtPa: {relative: [-0.3, 0.3]}
   plant.internal_leakage_m3_per_s_Pa: {relative: [-0.3, 0.3]}
   disturbance.amplitude_N: {uniform: [0.0, 120.0]}
+laws:                       # run beside the search on the same plants: the set with eq (7) bounds over the box
+  - {law: ardsc, gains: robust}
 search:
   law: ardsc
   gains: tuned
