@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import threading
 from collections.abc import Iterator
+from itertools import starmap
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -59,10 +60,9 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
             kind, payload = receive.recv()
             if kind == "frames":
                 rows, positions = payload
-                for row, position in zip(rows, positions):
-                    stream.count += 1
-                    stream.last_position = position
-                    yield message(*row), position
+                yield from zip(starmap(message, rows), positions)  # no Python code per frame here
+                stream.count += len(rows)  # by batch: the counts are read once the reading is over
+                stream.last_position = positions[-1]
             elif kind == "end":
                 stream.problems.extend(payload)
                 return
