@@ -341,3 +341,45 @@ def test_the_local_clusters_workers_run_with_the_profiler_and_monitors_turned_do
     with _client(1, None) as client:
         settings = set(client.run(_worker_settings).values())
     assert settings == {tuple(QUIET_WORKERS[k] for k in sorted(QUIET_WORKERS))}
+
+
+def test_a_campaign_on_a_scheduler_and_workers_of_their_own_gives_the_local_table(tmp_path):
+    """As on a cluster: `dask scheduler` and `dask worker` started as processes of their own (on loopback, no
+    dashboards), the campaign sent to the scheduler's address; the table is the one of a local cluster."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    spec = load_spec(_spec(tmp_path, plants=6))
+    run_campaign(spec, tmp_path / "local", workers=1)
+    address_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    common = ["--host", "127.0.0.1", "--no-dashboard"]
+    scheduler = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--port", "0", *common,
+                                  "--scheduler-file", str(address_file)], env=env, stderr=subprocess.DEVNULL)
+    workers = None
+    try:
+        deadline = time.monotonic() + 60
+        while not address_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(address_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:"), address
+        workers = subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2", "--nthreads",
+                                    "1", *common], env=env, stderr=subprocess.DEVNULL)
+        from distributed import Client
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)  # a worker that never comes fails here, not in a hang
+        summary = run_campaign(spec, tmp_path / "cluster", scheduler=address)
+    finally:
+        for proc in (workers, scheduler):
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    assert summary["runs"] == spec.runs == 12
+    assert _sha(tmp_path / "cluster" / "results.parquet") == _sha(tmp_path / "local" / "results.parquet")
