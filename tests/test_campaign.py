@@ -327,8 +327,8 @@ def test_tasks_shrink_towards_the_end_so_no_worker_waits_long_for_the_last(runs,
     for i, size in enumerate(sizes):  # none holds more than its share of what was left
         left = sum(sizes[i:])
         assert size <= max(1, -(-left // (TAIL_ROUNDS * workers)))
-    if runs == 200 and workers == 2:  # 22 full tasks, then 6, 5, 4, 3, 2 and four of one run
-        assert sizes[:22] == [RUNS_PER_TASK] * 22 and sizes[22:] == [6, 5, 4, 3, 2, 1, 1, 1, 1]
+    if runs == 200 and workers == 2:  # 9 full tasks of 16, then ever smaller down to four of one run
+        assert sizes[:9] == [RUNS_PER_TASK] * 9 and sizes[9:] == [14, 11, 8, 6, 5, 3, 3, 2, 1, 1, 1, 1]
 
 
 def _worker_settings() -> tuple:

@@ -1,6 +1,6 @@
 """Running a campaign on Dask (dask.distributed): a local cluster by default, any scheduler by address.
 
-The runs go out in tasks of up to :data:`RUNS_PER_TASK` (about a second each, so that scheduling costs little),
+The runs go out in tasks of up to :data:`RUNS_PER_TASK` (a second or more each, so that scheduling costs little),
 smaller towards the end (:func:`tasks_of`: no worker waits long for the last one);
 every finished task is written at once as a Parquet part in ``DIR/parts/`` (atomically: a part is there
 whole or not at all), so an interrupted campaign keeps what it finished and ``resume`` runs only the rest.
@@ -26,8 +26,10 @@ from hil.tools.campaign.spec import CampaignSpec
 
 __all__ = ["RUNS_PER_TASK", "TAIL_ROUNDS", "finished_runs", "tasks_of", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
 
-#: runs per Dask task: a 15 s run takes ~0.08-0.17 s compiled here, so a task lasts ~1 s
-RUNS_PER_TASK = 8
+#: runs per Dask task while many remain: a 15 s run takes ~0.07-0.17 s compiled here, so a task lasts 1-3 s.
+#: python -m hil.tools.bench.campaign, idle machine, 200 runs, medians of 3: Dask's cost per run 5.7 % with 8
+#: (2 workers 1.97x one), 3.4 % with 16 (1.91x): it is mostly per task
+RUNS_PER_TASK = 16
 #: a task holds at most 1 / (TAIL_ROUNDS x workers) of the runs still to go (guided self-scheduling)
 TAIL_ROUNDS = 2
 
