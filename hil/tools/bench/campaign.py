@@ -2,8 +2,8 @@
 
 The same runs (the first N of a spec's design) each way; the cluster figures count from the moment the cluster
 is up (its start-up, a few seconds once per campaign, is printed apart).  Dask's cost per run is the 1-worker
-time per run beyond the serial one; the issue's targets: 2 workers at least 1.8x one worker, and Dask's cost
-under 5 % of a run.
+time per run beyond the serial one (each as the median of the ratios of neighbouring runs); the issue's targets:
+2 workers at least 1.8x one worker, and Dask's cost under 5 % of a run.
 
 Example::
 
@@ -52,8 +52,11 @@ def measure(spec_path: Path, runs: int, repeats: int = 3) -> dict[str, Any]:
         median = statistics.median(seconds)
         out[way] = {"s": median, "runs_per_s": len(inputs) / median, "all_s": seconds,
                     **({"startup_s": statistics.median(startup[way])} if way in startup else {})}
-    out["speedup_2_over_1"] = out["workers_2"]["runs_per_s"] / out["workers_1"]["runs_per_s"]
-    out["dask_cost_per_run_pct"] = 100.0 * (out["workers_1"]["s"] - out["serial"]["s"]) / out["serial"]["s"]
+    # ratios of the runs taken one right after the other, then their median: this machine's speed drifts between
+    # minutes by more than the few per cent measured here, less between neighbours
+    out["speedup_2_over_1"] = statistics.median(a / b for a, b in zip(times["workers_1"], times["workers_2"]))
+    out["dask_cost_per_run_pct"] = statistics.median(100.0 * (a - b) / b
+                                                     for a, b in zip(times["workers_1"], times["serial"]))
     return out
 
 
