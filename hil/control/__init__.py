@@ -19,7 +19,7 @@ def make_controller(config: ControllerConfig, *, law: str | None = None, gains: 
     if law == "pid":
         return PidController(gain_set.pid, **common)
     if law in ("rc", "ardsc"):
-        return DscController(getattr(gain_set, law), config.geometry, gain_set.adaptation or config.adaptation,
+        return DscController(getattr(gain_set, law), config.geometry, config.adaptation_of(gains),
                              adaptive=law == "ardsc", **common)
     raise ValueError(f"unknown control law {law!r}: expected one of {', '.join(LAWS)}")
 
