@@ -141,9 +141,12 @@ class TraceStream:
         if suffix not in FORMATS or suffix not in MESSAGE_READERS:
             raise TraceError(path, None, f"unknown trace format {''.join(path.suffixes) or '(no suffix)'!r}: "
                                          f"expected {_supported()}")
-        if suffix == ".mf4" and not (path.is_file() and path.stat().st_size) and _spool_of(path).is_file():
-            raise TraceError(path, None, f"not written: its recording was killed before it closed; `hil recover "
-                                         f"{path}` writes it from {_spool_of(path).name}")
+        if suffix == ".mf4" and not (path.is_file() and path.stat().st_size):
+            from hil.trace.mf4_frames import spool_path  # for an .mf4 only: that module imports numpy (60 ms)
+            spool = spool_path(path)
+            if spool.is_file():
+                raise TraceError(path, None, f"not written: its recording was killed before it closed; `hil recover "
+                                             f"{path}` writes it from {spool.name}")
         if not path.is_file():
             raise TraceError(path, None, "no such file" if not path.exists() else "not a regular file")
         self.path, self.suffix, self.require_frames = path, suffix, require_frames
@@ -310,9 +313,3 @@ def _blf_frames(trace: TraceStream, gz: bool) -> Iterator[tuple[can.Message, int
                                           f"were skipped (header counts {header_objects})"))
     finally:
         raw.close()
-
-
-def _spool_of(path: Path) -> Path:
-    """hil.trace.mf4_frames.spool_path, imported for an .mf4 only (that module imports numpy: 60 ms a replay)."""
-    from hil.trace.mf4_frames import spool_path
-    return spool_path(path)
