@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.tools.campaign.report import BAND_MM, ERROR, error_figures
+from hil.tools.campaign.report import BAND_MM, ERROR, error_figures, rows_by_label
 from hil.tools.campaign.search import Objective
 
 __all__ = ["gain_set_yaml", "ranking_text", "search_ranking", "search_result"]
@@ -26,10 +26,7 @@ def search_ranking(columns: dict[str, list], search: dict[str, Any], band_mm: fl
     (best first; ties by the candidate's number, the base set 0), the winner and its gain set."""
     objective = Objective(**search["objective"])
     law, base = search["law"], search["base_set"][search["law"]]
-    by_label: dict[str, list[int]] = {label: [] for label in search["labels"]}
-    for i, label in enumerate(columns["label"]):
-        if label in by_label:
-            by_label[label].append(i)
+    by_label = rows_by_label(columns["label"], search["labels"])
     entries = []
     for number, (label, overrides) in enumerate(zip(search["labels"], search["candidates"])):
         rows = by_label[label]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BAND_MM", "ERROR", "campaign_report", "error_figures", "report_text"]
+__all__ = ["BAND_MM", "ERROR", "campaign_report", "error_figures", "report_text", "rows_by_label"]
 
 BAND_MM = 0.5  # the paper's claim: the steady error of ARDSC within +-0.5 mm (sec. 4)
 ERROR = "steady_abs_max_mm"
@@ -30,7 +30,7 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     factors = meta["factors"]
     labels = columns.get("label") or [f"{a}/{b}" for a, b in zip(columns["law"], columns["gains"])]  # a table of
     # before law entries had labels (vccs-hil 03c423e and older) named each law/gains
-    by_label = {label: [i for i, lab in enumerate(labels) if lab == label] for label in meta["laws"]}
+    by_label = rows_by_label(labels, meta["laws"])
     laws: dict[str, Any] = {}
     for label, rows in by_label.items():
         err = np.array([columns[ERROR][i] for i in rows])
@@ -49,6 +49,15 @@ def campaign_report(out: Path, *, band_mm: float = BAND_MM, worst: int = 5) -> d
     report = {"campaign": meta["name"], "runs": table.num_rows, "band_mm": band_mm, "laws": laws}
     report["pictures"] = _pictures(out, columns, by_label, meta, band_mm)
     return report
+
+
+def rows_by_label(labels: list[str], wanted: list[str]) -> dict[str, list[int]]:
+    """The row numbers of each of the ``wanted`` labels (of a law entry, a search's candidate), in one pass."""
+    out: dict[str, list[int]] = {label: [] for label in wanted}
+    for i, label in enumerate(labels):
+        if label in out:
+            out[label].append(i)
+    return out
 
 
 def error_figures(err: np.ndarray, band_mm: float) -> dict[str, Any]:
