@@ -1,5 +1,5 @@
 """A trace read in a second process (hil/trace/prefetch.py) gives what reading it here gives: the frames and
-their positions, the problems, the errors; and a reading stopped early leaves no process behind."""
+their positions, the problems, the counts of its counter, the errors; and a reading stopped early leaves no process behind."""
 from __future__ import annotations
 
 import os
@@ -10,6 +10,7 @@ import pytest
 
 from hil.trace import prefetch
 from hil.trace.reader import TraceError, TraceStream
+from hil.trace.tally import FrameCounts
 
 DATA = Path(__file__).parent / "data"
 
@@ -19,15 +20,22 @@ def _fields(msg) -> tuple:
             msg.channel, msg.dlc, bytes(msg.data), msg.is_fd, msg.is_rx, msg.bitrate_switch, msg.error_state_indicator)
 
 
-def _read(path: Path, in_child: bool) -> tuple[list, list[str], int, int | None, str | None]:
+def _counted(counts: FrameCounts) -> tuple:
+    clocks = [(c.latest, c.duplicated, c.backwards, c.first_backwards)
+              for way in (counts.by_flag, counts.by_id) for c in way.values()]
+    return counts.by_key, dict(counts.kinds), clocks
+
+
+def _read(path: Path, in_child: bool) -> tuple[list, list[str], int, int | None, str | None, tuple]:
     stream = TraceStream(path)
+    stream.counter = FrameCounts({(0x100, False)})
     frames = prefetch.prefetched(stream, stream._frames()) if in_child else iter(stream)
     got, error = [], None
     try:
         got = [(_fields(m), p) for m, p in frames]
     except TraceError as exc:
         error = str(exc)
-    return got, [str(p) for p in stream.problems], stream.count, stream.last_position, error
+    return got, [str(p) for p in stream.problems], stream.count, stream.last_position, error, _counted(stream.counter)
 
 
 def _damaged(tmp_path: Path, garbage: bool) -> Path:
@@ -52,9 +60,9 @@ def test_read_in_a_second_process_is_what_reading_here_gives(tmp_path, name):
         path.write_text("\n")
     here, there = _read(path, in_child=False), _read(path, in_child=True)
     assert there == here
-    frames, problems, count, _, error = here
+    frames, problems, count, _, error, (by_key, _, _) = here
     if name.startswith("golden"):
-        assert count == len(frames) > 5000 and not problems and error is None
+        assert count == len(frames) == sum(by_key.values()) > 5000 and not problems and error is None
     elif name == "cut .log":
         assert len(frames) == 6000 and len(problems) == 1 and "incomplete last line" in problems[0] and error is None
     elif name == "garbled .log":

@@ -2,10 +2,11 @@
 
 Why: parsing is about a quarter of a replay (2.9 us of 11.9 us a frame for candump -L here), and the core
 cannot start on a frame before it is parsed.  A forked child runs the very same :class:`TraceStream` reading
-(every format, every check and problem of :mod:`hil.trace.reader`) and hands the frames over in batches of
-plain tuples; building a ``can.Message`` from one costs this process 0.8 us.  The pipe blocks the child while
-a batch waits, so memory stays bounded whatever the trace's length.  The frames, their positions, the problems
-and the errors are the ones reading in this process gives (tests/test_prefetch.py).
+(every format, every check and problem of :mod:`hil.trace.reader`, the stream's counter of every frame,
+:mod:`hil.trace.tally`) and hands the frames over in batches of plain tuples, the counter at the end; building
+a ``can.Message`` from one costs this process 0.8 us.  The pipe blocks the child while a batch waits, so
+memory stays bounded whatever the trace's length.  The frames, their positions, the problems, the counts and
+the errors are the ones reading in this process gives (tests/test_prefetch.py).
 
 Used for files of :data:`PREFETCH_MIN_BYTES` or more, when this process may run on two CPUs and has no other
 thread (a fork copies only the calling thread: a lock another thread held would stay held in the child).
@@ -48,7 +49,7 @@ def worthwhile(path: Path) -> bool:
 
 def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -> Iterator[tuple[can.Message, int]]:
     """``frames`` (the in-process reading of ``stream``) run in a forked child; what it yields, yielded here,
-    with ``stream``'s count, last position and problems kept as the reading in this process keeps them."""
+    with ``stream``'s count, last position, problems and counter kept as the reading in this process keeps them."""
     ctx = multiprocessing.get_context("fork")
     receive, send = ctx.Pipe(duplex=False)
     child = ctx.Process(target=_read, args=(stream, frames, send), name=f"read {stream.path.name}", daemon=True)
@@ -64,10 +65,12 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
                 stream.count += len(rows)  # by batch: the counts are read once the reading is over
                 stream.last_position = positions[-1]
             elif kind == "end":
-                stream.problems.extend(payload)
+                stream.problems.extend(payload[0])
+                stream.counter = payload[1]
                 return
             elif kind == "trace_error":
                 stream.problems.extend(payload[3])
+                stream.counter = payload[4]
                 raise TraceError(*payload[:3])
             else:
                 raise RuntimeError(f"{stream.path}: reading it in a second process failed: {payload}")
@@ -83,7 +86,7 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
 
 def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: Connection) -> None:
     """The child: batches of the positional fields ``can.Message`` takes (python-can < 5's order, as
-    hil.trace.candump builds them), then the problems, or the error that stopped the reading."""
+    hil.trace.candump builds them), then the problems and the counter, or the error that stopped the reading."""
     rows: list[tuple[Any, ...]] = []
     positions: list[int] = []
     try:
@@ -97,11 +100,11 @@ def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: 
                 rows, positions = [], []
         if rows:
             send.send(("frames", (rows, positions)))
-        send.send(("end", stream.problems))
+        send.send(("end", (stream.problems, stream.counter)))
     except TraceError as exc:
         if rows:
             send.send(("frames", (rows, positions)))
-        send.send(("trace_error", (exc.path, exc.position, exc.reason, stream.problems)))
+        send.send(("trace_error", (exc.path, exc.position, exc.reason, stream.problems, stream.counter)))
     except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent says it and stops
         send.send(("failed", f"{type(exc).__name__}: {exc}"))
     finally:

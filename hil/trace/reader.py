@@ -28,7 +28,7 @@ still makes of the part is not used), or an ASC file without its
 the daemon would not accept (unknown IDs, error, remote and CAN FD frames,
 extended IDs) are not problems of the file: the replay counts them.
 Timestamps that repeat or run backwards within one direction are counted
-(:class:`hil.trace.replay.FrameTally`), not refused.
+(:class:`hil.trace.tally.FrameCounts`, fed as the frames are read), not refused.
 """
 from __future__ import annotations
 
@@ -49,6 +49,7 @@ from hil.errors import TraceError
 from hil.lazy_mf4 import MF4_INSTALL, load_mf4_backend
 from hil.trace import prefetch
 from hil.trace.problems import MAX_PROBLEMS, Problem, reason
+from hil.trace.tally import FrameCounter
 from hil.trace.text_reader import text_frames
 
 __all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
@@ -154,6 +155,9 @@ class TraceStream:
         self.problems: list[Problem] = []
         self.count = 0                    # frames yielded so far
         self.last_position: int | None = None
+        #: fed every frame where it is read (in the second process of a prefetched read, then handed back whole,
+        #: complete once the iteration ended): what the replay counts costs its core nothing (hil.trace.tally)
+        self.counter: FrameCounter | None = None
         self._started = False
 
     @property
@@ -174,12 +178,14 @@ class TraceStream:
         return self._frames()
 
     def _frames(self) -> Iterator[tuple[can.Message, int]]:
-        path, suffix = self.path, self.suffix
+        path, suffix, counter = self.path, self.suffix, self.counter
         try:
             with _QuietCanLogs():
                 for msg, position in (text_frames if suffix in TEXT_FORMATS else _binary_frames)(self, self._gz):
                     self.count += 1
                     self.last_position = position
+                    if counter is not None:
+                        counter.add(msg, position)
                     yield msg, position
         except TraceError:
             raise

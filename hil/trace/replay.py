@@ -48,7 +48,6 @@ import gc
 import heapq
 import itertools
 import math
-from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -56,14 +55,14 @@ from typing import Any, Protocol
 
 import can
 
-from hil.codec import Codec
 from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon
 from hil.trace.matching import CommandMatch, Computed, Recorded
 from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream
 from hil.trace.settings import ReplaySettings
+from hil.trace.tally import FrameCounts, FrameTally
 
-__all__ = ["FrameTally", "LOOKAHEAD_FRAMES", "ReplayObserver", "ReplayRun", "controller_keys", "received_by_daemon",
+__all__ = ["LOOKAHEAD_FRAMES", "ReplayObserver", "ReplayRun", "controller_keys", "received_by_daemon",
            "run_core", "view_of"]
 
 #: ticks of the watchdog past the stale timeout after the latest frame before a silent stretch of a trace without the
@@ -107,64 +106,6 @@ def received_by_daemon(view: str, core: DaemonCore) -> Callable[[can.Message], b
         return lambda m: not m.is_rx
     ctrl = set(controller_keys(core))
     return lambda m: m.is_error_frame or _key(m) not in ctrl
-
-
-class FrameTally:
-    """Frames per message name (+ "unknown"), per direction, the frame kinds the daemon refuses, and per
-    direction the timestamps equal to (``duplicated``) or below (``backwards``) the one before; counted as the
-    frames come (by ID and direction, one dict entry a frame: the names are looked up once, in :meth:`counts`)."""
-
-    def __init__(self, codec: Codec) -> None:
-        self._codec = codec
-        self._by_key: dict[tuple[int, bool, bool], int] = {}  # (ID or -1 for an error frame, extended, rx) -> n
-        self.kinds: Counter[str] = Counter({"error": 0, "remote": 0, "fd": 0, "extended": 0})
-        self._last: dict[bool, float | None] = {True: None, False: None}
-        self._dup = {True: 0, False: 0}
-        self._back = {True: 0, False: 0}
-        self._first_back: dict[bool, str | None] = {True: None, False: None}
-
-    def add(self, msg: can.Message, rx: bool, unit: str, position: int) -> None:
-        """One frame, ``rx`` whether the daemon received it, at ``unit position`` ("line 17") of its file."""
-        error = msg.is_error_frame
-        extended = msg.is_extended_id
-        key = (-1, False, rx) if error else (msg.arbitration_id, bool(extended), rx)
-        by_key = self._by_key
-        by_key[key] = by_key.get(key, 0) + 1
-        if error or extended or msg.is_remote_frame or msg.is_fd:
-            kinds = self.kinds
-            kinds["error"] += error
-            kinds["remote"] += msg.is_remote_frame
-            kinds["fd"] += msg.is_fd
-            kinds["extended"] += bool(extended) and not error
-        t, last = msg.timestamp, self._last[rx]
-        if last is not None and t <= last:
-            if t == last:
-                self._dup[rx] += 1
-            else:
-                self._back[rx] += 1
-                self._first_back[rx] = self._first_back[rx] or f"{unit} {position}"
-        else:
-            self._last[rx] = t
-
-    def _named(self, rx: bool | None) -> dict[str, int]:
-        """Frames per message name (all of them, or of one direction), every message of the DBC listed."""
-        out = dict.fromkeys(self._codec.names, 0)
-        out["unknown"] = 0
-        for (frame_id, extended, direction), n in self._by_key.items():
-            if rx is None or direction == rx:
-                name = "unknown" if frame_id < 0 else self._codec.name_of(frame_id, extended)
-                out[name] += n
-        return out
-
-    def counts(self) -> dict[str, Any]:
-        named = {rx: {k: v for k, v in self._named(rx).items() if v} for rx in (True, False)}
-        return {"frames": self._named(None), "frames_received": named[True], "frames_sent": named[False],
-                "frame_kinds": dict(self.kinds)}
-
-    def timestamps(self) -> dict[str, Any]:
-        return {direction: {"duplicated": self._dup[rx], "backwards": self._back[rx],
-                            "first_backwards": self._first_back[rx]}
-                for direction, rx in (("received", True), ("sent", False))}
 
 
 # ------------------------------------------------------------------- replay
@@ -260,11 +201,15 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     if observer is not None:
         observer.begin(core)
     codec = core.codec
+    counts = FrameCounts({k for k in controller_keys(core) if k is not None})
     frames_in: Iterator[tuple[can.Message, int]]
     if isinstance(source, Trace):
         ahead, has_direction = source.frames, source.has_direction
+        for msg, position in zip(source.frames, source.positions):
+            counts.add(msg, position)
         frames_in = zip(source.frames, source.positions)
     else:
+        source.counter = counts  # counted as it is read (in the reading process of a long trace)
         frames_in = iter(source)
         buffered = list(itertools.islice(frames_in, LOOKAHEAD_FRAMES))
         ahead = [m for m, _ in buffered]
@@ -283,8 +228,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     commands_in_trace = any(not m.is_error_frame and _key(m) == cmd_key for m in ahead)
     del ahead
     match = CommandMatch(core, tolerance_V, t0, unit, observer.pair if observer is not None else None)
-    tally = FrameTally(codec)
-    run = ReplayRun(source, settings, core, view, match, tally, 0, t0, kept=keep)
+    run = ReplayRun(source, settings, core, view, match, FrameTally(codec, counts, view, unit), 0, t0, kept=keep)
     tick = min(core.period_s, core.stale_s)
     timer = core.trigger == "timer"
     deadlines: list[float] = []  # recorded command times not yet reached: the timer trigger's deadlines
@@ -381,14 +325,12 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             feed(i, msg, position, not (drained and j == 0))
         held.clear()
 
-    add = tally.add
     on_frame = observer.frame if observer is not None else None
     daemon_view = view == "daemon"  # the frame's own direction: no call
     for i, (msg, position) in enumerate(frames_in):
         if not i % GC_EVERY_FRAMES:
             gc.collect()
         rx = msg.is_rx if daemon_view else is_received(msg)
-        add(msg, rx, unit, position)
         if on_frame is not None:
             on_frame(msg, rx)
         if keep:
@@ -438,6 +380,9 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         feed(i, msg, position, True)
     if held:
         release(False)
+    counted = source.counter if isinstance(source, TraceStream) else counts
+    if counted is not counts and isinstance(counted, FrameCounts):  # counted in the reading process, handed back
+        run.tally = FrameTally(codec, counted, view, unit)
     for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
         if _key(msg) == cmd_key:
             emit(msg, last, None, None, "shutdown", False)
