@@ -97,6 +97,17 @@ class CommandMatch:
             if self.max_waiting is not None and len(self._recorded) > self.max_waiting:
                 self._give_up(self._recorded.popleft(), None)
 
+    def recorded_frame(self, data: bytes | bytearray, index: int, position: int, time_s: float) -> None:
+        """:meth:`recorded` of a frame's fields: its Recorded is built only where one is needed (it waits, an
+        observer is told of it, or it differs), as a streamed replay pairs nearly every command as it comes, equal."""
+        waiting = self._computed
+        if waiting and self.on_pair is None and waiting[0].data == data:
+            waiting.popleft()
+            self.n_recorded += 1
+            self.compared += 1
+            return
+        self.recorded(Recorded(bytes(data), index, position, time_s))
+
     def computed(self, c: Computed, retransmitted: bool = False) -> None:
         """Command ``c`` of the core; ``retransmitted``: a lock-step answer sent again (compared, as the trace
         holds it too, but hashed once, as the live runner hashes it)."""

@@ -355,7 +355,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
                     emit(core.on_tick(when), when, None, None, "tick", False)
                     next_tick = when + tick
                 answered[0] = False
-                match.recorded(Recorded(bytes(msg.data), i, position, now))
+                match.recorded_frame(msg.data, i, position, now)
                 if keep:
                     run.recorded.append(i)
                 if timer:
