@@ -26,6 +26,11 @@ def adapt(theta_hat: float, rate: float, dt_s: float, theta_min: float, theta_ma
     An Euler step from inside the set can overshoot a bound; the continuous
     projection would have stopped on it, so the step stops on it too.  This
     keeps property (26a), theta_min <= theta_hat <= theta_max, exactly.
+    Strictly inside the set eq (25) passes the rate as it is: no call there (the law's Python runs this six
+    times a period, and a call costs more than the step).
     """
-    value = theta_hat + dt_s * project(theta_hat, rate, theta_min, theta_max)
+    if theta_min < theta_hat < theta_max:
+        value = theta_hat + dt_s * rate
+    else:
+        value = theta_hat + dt_s * project(theta_hat, rate, theta_min, theta_max)
     return theta_max if value > theta_max else theta_min if value < theta_min else value
