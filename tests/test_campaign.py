@@ -332,15 +332,17 @@ def test_tasks_shrink_towards_the_end_so_no_worker_waits_long_for_the_last(runs,
 
 
 def _worker_settings() -> tuple:
+    import os
+
     import dask
-    return tuple(dask.config.get(k) for k in sorted(QUIET_WORKERS))
+    return (*(dask.config.get(k) for k in sorted(QUIET_WORKERS)), os.environ.get("MALLOC_TRIM_THRESHOLD_"))
 
 
-def test_the_local_clusters_workers_run_with_the_profiler_and_monitors_turned_down():
+def test_the_local_clusters_workers_run_with_the_profiler_and_monitors_turned_down_and_no_malloc_trimming():
     from hil.tools.campaign.execute import _client
     with _client(1, None) as client:
         settings = set(client.run(_worker_settings).values())
-    assert settings == {tuple(QUIET_WORKERS[k] for k in sorted(QUIET_WORKERS))}
+    assert settings == {(*(QUIET_WORKERS[k] for k in sorted(QUIET_WORKERS)), None)}
 
 
 def test_a_campaign_on_a_scheduler_and_workers_of_their_own_gives_the_local_table(tmp_path):
