@@ -339,8 +339,8 @@ def _worker_settings() -> tuple:
 
 
 def test_the_local_clusters_workers_run_with_the_profiler_and_monitors_turned_down_and_no_malloc_trimming():
-    from hil.tools.campaign.execute import _client
-    with _client(1, None) as client:
+    from hil.tools.campaign.execute import dask_client
+    with dask_client(1, None) as client:
         settings = set(client.run(_worker_settings).values())
     assert settings == {(*(QUIET_WORKERS[k] for k in sorted(QUIET_WORKERS)), None)}
 

@@ -1,9 +1,11 @@
 """Campaign throughput: runs per second as a bare serial loop, and on a local Dask cluster of 1 and 2 workers.
 
 The same runs (the first N of a spec's design) each way; the cluster figures count from the moment the cluster
-is up (its start-up, a few seconds once per campaign, is printed apart).  Dask's cost per run is the 1-worker
-time per run beyond the serial one (each as the median of the ratios of neighbouring runs); the issue's targets:
-2 workers at least 1.8x one worker, and Dask's cost under 5 % of a run.
+is up (its start-up, a few seconds once per campaign, is printed apart).  Dask's cost per run is measured task by
+task (:func:`task_by_task`): this machine runs at two speeds, switching within seconds (a fixed loop takes 100 or
+200 ms), more than the few per cent sought, so whole campaigns one after the other (also printed: the 1-worker
+time per run beyond the serial one, the median of the ratios of neighbouring runs) tell the machine more than
+Dask.  The issue's targets: 2 workers at least 1.8x one worker, and Dask's cost under 5 % of a run.
 
 Example::
 
@@ -12,20 +14,55 @@ Example::
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import statistics
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from hil.jsonout import dumps
-from hil.tools.campaign.execute import run_campaign, run_inputs
-from hil.tools.campaign.run import run_one
+from hil.tools.campaign.execute import RUNS_PER_TASK, dask_client, run_campaign, run_inputs, warm_up
+from hil.tools.campaign.run import RunInput, run_batch, run_one
 from hil.tools.campaign.spec import load_spec
 
-__all__ = ["main", "measure"]
+__all__ = ["main", "measure", "task_by_task"]
+
+
+def _timed(runs: list[RunInput]) -> float:
+    """Wall s of a task's runs, timed where they run."""
+    start = time.perf_counter()
+    run_batch(runs)
+    return time.perf_counter() - start
+
+
+def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
+    """Dask's cost per run with this machine's changes of speed cancelled: the same tasks (:data:`RUNS_PER_TASK`
+    runs each) in turn through a 1-worker local cluster (from submit until its rows are back here) and in a plain
+    process of their own (spawned, timed inside it: no Dask, no pipe), ``repeats`` times each way; per task the
+    fastest of each way (the machine's fast moments), summed over the tasks."""
+    tasks = [inputs[i:i + RUNS_PER_TASK] for i in range(0, len(inputs) - RUNS_PER_TASK + 1, RUNS_PER_TASK)]
+    plain_s: list[list[float]] = [[] for _ in tasks]
+    dask_s: list[list[float]] = [[] for _ in tasks]
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as plain, \
+            dask_client(1, None) as client:
+        plain.submit(warm_up, inputs[0]).result()
+        client.run(warm_up, inputs[0])
+        for rep in range(repeats):
+            for k, task in enumerate(tasks):
+                for way in ("plain", "dask") if (k + rep) % 2 == 0 else ("dask", "plain"):  # neither always first
+                    if way == "plain":
+                        plain_s[k].append(plain.submit(_timed, task).result())
+                    else:
+                        start = time.perf_counter()
+                        client.submit(run_batch, task, pure=False).result()
+                        dask_s[k].append(time.perf_counter() - start)
+    fastest_plain, fastest_dask = sum(map(min, plain_s)), sum(map(min, dask_s))
+    return {"tasks": len(tasks), "runs_per_task": RUNS_PER_TASK, "repeats": repeats, "plain_s": fastest_plain,
+            "dask_s": fastest_dask, "cost_per_run_pct": 100.0 * (fastest_dask - fastest_plain) / fastest_plain}
 
 
 def measure(spec_path: Path, runs: int, repeats: int = 3) -> dict[str, Any]:
@@ -55,8 +92,10 @@ def measure(spec_path: Path, runs: int, repeats: int = 3) -> dict[str, Any]:
     # ratios of the runs taken one right after the other, then their median: this machine's speed drifts between
     # minutes by more than the few per cent measured here, less between neighbours
     out["speedup_2_over_1"] = statistics.median(a / b for a, b in zip(times["workers_1"], times["workers_2"]))
-    out["dask_cost_per_run_pct"] = statistics.median(100.0 * (a - b) / b
-                                                     for a, b in zip(times["workers_1"], times["serial"]))
+    out["campaign_dask_cost_per_run_pct"] = statistics.median(100.0 * (a - b) / b
+                                                              for a, b in zip(times["workers_1"], times["serial"]))
+    out["task_by_task"] = task_by_task(inputs, repeats)
+    out["dask_cost_per_run_pct"] = out["task_by_task"]["cost_per_run_pct"]
     return out
 
 
@@ -77,9 +116,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"{out['runs']} runs, medians of {out['repeats']} in turn: serial {out['serial']['runs_per_s']:.2f} runs/s; 1 worker "
           f"{out['workers_1']['runs_per_s']:.2f} runs/s, 2 workers {out['workers_2']['runs_per_s']:.2f} runs/s "
-          f"({out['speedup_2_over_1']:.2f}x one worker, target >= 1.8x); Dask's cost per run "
-          f"{out['dask_cost_per_run_pct']:+.1f} % of a run (target < 5 %); cluster start-up "
+          f"({out['speedup_2_over_1']:.2f}x one worker, target >= 1.8x); cluster start-up "
           f"{out['workers_1']['startup_s']:.1f} / {out['workers_2']['startup_s']:.1f} s", file=sys.stdout)
+    tbt = out["task_by_task"]
+    print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run (target < 5 %): {tbt['tasks']} tasks "
+          f"of {tbt['runs_per_task']} runs, the fastest of {tbt['repeats']} each way, {tbt['dask_s']:.2f} s through "
+          f"Dask against {tbt['plain_s']:.2f} s in a plain process (in whole campaigns one after the other: "
+          f"{out['campaign_dask_cost_per_run_pct']:+.1f} %)", file=sys.stdout)
     return 0
 
 

@@ -24,7 +24,8 @@ from hil.errors import ConfigError
 from hil.tools.campaign.run import BASE_TRAJECTORY, TRAJECTORY, RunInput, run_batch
 from hil.tools.campaign.spec import CampaignSpec
 
-__all__ = ["RUNS_PER_TASK", "TAIL_ROUNDS", "finished_runs", "tasks_of", "noise_seed", "run_campaign", "run_inputs", "warm_up"]
+__all__ = ["QUIET_WORKERS", "RUNS_PER_TASK", "TAIL_ROUNDS", "dask_client", "finished_runs", "tasks_of", "noise_seed",
+           "run_campaign", "run_inputs", "warm_up"]
 
 #: runs per Dask task while many remain: a 15 s run takes ~0.07-0.17 s compiled here, so a task lasts 1-3 s.
 #: python -m hil.tools.bench.campaign, idle machine, 200 runs, medians of 3: Dask's cost per run 5.7 % with 8
@@ -88,7 +89,7 @@ def finished_runs(out: Path) -> set[int]:
 
 
 @contextmanager
-def _client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
+def dask_client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
     """A Dask client: of ``scheduler`` (an existing cluster), else of a local cluster of ``workers`` processes,
     one thread each, on loopback only, no dashboard."""
     import dask
@@ -137,7 +138,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
     todo = [r for r in run_inputs(spec) if r.run not in done]
     start, finished, compute_s = time.monotonic(), 0, 0.0
     if todo:
-        with _client(workers, scheduler) as client:
+        with dask_client(workers, scheduler) as client:
             tasks = tasks_of(todo, len(client.scheduler_info()["workers"]))
             client.run(warm_up, todo[0])  # every worker compiles its kernels (or loads numba's cache) once
             submitted = time.monotonic()  # the cluster is up: from here on, the runs and their scheduling
