@@ -49,7 +49,7 @@ from hil.errors import TraceError
 from hil.lazy_mf4 import MF4_INSTALL, load_mf4_backend
 from hil.trace import prefetch
 from hil.trace.problems import MAX_PROBLEMS, Problem, reason
-from hil.trace.tally import FrameCounter
+from hil.trace.tally import FrameCounts
 from hil.trace.text_reader import text_frames
 
 __all__ = ["DIRECTION_FORMATS", "FORMATS", "MAX_PROBLEMS", "TEXT_FORMATS", "TraceStream", "meta_path", "Problem", "read_meta",
@@ -157,7 +157,7 @@ class TraceStream:
         self.last_position: int | None = None
         #: fed every frame where it is read (in the second process of a prefetched read, then handed back whole,
         #: complete once the iteration ended): what the replay counts costs its core nothing (hil.trace.tally)
-        self.counter: FrameCounter | None = None
+        self.counter: FrameCounts | None = None
         self._started = False
 
     @property

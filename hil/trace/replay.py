@@ -122,7 +122,6 @@ class ReplayRun:
     core: DaemonCore
     view: str
     match: CommandMatch
-    tally: FrameTally
     frames_after_finish: int
     t0: float                           # first timestamp of the trace (time origin of reports)
     filtered: int = 0                   # received frames the live receive filters would not have passed
@@ -134,6 +133,7 @@ class ReplayRun:
     recorded: list[int] = field(default_factory=list)    # trace indices of recorded ValveCommand frames (sent)
     samples: list[tuple[int, int, int]] = field(default_factory=list)  # accepted encoder frames: (trace index,
     #                                                                     index into core.t_s or -1, state)
+    tally: FrameTally = field(init=False)  # named once the trace is read (its counts may come from the reader)
     _summary: dict[str, Any] | None = None
 
     def comparison(self) -> dict[str, Any]:
@@ -228,7 +228,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     commands_in_trace = any(not m.is_error_frame and _key(m) == cmd_key for m in ahead)
     del ahead
     match = CommandMatch(core, tolerance_V, t0, unit, observer.pair if observer is not None else None)
-    run = ReplayRun(source, settings, core, view, match, FrameTally(codec, counts, view, unit), 0, t0, kept=keep)
+    run = ReplayRun(source, settings, core, view, match, 0, t0, kept=keep)
     tick = min(core.period_s, core.stale_s)
     timer = core.trigger == "timer"
     deadlines: list[float] = []  # recorded command times not yet reached: the timer trigger's deadlines
@@ -380,9 +380,9 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         feed(i, msg, position, True)
     if held:
         release(False)
-    counted = source.counter if isinstance(source, TraceStream) else counts
-    if counted is not counts and isinstance(counted, FrameCounts):  # counted in the reading process, handed back
-        run.tally = FrameTally(codec, counted, view, unit)
+    # the stream's counts: these, or the reading process's, handed back whole at the end (hil.trace.prefetch)
+    counted = source.counter if isinstance(source, TraceStream) and source.counter is not None else counts
+    run.tally = FrameTally(codec, counted, view, unit)
     for msg in core.shutdown(last):  # the runner's shutdown: its commands are compared, its status frames not
         if _key(msg) == cmd_key:
             emit(msg, last, None, None, "shutdown", False)

@@ -11,23 +11,16 @@ own frames sent, every other one received).  :class:`FrameTally` names the count
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Protocol
+from typing import Any
 
 import can
 
 from hil.codec import Codec
 
-__all__ = ["FrameCounter", "FrameCounts", "FrameTally", "VIEWS"]
+__all__ = ["FrameCounts", "FrameTally", "VIEWS"]
 
 #: the views of a trace (see hil.trace.replay): who recorded it, so which of its frames the daemon received
 VIEWS = ("daemon", "emulator", "ids")
-
-
-class FrameCounter(Protocol):
-    """Fed every frame of a trace where it is read (see the module doc)."""
-
-    def add(self, msg: can.Message, position: int) -> None:
-        """One frame, at ``position`` (its line or frame number) of its file."""
 
 
 class _Clock:
@@ -66,6 +59,7 @@ class FrameCounts:
         self.by_id = {True: _Clock(), False: _Clock()}    # received in the ids view -> its clock
 
     def add(self, msg: can.Message, position: int) -> None:
+        """One frame, at ``position`` (its line or frame number) of its file."""
         error, extended, flag = msg.is_error_frame, bool(msg.is_extended_id), bool(msg.is_rx)
         key = (-1, False, flag) if error else (msg.arbitration_id, extended, flag)
         by_key = self.by_key
@@ -106,7 +100,6 @@ class FrameTally:
         if view not in VIEWS:
             raise ValueError(f"view {view!r}: expected one of {', '.join(VIEWS)}")
         self._codec, self._counts, self.view, self.unit = codec, counts, view, unit
-        self.kinds = counts.kinds
 
     def _named(self, rx: bool | None) -> dict[str, int]:
         """Frames per message name (all of them, or of one direction), every message of the DBC listed."""
@@ -122,7 +115,7 @@ class FrameTally:
     def counts(self) -> dict[str, Any]:
         named = {rx: {k: v for k, v in self._named(rx).items() if v} for rx in (True, False)}
         return {"frames": self._named(None), "frames_received": named[True], "frames_sent": named[False],
-                "frame_kinds": dict(self.kinds)}
+                "frame_kinds": dict(self._counts.kinds)}
 
     def timestamps(self) -> dict[str, Any]:
         clocks = self._counts.clocks(self.view)
