@@ -9,6 +9,7 @@ import pyarrow.parquet as pq  # the campaign extra (in the test extra: CI instal
 import pytest
 import yaml
 
+from hil.cli.demo_cmd import interrupt_process
 from hil.cli.main import main
 from hil.errors import ConfigError
 from hil.tools.campaign.execute import QUIET_WORKERS, finished_runs, run_campaign, run_inputs
@@ -350,7 +351,6 @@ def test_a_campaign_on_a_scheduler_and_workers_of_their_own_gives_the_local_tabl
     dashboards), the campaign sent to the scheduler's address; the table is the one of a local cluster."""
     import json
     import os
-    import signal
     import subprocess
     import sys
     import time
@@ -377,11 +377,6 @@ def test_a_campaign_on_a_scheduler_and_workers_of_their_own_gives_the_local_tabl
     finally:
         for proc in (workers, scheduler):
             if proc is not None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+                interrupt_process(proc, timeout_s=30)
     assert summary["runs"] == spec.runs == 12
     assert _sha(tmp_path / "cluster" / "results.parquet") == _sha(tmp_path / "local" / "results.parquet")

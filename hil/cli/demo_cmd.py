@@ -23,7 +23,7 @@ from hil.trace.recorder import check_record
 from plant_emulator.faults import load_scenario
 
 __all__ = ["TIMING_FAULTS", "add_parser", "demo_table", "fault_outcome", "merge", "run", "start_monitor",
-           "stop_monitor", "timing_fault_hint"]
+           "interrupt_process", "timing_fault_hint"]
 
 #: Fault codes that say the machine did not keep the loop's timing (not the plant or the bus content).
 TIMING_FAULTS = ("stale_encoder", "stale_pressure", "scheduling_stall")
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         pair = run_pair(spec, workdir, progress)
     finally:
         if monitor is not None:
-            stop_monitor(monitor)
+            interrupt_process(monitor)
     dae_status, emu_status = pair.dae_status, pair.emu_status
     emulator_exits = scenario is not None and any(e.fault == "exit" for e in scenario.entries)
     if emulator_exits and pair.daemon is not None and pair.emulator is None and emu_status == -signal.SIGKILL:
@@ -127,15 +127,16 @@ def start_monitor(args: argparse.Namespace) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=sys.stderr if args.json else None, preexec_fn=lambda: os.nice(10))
 
 
-def stop_monitor(monitor: subprocess.Popen) -> None:
-    """End the monitor as Ctrl-C would (it draws its last view), by its PID; killed if it does not end."""
-    if monitor.poll() is None:
-        monitor.send_signal(signal.SIGINT)
+def interrupt_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """End a process this one started as Ctrl-C would (the monitor draws its last view, a Dask scheduler closes),
+    by its PID; killed if it has not ended within ``timeout_s``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
     try:
-        monitor.wait(timeout=10)
+        proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        monitor.kill()
-        monitor.wait()
+        proc.kill()
+        proc.wait()
 
 
 def fault_outcome(daemon: dict, emulator: dict) -> dict:
