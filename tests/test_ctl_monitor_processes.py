@@ -257,10 +257,14 @@ def test_a_gain_tuned_live_ramps_in_without_a_jump_and_the_replay_follows_it(tmp
     assert u_tuned[:step] == u_untuned[:step]
     instant = run_core(TraceStream(record), replace(settings, tuning=[{**change, "ramp": False}]), keep=True).core.u_V
 
-    def apart(u: list[float], steps: int) -> float:  # how far the command is from the untuned run's, first steps
-        return max(abs(a - b) for a, b in zip(u[step:step + steps], u_untuned[step:step + steps]))
-    print(f"command apart from the untuned run over the first 5 steps: ramped {apart(u_tuned, 5) * 1e3:.4f} mV, "
-          f"applied at once {apart(instant, 5) * 1e3:.4f} mV; ramped, after 0.5 s {apart(u_tuned, 500) * 1e3:.3f} mV")
+    def apart(u: list[float], first: int, last: int) -> float:  # how far the command is from the untuned run's
+        return max(abs(a - b) for a, b in zip(u[step + first:step + last], u_untuned[step + first:step + last]))
+    print(f"command apart from the untuned run over the first 5 steps: ramped {apart(u_tuned, 0, 5) * 1e3:.4f} mV, "
+          f"applied at once {apart(instant, 0, 5) * 1e3:.4f} mV; over the ramp's last 50 steps: ramped "
+          f"{apart(u_tuned, 450, 500) * 1e3:.3f} mV, applied at once {apart(instant, 450, 500) * 1e3:.3f} mV")
     # no jump: in the first steps the ramped change moves the command by a sliver of what the whole change at once
-    # does from the same state (about 1/500 at first); by the end of the ramp it has taken effect
-    assert apart(u_tuned, 5) <= 0.05 * apart(instant, 5) + 1e-6 and apart(u_tuned, 500) > 10 * apart(u_tuned, 5)
+    # does from the same state (about 1/500 at first); by the end of the ramp it has taken effect, as the change at
+    # once has by then (compared over the same steps: how much a gain moves the command depends on where the
+    # reference is when the operator changed it, which the live run's timing decides)
+    assert apart(u_tuned, 0, 5) <= 0.05 * apart(instant, 0, 5) + 1e-6
+    assert apart(u_tuned, 450, 500) >= 0.25 * apart(instant, 450, 500)
