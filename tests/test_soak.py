@@ -22,7 +22,10 @@ def test_sixty_second_real_time_soak_loses_nothing_and_does_not_grow():
     require_private_netns()
     run = demo_json("--duration", str(DURATION_S), timeout=300)
     assert run["faults"] == [] and run["state_at_stop"] == "inactive", run["faults"]  # closed loop throughout
-    assert run["duration_s"] == pytest.approx(DURATION_S)
+    # the run ends on the first sample at or past DURATION_S; samples the emulator skipped count as periods, so that
+    # last step may land up to missed_samples periods (1 ms, config/daemon.yaml) past it (CI once: 60.002 s)
+    assert DURATION_S - 1e-9 <= run["duration_s"] <= DURATION_S + run["missed_samples"] * 1e-3 + 1e-9, \
+        (run["duration_s"], run["missed_samples"])
     # nothing lost between the processes; samples missed only where the emulator was late and skipped them
     # (it catches up), and counter rejections only where that gap or a stall of the emulator explains them
     # (docs/reliability.md)
