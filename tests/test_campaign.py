@@ -380,3 +380,13 @@ def test_a_campaign_on_a_scheduler_and_workers_of_their_own_gives_the_local_tabl
                 interrupt_process(proc, timeout_s=30)
     assert summary["runs"] == spec.runs == 12
     assert _sha(tmp_path / "cluster" / "results.parquet") == _sha(tmp_path / "local" / "results.parquet")
+
+
+def test_the_dask_config_file_the_help_gives_for_a_cluster_of_ones_own_sets_what_the_local_cluster_sets():
+    import dask
+    import yaml
+
+    from hil.cli.campaign_cmd import EPILOG
+    file_text = EPILOG.split("vccs-hil.yaml:\n", 1)[1].split("\n\n", 1)[0].rstrip().removesuffix(")")
+    with dask.config.set(yaml.safe_load(file_text)):
+        assert {k: dask.config.get(k) for k in QUIET_WORKERS} == QUIET_WORKERS

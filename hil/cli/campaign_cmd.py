@@ -29,10 +29,12 @@ a cluster of your own (on machines you may use; this project's own runs stay on 
   dask scheduler --host 10.0.0.5 --port 8786 --dashboard-address :0      # on the scheduler machine
   dask worker tcp://10.0.0.5:8786 --nworkers 8 --nthreads 1               # on each worker machine, with vccs-hil
                                                                            # installed (pip install 'vccs-hil[campaign]')
-  (the local cluster turns down what costs each run a few %: the workers' profiler and monitors, and the
-  nanny's MALLOC_TRIM_THRESHOLD_; for yours, on each worker machine, write ~/.config/dask/vccs-hil.yaml:
+  (the local cluster turns down what costs each run a few %: the workers' profiler, monitors and event-loop
+  tick, and the nanny's MALLOC_TRIM_THRESHOLD_; for yours, on each worker machine, write
+  ~/.config/dask/vccs-hil.yaml:
   distributed: {worker: {profile: {enabled: false}, memory: {monitor-interval: 1s}},
-                admin: {system-monitor: {interval: 5s}}, nanny: {pre-spawn-environ: {MALLOC_TRIM_THRESHOLD_: null}}})
+                admin: {system-monitor: {interval: 5s}, tick: {interval: 1s}},
+                nanny: {pre-spawn-environ: {MALLOC_TRIM_THRESHOLD_: null}}})
 
 exit status: 0 done, 2 the spec, a config or the folder refused
 """
