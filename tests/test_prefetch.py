@@ -16,8 +16,10 @@ DATA = Path(__file__).parent / "data"
 
 
 def _fields(msg) -> tuple:
-    return (msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
-            msg.channel, msg.dlc, bytes(msg.data), msg.is_fd, msg.is_rx, msg.bitrate_switch, msg.error_state_indicator)
+    """Every field of a frame with its type (a batch travels field by field: True must not come back as 1)."""
+    return tuple((type(v), v) for v in (
+        msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.channel,
+        msg.dlc, msg.data, msg.is_fd, msg.is_rx, msg.bitrate_switch, msg.error_state_indicator))
 
 
 def _counted(counts: FrameCounts) -> tuple:
@@ -47,9 +49,23 @@ def _damaged(tmp_path: Path, garbage: bool) -> Path:
     return path
 
 
-@pytest.mark.parametrize("name", ["golden .log", "golden .blf", "cut .log", "garbled .log", "not a trace", "empty"])
+def _mixed(tmp_path: Path) -> Path:
+    """Frames of every kind a candump -L log holds, on two channels, each kind spread over the batches: fields
+    that one value does not fill."""
+    kinds = ["100#0102030405060708", "12345678#AABB", "110#R", "20000080#0000000000000000", "111##1DEADBEEF",
+             "111##0DEADBEEF00112233", "111##3CAFE"]
+    lines = [f"({1700000000 + i * 0.001:.6f}) {'can0' if i % 3 else 'vcan1'} {kinds[i % len(kinds)]}"
+             f"{' T' if i % 2 else ' R'}\n" for i in range(prefetch.BATCH_FRAMES * 2 + 5)]
+    path = tmp_path / "mixed.log"
+    path.write_text("".join(lines))
+    return path
+
+
+@pytest.mark.parametrize("name", ["golden .log", "golden .blf", "mixed .log", "cut .log", "garbled .log",
+                                  "not a trace", "empty"])
 def test_read_in_a_second_process_is_what_reading_here_gives(tmp_path, name):
-    path = {"golden .log": DATA / "lockstep_ardsc_case2.log", "golden .blf": DATA / "lockstep_ardsc_case2.blf"}.get(name)
+    path = {"golden .log": DATA / "lockstep_ardsc_case2.log", "golden .blf": DATA / "lockstep_ardsc_case2.blf",
+            "mixed .log": _mixed(tmp_path)}.get(name)
     if name in ("cut .log", "garbled .log"):
         path = _damaged(tmp_path, garbage=name == "garbled .log")
     elif name == "not a trace":
@@ -61,8 +77,10 @@ def test_read_in_a_second_process_is_what_reading_here_gives(tmp_path, name):
     here, there = _read(path, in_child=False), _read(path, in_child=True)
     assert there == here
     frames, problems, count, _, error, (by_key, _, _) = here
-    if name.startswith("golden"):
+    if name.startswith("golden") or name == "mixed .log":
         assert count == len(frames) == sum(by_key.values()) > 5000 and not problems and error is None
+        if name == "mixed .log":  # each of its fields takes more than one value
+            assert all(len({repr(f[k]) for f, _ in frames}) > 1 for k in range(12))
     elif name == "cut .log":
         assert len(frames) == 6000 and len(problems) == 1 and "incomplete last line" in problems[0] and error is None
     elif name == "garbled .log":

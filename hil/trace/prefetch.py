@@ -3,10 +3,13 @@
 Why: parsing is about a quarter of a replay (2.9 us of 11.9 us a frame for candump -L here), and the core
 cannot start on a frame before it is parsed.  A forked child runs the very same :class:`TraceStream` reading
 (every format, every check and problem of :mod:`hil.trace.reader`, the stream's counter of every frame,
-:mod:`hil.trace.tally`) and hands the frames over in batches of plain tuples, the counter at the end; building
-a ``can.Message`` from one costs this process 0.8 us.  The pipe blocks the child while a batch waits, so
-memory stays bounded whatever the trace's length.  The frames, their positions, the problems, the counts and
-the errors are the ones reading in this process gives (tests/test_prefetch.py).
+:mod:`hil.trace.tally`) and hands the frames over in batches, the counter at the end.  A batch goes field by
+field (:func:`_columns`: a field that one value fills is sent once, timestamps and IDs as arrays of machine
+numbers, pickle protocol 5): receiving the 1,030,410 frames of a 322 s candump log then costs this process
+1.1-1.2 s of CPU, against 1.7-2.1 s when every frame came as a pickled tuple (interleaved runs).  The pipe
+blocks the child while a batch waits, so memory stays bounded whatever the trace's length.  The frames (their
+values and types), their positions, the problems, the counts and the errors are the ones reading in this
+process gives (tests/test_prefetch.py).
 
 Used for files of :data:`PREFETCH_MIN_BYTES` or more, when this process may run on two CPUs and has no other
 thread (a fork copies only the calling thread: a lock another thread held would stay held in the child).
@@ -15,9 +18,11 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import threading
-from collections.abc import Iterator
-from itertools import starmap
+from array import array
+from collections.abc import Iterator, Sequence
+from itertools import repeat
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -60,9 +65,10 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
         while True:
             kind, payload = receive.recv()
             if kind == "frames":
-                rows, positions = payload
-                yield from zip(starmap(message, rows), positions)  # no Python code per frame here
-                stream.count += len(rows)  # by batch: the counts are read once the reading is over
+                columns, positions = payload
+                n = len(positions)
+                yield from zip(map(message, *(c if len(c) == n else repeat(c[0], n) for c in columns)), positions)
+                stream.count += n  # by batch: the counts are read once the reading is over
                 stream.last_position = positions[-1]
             elif kind == "end":
                 stream.problems.extend(payload[0])
@@ -86,9 +92,14 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
 
 def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: Connection) -> None:
     """The child: batches of the positional fields ``can.Message`` takes (python-can < 5's order, as
-    hil.trace.candump builds them), then the problems and the counter, or the error that stopped the reading."""
+    hil.trace.candump builds them) as :func:`_columns`, then the problems and the counter, or the error that
+    stopped the reading."""
     rows: list[tuple[Any, ...]] = []
     positions: list[int] = []
+
+    def out(kind: str, payload: Any) -> None:
+        send.send_bytes(pickle.dumps((kind, payload), pickle.HIGHEST_PROTOCOL))  # 5: bytearrays as they are
+
     try:
         for msg, position in frames:
             rows.append((msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
@@ -96,16 +107,36 @@ def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: 
                          msg.bitrate_switch, msg.error_state_indicator))
             positions.append(position)
             if len(rows) >= BATCH_FRAMES:
-                send.send(("frames", (rows, positions)))
+                out("frames", (_columns(rows), _column(positions)))
                 rows, positions = [], []
         if rows:
-            send.send(("frames", (rows, positions)))
-        send.send(("end", (stream.problems, stream.counter)))
+            out("frames", (_columns(rows), _column(positions)))
+        out("end", (stream.problems, stream.counter))
     except TraceError as exc:
         if rows:
-            send.send(("frames", (rows, positions)))
-        send.send(("trace_error", (exc.path, exc.position, exc.reason, stream.problems, stream.counter)))
+            out("frames", (_columns(rows), _column(positions)))
+        out("trace_error", (exc.path, exc.position, exc.reason, stream.problems, stream.counter))
     except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent says it and stops
-        send.send(("failed", f"{type(exc).__name__}: {exc}"))
+        out("failed", f"{type(exc).__name__}: {exc}")
     finally:
         send.close()
+
+
+def _columns(rows: list[tuple[Any, ...]]) -> list[Any]:
+    """A batch's rows field by field (:func:`_column`)."""
+    return [_column(values) for values in zip(*rows)]
+
+
+def _column(values: Sequence[Any]) -> Sequence[Any]:
+    """One field of a batch, as cheap to load as it can be sent without changing a value or its type: ``[value]``
+    where one value of one type fills it (the receiver repeats it), an array of doubles or of 64-bit unsigned ints
+    where it holds only floats or only such ints, else the values as they are."""
+    kinds = set(map(type, values))
+    first = values[0]
+    if len(values) > 1 and len(kinds) == 1 and values.count(first) == len(values):
+        return [first]
+    if kinds == {float}:
+        return array("d", values)
+    if kinds == {int} and 0 <= min(values) and max(values) < 1 << 64:
+        return array("Q", values)
+    return values
