@@ -362,3 +362,11 @@ def test_a_synthesized_trace_replays_bit_exact_as_the_run_recorded_it(tmp_path):
     # the child's figures as the bench prints them: its own wall clock and peak memory, its JSON
     m = measure(["replay", str(path), "--json"])
     assert m["exit_status"] == 0 and m["peak_rss_MB"] > 10 and m["result"]["commands_compared"] == out["commands_compared"]
+
+
+def test_the_paired_median_and_its_interval_are_the_order_statistics_a_binomial_count_brackets():
+    from hil.tools.bench.paired import median_with_ci
+    assert median_with_ci([5.0, 1.0, 4.0, 2.0, 3.0]) == (3.0, 1.0, 5.0, 0.9375)  # 5 values: their range, 93.75 %
+    median, low, high, coverage = median_with_ci([float(v) for v in range(36)])
+    assert (median, low, high) == (17.5, 11.0, 24.0) and 0.95 <= coverage < 0.975  # the 12th and 25th of 36
+    assert median_with_ci([2.0] * 10, level=0.5)[1:3] == (2.0, 2.0)

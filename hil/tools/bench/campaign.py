@@ -24,14 +24,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from scipy.stats import binom
-
 from hil.jsonout import dumps
+from hil.tools.bench.paired import median_with_ci
 from hil.tools.campaign.execute import RUNS_PER_TASK, dask_client, run_campaign, run_inputs, warm_up
 from hil.tools.campaign.run import RunInput, run_batch, run_one
 from hil.tools.campaign.spec import load_spec
 
-__all__ = ["main", "measure", "median_with_ci", "task_by_task"]
+__all__ = ["main", "measure", "task_by_task"]
 
 
 def _timed(runs: list[RunInput]) -> float:
@@ -41,22 +40,14 @@ def _timed(runs: list[RunInput]) -> float:
     return time.perf_counter() - start
 
 
-def median_with_ci(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
-    """The median of ``values`` and a distribution-free confidence interval of it at ``level``: the order
-    statistics that a binomial(n, 1/2) count of values below the median brackets (no assumption on the noise)."""
-    xs, n = sorted(values), len(values)
-    k = max(1, int(binom.ppf((1.0 - level) / 2.0, n, 0.5)))
-    return statistics.median(xs), xs[k - 1], xs[n - k]
-
-
 def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
     """Dask's cost per run with this machine's changes of speed cancelled as far as pairs can: the same task
     (:data:`RUNS_PER_TASK` runs) through a 1-worker local cluster (from submit until its rows are back here) and
     right before or after it in a plain process of its own (spawned, timed inside it: no Dask, no pipe), which
     first in turn; ``repeats`` such pairs per task.  The figure is the median over the pairs of the Dask time
-    over the plain time, with its 95 % confidence interval (:func:`median_with_ci`); of it, what the cluster adds
-    around the runs (scheduling, transfer: the time from submit to result beyond the runs' own time in the
-    worker), the rest being the runs themselves going slower in a worker."""
+    over the plain time, with its 95 % confidence interval (:func:`hil.tools.bench.paired.median_with_ci`); of
+    it, what the cluster adds around the runs (scheduling, transfer: the time from submit to result beyond the
+    runs' own time in the worker), the rest being the runs themselves going slower in a worker."""
     tasks = [inputs[i:i + RUNS_PER_TASK] for i in range(0, len(inputs) - RUNS_PER_TASK + 1, RUNS_PER_TASK)]
     ratios: list[float] = []
     around: list[float] = []
@@ -79,10 +70,10 @@ def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
                 ratios.append(pair["dask"] / pair["plain"])
                 plain_s += pair["plain"]
                 dask_s += pair["dask"]
-    median, low, high = median_with_ci(ratios)
+    median, low, high, coverage = median_with_ci(ratios)
     return {"tasks": len(tasks), "runs_per_task": RUNS_PER_TASK, "pairs": len(ratios), "plain_s": plain_s,
             "dask_s": dask_s, "cost_per_run_pct": 100.0 * (median - 1.0),
-            "cost_per_run_ci95_pct": [100.0 * (low - 1.0), 100.0 * (high - 1.0)],
+            "cost_per_run_ci_pct": [100.0 * (low - 1.0), 100.0 * (high - 1.0)], "ci_coverage": coverage,
             "around_runs_pct": 100.0 * statistics.median(around)}
 
 
@@ -140,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
           f"({out['speedup_2_over_1']:.2f}x one worker, target >= 1.8x); cluster start-up "
           f"{out['workers_1']['startup_s']:.1f} / {out['workers_2']['startup_s']:.1f} s", file=sys.stdout)
     tbt = out["task_by_task"]
-    low, high = tbt["cost_per_run_ci95_pct"]
-    print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run (95 % CI {low:+.1f} to {high:+.1f} %; "
+    low, high = tbt["cost_per_run_ci_pct"]
+    print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run ({100 * tbt['ci_coverage']:.0f} % CI "
+          f"{low:+.1f} to {high:+.1f} %; "
           f"target < 5 %), of which {tbt['around_runs_pct']:+.1f} % around the runs (scheduling, transfer): the median "
           f"of {tbt['pairs']} pairs of the same task of {tbt['runs_per_task']} runs through Dask and in a plain process "
           f"(in whole campaigns one after the other: {out['campaign_dask_cost_per_run_pct']:+.1f} %)", file=sys.stdout)

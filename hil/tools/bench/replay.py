@@ -36,6 +36,7 @@ import can
 from hil.daemon.build import build_daemon, daemon_config
 from hil.daemon.core import DaemonCore
 from hil.jsonout import dumps
+from hil.tools.bench.paired import median_with_ci
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
@@ -207,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                 measure(["replay", str(golden)], tree=tree)
         for name, argv_ in commands.items():
             for run in range(args.runs):
-                for label, tree in trees.items():
+                order = list(trees.items())
+                for label, tree in order if run % 2 == 0 else order[::-1]:  # neither tree always first
                     print(f"{name} ({label}, run {run + 1}) ...", file=sys.stderr, flush=True)
                     # each tree with its own shipped config: an older snapshot refuses keys added since (the
                     # trace's sidecar names this tree's); the commands compared say whether the two agree
@@ -226,8 +228,13 @@ def main(argv: list[str] | None = None) -> int:
             out.setdefault("speedup", {})[name] = speed = {
                 k: round(statistics.median(b[k] for b in base) / statistics.median(m[k] for m in mine), 2)
                 for k in ("wall_s", "cpu_s")}
+            # each run of one tree beside the other's of the same round: the machine's drift cancels in a pair
+            paired, low, high, coverage = median_with_ci([b["wall_s"] / m["wall_s"] for b, m in zip(base, mine)])
+            speed["wall_paired"] = {"median": round(paired, 2), "ci": [round(low, 2), round(high, 2)],
+                                    "ci_coverage": round(coverage, 3)}
             print(f"{name}: {this} is {speed['wall_s']}x as fast as baseline {args.baseline_rev} in wall time "
-                  f"({speed['cpu_s']}x in CPU time; medians of {args.runs})", file=sys.stderr)
+                  f"({speed['cpu_s']}x in CPU time; medians of {args.runs}); pair by pair {paired:.2f}x "
+                  f"({100 * coverage:.0f} % CI {low:.2f}-{high:.2f}x)", file=sys.stderr)
     if args.json:
         print(dumps(out, indent=2))
     return 0
