@@ -2,10 +2,11 @@
 
 The same runs (the first N of a spec's design) each way; the cluster figures count from the moment the cluster
 is up (its start-up, a few seconds once per campaign, is printed apart).  Dask's cost per run is measured task by
-task (:func:`task_by_task`): this machine runs at two speeds, switching within seconds (a fixed loop takes 100 or
-200 ms), more than the few per cent sought, so whole campaigns one after the other (also printed: the 1-worker
-time per run beyond the serial one, the median of the ratios of neighbouring runs) tell the machine more than
-Dask.  The issue's targets: 2 workers at least 1.8x one worker, and Dask's cost under 5 % of a run.
+task, each task through Dask and in a plain process at the same time (:func:`task_by_task`): this machine runs at
+two speeds, switching within seconds (a fixed loop takes 100 or 200 ms), more than the few per cent sought, so
+whole campaigns one after the other (also printed: the 1-worker time per run beyond the serial one, the median
+of the ratios of neighbouring runs; the same serial loop took 19.6 s and 29.3 s a minute apart) tell the machine
+more than Dask.  The issue's targets: 2 workers at least 1.8x one worker, and Dask's cost under 5 % of a run.
 
 Example::
 
@@ -41,13 +42,15 @@ def _timed(runs: list[RunInput]) -> float:
 
 
 def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
-    """Dask's cost per run with this machine's changes of speed cancelled as far as pairs can: the same task
-    (:data:`RUNS_PER_TASK` runs) through a 1-worker local cluster (from submit until its rows are back here) and
-    right before or after it in a plain process of its own (spawned, timed inside it: no Dask, no pipe), which
-    first in turn; ``repeats`` such pairs per task.  The figure is the median over the pairs of the Dask time
-    over the plain time, with its 95 % confidence interval (:func:`hil.tools.bench.paired.median_with_ci`); of
-    it, what the cluster adds around the runs (scheduling, transfer: the time from submit to result beyond the
-    runs' own time in the worker), the rest being the runs themselves going slower in a worker."""
+    """Dask's cost per run with this machine's changes of speed cancelled: the same task (:data:`RUNS_PER_TASK`
+    runs) at the same moment through a 1-worker local cluster (from submit until its rows are back here) and in a
+    plain process of its own (spawned, timed inside it: no Dask, no pipe), one on each core, so that both see the
+    machine as it is then; ``repeats`` such pairs per task.  (One after the other, pairs told less: the machine's
+    speed changes within a task, and the interval of 36 such pairs was 4 to 13 points wide, against 5 side by
+    side.)  The figure is the median over the pairs of the Dask time over the plain time, with its 95 %
+    confidence interval (:func:`hil.tools.bench.paired.median_with_ci`); of it, what the cluster adds around the
+    runs (scheduling, transfer: the time from submit to result beyond the runs' own time in the worker), the rest
+    being the runs themselves going slower in a worker."""
     tasks = [inputs[i:i + RUNS_PER_TASK] for i in range(0, len(inputs) - RUNS_PER_TASK + 1, RUNS_PER_TASK)]
     ratios: list[float] = []
     around: list[float] = []
@@ -56,20 +59,17 @@ def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
             dask_client(1, None) as client:
         plain.submit(warm_up, inputs[0]).result()
         client.run(warm_up, inputs[0])
-        for rep in range(repeats):
-            for k, task in enumerate(tasks):
-                pair: dict[str, float] = {}
-                for way in ("plain", "dask") if (k + rep) % 2 == 0 else ("dask", "plain"):  # neither always first
-                    if way == "plain":
-                        pair[way] = plain.submit(_timed, task).result()
-                    else:
-                        start = time.perf_counter()
-                        inside = client.submit(_timed, task, pure=False).result()
-                        pair[way] = time.perf_counter() - start
-                        around.append((pair[way] - inside) / inside)
-                ratios.append(pair["dask"] / pair["plain"])
-                plain_s += pair["plain"]
-                dask_s += pair["dask"]
+        for _ in range(repeats):
+            for task in tasks:
+                start = time.perf_counter()
+                alone = plain.submit(_timed, task)
+                inside = client.submit(_timed, task, pure=False).result()
+                through_dask = time.perf_counter() - start
+                by_itself = alone.result()
+                ratios.append(through_dask / by_itself)
+                around.append((through_dask - inside) / inside)
+                plain_s += by_itself
+                dask_s += through_dask
     median, low, high, coverage = median_with_ci(ratios)
     return {"tasks": len(tasks), "runs_per_task": RUNS_PER_TASK, "pairs": len(ratios), "plain_s": plain_s,
             "dask_s": dask_s, "cost_per_run_pct": 100.0 * (median - 1.0),
@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run ({100 * tbt['ci_coverage']:.0f} % CI "
           f"{low:+.1f} to {high:+.1f} %; "
           f"target < 5 %), of which {tbt['around_runs_pct']:+.1f} % around the runs (scheduling, transfer): the median "
-          f"of {tbt['pairs']} pairs of the same task of {tbt['runs_per_task']} runs through Dask and in a plain process "
+          f"of {tbt['pairs']} pairs of the same task of {tbt['runs_per_task']} runs through Dask and in a plain process at "
+          f"the same time "
           f"(in whole campaigns one after the other: {out['campaign_dask_cost_per_run_pct']:+.1f} %)", file=sys.stdout)
     return 0
 

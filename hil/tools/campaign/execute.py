@@ -40,8 +40,8 @@ TAIL_ROUNDS = 2
 #: memory and system monitors poll psutil every 0.1 s and 0.5 s.  With the defaults a worker took 5-17 % more CPU
 #: for the same runs than a bare loop (its other threads 0.2-0.4 s per 6.5 s of runs), with these 0-5 %.  The
 #: event loop's health check ("tick") wakes it every 20 ms, and each wake takes the GIL from the running task: with
-#: it every second instead, the same tasks took +2.4 % and +2.4 % beside a plain process (medians of 36 pairs,
-#: hil.tools.bench.campaign's task_by_task), against +7.8 % and +14.2 % every 20 ms, interleaved; it only logs
+#: it every second instead, the same tasks took +2.4 % and +2.4 % beyond a plain process (medians of 36 pairs, one
+#: after the other), against +7.8 % and +14.2 % every 20 ms, interleaved; it only logs
 #: when the loop was blocked for seconds.  And the
 #: nanny starts each worker with MALLOC_TRIM_THRESHOLD_=65536 (glibc hands freed memory back to the system at
 #: once, for workers that hold large data): a run allocates and frees its 15,000-sample records, which then
