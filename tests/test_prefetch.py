@@ -109,3 +109,16 @@ def test_only_a_long_trace_is_read_in_a_second_process(tmp_path, monkeypatch):
     assert prefetch.worthwhile(small) == (len(os.sched_getaffinity(0)) >= 2)
     monkeypatch.setattr(prefetch.threading, "active_count", lambda: 2)  # a fork copies the calling thread only
     assert not prefetch.worthwhile(small)
+
+
+def test_whatever_the_frames_and_positions_the_second_process_hands_them_over_as_they_are():
+    """Fields and positions one value fills, numbers beyond an array's reach, a frame of a batch of its own."""
+    import can
+
+    def frames():
+        for i in range(prefetch.BATCH_FRAMES + 1):
+            yield can.Message(timestamp=1.5, arbitration_id=0x100 if i % 2 else 0x1FFFFFFF, is_extended_id=bool(i % 2),
+                              channel=None, data=bytes([i % 256]), is_rx=True), 7 if i < prefetch.BATCH_FRAMES else -1
+    stream = TraceStream(DATA / "lockstep_ardsc_case2.log")
+    got = [(_fields(m), p) for m, p in prefetch.prefetched(stream, frames())]
+    assert got == [(_fields(m), p) for m, p in frames()] and stream.count == prefetch.BATCH_FRAMES + 1

@@ -107,14 +107,14 @@ def _read(stream: TraceStream, frames: Iterator[tuple[can.Message, int]], send: 
                          msg.bitrate_switch, msg.error_state_indicator))
             positions.append(position)
             if len(rows) >= BATCH_FRAMES:
-                out("frames", (_columns(rows), _column(positions)))
+                out("frames", (_columns(rows), _packed(positions)))
                 rows, positions = [], []
         if rows:
-            out("frames", (_columns(rows), _column(positions)))
+            out("frames", (_columns(rows), _packed(positions)))
         out("end", (stream.problems, stream.counter))
     except TraceError as exc:
         if rows:
-            out("frames", (_columns(rows), _column(positions)))
+            out("frames", (_columns(rows), _packed(positions)))
         out("trace_error", (exc.path, exc.position, exc.reason, stream.problems, stream.counter))
     except BaseException as exc:  # noqa: BLE001 - whatever it is, the parent says it and stops
         out("failed", f"{type(exc).__name__}: {exc}")
@@ -129,12 +129,17 @@ def _columns(rows: list[tuple[Any, ...]]) -> list[Any]:
 
 def _column(values: Sequence[Any]) -> Sequence[Any]:
     """One field of a batch, as cheap to load as it can be sent without changing a value or its type: ``[value]``
-    where one value of one type fills it (the receiver repeats it), an array of doubles or of 64-bit unsigned ints
-    where it holds only floats or only such ints, else the values as they are."""
-    kinds = set(map(type, values))
+    where one value of one type fills it (the receiver repeats it), else :func:`_packed`."""
     first = values[0]
-    if len(values) > 1 and len(kinds) == 1 and values.count(first) == len(values):
+    if len(values) > 1 and values.count(first) == len(values) and len(set(map(type, values))) == 1:
         return [first]
+    return _packed(values)
+
+
+def _packed(values: Sequence[Any]) -> Sequence[Any]:
+    """``values`` as an array of doubles or of 64-bit unsigned ints where they are only floats or only such ints
+    (a batch's positions always come so: one per frame), else as they are."""
+    kinds = set(map(type, values))
     if kinds == {float}:
         return array("d", values)
     if kinds == {int} and 0 <= min(values) and max(values) < 1 << 64:
