@@ -27,11 +27,11 @@ from typing import Any
 
 from hil.jsonout import dumps
 from hil.tools.bench.paired import median_with_ci
-from hil.tools.campaign.execute import RUNS_PER_TASK, dask_client, run_campaign, run_inputs, warm_up
+from hil.tools.campaign.execute import RUNS_PER_TASK, dask_client, run_campaign, run_inputs, tasks_of, warm_up
 from hil.tools.campaign.run import RunInput, run_batch, run_one
 from hil.tools.campaign.spec import load_spec
 
-__all__ = ["main", "measure", "task_by_task"]
+__all__ = ["SCALING_CHUNK_RUNS", "main", "measure", "scaling_pairs", "task_by_task"]
 
 
 def _timed(runs: list[RunInput]) -> float:
@@ -77,6 +77,40 @@ def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
             "around_runs_pct": 100.0 * statistics.median(around)}
 
 
+#: runs per pair of :func:`scaling_pairs` (4 tasks of 16: a few seconds on one worker)
+SCALING_CHUNK_RUNS = 4 * RUNS_PER_TASK
+
+
+def scaling_pairs(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
+    """2 workers against 1 with this machine's drift cancelled as far as pairs can: on one local cluster of 2
+    workers, the same :data:`SCALING_CHUNK_RUNS` runs on one of its workers only (the tasks of a 1-worker
+    campaign) and right before or after on both (a 2-worker campaign's), which first in turn, ``repeats`` pairs
+    per chunk; the median over the pairs of the 1-worker time over the 2-worker time, with its interval
+    (:func:`hil.tools.bench.paired.median_with_ci`).  Pairs seconds apart, not whole campaigns minutes apart."""
+    from distributed import wait
+    chunks = [inputs[i:i + SCALING_CHUNK_RUNS]
+              for i in range(0, len(inputs) - SCALING_CHUNK_RUNS + 1, SCALING_CHUNK_RUNS)]
+    ratios: list[float] = []
+    with dask_client(2, None) as client:
+        client.run(warm_up, inputs[0])
+        one = sorted(client.scheduler_info()["workers"])[:1]
+
+        def timed(runs: list[RunInput], workers: int) -> float:
+            start = time.perf_counter()
+            wait(client.map(run_batch, tasks_of(runs, workers), pure=False,
+                            workers=one if workers == 1 else None))
+            return time.perf_counter() - start
+
+        for rep in range(repeats):
+            for k, chunk in enumerate(chunks):
+                first, second = (1, 2) if (k + rep) % 2 == 0 else (2, 1)
+                pair = {first: timed(chunk, first), second: timed(chunk, second)}
+                ratios.append(pair[1] / pair[2])
+    median, low, high, coverage = median_with_ci(ratios)
+    return {"pairs": len(ratios), "runs_per_pair": SCALING_CHUNK_RUNS, "speedup": median, "ci": [low, high],
+            "ci_coverage": coverage}
+
+
 def measure(spec_path: Path, runs: int, repeats: int = 3) -> dict[str, Any]:
     """Serial, 1 worker and 2 workers, ``repeats`` times in turn (this machine's speed drifts by up to 2x between
     minutes: a ratio of medians of interleaved runs is the figure to trust)."""
@@ -106,6 +140,7 @@ def measure(spec_path: Path, runs: int, repeats: int = 3) -> dict[str, Any]:
     out["speedup_2_over_1"] = statistics.median(a / b for a, b in zip(times["workers_1"], times["workers_2"]))
     out["campaign_dask_cost_per_run_pct"] = statistics.median(100.0 * (a - b) / b
                                                               for a, b in zip(times["workers_1"], times["serial"]))
+    out["scaling_pairs"] = scaling_pairs(inputs, repeats)
     out["task_by_task"] = task_by_task(inputs, repeats)
     out["dask_cost_per_run_pct"] = out["task_by_task"]["cost_per_run_pct"]
     return out
@@ -130,6 +165,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{out['workers_1']['runs_per_s']:.2f} runs/s, 2 workers {out['workers_2']['runs_per_s']:.2f} runs/s "
           f"({out['speedup_2_over_1']:.2f}x one worker, target >= 1.8x); cluster start-up "
           f"{out['workers_1']['startup_s']:.1f} / {out['workers_2']['startup_s']:.1f} s", file=sys.stdout)
+    sc = out["scaling_pairs"]
+    print(f"2 workers over 1, pair by pair: {sc['speedup']:.2f}x ({100 * sc['ci_coverage']:.0f} % CI "
+          f"{sc['ci'][0]:.2f}-{sc['ci'][1]:.2f}x; {sc['pairs']} pairs of {sc['runs_per_pair']} runs on one cluster, "
+          f"on one of its workers and on both, one right after the other; target >= 1.8x)", file=sys.stdout)
     tbt = out["task_by_task"]
     low, high = tbt["cost_per_run_ci_pct"]
     print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run ({100 * tbt['ci_coverage']:.0f} % CI "
