@@ -130,16 +130,18 @@ def _columns(rows: list[tuple[Any, ...]]) -> list[Any]:
 def _column(values: Sequence[Any]) -> Sequence[Any]:
     """One field of a batch, as cheap to load as it can be sent without changing a value or its type: ``[value]``
     where one value of one type fills it (the receiver repeats it), else :func:`_packed`."""
-    first = values[0]
-    if len(values) > 1 and values.count(first) == len(values) and len(set(map(type, values))) == 1:
+    first, kinds = values[0], set(map(type, values))
+    if len(values) > 1 and len(kinds) == 1 and values.count(first) == len(values):
         return [first]
-    return _packed(values)
+    return _packed(values, kinds)
 
 
-def _packed(values: Sequence[Any]) -> Sequence[Any]:
-    """``values`` as an array of doubles or of 64-bit unsigned ints where they are only floats or only such ints
-    (a batch's positions always come so: one per frame), else as they are."""
-    kinds = set(map(type, values))
+def _packed(values: Sequence[Any], kinds: set[type] | None = None) -> Sequence[Any]:
+    """``values`` (of the types ``kinds``, found here when not given) as an array of doubles or of 64-bit unsigned
+    ints where they are only floats or only such ints (a batch's positions always come so: one per frame), else
+    as they are."""
+    if kinds is None:
+        kinds = set(map(type, values))
     if kinds == {float}:
         return array("d", values)
     if kinds == {int} and 0 <= min(values) and max(values) < 1 << 64:

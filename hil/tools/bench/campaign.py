@@ -41,6 +41,11 @@ def _timed(runs: list[RunInput]) -> float:
     return time.perf_counter() - start
 
 
+def _whole_chunks(inputs: list[RunInput], size: int) -> list[list[RunInput]]:
+    """``inputs`` in consecutive chunks of ``size``, a shorter rest left out (every pair times the same work)."""
+    return [inputs[i:i + size] for i in range(0, len(inputs) - size + 1, size)]
+
+
 def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
     """Dask's cost per run with this machine's changes of speed cancelled: the same task (:data:`RUNS_PER_TASK`
     runs) at the same moment through a 1-worker local cluster (from submit until its rows are back here) and in a
@@ -51,7 +56,7 @@ def task_by_task(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
     confidence interval (:func:`hil.tools.bench.paired.median_with_ci`); of it, what the cluster adds around the
     runs (scheduling, transfer: the time from submit to result beyond the runs' own time in the worker), the rest
     being the runs themselves going slower in a worker."""
-    tasks = [inputs[i:i + RUNS_PER_TASK] for i in range(0, len(inputs) - RUNS_PER_TASK + 1, RUNS_PER_TASK)]
+    tasks = _whole_chunks(inputs, RUNS_PER_TASK)
     ratios: list[float] = []
     around: list[float] = []
     plain_s = dask_s = 0.0
@@ -88,8 +93,7 @@ def scaling_pairs(inputs: list[RunInput], repeats: int) -> dict[str, Any]:
     per chunk; the median over the pairs of the 1-worker time over the 2-worker time, with its interval
     (:func:`hil.tools.bench.paired.median_with_ci`).  Pairs seconds apart, not whole campaigns minutes apart."""
     from distributed import wait
-    chunks = [inputs[i:i + SCALING_CHUNK_RUNS]
-              for i in range(0, len(inputs) - SCALING_CHUNK_RUNS + 1, SCALING_CHUNK_RUNS)]
+    chunks = _whole_chunks(inputs, SCALING_CHUNK_RUNS)
     ratios: list[float] = []
     with dask_client(2, None) as client:
         client.run(warm_up, inputs[0])
@@ -172,11 +176,10 @@ def main(argv: list[str] | None = None) -> int:
     tbt = out["task_by_task"]
     low, high = tbt["cost_per_run_ci_pct"]
     print(f"Dask's cost per run {out['dask_cost_per_run_pct']:+.1f} % of a run ({100 * tbt['ci_coverage']:.0f} % CI "
-          f"{low:+.1f} to {high:+.1f} %; "
-          f"target < 5 %), of which {tbt['around_runs_pct']:+.1f} % around the runs (scheduling, transfer): the median "
-          f"of {tbt['pairs']} pairs of the same task of {tbt['runs_per_task']} runs through Dask and in a plain process at "
-          f"the same time "
-          f"(in whole campaigns one after the other: {out['campaign_dask_cost_per_run_pct']:+.1f} %)", file=sys.stdout)
+          f"{low:+.1f} to {high:+.1f} %; target < 5 %), of which {tbt['around_runs_pct']:+.1f} % around the runs "
+          f"(scheduling, transfer): the median of {tbt['pairs']} pairs of the same task of {tbt['runs_per_task']} "
+          f"runs through Dask and in a plain process at the same time (in whole campaigns one after the other: "
+          f"{out['campaign_dask_cost_per_run_pct']:+.1f} %)", file=sys.stdout)
     return 0
 
 

@@ -36,8 +36,8 @@ import can
 from hil.daemon.build import build_daemon, daemon_config
 from hil.daemon.core import DaemonCore
 from hil.jsonout import dumps
-from hil.tools.bench.paired import median_with_ci
 from hil.resources import DEFAULT_DAEMON_CONFIG, DEFAULT_EMULATOR_CONFIG
+from hil.tools.bench.paired import median_with_ci
 from hil.trace.recorder import TraceRecorder, daemon_run_meta, write_meta
 
 __all__ = ["DirectBus", "measure", "synthesize"]

@@ -41,13 +41,12 @@ TAIL_ROUNDS = 2
 #: for the same runs than a bare loop (its other threads 0.2-0.4 s per 6.5 s of runs), with these 0-5 %.  The
 #: event loop's health check ("tick") wakes it every 20 ms, and each wake takes the GIL from the running task: with
 #: it every second instead, the same tasks took +2.4 % and +2.4 % beyond a plain process (medians of 36 pairs, one
-#: after the other), against +7.8 % and +14.2 % every 20 ms, interleaved; it only logs
-#: when the loop was blocked for seconds.  And the
-#: nanny starts each worker with MALLOC_TRIM_THRESHOLD_=65536 (glibc hands freed memory back to the system at
-#: once, for workers that hold large data): a run allocates and frees its 15,000-sample records, which then
-#: fault back in page by page - the same runs in a plain process with it set took 4-13 % longer, in interleaved
-#: probes (the sum of each task's fastest of 2-3).  Workers of a cluster of your own take the same from a Dask
-#: config file (hil campaign --help)
+#: after the other), against +7.8 % and +14.2 % every 20 ms, interleaved; it only logs when the loop was blocked
+#: for seconds.  And the nanny starts each worker with MALLOC_TRIM_THRESHOLD_=65536 (glibc hands freed memory
+#: back to the system at once, for workers that hold large data): a run allocates and frees its 15,000-sample
+#: records, which then fault back in page by page - the same runs in a plain process with it set took 4-13 %
+#: longer, in interleaved probes (the sum of each task's fastest of 2-3).  Workers of a cluster of your own take
+#: the same from a Dask config file (hil campaign --help)
 QUIET_WORKERS = {"distributed.worker.profile.enabled": False, "distributed.worker.memory.monitor-interval": "1s",
                  "distributed.admin.system-monitor.interval": "5s", "distributed.admin.tick.interval": "1s",
                  "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}  # None: not set at all
