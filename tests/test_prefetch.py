@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from itertools import chain, islice
 from pathlib import Path
 
 import pytest
@@ -31,7 +32,7 @@ def _counted(counts: FrameCounts) -> tuple:
 def _read(path: Path, in_child: bool) -> tuple[list, list[str], int, int | None, str | None, tuple]:
     stream = TraceStream(path)
     stream.counter = FrameCounts({(0x100, False)})
-    frames = prefetch.prefetched(stream, stream._frames()) if in_child else iter(stream)
+    frames = chain.from_iterable(prefetch.prefetched(stream, stream._frames())) if in_child else iter(stream)
     got, error = [], None
     try:
         got = [(_fields(m), p) for m, p in frames]
@@ -91,11 +92,11 @@ def test_read_in_a_second_process_is_what_reading_here_gives(tmp_path, name):
 
 def test_a_reading_stopped_early_ends_its_process():
     stream = TraceStream(DATA / "lockstep_ardsc_case2.log")
-    frames = prefetch.prefetched(stream, stream._frames())
-    first = [next(frames) for _ in range(10)]
+    batches = prefetch.prefetched(stream, stream._frames())
+    first = list(islice(next(batches), 10))
     children = {p.pid for p in __import__("multiprocessing").active_children()}
     assert children, "the reading runs in a child process"
-    frames.close()
+    batches.close()
     assert not {p.pid for p in __import__("multiprocessing").active_children()} & children
     assert [p for _, p in first] == list(range(1, 11))
 
@@ -120,5 +121,5 @@ def test_whatever_the_frames_and_positions_the_second_process_hands_them_over_as
             yield can.Message(timestamp=1.5, arbitration_id=0x100 if i % 2 else 0x1FFFFFFF, is_extended_id=bool(i % 2),
                               channel=None, data=bytes([i % 256]), is_rx=True), 7 if i < prefetch.BATCH_FRAMES else -1
     stream = TraceStream(DATA / "lockstep_ardsc_case2.log")
-    got = [(_fields(m), p) for m, p in prefetch.prefetched(stream, frames())]
+    got = [(_fields(m), p) for m, p in chain.from_iterable(prefetch.prefetched(stream, frames()))]
     assert got == [(_fields(m), p) for m, p in frames()] and stream.count == prefetch.BATCH_FRAMES + 1

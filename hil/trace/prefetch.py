@@ -21,7 +21,7 @@ import os
 import pickle
 import threading
 from array import array
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from itertools import repeat
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -52,9 +52,11 @@ def worthwhile(path: Path) -> bool:
         "fork" in multiprocessing.get_all_start_methods()
 
 
-def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -> Iterator[tuple[can.Message, int]]:
-    """``frames`` (the in-process reading of ``stream``) run in a forked child; what it yields, yielded here,
-    with ``stream``'s count, last position, problems and counter kept as the reading in this process keeps them."""
+def prefetched(stream: TraceStream,
+               frames: Iterator[tuple[can.Message, int]]) -> Iterator[Iterable[tuple[can.Message, int]]]:
+    """``frames`` (the in-process reading of ``stream``) run in a forked child; what it yields, yielded here in
+    the batches it came in (:meth:`TraceStream.batches`), with ``stream``'s count, last position, problems and
+    counter kept as the reading in this process keeps them."""
     ctx = multiprocessing.get_context("fork")
     receive, send = ctx.Pipe(duplex=False)
     child = ctx.Process(target=_read, args=(stream, frames, send), name=f"read {stream.path.name}", daemon=True)
@@ -67,7 +69,7 @@ def prefetched(stream: TraceStream, frames: Iterator[tuple[can.Message, int]]) -
             if kind == "frames":
                 columns, positions = payload
                 n = len(positions)
-                yield from zip(map(message, *(c if len(c) == n else repeat(c[0], n) for c in columns)), positions)
+                yield zip(map(message, *(c if len(c) == n else repeat(c[0], n) for c in columns)), positions)
                 stream.count += n  # by batch: the counts are read once the reading is over
                 stream.last_position = positions[-1]
             elif kind == "end":

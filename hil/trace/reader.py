@@ -33,11 +33,12 @@ Timestamps that repeat or run backwards within one direction are counted
 from __future__ import annotations
 
 import gzip
+import itertools
 import json
 import logging
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,12 +171,19 @@ class TraceStream:
     def __iter__(self) -> Iterator[tuple[can.Message, int]]:
         """Raises :class:`TraceError` when nothing can be read (missing file, wrong format, an empty trace when
         ``require_frames``); damage after the first frames is reported in :attr:`problems` instead."""
+        return itertools.chain.from_iterable(self.batches())
+
+    def batches(self) -> Iterator[Iterable[tuple[can.Message, int]]]:
+        """The frames as :meth:`__iter__` gives them, in batches of up to :data:`hil.trace.prefetch.BATCH_FRAMES`
+        (a loop over a long trace pays the hand-over from one iterator to the next once a batch, not a frame);
+        the reading runs ahead of its consumer by up to a batch, so :attr:`count` and :attr:`problems` may too."""
         if self._started:
             raise RuntimeError(f"{self.path}: a TraceStream is read once")
         self._started = True
         if prefetch.worthwhile(self.path):  # a long trace: parsed in a second process (hil.trace.prefetch)
             return prefetch.prefetched(self, self._frames())
-        return self._frames()
+        frames = self._frames()
+        return iter(lambda: list(itertools.islice(frames, prefetch.BATCH_FRAMES)), [])
 
     def _frames(self) -> Iterator[tuple[can.Message, int]]:
         path, suffix, counter = self.path, self.suffix, self.counter

@@ -48,7 +48,7 @@ import gc
 import heapq
 import itertools
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -58,6 +58,7 @@ import can
 from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon
 from hil.trace.matching import CommandMatch, Computed, Recorded
+from hil.trace.prefetch import BATCH_FRAMES
 from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream
 from hil.trace.settings import ReplaySettings
 from hil.trace.tally import FrameCounts, FrameTally
@@ -72,7 +73,8 @@ GAP_TICKS = 2
 
 # -------------------------------------------------------------- which frames
 
-#: frames read ahead of a streamed trace to tell who recorded it (its view) before the first is replayed
+#: frames read ahead of a streamed trace to tell who recorded it (its view) before the first is replayed (in whole
+#: batches of the reading, TraceStream.batches: this many or a batch more)
 LOOKAHEAD_FRAMES = 10_000
 
 
@@ -88,7 +90,7 @@ def _key(m: can.Message) -> tuple[int, bool]:
 
 def view_of(frames: Sequence[can.Message], has_direction: bool, core: DaemonCore) -> str:
     """The view of a trace (see the module doc) from ``frames``: all of an in-memory trace, the first
-    LOOKAHEAD_FRAMES of a stream."""
+    LOOKAHEAD_FRAMES or so of a stream."""
     cmd_id, status_id = controller_keys(core)
     ctrl = {cmd_id, status_id}
     if has_direction:
@@ -159,7 +161,8 @@ class ReplayObserver(Protocol):
         """Recorded command k and computed command k were compared."""
 
 
-#: frames between two collections of cyclic garbage while a replay runs (see :func:`_cyclic_gc_paused`)
+#: frames between two collections of cyclic garbage while a replay runs (see :func:`_cyclic_gc_paused`; at the end of
+#: the batch of frames that reaches them)
 GC_EVERY_FRAMES = 1 << 16
 
 
@@ -202,19 +205,25 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         observer.begin(core)
     codec = core.codec
     counts = FrameCounts({k for k in controller_keys(core) if k is not None})
-    frames_in: Iterator[tuple[can.Message, int]]
+    batches: Iterable[Iterable[tuple[can.Message, int]]]
     if isinstance(source, Trace):
         ahead, has_direction = source.frames, source.has_direction
-        for msg, position in zip(source.frames, source.positions):
+        frames, positions = source.frames, source.positions
+        for msg, position in zip(frames, positions):
             counts.add(msg, position)
-        frames_in = zip(source.frames, source.positions)
+        batches = (zip(frames[k:k + BATCH_FRAMES], positions[k:k + BATCH_FRAMES])
+                   for k in range(0, len(frames), BATCH_FRAMES))
     else:
         source.counter = counts  # counted as it is read (in the reading process of a long trace)
-        frames_in = iter(source)
-        buffered = list(itertools.islice(frames_in, LOOKAHEAD_FRAMES))
-        ahead = [m for m, _ in buffered]
+        rest = source.batches()
+        buffered: list[list[tuple[can.Message, int]]] = []  # whole batches, LOOKAHEAD_FRAMES frames or more
+        for batch in rest:
+            buffered.append(list(batch))
+            if sum(map(len, buffered)) >= LOOKAHEAD_FRAMES:
+                break
+        ahead = [m for batch in buffered for m, _ in batch]
         has_direction = source.suffix in DIRECTION_FORMATS and any(not m.is_rx for m in ahead)
-        frames_in = itertools.chain(buffered, frames_in)
+        batches = itertools.chain(buffered, rest)
     view = view_of(ahead, has_direction, core)
     is_received = received_by_daemon(view, core)
     unit = source.position_unit
@@ -327,57 +336,60 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
 
     on_frame = observer.frame if observer is not None else None
     daemon_view = view == "daemon"  # the frame's own direction: no call
-    for i, (msg, position) in enumerate(frames_in):
-        if not i % GC_EVERY_FRAMES:
+    i, next_collection = -1, GC_EVERY_FRAMES
+    for batch in batches:
+        if i >= next_collection:
             gc.collect()
-        rx = msg.is_rx if daemon_view else is_received(msg)
-        if on_frame is not None:
-            on_frame(msg, rx)
-        if keep:
-            run.received.append(rx)
-        now, key = msg.timestamp, (msg.arbitration_id, bool(msg.is_extended_id))
-        if not rx:
-            if key == cmd_key and not msg.is_error_frame:
-                if held:
-                    release(False)
-                if watchdog_sends and not answered[0]:
-                    # no received frame since the command before was answered (none came, or only frames that
-                    # trigger nothing, such as the valve's status): no control step sent this one, the live runner's
-                    # receive timeout woke on_tick, which did (a latched fault's zero, one a period): the watchdog
-                    # runs when it ran, not on a grid, and a period after the last command at the earliest (the
-                    # live daemon's own clock said so; a loaded recorder may stamp two frames closer together).
-                    # The live daemon sent it, so it had not finished, whatever the recorded clock says of a run
-                    # that ends on the wall clock
-                    sent = core.output.time_s
-                    # a microsecond beyond the period: epoch timestamps are floats 0.24 us apart, so sent + period
-                    # minus sent may come out below the period and on_tick would not send
-                    when = now if sent is None or now - sent >= core.period_s else sent + core.period_s + 1e-6
-                    emit(core.on_tick(when), when, None, None, "tick", False)
-                    next_tick = when + tick
-                answered[0] = False
-                match.recorded_frame(msg.data, i, position, now)
-                if keep:
-                    run.recorded.append(i)
-                if timer:
-                    heapq.heappush(deadlines, now)
-            if now > seen:
-                seen = now
-            continue
-        if core.finished and not held:
-            run.frames_after_finish += 1  # the live loop stopped here too
-            continue
-        if key not in passes and not msg.is_error_frame:
-            run.filtered += 1  # the live daemon's receive filters drop it before it reaches the process
-            if now > seen:
-                seen = now
-            continue
-        encoder = drain_check and key == enc_key and not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd)
-        if encoder and held:
-            release(True)
-        if encoder or held:
-            held.append((i, msg, position))
-            continue
-        feed(i, msg, position, True)
+            next_collection = i + GC_EVERY_FRAMES
+        for i, (msg, position) in enumerate(batch, i + 1):
+            rx = msg.is_rx if daemon_view else is_received(msg)
+            if on_frame is not None:
+                on_frame(msg, rx)
+            if keep:
+                run.received.append(rx)
+            now, key = msg.timestamp, (msg.arbitration_id, bool(msg.is_extended_id))
+            if not rx:
+                if key == cmd_key and not msg.is_error_frame:
+                    if held:
+                        release(False)
+                    if watchdog_sends and not answered[0]:
+                        # no received frame since the command before was answered (none came, or only frames that
+                        # trigger nothing, such as the valve's status): no control step sent this one, the live runner's
+                        # receive timeout woke on_tick, which did (a latched fault's zero, one a period): the watchdog
+                        # runs when it ran, not on a grid, and a period after the last command at the earliest (the
+                        # live daemon's own clock said so; a loaded recorder may stamp two frames closer together).
+                        # The live daemon sent it, so it had not finished, whatever the recorded clock says of a run
+                        # that ends on the wall clock
+                        sent = core.output.time_s
+                        # a microsecond beyond the period: epoch timestamps are floats 0.24 us apart, so sent + period
+                        # minus sent may come out below the period and on_tick would not send
+                        when = now if sent is None or now - sent >= core.period_s else sent + core.period_s + 1e-6
+                        emit(core.on_tick(when), when, None, None, "tick", False)
+                        next_tick = when + tick
+                    answered[0] = False
+                    match.recorded_frame(msg.data, i, position, now)
+                    if keep:
+                        run.recorded.append(i)
+                    if timer:
+                        heapq.heappush(deadlines, now)
+                if now > seen:
+                    seen = now
+                continue
+            if core.finished and not held:
+                run.frames_after_finish += 1  # the live loop stopped here too
+                continue
+            if key not in passes and not msg.is_error_frame:
+                run.filtered += 1  # the live daemon's receive filters drop it before it reaches the process
+                if now > seen:
+                    seen = now
+                continue
+            encoder = drain_check and key == enc_key and not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd)
+            if encoder and held:
+                release(True)
+            if encoder or held:
+                held.append((i, msg, position))
+                continue
+            feed(i, msg, position, True)
     if held:
         release(False)
     # the stream's counts: these, or the reading process's, handed back whole at the end (hil.trace.prefetch)
