@@ -17,7 +17,8 @@ from typing import Any
 
 from hil.daemon.core import DaemonCore
 
-__all__ = ["MAX_WAITING", "CommandMatch", "Computed", "Recorded", "commands_equal_within", "decoded_command"]
+__all__ = ["MAX_WAITING", "CommandMatch", "Computed", "ComputedFields", "Recorded", "commands_equal_within",
+           "decoded_command"]
 
 
 @dataclass(slots=True)
@@ -30,6 +31,10 @@ class Computed:
     trigger_position: int | None   # where that frame is in the file (its line or frame number)
     source: str                    # "frame", "tick", "deadline", "shutdown"
     t_control_s: float | None      # reference time of its control step, when active
+
+
+#: a Computed's fields in its order, as a command waits in CommandMatch (a Computed is built only where one is needed)
+ComputedFields = tuple[bytes, float, int | None, int | None, str, float | None]
 
 
 @dataclass(slots=True)
@@ -86,12 +91,12 @@ class CommandMatch:
         self.first: dict[str, Any] | None = None
         self.sha256 = hashlib.sha256()  # of every computed payload, in order (a run's commands_sha256)
         self._recorded: deque[Recorded] = deque()
-        self._computed: deque[Computed] = deque()
+        self._computed: deque[ComputedFields] = deque()
 
     def recorded(self, r: Recorded) -> None:
         self.n_recorded += 1
         if self._computed:
-            self._pair(r, self._computed.popleft())
+            self._pair(r, Computed(*self._computed.popleft()))
         else:
             self._recorded.append(r)
             if self.max_waiting is not None and len(self._recorded) > self.max_waiting:
@@ -101,7 +106,7 @@ class CommandMatch:
         """:meth:`recorded` of a frame's fields: its Recorded is built only where one is needed (it waits, an
         observer is told of it, or it differs), as a streamed replay pairs nearly every command as it comes, equal."""
         waiting = self._computed
-        if waiting and self.on_pair is None and waiting[0].data == data:
+        if waiting and self.on_pair is None and waiting[0][0] == data:
             waiting.popleft()
             self.n_recorded += 1
             self.compared += 1
@@ -111,15 +116,22 @@ class CommandMatch:
     def computed(self, c: Computed, retransmitted: bool = False) -> None:
         """Command ``c`` of the core; ``retransmitted``: a lock-step answer sent again (compared, as the trace
         holds it too, but hashed once, as the live runner hashes it)."""
+        self.computed_fields((c.data, c.time_s, c.trigger_index, c.trigger_position, c.source, c.t_control_s),
+                             retransmitted)
+
+    def computed_fields(self, fields: ComputedFields, retransmitted: bool = False) -> None:
+        """:meth:`computed` of a command's fields: its Computed is built only where one is needed (a recorded
+        command waits for it, or it is given up on), as in a streamed replay nearly every command waits for its
+        recorded twin, which comes next and is equal (:meth:`recorded_frame`)."""
         self.n_computed += 1
         if not retransmitted:
-            self.sha256.update(c.data)
+            self.sha256.update(fields[0])
         if self._recorded:
-            self._pair(self._recorded.popleft(), c)
+            self._pair(self._recorded.popleft(), Computed(*fields))
         else:
-            self._computed.append(c)
+            self._computed.append(fields)
             if self.max_waiting is not None and len(self._computed) > self.max_waiting:
-                self._give_up(None, self._computed.popleft())
+                self._give_up(None, Computed(*self._computed.popleft()))
 
     def _give_up(self, r: Recorded | None, c: Computed | None) -> None:
         """A command the other side has had no answer to for max_waiting commands: a mismatch now, so that a
@@ -149,7 +161,7 @@ class CommandMatch:
             self._mismatch(k, r, None)
             k += 1
         for c in self._computed:
-            self._mismatch(k, None, c)
+            self._mismatch(k, None, Computed(*c))
             k += 1
         self._recorded.clear()
         self._computed.clear()

@@ -271,13 +271,13 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
     def emit(cmd: can.Message | None, now: float, index: int | None, position: int | None, source_: str,
              grew: bool) -> None:
         if cmd is not None:
-            c = Computed(bytes(cmd.data), now, index, position, source_, core.last_t_s if grew else None)
+            fields = (bytes(cmd.data), now, index, position, source_, core.last_t_s if grew else None)
             again = cmd is core.retransmitted
             if again:
                 core.retransmitted = None
-            match.computed(c, again)
+            match.computed_fields(fields, again)
             if keep:
-                run.computed.append(c)
+                run.computed.append(Computed(*fields))
 
     def feed(i: int, msg: can.Message, position: int, transmit: bool) -> None:
         """One received frame the live filters pass: the watchdog up to it, the timer's deadlines, the frame."""
