@@ -13,7 +13,7 @@ semantics and the thread rules: docs/codec.md.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import can
 import cantools
@@ -241,6 +241,11 @@ class Codec:
         except KeyError:
             m = self._msg(name)  # raises the KeyError that names the DBC file
         return m.encode(signals)
+
+    def encoder(self, name: str) -> Callable[[Mapping[str, float]], can.Message]:
+        """:meth:`encode` of message ``name`` without its look-up, for a sender of one message every period
+        (the daemon's command); KeyError naming the DBC file for an unknown message."""
+        return self._msg(name).encode
 
     # --------------------------------------------------------------- decode
 

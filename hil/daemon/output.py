@@ -19,6 +19,7 @@ class CommandOutput:
     def __init__(self, binding: SignalBinding, codec: Codec, u_window_V: list[float]) -> None:
         self._binding, self._codec = binding, codec
         self.message = binding.command_message
+        self._encode = codec.encoder(self.message)
         self._command = binding.valve_V
         self._enable, self._echo = binding.enable, binding.encoder_counter_echo
         self._values: dict[str, float] = {k: 0.0 for k in (binding.valve_V.signal, self._enable, self._echo) if k}
@@ -47,7 +48,7 @@ class CommandOutput:
             values[self._enable] = 1 if active else 0
         if self._echo is not None:
             values[self._echo] = counter or 0
-        self.last = self._codec.encode(self.message, values)
+        self.last = self._encode(values)
         return self.last
 
     def status(self, lifecycle: Lifecycle, error_m: float, overruns: int) -> can.Message | None:
