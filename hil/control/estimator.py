@@ -122,8 +122,9 @@ class VelocityEstimator:
     def _predicted(self, periods: int) -> tuple[float, float]:
         xp, vp, force = self.x_m, self.v_m_s, self._force_N
         a01, a11, bx, bv = self._a01, self._a11, self._bx, self._bv
-        for _ in range(periods):
+        while periods > 0:  # nearly always once: cheaper than building a range
             xp, vp = xp + a01 * vp + bx * force, a11 * vp + bv * force
+            periods -= 1
         return xp, vp
 
     def predicted_m(self, periods: int) -> float:
