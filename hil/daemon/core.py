@@ -410,16 +410,17 @@ class DaemonCore:
                 if self.frame_waiting is not None and self.frame_waiting():
                     return None
                 self.fault(now_s, *reason)
+        if self.lifecycle.state is not State.FAULT:
+            return None
         encoder_silent = self.encoder_time_s is None or now_s - self.encoder_time_s > self.stale_s
-        if self.lifecycle.state is State.FAULT:
-            if self.duration_s is not None and (encoder_silent or self.reference is None):
-                # no closed-loop samples to count: a run of duration_s ends on the wall clock
-                self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
-            sent_s = self.output.time_s
-            if self.output.enabled:  # latched between control steps (a rejected frame, a status): zero now
-                return self.command_frame(0.0, now_s)
-            if encoder_silent and (sent_s is None or now_s - sent_s >= self.period_s):
-                return self.command_frame(0.0, now_s)
+        if self.duration_s is not None and (encoder_silent or self.reference is None):
+            # no closed-loop samples to count: a run of duration_s ends on the wall clock
+            self._run_over(now_s - (self.start_s if self.active_since_s is None else self.active_since_s))
+        sent_s = self.output.time_s
+        if self.output.enabled:  # latched between control steps (a rejected frame, a status): zero now
+            return self.command_frame(0.0, now_s)
+        if encoder_silent and (sent_s is None or now_s - sent_s >= self.period_s):
+            return self.command_frame(0.0, now_s)
         return None
 
     def next_tick_s(self, now_s: float) -> float:
