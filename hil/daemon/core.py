@@ -218,9 +218,11 @@ class DaemonCore:
         encoder's is answered with the command frame of that instant again, the same frame (its alive counter
         too: a retransmission, which the emulator takes once; :attr:`retransmitted` is that frame)."""
         payloads = self._last_payload
+        numbered = False  # lock-step, a sensor frame with a counter: its payload is kept (the next one may repeat it)
         if payloads is not None:
             key = (msg.arbitration_id, bool(msg.is_extended_id))
-            if not msg.is_error_frame and key in self._numbered_keys and payloads.get(key) == msg.data:
+            numbered = not msg.is_error_frame and key in self._numbered_keys
+            if numbered and payloads.get(key) == msg.data:
                 self.lockstep_repeats += 1
                 last = self.output.last
                 if key != self._encoder_key or not transmit or last is None:
@@ -235,7 +237,7 @@ class DaemonCore:
                         and key == self._encoder_key:
                     return self._answer_rejected(msg, now_s)
             return None
-        if payloads is not None and key in self._numbered_keys:
+        if numbered:
             payloads[key] = msg.data
         name, sig = decoded
         if name in self._health and self.lifecycle.state in WATCHED:
