@@ -173,6 +173,19 @@ def test_encode_unknown_signal_and_message(codec):
         codec.encode("NoSuchMessage", {})
 
 
+def test_a_message_encoder_is_encode_of_that_message(codec):
+    """Codec.encoder(name): the same frames as encode(name, ...), on the same alive counter."""
+    encode = codec.encoder("ValveCommand")
+    values = {"SpoolCommand": -2.5, "Enable": 1, "EncoderCounterEcho": 9}
+    twin = Codec(DBC)
+    frames = [encode(values) if k % 2 else codec.encode("ValveCommand", values) for k in range(4)]
+    assert [m.data for m in frames] == [twin.encode("ValveCommand", values).data for _ in range(4)]
+    with pytest.raises(ValueError, match="SpoolComand"):
+        encode({"SpoolComand": 1.0})
+    with pytest.raises(KeyError, match="NoSuchMessage.*not in"):
+        codec.encoder("NoSuchMessage")
+
+
 def test_encode_builds_what_the_message_constructor_builds(codec):
     """Every slot of the frame as ``can.Message(...)`` sets it, and a new object (and buffer) per call."""
     a = codec.encode("ValveCommand", {"SpoolCommand": 1.5, "Enable": 1})

@@ -123,3 +123,15 @@ def test_whatever_the_frames_and_positions_the_second_process_hands_them_over_as
     stream = TraceStream(DATA / "lockstep_ardsc_case2.log")
     got = [(_fields(m), p) for m, p in chain.from_iterable(prefetch.prefetched(stream, frames()))]
     assert got == [(_fields(m), p) for m, p in frames()] and stream.count == prefetch.BATCH_FRAMES + 1
+
+
+def test_a_stream_comes_in_batches_of_at_most_batch_frames_and_is_read_once():
+    """TraceStream.batches (what a replay loops over) holds the frames iterating gives, in order."""
+    path = DATA / "lockstep_ardsc_case2.log"
+    batches = [list(b) for b in TraceStream(path).batches()]
+    assert len(batches) > 1 and all(0 < len(b) <= prefetch.BATCH_FRAMES for b in batches)
+    assert [(_fields(m), p) for b in batches for m, p in b] == [(_fields(m), p) for m, p in TraceStream(path)]
+    stream = TraceStream(path)
+    list(stream)
+    with pytest.raises(RuntimeError, match="read once"):
+        stream.batches()
