@@ -217,21 +217,19 @@ class DaemonCore:
         (no step, no repeat rejection; a frame without a counter may repeat its payload and is taken); the
         encoder's is answered with the command frame of that instant again, the same frame (its alive counter
         too: a retransmission, which the emulator takes once; :attr:`retransmitted` is that frame)."""
-        payloads = self._last_payload
-        numbered = False  # lock-step, a sensor frame with a counter: its payload is kept (the next one may repeat it)
-        if payloads is not None:
-            key = (msg.arbitration_id, bool(msg.is_extended_id))
-            numbered = not msg.is_error_frame and key in self._numbered_keys
-            if numbered and payloads.get(key) == msg.data:
-                self.lockstep_repeats += 1
-                last = self.output.last
-                if key != self._encoder_key or not transmit or last is None:
-                    return None
-                self.retransmitted = last
-                return last
+        payloads, key = self._last_payload, (msg.arbitration_id, bool(msg.is_extended_id))
+        # lock-step, a sensor frame with a counter: its payload is kept (the next one may repeat it)
+        numbered = payloads is not None and not msg.is_error_frame and key in self._numbered_keys
+        if numbered and payloads.get(key) == msg.data:
+            self.lockstep_repeats += 1
+            last = self.output.last
+            if key != self._encoder_key or not transmit or last is None:
+                return None
+            self.retransmitted = last
+            return last
         decoded = self.codec.decode(msg)
         if decoded is None:
-            if not msg.is_error_frame and (msg.arbitration_id, bool(msg.is_extended_id)) in self.sensor_keys:
+            if not msg.is_error_frame and key in self.sensor_keys:
                 self._e2e_reject(now_s)
                 if payloads is not None and transmit and self.lifecycle.state is State.FAULT \
                         and key == self._encoder_key:
