@@ -22,7 +22,7 @@ import pickle
 import threading
 from array import array
 from collections.abc import Iterable, Iterator, Sequence
-from itertools import repeat
+from itertools import islice, repeat
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,12 +34,18 @@ from hil.errors import TraceError
 if TYPE_CHECKING:
     from hil.trace.reader import TraceStream
 
-__all__ = ["BATCH_FRAMES", "PREFETCH_MIN_BYTES", "prefetched", "worthwhile"]
+__all__ = ["BATCH_FRAMES", "PREFETCH_MIN_BYTES", "in_batches", "prefetched", "worthwhile"]
 
 #: smaller files are read in this process (a fork and its pipe cost a few ms; ~100,000 candump lines)
 PREFETCH_MIN_BYTES = 4 << 20
 #: frames handed over at once (about 220 KB pickled for candump frames)
 BATCH_FRAMES = 4096
+
+
+def in_batches(frames: Iterable[tuple[can.Message, int]]) -> Iterator[list[tuple[can.Message, int]]]:
+    """``frames`` in lists of up to BATCH_FRAMES, as a reading here hands them over (TraceStream.batches)."""
+    frames = iter(frames)
+    return iter(lambda: list(islice(frames, BATCH_FRAMES)), [])
 
 
 def worthwhile(path: Path) -> bool:

@@ -182,8 +182,7 @@ class TraceStream:
         self._started = True
         if prefetch.worthwhile(self.path):  # a long trace: parsed in a second process (hil.trace.prefetch)
             return prefetch.prefetched(self, self._frames())
-        frames = self._frames()
-        return iter(lambda: list(itertools.islice(frames, prefetch.BATCH_FRAMES)), [])
+        return prefetch.in_batches(self._frames())
 
     def _frames(self) -> Iterator[tuple[can.Message, int]]:
         path, suffix, counter = self.path, self.suffix, self.counter

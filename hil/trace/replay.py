@@ -58,7 +58,7 @@ import can
 from hil.daemon.core import DaemonCore
 from hil.daemon.build import build_daemon
 from hil.trace.matching import CommandMatch, Computed, Recorded
-from hil.trace.prefetch import BATCH_FRAMES
+from hil.trace.prefetch import in_batches
 from hil.trace.reader import DIRECTION_FORMATS, Trace, TraceStream
 from hil.trace.settings import ReplaySettings
 from hil.trace.tally import FrameCounts, FrameTally
@@ -211,8 +211,7 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
         frames, positions = source.frames, source.positions
         for msg, position in zip(frames, positions):
             counts.add(msg, position)
-        batches = (zip(frames[k:k + BATCH_FRAMES], positions[k:k + BATCH_FRAMES])
-                   for k in range(0, len(frames), BATCH_FRAMES))
+        batches = in_batches(zip(frames, positions))
     else:
         source.counter = counts  # counted as it is read (in the reading process of a long trace)
         rest = source.batches()
