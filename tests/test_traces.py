@@ -588,6 +588,21 @@ def test_a_real_time_recording_replays_bit_exact_through_a_stop_or_a_dead_emulat
     print(f"{event}: live faults {live['faults']}, replay gaps {out['gaps']}")
 
 
+def test_a_machine_stop_ended_by_the_daemons_own_status_frame_is_a_gap():
+    """tests/data/realtime/machine_stop.log: that test's recording of a 150 ms stop, one in which the first frame
+    recorded after it is the status frame the daemon sent as it woke, stamped after the sensor frames that had
+    waited in its socket (recorded after it).  The gap ends at that frame: the replay found it only at a received
+    frame, ran the watchdog through the silence and latched stale_encoder, 2,192 commands off, where the live
+    daemon found the frames waiting and went on (to a tracking error at 0.878 s)."""
+    path = DATA / "realtime" / "machine_stop.log"
+    live = read_meta(path)["result"]
+    out = replay_file(path)
+    assert live["frames"]["sent"]["ValveCommand"] == 2866
+    assert (out["mismatches"], out["commands_compared"]) == (0, 2866)
+    assert out["gaps"]["count"] == 1 and 0.15 < out["gaps"]["skipped_s"] < 0.16
+    assert [f["code"] for f in out["faults"]] == [f["code"] for f in live["faults"]] == ["tracking_error"]
+
+
 @pytest.mark.netns
 def test_plant_emulator_records_its_side(tmp_path):
     require_private_netns()

@@ -278,6 +278,30 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             if keep:
                 run.computed.append(Computed(*fields))
 
+    def watch_to(now: float) -> None:
+        """The watchdog from ``next_tick`` up to a frame at ``now``: the runner's receive timeout wakes on_tick
+        while nothing arrives, but not beyond the horizon of the latest frame: the clock jumps to this one."""
+        nonlocal next_tick
+        end = min(now, seen + horizon)
+        while next_tick < end and not core.finished:
+            emit(core.on_tick(next_tick), next_tick, None, None, "tick", False)
+            next_tick += tick
+        if next_tick < now:
+            if now - seen > core.stale_s:  # a silence no live watchdog sat through: a gap in the recording
+                run.gaps += 1
+                run.gap_s += now - next_tick
+                resumed[0] = now
+            next_tick += math.ceil((now - next_tick) / tick) * tick
+
+    def silence_ended(now: float) -> None:
+        """A frame the daemon sent, other than a command, after a silence of every frame beyond the stale timeout
+        ends a gap as a received one does: the daemon sends its status while it runs, so the machine stopped
+        (after a stop, the daemon's status as it woke may be recorded before the frames that waited in its
+        socket, and stamped after them).  A sent command there is the watchdog's zero (see below); a frame the
+        live filters drop tells nothing of the daemon (a stray timestamp ahead must not run its watchdog)."""
+        if now - seen > core.stale_s and next_tick < now and not held and not core.finished:
+            watch_to(now)
+
     def feed(i: int, msg: can.Message, position: int, transmit: bool) -> None:
         """One received frame the live filters pass: the watchdog up to it, the timer's deadlines, the frame."""
         nonlocal last, seen, next_tick
@@ -285,17 +309,8 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
             run.frames_after_finish += 1  # the live loop stopped here too
             return
         now = msg.timestamp
-        if next_tick < now:  # the runner's receive timeout wakes on_tick while nothing arrives ...
-            end = min(now, seen + horizon)
-            while next_tick < end and not core.finished:
-                emit(core.on_tick(next_tick), next_tick, None, None, "tick", False)
-                next_tick += tick
-            if next_tick < now:  # ... but not beyond the horizon of the latest frame: the clock jumps to this one
-                if now - seen > core.stale_s:  # a silence no live watchdog sat through: a gap in the recording
-                    run.gaps += 1
-                    run.gap_s += now - next_tick
-                    resumed[0] = now
-                next_tick += math.ceil((now - next_tick) / tick) * tick
+        if next_tick < now:
+            watch_to(now)
         resumed[1] = now
         if now > seen:
             seen = now
@@ -371,6 +386,8 @@ def _run_core(source: Trace | TraceStream, settings: ReplaySettings, tolerance_V
                         run.recorded.append(i)
                     if timer:
                         heapq.heappush(deadlines, now)
+                else:
+                    silence_ended(now)
                 if now > seen:
                     seen = now
                 continue
